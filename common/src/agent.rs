@@ -1,0 +1,512 @@
+//! One agent's numerics: its configuration (what the coordinator hands an agent process) and the
+//! stage-by-stage integrator of its plant, exosystem, state observer, disturbance observer and
+//! protocol (MODEL.md §2–§4). The same code runs inside `ptbc-agent` and in the in-process
+//! reference, so the two agree bit for bit.
+//!
+//! Per grid point an agent does, for each stage s of the step: publish `stage_xhat()`, receive
+//! the neighbours' stage-s estimates into `neighbour_xhat_mut()`, call `evaluate(entry, s)`.
+//! Stage 0 is evaluated at the grid point itself and fills the telemetry for that point.
+
+use crate::clock::{ClockEntry, StepKind};
+use crate::expr::{Dynamics, ExprError};
+use crate::scenario::{AgentSetup, Scenario, Scheme};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// A neighbour as agent i sees it: index, a_ij and s_ij.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct NeighbourLink {
+    pub agent: usize,
+    pub weight: f64,
+    pub sign: f64,
+}
+
+/// Everything agent i needs to run; serialisable so the coordinator can send it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentConfig {
+    /// 0-based.
+    pub id: usize,
+    /// s_i: +1 in V1, −1 in V2.
+    pub group_sign: i8,
+    pub n: usize,
+    pub m: usize,
+    pub l: usize,
+    pub f: Vec<String>,
+    /// m×n, row-major.
+    pub c: Vec<f64>,
+    /// l×l, row-major.
+    pub q: Vec<f64>,
+    /// n×l, row-major.
+    pub k: Vec<f64>,
+    pub alpha: f64,
+    pub neighbours: Vec<NeighbourLink>,
+    pub scheme: Scheme,
+    pub setup: AgentSetup,
+}
+
+fn row_major(m: &nalgebra::DMatrix<f64>) -> Vec<f64> {
+    (0..m.nrows())
+        .flat_map(|i| (0..m.ncols()).map(move |j| (i, j)))
+        .map(|(i, j)| m[(i, j)])
+        .collect()
+}
+
+impl AgentConfig {
+    pub fn from_scenario(s: &Scenario, id: usize) -> Self {
+        Self {
+            id,
+            group_sign: s.graph.signs()[id],
+            n: s.n(),
+            m: s.m(),
+            l: s.l(),
+            f: s.dynamics.texts().to_vec(),
+            c: row_major(&s.c),
+            q: row_major(&s.q),
+            k: row_major(&s.k),
+            alpha: s.protocol.alpha,
+            neighbours: s
+                .graph
+                .neighbours(id)
+                .iter()
+                .map(|nb| NeighbourLink {
+                    agent: nb.agent,
+                    weight: nb.weight,
+                    sign: nb.sign,
+                })
+                .collect(),
+            scheme: s.solver.scheme,
+            setup: s.agents[id].clone(),
+        }
+    }
+}
+
+/// Offsets of one agent's telemetry record: y, ŷ (m each), x, x̂, u, ω, ω̂ (n each).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TelemetryLayout {
+    pub n: usize,
+    pub m: usize,
+}
+
+impl TelemetryLayout {
+    pub fn len(&self) -> usize {
+        2 * self.m + 5 * self.n
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn y<'a>(&self, r: &'a [f64]) -> &'a [f64] {
+        &r[..self.m]
+    }
+    pub fn yhat<'a>(&self, r: &'a [f64]) -> &'a [f64] {
+        &r[self.m..2 * self.m]
+    }
+    fn block<'a>(&self, r: &'a [f64], k: usize) -> &'a [f64] {
+        let o = 2 * self.m + k * self.n;
+        &r[o..o + self.n]
+    }
+    pub fn x<'a>(&self, r: &'a [f64]) -> &'a [f64] {
+        self.block(r, 0)
+    }
+    pub fn xhat<'a>(&self, r: &'a [f64]) -> &'a [f64] {
+        self.block(r, 1)
+    }
+    pub fn u<'a>(&self, r: &'a [f64]) -> &'a [f64] {
+        self.block(r, 2)
+    }
+    pub fn w<'a>(&self, r: &'a [f64]) -> &'a [f64] {
+        self.block(r, 3)
+    }
+    pub fn what<'a>(&self, r: &'a [f64]) -> &'a [f64] {
+        self.block(r, 4)
+    }
+}
+
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum StepError {
+    #[error(
+        "agent {agent}: {quantity}[{component}] became {value} at step {step} (t = {t}); \
+         the run cannot continue"
+    )]
+    NonFinite {
+        agent: usize,
+        step: u64,
+        t: f64,
+        quantity: &'static str,
+        component: usize,
+        value: f64,
+    },
+    #[error("agent {agent}: stage {stage} is not a stage of a {kind:?} entry")]
+    BadStage {
+        agent: usize,
+        stage: usize,
+        kind: StepKind,
+    },
+}
+
+#[derive(Debug, Error)]
+pub enum AgentConfigError {
+    #[error("agent {agent}: {0}", agent = .1 + 1)]
+    Expr(ExprError, usize),
+    #[error("agent {agent}: configuration field {field} has {got} values, expected {want}", agent = .agent + 1)]
+    Shape {
+        agent: usize,
+        field: &'static str,
+        got: usize,
+        want: usize,
+    },
+}
+
+/// The integrator of one agent.
+#[derive(Debug, Clone)]
+pub struct AgentStepper {
+    id: usize,
+    n: usize,
+    m: usize,
+    l: usize,
+    c: Vec<f64>,
+    q: Vec<f64>,
+    k: Vec<f64>,
+    alpha: f64,
+    weights: Vec<f64>,
+    signs: Vec<f64>,
+    f: Dynamics,
+    scheme: Scheme,
+    onset: Option<f64>,
+    d0: Vec<f64>,
+    dhat0: Vec<f64>,
+    active: bool,
+    /// [x, x̂, d, d̂] at the current grid point.
+    z: Vec<f64>,
+    /// The state the current stage is evaluated at.
+    stage_state: Vec<f64>,
+    /// Stage derivatives k0..k3, each the length of z.
+    slopes: Vec<f64>,
+    neighbour_xhat: Vec<f64>,
+    telemetry: Vec<f64>,
+    scratch: Scratch,
+}
+
+#[derive(Debug, Clone)]
+struct Scratch {
+    fx: Vec<f64>,
+    fxhat: Vec<f64>,
+    w: Vec<f64>,
+    what: Vec<f64>,
+    y: Vec<f64>,
+    yhat: Vec<f64>,
+    u: Vec<f64>,
+    expr: Vec<f64>,
+}
+
+impl AgentStepper {
+    pub fn new(cfg: &AgentConfig) -> Result<Self, AgentConfigError> {
+        let (n, m, l) = (cfg.n, cfg.m, cfg.l);
+        let shape = |field, got, want| {
+            if got == want {
+                Ok(())
+            } else {
+                Err(AgentConfigError::Shape {
+                    agent: cfg.id,
+                    field,
+                    got,
+                    want,
+                })
+            }
+        };
+        shape("f", cfg.f.len(), n)?;
+        shape("c", cfg.c.len(), m * n)?;
+        shape("q", cfg.q.len(), l * l)?;
+        shape("k", cfg.k.len(), n * l)?;
+        shape("x0", cfg.setup.x0.len(), n)?;
+        shape("xhat0", cfg.setup.xhat0.len(), n)?;
+        shape("d0", cfg.setup.d0.len(), l)?;
+        shape("dhat0", cfg.setup.dhat0.len(), l)?;
+        let f = Dynamics::compile(&cfg.f).map_err(|e| AgentConfigError::Expr(e, cfg.id))?;
+        let len = 2 * n + 2 * l;
+        let mut z = vec![0.0; len];
+        z[..n].copy_from_slice(&cfg.setup.x0);
+        z[n..2 * n].copy_from_slice(&cfg.setup.xhat0);
+        let deg = cfg.neighbours.len();
+        let scratch = Scratch {
+            fx: vec![0.0; n],
+            fxhat: vec![0.0; n],
+            w: vec![0.0; n],
+            what: vec![0.0; n],
+            y: vec![0.0; m],
+            yhat: vec![0.0; m],
+            u: vec![0.0; n],
+            expr: vec![0.0; f.scratch_len()],
+        };
+        Ok(Self {
+            id: cfg.id,
+            n,
+            m,
+            l,
+            c: cfg.c.clone(),
+            q: cfg.q.clone(),
+            k: cfg.k.clone(),
+            alpha: cfg.alpha,
+            weights: cfg.neighbours.iter().map(|nb| nb.weight).collect(),
+            signs: cfg.neighbours.iter().map(|nb| nb.sign).collect(),
+            f,
+            scheme: cfg.scheme,
+            onset: cfg.setup.onset,
+            d0: cfg.setup.d0.clone(),
+            dhat0: cfg.setup.dhat0.clone(),
+            active: false,
+            stage_state: z.clone(),
+            z,
+            slopes: vec![0.0; 4 * len],
+            neighbour_xhat: vec![0.0; deg * n],
+            telemetry: vec![0.0; 2 * m + 5 * n],
+            scratch,
+        })
+    }
+
+    pub fn id(&self) -> usize {
+        self.id
+    }
+
+    pub fn layout(&self) -> TelemetryLayout {
+        TelemetryLayout {
+            n: self.n,
+            m: self.m,
+        }
+    }
+
+    /// Exchanges needed at this grid point.
+    pub fn stages(&self, entry: &ClockEntry) -> usize {
+        match entry.kind {
+            StepKind::Step => self.scheme.stages(),
+            StepKind::Jump | StepKind::Final => 1,
+        }
+    }
+
+    /// Is σ_i = 1 now?
+    pub fn disturbance_active(&self) -> bool {
+        self.active
+    }
+
+    /// Starts grid point `entry`: switches the disturbance on at its onset.
+    pub fn begin(&mut self, entry: &ClockEntry) {
+        if !self.active && self.onset.is_some_and(|t_on| entry.t >= t_on) {
+            self.active = true;
+            let (n, l) = (self.n, self.l);
+            self.z[2 * n..2 * n + l].copy_from_slice(&self.d0);
+            self.z[2 * n + l..].copy_from_slice(&self.dhat0);
+        }
+        self.stage_state.copy_from_slice(&self.z);
+    }
+
+    /// x̂ at the current stage: what the neighbours need.
+    pub fn stage_xhat(&self) -> &[f64] {
+        &self.stage_state[self.n..2 * self.n]
+    }
+
+    /// Neighbour k's stage estimate goes at [k·n, (k+1)·n), in the order of the configuration.
+    pub fn neighbour_xhat_mut(&mut self) -> &mut [f64] {
+        &mut self.neighbour_xhat
+    }
+
+    /// The telemetry of the current grid point (valid after stage 0).
+    pub fn telemetry(&self) -> &[f64] {
+        &self.telemetry
+    }
+
+    /// [x, x̂, d, d̂] at the current grid point.
+    pub fn state(&self) -> &[f64] {
+        &self.z
+    }
+
+    /// Evaluates stage `stage` of the grid point's step with the neighbour estimates in place,
+    /// and moves to the next stage (or, after the last, to the next grid point's state).
+    pub fn evaluate(&mut self, entry: &ClockEntry, stage: usize) -> Result<(), StepError> {
+        let stages = self.stages(entry);
+        if stage >= stages {
+            return Err(StepError::BadStage {
+                agent: self.id + 1,
+                stage,
+                kind: entry.kind,
+            });
+        }
+        let len = self.z.len();
+        let gain_index = match (self.scheme, stage) {
+            (Scheme::Rk4, 1 | 2) => 1,
+            (Scheme::Rk4, 3) => 2,
+            _ => 0,
+        };
+        let (c, g) = (entry.c[gain_index], entry.g[gain_index]);
+        let mut slope = std::mem::take(&mut self.slopes);
+        self.derivative(c, g, &mut slope[stage * len..(stage + 1) * len]);
+        if stage == 0 {
+            self.fill_telemetry();
+            self.check_finite(entry, "telemetry")?;
+        }
+        let h = entry.h;
+        match (entry.kind, self.scheme, stage) {
+            (StepKind::Jump | StepKind::Final, _, _) => {}
+            (StepKind::Step, Scheme::Euler, _) => {
+                for (z, k0) in self.z.iter_mut().zip(&slope[..len]) {
+                    *z += h * k0;
+                }
+            }
+            (StepKind::Step, Scheme::Rk4, 0 | 1 | 2) => {
+                let a = if stage == 2 { h } else { 0.5 * h };
+                let ks = &slope[stage * len..(stage + 1) * len];
+                for ((s, z), k) in self.stage_state.iter_mut().zip(&self.z).zip(ks) {
+                    *s = z + a * k;
+                }
+            }
+            (StepKind::Step, Scheme::Rk4, _) => {
+                let (k0, rest) = slope.split_at(len);
+                let (k1, rest) = rest.split_at(len);
+                let (k2, k3) = rest.split_at(len);
+                let sixth = h / 6.0;
+                for i in 0..len {
+                    self.z[i] += sixth * (k0[i] + 2.0 * k1[i] + 2.0 * k2[i] + k3[i]);
+                }
+            }
+        }
+        self.slopes = slope;
+        if stage + 1 == stages && entry.kind == StepKind::Step {
+            self.check_finite(entry, "state")?;
+        }
+        Ok(())
+    }
+
+    /// dz/dt at `stage_state` with gains c, g, written to `out`.
+    fn derivative(&mut self, c: f64, g: f64, out: &mut [f64]) {
+        let (n, m, l) = (self.n, self.m, self.l);
+        let s = &self.stage_state;
+        let (x, rest) = s.split_at(n);
+        let (xhat, rest) = rest.split_at(n);
+        let (d, dhat) = rest.split_at(l);
+        let sc = &mut self.scratch;
+        self.f.eval_into(x, &mut sc.fx, &mut sc.expr);
+        self.f.eval_into(xhat, &mut sc.fxhat, &mut sc.expr);
+        if self.active {
+            mat_vec(&self.k, n, l, d, &mut sc.w);
+            mat_vec(&self.k, n, l, dhat, &mut sc.what);
+        } else {
+            sc.w.fill(0.0);
+            sc.what.fill(0.0);
+        }
+        mat_vec(&self.c, m, n, x, &mut sc.y);
+        mat_vec(&self.c, m, n, xhat, &mut sc.yhat);
+        for p in 0..n {
+            let mut consensus = 0.0;
+            for (j, (w, s)) in self.weights.iter().zip(&self.signs).enumerate() {
+                consensus += w * (xhat[p] - s * self.neighbour_xhat[j * n + p]);
+            }
+            sc.u[p] = -self.alpha * c * consensus - sc.what[p];
+        }
+        let (dx, rest) = out.split_at_mut(n);
+        let (dxhat, rest) = rest.split_at_mut(n);
+        let (dd, ddhat) = rest.split_at_mut(l);
+        for p in 0..n {
+            // Cᵀ(y − ŷ), column p of C.
+            let mut injection = 0.0;
+            for r in 0..m {
+                injection += self.c[r * n + p] * (sc.y[r] - sc.yhat[r]);
+            }
+            dx[p] = sc.fx[p] + sc.u[p] + sc.w[p];
+            dxhat[p] = sc.u[p] + sc.fxhat[p] + sc.what[p] + c * injection;
+        }
+        if self.active {
+            for a in 0..l {
+                let mut qd = 0.0;
+                let mut qdhat = 0.0;
+                let mut correction = 0.0;
+                for b in 0..l {
+                    qd += self.q[a * l + b] * d[b];
+                    qdhat += self.q[a * l + b] * dhat[b];
+                }
+                for p in 0..n {
+                    correction += self.k[p * l + a] * (sc.w[p] - sc.what[p]);
+                }
+                dd[a] = qd;
+                ddhat[a] = qdhat + g * correction;
+            }
+        } else {
+            dd.fill(0.0);
+            ddhat.fill(0.0);
+        }
+    }
+
+    fn fill_telemetry(&mut self) {
+        let (n, m) = (self.n, self.m);
+        let sc = &self.scratch;
+        let t = &mut self.telemetry;
+        t[..m].copy_from_slice(&sc.y);
+        t[m..2 * m].copy_from_slice(&sc.yhat);
+        let o = 2 * m;
+        t[o..o + n].copy_from_slice(&self.stage_state[..n]);
+        t[o + n..o + 2 * n].copy_from_slice(&self.stage_state[n..2 * n]);
+        t[o + 2 * n..o + 3 * n].copy_from_slice(&sc.u);
+        t[o + 3 * n..o + 4 * n].copy_from_slice(&sc.w);
+        t[o + 4 * n..o + 5 * n].copy_from_slice(&sc.what);
+    }
+
+    fn check_finite(&self, entry: &ClockEntry, what: &'static str) -> Result<(), StepError> {
+        let (values, names): (&[f64], &[(&'static str, usize)]) = if what == "state" {
+            (
+                &self.z,
+                &[
+                    ("x", self.n),
+                    ("xhat", self.n),
+                    ("d", self.l),
+                    ("dhat", self.l),
+                ],
+            )
+        } else {
+            (
+                &self.telemetry,
+                &[
+                    ("y", self.m),
+                    ("yhat", self.m),
+                    ("x", self.n),
+                    ("xhat", self.n),
+                    ("u", self.n),
+                    ("w", self.n),
+                    ("what", self.n),
+                ],
+            )
+        };
+        // One pass that is cheap when everything is fine: the sum of finite values is finite
+        // unless it overflows, which is caught by the per-value scan it triggers.
+        let sum: f64 = values.iter().map(|v| v.abs()).sum();
+        if sum.is_finite() {
+            return Ok(());
+        }
+        let mut offset = 0;
+        for &(quantity, len) in names {
+            for component in 0..len {
+                let value = values[offset + component];
+                if !value.is_finite() {
+                    return Err(StepError::NonFinite {
+                        agent: self.id + 1,
+                        step: entry.index,
+                        t: entry.t,
+                        quantity,
+                        component: component + 1,
+                        value,
+                    });
+                }
+            }
+            offset += len;
+        }
+        Ok(())
+    }
+}
+
+/// out = A·v for row-major A (rows×cols).
+#[inline]
+fn mat_vec(a: &[f64], rows: usize, cols: usize, v: &[f64], out: &mut [f64]) {
+    for r in 0..rows {
+        let mut acc = 0.0;
+        for c in 0..cols {
+            acc += a[r * cols + c] * v[c];
+        }
+        out[r] = acc;
+    }
+}

@@ -1,0 +1,310 @@
+//! Spectra of the scenario's matrices and graph, the observer gain g0, the Lipschitz constant ρ
+//! of f, and the table of Theorem 1's sufficient conditions (MODEL.md §5). Sufficient, not
+//! necessary: the table warns, it never stops a run.
+
+use crate::expr::{Dynamics, ExprError};
+use crate::graph::SignedGraph;
+use nalgebra::{DMatrix, SymmetricEigen};
+use serde::Serialize;
+
+/// Extreme eigenvalues of a symmetric matrix.
+fn sym_extremes(m: &DMatrix<f64>) -> (f64, f64) {
+    let ev = SymmetricEigen::new(m.clone()).eigenvalues;
+    let lo = ev.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = ev.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    (lo, hi)
+}
+
+/// ρ = sup ‖∂f/∂x‖₂, over the box the initial states span.
+#[derive(Debug, Clone, Serialize)]
+pub struct RhoEstimate {
+    pub value: f64,
+    /// True when the Jacobian is constant, so one evaluation is the supremum.
+    pub exact: bool,
+    pub method: String,
+    pub box_lo: Vec<f64>,
+    pub box_hi: Vec<f64>,
+}
+
+/// Everything the gains, the step bound and the conditions need.
+#[derive(Debug, Clone, Serialize)]
+pub struct Spectra {
+    pub laplacian_2: f64,
+    pub laplacian_max: f64,
+    pub cct_min: f64,
+    pub cct_max: f64,
+    pub ctc_max: f64,
+    pub kkt_min: f64,
+    pub ktk_max: f64,
+    /// ‖Q‖₂.
+    pub q_norm: f64,
+    /// g0 = (λmin(CCᵀ) + λmax(L)²·λmax(CᵀC)) / (2·λmin(KKᵀ)); infinite when λmin(KKᵀ) = 0.
+    pub g0: f64,
+    /// λmax(KᵀK·Q + QᵀKᵀK − KᵀK): condition 2 holds when ≤ 0.
+    pub observer_lmi_max: f64,
+    pub rho: RhoEstimate,
+}
+
+impl Spectra {
+    pub fn new(
+        graph: &SignedGraph,
+        dynamics: &Dynamics,
+        c: &DMatrix<f64>,
+        q: &DMatrix<f64>,
+        k: &DMatrix<f64>,
+        box_lo: &[f64],
+        box_hi: &[f64],
+    ) -> Result<Self, ExprError> {
+        let (laplacian_2, laplacian_max) = graph.laplacian_spectrum();
+        let (cct_min, cct_max) = sym_extremes(&(c * c.transpose()));
+        let (_, ctc_max) = sym_extremes(&(c.transpose() * c));
+        let (kkt_min, _) = sym_extremes(&(k * k.transpose()));
+        let ktk = k.transpose() * k;
+        let (_, ktk_max) = sym_extremes(&ktk);
+        let q_norm = q.clone().svd(false, false).singular_values.max();
+        let lmi = &ktk * q + q.transpose() * &ktk - &ktk;
+        let (_, observer_lmi_max) = sym_extremes(&(0.5 * (&lmi + lmi.transpose())));
+        // Round-off can make a PSD KKᵀ look slightly negative.
+        let kkt_min = if kkt_min.abs() <= 1e-14 * ktk_max.max(1.0) {
+            0.0
+        } else {
+            kkt_min
+        };
+        let g0 = if kkt_min > 0.0 {
+            (cct_min + laplacian_max * laplacian_max * ctc_max) / (2.0 * kkt_min)
+        } else {
+            f64::INFINITY
+        };
+        let rho = estimate_rho(dynamics, box_lo, box_hi)?;
+        Ok(Self {
+            laplacian_2,
+            laplacian_max,
+            cct_min,
+            cct_max,
+            ctc_max,
+            kkt_min,
+            ktk_max,
+            q_norm,
+            g0,
+            observer_lmi_max,
+            rho,
+        })
+    }
+}
+
+fn spectral_norm(j: &[f64], n: usize) -> f64 {
+    DMatrix::from_row_slice(n, n, j)
+        .svd(false, false)
+        .singular_values
+        .max()
+}
+
+/// Sup of ‖J(x)‖₂ over the box: a grid (or seeded random points when n is large), then a
+/// pattern search from the best points. A lower bound of the supremum unless J is constant.
+fn estimate_rho(dynamics: &Dynamics, lo: &[f64], hi: &[f64]) -> Result<RhoEstimate, ExprError> {
+    let jac = dynamics.jacobian()?;
+    let n = jac.dim();
+    let mut buf = vec![0.0; n * n];
+    let mut norm_at = |x: &[f64]| {
+        jac.eval(x, &mut buf);
+        let v = spectral_norm(&buf, n);
+        if v.is_finite() { v } else { 0.0 }
+    };
+    if jac.is_constant() {
+        let centre: Vec<f64> = lo.iter().zip(hi).map(|(a, b)| 0.5 * (a + b)).collect();
+        return Ok(RhoEstimate {
+            value: norm_at(&centre),
+            exact: true,
+            method: "constant Jacobian: exact".into(),
+            box_lo: lo.to_vec(),
+            box_hi: hi.to_vec(),
+        });
+    }
+    const BUDGET: usize = 20_000;
+    let per_axis = {
+        let mut g = 3usize;
+        while (g + 2).checked_pow(n as u32).is_some_and(|c| c <= BUDGET) {
+            g += 2;
+        }
+        g
+    };
+    let grid = per_axis.checked_pow(n as u32).is_some_and(|c| c <= BUDGET);
+    let mut samples: Vec<(f64, Vec<f64>)> = Vec::new();
+    let at = |idx: &[usize]| -> Vec<f64> {
+        idx.iter()
+            .enumerate()
+            .map(|(d, &i)| lo[d] + (hi[d] - lo[d]) * i as f64 / (per_axis - 1) as f64)
+            .collect()
+    };
+    if grid {
+        let mut idx = vec![0usize; n];
+        loop {
+            let x = at(&idx);
+            samples.push((norm_at(&x), x));
+            let mut d = 0;
+            while d < n {
+                idx[d] += 1;
+                if idx[d] < per_axis {
+                    break;
+                }
+                idx[d] = 0;
+                d += 1;
+            }
+            if d == n {
+                break;
+            }
+        }
+    } else {
+        let mut rng = crate::scenario::SplitMix64::new(0x5EED);
+        for _ in 0..BUDGET {
+            let x: Vec<f64> = (0..n).map(|d| rng.uniform(lo[d], hi[d])).collect();
+            samples.push((norm_at(&x), x));
+        }
+    }
+    samples.sort_by(|a, b| b.0.total_cmp(&a.0));
+    samples.truncate(8);
+    let mut best = samples.first().map_or(0.0, |s| s.0);
+    for (mut value, mut x) in samples {
+        let mut step: Vec<f64> = (0..n)
+            .map(|d| (hi[d] - lo[d]) / (per_axis.max(2) - 1) as f64)
+            .collect();
+        let floor: Vec<f64> = (0..n).map(|d| (hi[d] - lo[d]).max(1.0) * 1e-12).collect();
+        for _ in 0..20_000 {
+            let mut improved = false;
+            for d in 0..n {
+                for dir in [1.0, -1.0] {
+                    let mut y = x.clone();
+                    y[d] = (y[d] + dir * step[d]).clamp(lo[d], hi[d]);
+                    let v = norm_at(&y);
+                    if v > value {
+                        value = v;
+                        x = y;
+                        improved = true;
+                    }
+                }
+            }
+            if !improved {
+                step.iter_mut().for_each(|s| *s *= 0.5);
+                if step.iter().zip(&floor).all(|(s, f)| s < f) {
+                    break;
+                }
+            }
+        }
+        best = best.max(value);
+    }
+    Ok(RhoEstimate {
+        value: best,
+        exact: false,
+        method: if grid {
+            format!("estimate: {per_axis}^{n} grid over the box, then pattern search")
+        } else {
+            format!("estimate: {BUDGET} seeded random points in the box, then pattern search")
+        },
+        box_lo: lo.to_vec(),
+        box_hi: hi.to_vec(),
+    })
+}
+
+/// One row of the conditions table.
+#[derive(Debug, Clone, Serialize)]
+pub struct Condition {
+    pub id: &'static str,
+    pub statement: String,
+    pub lhs: f64,
+    pub relation: &'static str,
+    pub rhs: f64,
+    pub holds: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
+}
+
+/// Theorem 1's sufficient conditions for a validated scenario.
+pub fn conditions(s: &crate::scenario::Scenario) -> Vec<Condition> {
+    let sp = &s.spectra;
+    let p = &s.protocol;
+    let disturbed = s.any_disturbance();
+    let mut out = Vec::new();
+    let alpha_bound = (sp.cct_max + sp.cct_min) / (2.0 * sp.laplacian_2);
+    out.push(Condition {
+        id: "1",
+        statement: "alpha >= (λmax(CCᵀ) + λmin(CCᵀ)) / (2·λ2(L))".into(),
+        lhs: p.alpha,
+        relation: ">=",
+        rhs: alpha_bound,
+        holds: p.alpha >= alpha_bound,
+        note: None,
+    });
+    let tol = 1e-12 * sp.ktk_max.max(1.0);
+    out.push(Condition {
+        id: "2",
+        statement: "λmax(KᵀK·Q + QᵀKᵀK − KᵀK) <= 0  (KᵀK·Q + QᵀKᵀK ≼ KᵀK)".into(),
+        lhs: sp.observer_lmi_max,
+        relation: "<=",
+        rhs: 0.0,
+        holds: sp.observer_lmi_max <= tol,
+        note: None,
+    });
+    let (numer, case) = if disturbed {
+        (2.0, "σ = 1")
+    } else {
+        (1.0, "σ = 0")
+    };
+    let rho = sp.rho.value;
+    let k1_bound = (numer + rho * rho) / sp.cct_min;
+    let rho_note = format!(
+        "ρ = {rho} ({}); {case}. Needs ρ ≤ {:.4} for k1 = {} to meet it",
+        if sp.rho.exact {
+            "exact"
+        } else {
+            &sp.rho.method
+        },
+        (p.k1 * sp.cct_min - numer).max(0.0).sqrt(),
+        p.k1
+    );
+    out.push(Condition {
+        id: "3a",
+        statement: format!("k1 > ({numer} + ρ²) / λmin(CCᵀ)"),
+        lhs: p.k1,
+        relation: ">",
+        rhs: k1_bound,
+        holds: p.k1 > k1_bound,
+        note: Some(rho_note),
+    });
+    out.push(Condition {
+        id: "3b",
+        statement: "k2 > 0".into(),
+        lhs: p.k2,
+        relation: ">",
+        rhs: 0.0,
+        holds: p.k2 > 0.0,
+        note: None,
+    });
+    let simple = |id, statement: &str, lhs: f64, rhs: f64| Condition {
+        id,
+        statement: statement.into(),
+        lhs,
+        relation: ">",
+        rhs,
+        holds: lhs > rhs,
+        note: None,
+    };
+    out.push(simple("4a", "h > 2", p.h, 2.0));
+    out.push(simple("4b", "T > 0", p.t_prescribed, 0.0));
+    out.push(simple(
+        "4c",
+        "λ2(L) > 0 (graph connected)",
+        sp.laplacian_2,
+        1e-12,
+    ));
+    out.push(simple(
+        "4d",
+        "λmin(CCᵀ) > 0 (C full row rank)",
+        sp.cct_min,
+        0.0,
+    ));
+    out.push(simple("4e", "λmin(KKᵀ) > 0", sp.kkt_min, 0.0));
+    if let Some(c) = out.iter_mut().find(|c| c.id == "4c") {
+        c.rhs = 0.0;
+    }
+    out
+}

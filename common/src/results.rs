@@ -1,0 +1,460 @@
+//! Result files, identical for every run mode (MODEL.md §7): `metrics.csv` (one row per grid
+//! point), `trajectory.csv` (long format at recording points), `initial_conditions.json`,
+//! `scenario.toml` (the scenario with every initial value explicit) and `summary.json`.
+//!
+//! Rows are streamed and flushed as they come, so a run that fails keeps everything it gathered;
+//! `finish` writes the summary with the status and reason.
+
+use crate::agent::TelemetryLayout;
+use crate::clock::{Clock, ClockEntry};
+use crate::conditions::{Condition, Spectra, conditions};
+use crate::scenario::Scenario;
+use serde::Serialize;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use thiserror::Error;
+
+pub const METRICS_HEADER: &str = "t,E_yhat,E_y,observer_error,disturbance_error,control_max";
+
+#[derive(Debug, Error)]
+pub enum ResultsError {
+    #[error("results directory {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ResultsError + '_ {
+    move |source| ResultsError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Shortest text that reads back as the same f64, with an exponent for very small or large
+/// magnitudes (Rust's `{}` never uses one, which turns 1e-300 into 300 zeros).
+pub fn fmt_f64(v: f64) -> String {
+    let a = v.abs();
+    if v == 0.0 || (1e-4..1e15).contains(&a) || !v.is_finite() {
+        format!("{v}")
+    } else {
+        format!("{v:e}")
+    }
+}
+
+/// The metrics of one grid point.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MetricsRow {
+    pub t: f64,
+    pub e_yhat: f64,
+    pub e_y: f64,
+    pub observer_error: f64,
+    pub disturbance_error: f64,
+    pub control_max: f64,
+}
+
+fn norm(a: &[f64]) -> f64 {
+    a.iter().map(|v| v * v).sum::<f64>().sqrt()
+}
+
+fn norm_diff(a: &[f64], b: &[f64], sign: f64) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| {
+            let d = x - sign * y;
+            d * d
+        })
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// Metrics from every agent's telemetry at one grid point; `telemetry` holds the agents'
+/// records back to back in agent order.
+pub fn metrics_row(t: f64, layout: TelemetryLayout, signs: &[i8], telemetry: &[f64]) -> MetricsRow {
+    let len = layout.len();
+    let rec = |i: usize| &telemetry[i * len..(i + 1) * len];
+    let first = rec(0);
+    let mut row = MetricsRow {
+        t,
+        e_yhat: 0.0,
+        e_y: 0.0,
+        observer_error: 0.0,
+        disturbance_error: 0.0,
+        control_max: 0.0,
+    };
+    for (i, &s) in signs.iter().enumerate() {
+        let r = rec(i);
+        if i > 0 {
+            let s1j = f64::from(signs[0] * s);
+            row.e_yhat += norm_diff(layout.yhat(first), layout.yhat(r), s1j);
+            row.e_y += norm_diff(layout.y(first), layout.y(r), s1j);
+        }
+        row.observer_error = row
+            .observer_error
+            .max(norm_diff(layout.y(r), layout.yhat(r), 1.0));
+        row.disturbance_error =
+            row.disturbance_error
+                .max(norm_diff(layout.w(r), layout.what(r), 1.0));
+        row.control_max = row.control_max.max(norm(layout.u(r)));
+    }
+    row
+}
+
+/// Status of a finished run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Status {
+    Completed,
+    Failed,
+    Interrupted,
+}
+
+/// How the run was executed, for the summary.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Execution {
+    pub mode: String,
+    /// PIDs of the agent processes, in agent order (empty in-process).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub agent_pids: Vec<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub coordinator_pid: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub run_id: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub wait_strategy: Option<String>,
+}
+
+/// summary.json.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub status: Status,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    pub scenario: String,
+    pub agents: usize,
+    pub protocol: &'static str,
+    pub scheme: &'static str,
+    pub scheme_order: u32,
+    pub steps: usize,
+    pub grid_points: usize,
+    pub grid_points_done: usize,
+    pub t_reached: Option<f64>,
+    pub wall_time_s: f64,
+    pub t_prescribed: f64,
+    pub t_minus: f64,
+    pub e_y0: Option<f64>,
+    pub e_yhat_t_minus: Option<f64>,
+    pub e_y_t_minus: Option<f64>,
+    pub e_yhat_max_after_t: Option<f64>,
+    pub e_y_max_after_t: Option<f64>,
+    pub first_below_1e3: Option<f64>,
+    pub first_below_1e6: Option<f64>,
+    pub stays_below_1e3_from: Option<f64>,
+    pub stays_below_1e6_from: Option<f64>,
+    pub control_max: Option<f64>,
+    pub disturbance_error_final: Option<f64>,
+    pub conditions: Vec<Condition>,
+    pub conditions_all_hold: bool,
+    pub spectra: Spectra,
+    pub execution: Execution,
+    pub notes: Vec<String>,
+}
+
+/// Thresholds relative to E_y(0) for the first-below / stays-below times.
+const THRESHOLDS: [f64; 2] = [1e-3, 1e-6];
+
+#[derive(Debug, Default)]
+struct Accumulator {
+    e_y0: Option<f64>,
+    e_yhat_t_minus: Option<f64>,
+    e_y_t_minus: Option<f64>,
+    e_yhat_max_after: Option<f64>,
+    e_y_max_after: Option<f64>,
+    first_below: [Option<f64>; 2],
+    /// Time of the point after the last one at or above the threshold.
+    stays_candidate: [Option<f64>; 2],
+    control_max: Option<f64>,
+    last_t: Option<f64>,
+    last_disturbance_error: Option<f64>,
+    points: usize,
+}
+
+/// Streams the result files of one run.
+pub struct ResultWriter {
+    dir: PathBuf,
+    metrics: BufWriter<File>,
+    trajectory: BufWriter<File>,
+    layout: TelemetryLayout,
+    signs: Vec<i8>,
+    t_minus_index: usize,
+    t_star_index: usize,
+    acc: Accumulator,
+    line: String,
+}
+
+impl ResultWriter {
+    /// Creates `dir` (and parents) and writes the files known before the run.
+    pub fn create(dir: &Path, scenario: &Scenario, clock: &Clock) -> Result<Self, ResultsError> {
+        std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+        let path = dir.join("scenario.toml");
+        std::fs::write(&path, scenario.resolved_toml()).map_err(io_err(&path))?;
+        let path = dir.join("initial_conditions.json");
+        let ic = initial_conditions_json(scenario);
+        std::fs::write(&path, ic).map_err(io_err(&path))?;
+        // A stale summary from an earlier run in the same directory would be misleading while
+        // this one is going.
+        let _ = std::fs::remove_file(dir.join("summary.json"));
+
+        let (n, m) = (scenario.n(), scenario.m());
+        let layout = TelemetryLayout { n, m };
+        let path = dir.join("metrics.csv");
+        let mut metrics = BufWriter::new(File::create(&path).map_err(io_err(&path))?);
+        writeln!(metrics, "{METRICS_HEADER}").map_err(io_err(&path))?;
+        let path = dir.join("trajectory.csv");
+        let mut trajectory = BufWriter::new(File::create(&path).map_err(io_err(&path))?);
+        writeln!(trajectory, "{}", trajectory_header(n, m)).map_err(io_err(&path))?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            metrics,
+            trajectory,
+            layout,
+            signs: scenario.graph.signs().to_vec(),
+            t_minus_index: clock.t_minus_index(),
+            t_star_index: clock.t_star_index(),
+            acc: Accumulator::default(),
+            line: String::with_capacity(512),
+        })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Adds grid point `entry` with every agent's telemetry (agent order, back to back).
+    pub fn push(
+        &mut self,
+        entry: &ClockEntry,
+        recorded: bool,
+        telemetry: &[f64],
+    ) -> Result<MetricsRow, ResultsError> {
+        let row = metrics_row(entry.t, self.layout, &self.signs, telemetry);
+        let k = entry.index as usize;
+        use std::fmt::Write as _;
+        self.line.clear();
+        let _ = write!(
+            self.line,
+            "{},{},{},{},{},{}",
+            fmt_f64(row.t),
+            fmt_f64(row.e_yhat),
+            fmt_f64(row.e_y),
+            fmt_f64(row.observer_error),
+            fmt_f64(row.disturbance_error),
+            fmt_f64(row.control_max)
+        );
+        let path = self.dir.join("metrics.csv");
+        writeln!(self.metrics, "{}", self.line).map_err(io_err(&path))?;
+        if recorded {
+            let len = self.layout.len();
+            let path = self.dir.join("trajectory.csv");
+            for (i, &s) in self.signs.iter().enumerate() {
+                let rec = &telemetry[i * len..(i + 1) * len];
+                self.line.clear();
+                let _ = write!(
+                    self.line,
+                    "{},{},{}",
+                    fmt_f64(entry.t),
+                    i + 1,
+                    if s > 0 { 1 } else { 2 }
+                );
+                for v in rec {
+                    self.line.push(',');
+                    self.line.push_str(&fmt_f64(*v));
+                }
+                writeln!(self.trajectory, "{}", self.line).map_err(io_err(&path))?;
+            }
+        }
+        self.accumulate(k, &row);
+        Ok(row)
+    }
+
+    fn accumulate(&mut self, k: usize, row: &MetricsRow) {
+        let a = &mut self.acc;
+        a.points += 1;
+        a.last_t = Some(row.t);
+        a.last_disturbance_error = Some(row.disturbance_error);
+        if k == 0 {
+            a.e_y0 = Some(row.e_y);
+        }
+        if k == self.t_minus_index {
+            a.e_yhat_t_minus = Some(row.e_yhat);
+            a.e_y_t_minus = Some(row.e_y);
+        }
+        if k >= self.t_star_index {
+            a.e_yhat_max_after = Some(a.e_yhat_max_after.map_or(row.e_yhat, |m| m.max(row.e_yhat)));
+            a.e_y_max_after = Some(a.e_y_max_after.map_or(row.e_y, |m| m.max(row.e_y)));
+        }
+        a.control_max = Some(
+            a.control_max
+                .map_or(row.control_max, |m| m.max(row.control_max)),
+        );
+        if let Some(e0) = a.e_y0 {
+            for (i, rel) in THRESHOLDS.iter().enumerate() {
+                let tol = rel * e0;
+                if row.e_y < tol {
+                    if a.first_below[i].is_none() {
+                        a.first_below[i] = Some(row.t);
+                    }
+                    if a.stays_candidate[i].is_none() {
+                        a.stays_candidate[i] = Some(row.t);
+                    }
+                } else {
+                    a.stays_candidate[i] = None;
+                }
+            }
+        }
+    }
+
+    pub fn flush(&mut self) -> Result<(), ResultsError> {
+        let d = self.dir.clone();
+        self.metrics.flush().map_err(io_err(&d))?;
+        self.trajectory.flush().map_err(io_err(&d))
+    }
+
+    /// Flushes the streams and writes summary.json.
+    #[allow(clippy::too_many_arguments)]
+    pub fn finish(
+        mut self,
+        scenario: &Scenario,
+        clock: &Clock,
+        status: Status,
+        reason: Option<String>,
+        wall_time_s: f64,
+        execution: Execution,
+    ) -> Result<Summary, ResultsError> {
+        self.flush()?;
+        let a = &self.acc;
+        let conds = conditions(scenario);
+        let complete = status == Status::Completed;
+        let mut notes = Vec::new();
+        for (i, rel) in THRESHOLDS.iter().enumerate() {
+            if complete && a.stays_candidate[i].is_none() {
+                notes.push(format!(
+                    "E_y does not stay below {rel:e}·E_y(0) up to t_end: no settling time for that tolerance"
+                ));
+            }
+        }
+        if let Some(c) = conds.iter().find(|c| c.id == "3a" && !c.holds) {
+            notes.push(format!(
+                "sufficient condition 3a fails (k1 = {} ≤ {:.4}); convergence is not guaranteed by Theorem 1, the run shows what happens",
+                c.lhs, c.rhs
+            ));
+        }
+        let summary = Summary {
+            status,
+            reason,
+            scenario: scenario.name.clone(),
+            agents: scenario.n_agents(),
+            protocol: scenario.protocol.kind.as_str(),
+            scheme: scenario.solver.scheme.as_str(),
+            scheme_order: scenario.solver.scheme.order(),
+            steps: clock.steps(),
+            grid_points: clock.len(),
+            grid_points_done: a.points,
+            t_reached: a.last_t,
+            wall_time_s,
+            t_prescribed: scenario.protocol.t_star(),
+            t_minus: clock.entries()[clock.t_minus_index()].t,
+            e_y0: a.e_y0,
+            e_yhat_t_minus: a.e_yhat_t_minus,
+            e_y_t_minus: a.e_y_t_minus,
+            e_yhat_max_after_t: a.e_yhat_max_after,
+            e_y_max_after_t: a.e_y_max_after,
+            first_below_1e3: a.first_below[0],
+            first_below_1e6: a.first_below[1],
+            stays_below_1e3_from: if complete { a.stays_candidate[0] } else { None },
+            stays_below_1e6_from: if complete { a.stays_candidate[1] } else { None },
+            control_max: a.control_max,
+            disturbance_error_final: a.last_disturbance_error,
+            conditions_all_hold: conds.iter().all(|c| c.holds),
+            conditions: conds,
+            spectra: scenario.spectra.clone(),
+            execution,
+            notes,
+        };
+        let path = self.dir.join("summary.json");
+        let text = serde_json::to_string_pretty(&summary).unwrap_or_else(|e| {
+            format!("{{\"status\":\"failed\",\"reason\":\"summary not serialisable: {e}\"}}")
+        });
+        std::fs::write(&path, text + "\n").map_err(io_err(&path))?;
+        Ok(summary)
+    }
+}
+
+pub fn trajectory_header(n: usize, m: usize) -> String {
+    let mut h = String::from("t,agent,group");
+    for (name, len) in [
+        ("y", m),
+        ("yhat", m),
+        ("x", n),
+        ("xhat", n),
+        ("u", n),
+        ("w", n),
+        ("what", n),
+    ] {
+        for k in 1..=len {
+            h.push_str(&format!(",{name}_{k}"));
+        }
+    }
+    h
+}
+
+#[derive(Serialize)]
+struct InitialAgentJson<'a> {
+    id: usize,
+    group: u8,
+    x0: &'a [f64],
+    xhat0: &'a [f64],
+    d0: &'a [f64],
+    dhat0: &'a [f64],
+    sigma: bool,
+    onset: Option<f64>,
+}
+
+#[derive(Serialize)]
+struct InitialJson<'a> {
+    scenario: &'a str,
+    seed: u64,
+    x_range: [f64; 2],
+    d_range: [f64; 2],
+    generator: &'static str,
+    agents: Vec<InitialAgentJson<'a>>,
+}
+
+pub fn initial_conditions_json(s: &Scenario) -> String {
+    let doc = InitialJson {
+        scenario: &s.name,
+        seed: s.resolved.initial.seed,
+        x_range: s.resolved.initial.x_range,
+        d_range: s.resolved.initial.d_range,
+        generator: "SplitMix64(seed); per agent in order: x0 (n draws from x_range), then d0 (l draws from d_range); u = (next >> 11)·2^-53, value = lo + (hi − lo)·u; explicit values override draws",
+        agents: s
+            .agents
+            .iter()
+            .enumerate()
+            .map(|(i, a)| InitialAgentJson {
+                id: i + 1,
+                group: if s.graph.signs()[i] > 0 { 1 } else { 2 },
+                x0: &a.x0,
+                xhat0: &a.xhat0,
+                d0: &a.d0,
+                dhat0: &a.dhat0,
+                sigma: a.onset.is_some(),
+                onset: a.onset,
+            })
+            .collect(),
+    };
+    serde_json::to_string_pretty(&doc).unwrap_or_default() + "\n"
+}

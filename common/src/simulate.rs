@@ -1,0 +1,179 @@
+//! The in-process reference: every agent's [`AgentStepper`] in one process, exchanging stage
+//! estimates through memory in exactly the order the distributed runtime does, so its result
+//! files equal those of `ptbc run` bit for bit.
+
+use crate::agent::{AgentConfig, AgentConfigError, AgentStepper, StepError};
+use crate::clock::{Clock, ClockEntry};
+use crate::results::{Execution, ResultWriter, ResultsError, Status, Summary};
+use crate::scenario::Scenario;
+use std::path::Path;
+use std::time::Instant;
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum SimulateError {
+    #[error(transparent)]
+    Config(#[from] AgentConfigError),
+    #[error(transparent)]
+    Results(#[from] ResultsError),
+}
+
+/// Why the grid loop stopped early.
+#[derive(Debug, Error)]
+pub enum StopReason {
+    #[error(transparent)]
+    Config(#[from] AgentConfigError),
+    #[error(transparent)]
+    Step(#[from] StepError),
+    #[error(transparent)]
+    Results(#[from] ResultsError),
+    #[error("interrupted")]
+    Interrupted,
+}
+
+/// All agents of a scenario, stepped together.
+pub struct Network {
+    agents: Vec<AgentStepper>,
+    /// For agent i, the agent indices of its neighbours in configuration order.
+    neighbour_ids: Vec<Vec<usize>>,
+    telemetry: Vec<f64>,
+    n: usize,
+}
+
+impl Network {
+    pub fn new(scenario: &Scenario) -> Result<Self, AgentConfigError> {
+        let mut agents = Vec::with_capacity(scenario.n_agents());
+        let mut neighbour_ids = Vec::with_capacity(scenario.n_agents());
+        for i in 0..scenario.n_agents() {
+            let cfg = AgentConfig::from_scenario(scenario, i);
+            neighbour_ids.push(cfg.neighbours.iter().map(|nb| nb.agent).collect());
+            agents.push(AgentStepper::new(&cfg)?);
+        }
+        let len = agents.first().map_or(0, |a| a.layout().len());
+        Ok(Self {
+            telemetry: vec![0.0; len * agents.len()],
+            agents,
+            neighbour_ids,
+            n: scenario.n(),
+        })
+    }
+
+    pub fn agents(&self) -> &[AgentStepper] {
+        &self.agents
+    }
+
+    /// Advances every agent through grid point `entry`; afterwards `telemetry()` holds the
+    /// point's records.
+    pub fn advance(&mut self, entry: &ClockEntry) -> Result<(), StepError> {
+        let n = self.n;
+        for a in &mut self.agents {
+            a.begin(entry);
+        }
+        let stages = self.agents.first().map_or(0, |a| a.stages(entry));
+        for stage in 0..stages {
+            // All stage estimates are read before any agent moves on, as over the network.
+            for i in 0..self.agents.len() {
+                for (slot, &j) in self.neighbour_ids[i].iter().enumerate() {
+                    let (src, dst) = if j < i {
+                        let (lo, hi) = self.agents.split_at_mut(i);
+                        (&lo[j], &mut hi[0])
+                    } else {
+                        let (lo, hi) = self.agents.split_at_mut(j);
+                        (&hi[0], &mut lo[i])
+                    };
+                    dst.neighbour_xhat_mut()[slot * n..(slot + 1) * n]
+                        .copy_from_slice(src.stage_xhat());
+                }
+            }
+            for a in &mut self.agents {
+                a.evaluate(entry, stage)?;
+                if stage == 0 {
+                    let len = a.telemetry().len();
+                    let i = a.id();
+                    self.telemetry[i * len..(i + 1) * len].copy_from_slice(a.telemetry());
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Every agent's telemetry of the last grid point, in agent order.
+    pub fn telemetry(&self) -> &[f64] {
+        &self.telemetry
+    }
+}
+
+/// Runs the whole clock, calling `on_point` with each grid point's telemetry.
+pub fn run_grid(
+    scenario: &Scenario,
+    clock: &Clock,
+    mut on_point: impl FnMut(&ClockEntry, bool, &[f64]) -> Result<(), StopReason>,
+) -> Result<(), StopReason> {
+    let mut net = Network::new(scenario)?;
+    for (k, entry) in clock.entries().iter().enumerate() {
+        net.advance(entry)?;
+        on_point(entry, clock.is_recorded(k), net.telemetry())?;
+    }
+    Ok(())
+}
+
+/// Progress of a simulation, for a progress bar.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress {
+    pub point: usize,
+    pub points: usize,
+    pub t: f64,
+}
+
+/// `ptbc simulate`: the reference run, written to `out`.
+pub fn simulate(
+    scenario: &Scenario,
+    clock: &Clock,
+    out: &Path,
+    mut progress: impl FnMut(Progress),
+    interrupted: impl Fn() -> bool,
+) -> Result<Summary, SimulateError> {
+    let start = Instant::now();
+    let mut writer = ResultWriter::create(out, scenario, clock)?;
+    let mut net = Network::new(scenario)?;
+    let points = clock.len();
+    let mut outcome: Result<(), StopReason> = Ok(());
+    for (k, entry) in clock.entries().iter().enumerate() {
+        if k % 256 == 0 {
+            if interrupted() {
+                outcome = Err(StopReason::Interrupted);
+                break;
+            }
+            progress(Progress {
+                point: k,
+                points,
+                t: entry.t,
+            });
+        }
+        if let Err(e) = net.advance(entry) {
+            outcome = Err(e.into());
+            break;
+        }
+        if let Err(e) = writer.push(entry, clock.is_recorded(k), net.telemetry()) {
+            outcome = Err(e.into());
+            break;
+        }
+    }
+    let (status, reason) = match outcome {
+        Ok(()) => (Status::Completed, None),
+        Err(StopReason::Interrupted) => (Status::Interrupted, Some("interrupted by signal".into())),
+        Err(e) => (Status::Failed, Some(e.to_string())),
+    };
+    let summary = writer.finish(
+        scenario,
+        clock,
+        status,
+        reason,
+        start.elapsed().as_secs_f64(),
+        Execution {
+            mode: "simulate".into(),
+            ..Default::default()
+        },
+    )?;
+    Ok(summary)
+}

@@ -1,0 +1,59 @@
+//! `ptbc`: the command a researcher types. Loads and validates scenarios, runs the in-process
+//! reference (`simulate`), checks Theorem 1's conditions (`check`), prints the default scenario
+//! (`example`), and launches the multi-process network (`run`).
+
+mod cli;
+mod report;
+mod signals;
+
+use anyhow::Result;
+use clap::Parser;
+use std::process::ExitCode;
+
+/// Exit codes: 0 success, 1 the run failed, 2 bad input (scenario or command line),
+/// 128 + signal when interrupted.
+pub const EXIT_FAILED: u8 = 1;
+pub const EXIT_BAD_INPUT: u8 = 2;
+
+fn main() -> ExitCode {
+    let args = match cli::Cli::try_parse() {
+        Ok(a) => a,
+        Err(e) => {
+            let code = if e.use_stderr() { EXIT_BAD_INPUT } else { 0 };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
+    init_logging(args.quiet);
+    match cli::dispatch(args) {
+        Ok(code) => code,
+        Err(e) => {
+            report_error(&e);
+            ExitCode::from(cli::exit_code_for(&e))
+        }
+    }
+}
+
+fn init_logging(quiet: bool) {
+    use tracing_subscriber::EnvFilter;
+    let default = if quiet { "warn" } else { "info" };
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}
+
+fn report_error(e: &anyhow::Error) {
+    let mut msg = format!("error: {e}");
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !msg.contains(&c) {
+            msg.push_str(&format!(": {c}"));
+        }
+    }
+    eprintln!("{msg}");
+}
+
+pub type CliResult = Result<ExitCode>;

@@ -1,0 +1,229 @@
+//! What `ptbc` prints for a person: the conditions table, the run summary, a progress line.
+
+use ptbc_common::conditions::conditions;
+use ptbc_common::{Clock, Scenario, Summary};
+use std::fmt::Write as _;
+use std::io::Write as _;
+use std::path::Path;
+use std::time::Instant;
+
+fn opt(v: Option<f64>) -> String {
+    v.map_or_else(|| "never".to_string(), |x| format!("{x:.6e}"))
+}
+
+fn opt_t(v: Option<f64>) -> String {
+    v.map_or_else(|| "never (null)".to_string(), |x| format!("{x}"))
+}
+
+pub fn check_text(s: &Scenario, clock: &Clock) -> String {
+    let sp = &s.spectra;
+    let mut o = String::new();
+    let _ = writeln!(
+        o,
+        "scenario {}: {} agents, n = {}, m = {}, l = {}, protocol {}, scheme {}",
+        s.name,
+        s.n_agents(),
+        s.n(),
+        s.m(),
+        s.l(),
+        s.protocol.kind.as_str(),
+        s.solver.scheme.as_str()
+    );
+    let _ = writeln!(o, "\nspectra");
+    let _ = writeln!(
+        o,
+        "  λ2(L) = {:.6}   λmax(L) = {:.6}",
+        sp.laplacian_2, sp.laplacian_max
+    );
+    let _ = writeln!(
+        o,
+        "  λmin(CCᵀ) = {:.6}   λmax(CCᵀ) = {:.6}   λmax(CᵀC) = {:.6}",
+        sp.cct_min, sp.cct_max, sp.ctc_max
+    );
+    let _ = writeln!(
+        o,
+        "  λmin(KKᵀ) = {:.6}   λmax(KᵀK) = {:.6}   ‖Q‖₂ = {:.6}",
+        sp.kkt_min, sp.ktk_max, sp.q_norm
+    );
+    let _ = writeln!(o, "  g0 = {:.6}", sp.g0);
+    let _ = writeln!(
+        o,
+        "  ρ = {:.9} ({}; box {:?} .. {:?})",
+        sp.rho.value,
+        if sp.rho.exact {
+            "exact"
+        } else {
+            sp.rho.method.as_str()
+        },
+        sp.rho.box_lo,
+        sp.rho.box_hi
+    );
+    let _ = writeln!(
+        o,
+        "\nschedule: {} grid points, {} steps; fastest mode bounded by Λ = {:.4}·c(t) + {:.4} 1/s",
+        clock.len(),
+        clock.steps(),
+        clock.stiffness_a,
+        clock.stiffness_b
+    );
+    let _ = writeln!(
+        o,
+        "\nTheorem 1 sufficient conditions (sufficient, not necessary)"
+    );
+    for c in conditions(s) {
+        let _ = writeln!(
+            o,
+            "  [{}] {:<5} {}   {} {} {}   {}",
+            if c.holds { "ok" } else { "!!" },
+            c.id,
+            c.statement,
+            fmt_num(c.lhs),
+            c.relation,
+            fmt_num(c.rhs),
+            if c.holds { "holds" } else { "FAILS" }
+        );
+        if let Some(n) = &c.note {
+            let _ = writeln!(o, "                {n}");
+        }
+    }
+    if conditions(s).iter().any(|c| !c.holds) {
+        let _ = writeln!(
+            o,
+            "\nwarning: some sufficient conditions fail; the run is still allowed and shows what the mathematics gives"
+        );
+    }
+    o
+}
+
+fn fmt_num(v: f64) -> String {
+    if v == 0.0 || (1e-3..1e6).contains(&v.abs()) {
+        format!("{v:.6}")
+    } else {
+        format!("{v:.6e}")
+    }
+}
+
+pub fn check_json(s: &Scenario, clock: &Clock) -> String {
+    let v = serde_json::json!({
+        "scenario": s.name,
+        "agents": s.n_agents(),
+        "spectra": s.spectra,
+        "conditions": conditions(s),
+        "grid_points": clock.len(),
+        "steps": clock.steps(),
+    });
+    serde_json::to_string_pretty(&v).unwrap_or_default()
+}
+
+pub fn summary_text(s: &Summary, out: &Path) -> String {
+    let mut o = String::new();
+    let _ = writeln!(
+        o,
+        "{} — {:?}{}",
+        s.scenario,
+        s.status,
+        s.reason
+            .as_ref()
+            .map(|r| format!(": {r}"))
+            .unwrap_or_default()
+    );
+    let _ = writeln!(
+        o,
+        "  {} agents, protocol {}, scheme {} (order {}), {} steps, {:.3} s wall ({})",
+        s.agents, s.protocol, s.scheme, s.scheme_order, s.steps, s.wall_time_s, s.execution.mode
+    );
+    let _ = writeln!(o, "  E_y(0)              = {}", opt(s.e_y0));
+    let _ = writeln!(
+        o,
+        "  E_yhat(T-), E_y(T-) = {}, {}   (T- = {})",
+        opt(s.e_yhat_t_minus),
+        opt(s.e_y_t_minus),
+        s.t_minus
+    );
+    let _ = writeln!(
+        o,
+        "  max after T         = E_yhat {}, E_y {}",
+        opt(s.e_yhat_max_after_t),
+        opt(s.e_y_max_after_t)
+    );
+    let _ = writeln!(
+        o,
+        "  E_y < 1e-3·E_y(0)   first at t = {}, stays below from {}",
+        opt_t(s.first_below_1e3),
+        opt_t(s.stays_below_1e3_from)
+    );
+    let _ = writeln!(
+        o,
+        "  E_y < 1e-6·E_y(0)   first at t = {}, stays below from {}",
+        opt_t(s.first_below_1e6),
+        opt_t(s.stays_below_1e6_from)
+    );
+    let _ = writeln!(o, "  max ‖u‖             = {}", opt(s.control_max));
+    let failing: Vec<&str> = s
+        .conditions
+        .iter()
+        .filter(|c| !c.holds)
+        .map(|c| c.id)
+        .collect();
+    if !failing.is_empty() {
+        let _ = writeln!(
+            o,
+            "  conditions failing  : {} (see `ptbc check`)",
+            failing.join(", ")
+        );
+    }
+    for n in &s.notes {
+        let _ = writeln!(o, "  note: {n}");
+    }
+    let _ = writeln!(o, "  results in {}", out.display());
+    o
+}
+
+/// A one-line progress display on a terminal; nothing otherwise (the log has the milestones).
+pub struct Progress {
+    tty: bool,
+    total: usize,
+    start: Instant,
+    last: Option<Instant>,
+}
+
+impl Progress {
+    pub fn new(tty: bool, total: usize) -> Self {
+        Self {
+            tty,
+            total,
+            start: Instant::now(),
+            last: None,
+        }
+    }
+
+    pub fn update(&mut self, point: usize, t: f64) {
+        if !self.tty {
+            return;
+        }
+        let now = Instant::now();
+        if self
+            .last
+            .is_some_and(|l| now.duration_since(l).as_millis() < 100)
+        {
+            return;
+        }
+        self.last = Some(now);
+        let rate = point as f64 / now.duration_since(self.start).as_secs_f64().max(1e-9);
+        let pct = 100.0 * point as f64 / self.total.max(1) as f64;
+        let width = 30;
+        let filled = ((pct / 100.0) * width as f64) as usize;
+        eprint!(
+            "\r  [{}{}] {pct:5.1}%  t = {t:<10.6} {rate:>9.0} steps/s",
+            "#".repeat(filled),
+            " ".repeat(width - filled)
+        );
+        let _ = std::io::stderr().flush();
+    }
+
+    pub fn finish(&mut self) {
+        if self.tty && self.last.is_some() {
+            eprintln!();
+        }
+    }
+}
