@@ -7,6 +7,7 @@ pub mod clock;
 pub mod conditions;
 pub mod expr;
 pub mod graph;
+pub mod ipc;
 pub mod results;
 pub mod scenario;
 pub mod simulate;

@@ -1,0 +1,474 @@
+//! Start-up handshake: the `config` request-response service and the wait for all agents'
+//! `Ready` on `control`.
+//!
+//! An agent sends [`Hello`] on `config`; the coordinator checks run id and agent id and answers
+//! with a `[u8]` slice — the bincode (2.x, standard config, serde) of whatever config value the
+//! caller supplies — or with a rejection whose payload is a UTF-8 reason. iceoryx2 0.10
+//! request-response handles slice responses well (`initial_max_slice_len` plus a power-of-two
+//! allocation strategy on the server), so no workaround service is needed.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::DegradationAction;
+use iceoryx2::port::client::Client;
+use iceoryx2::port::server::Server;
+use iceoryx2::prelude::{AllocationStrategy, ServiceName, ipc};
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+use super::messages::{ConfigReplyHeader, ControlKind, Hello};
+use super::run::{Node, RunId};
+use super::streams::{ControlSubscriber, StreamError, service_names};
+use super::topology::config_limits;
+use super::wait::{WaitError, WaitStrategy};
+use super::wake::{WakeError, WakeListener};
+
+type BoxedError = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// Why the coordinator turned an agent away. The numeric value is the wire `status`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum RejectReason {
+    WrongRunId = 1,
+    AgentIdTaken = 2,
+    AgentIdOutOfRange = 3,
+    /// The caller's config callback refused, or a status this build does not know.
+    Other = 4,
+}
+
+impl RejectReason {
+    fn from_status(status: u32) -> Self {
+        match status {
+            1 => Self::WrongRunId,
+            2 => Self::AgentIdTaken,
+            3 => Self::AgentIdOutOfRange,
+            _ => Self::Other,
+        }
+    }
+}
+
+/// Failures of the start-up handshake.
+#[derive(Debug, thiserror::Error)]
+pub enum HandshakeError {
+    #[error("service {service:?}: open or create failed: {source}")]
+    OpenService {
+        service: &'static str,
+        #[source]
+        source: BoxedError,
+    },
+    #[error("service {service:?}: creating the {port} failed: {source}")]
+    CreatePort {
+        service: &'static str,
+        port: &'static str,
+        #[source]
+        source: BoxedError,
+    },
+    #[error("service {service:?}, agent {agent}: {what} failed: {source}")]
+    Transport {
+        service: &'static str,
+        agent: u32,
+        what: &'static str,
+        #[source]
+        source: BoxedError,
+    },
+    #[error("agent {agent}: coordinator rejected the hello ({reason:?}): {message}")]
+    Rejected {
+        agent: u32,
+        reason: RejectReason,
+        message: String,
+    },
+    #[error("agent {agent}: no config from the coordinator on {service:?} within {waited:?}{}",
+        if *server_seen { "" } else { " (no coordinator server was ever connected)" })]
+    Timeout {
+        service: &'static str,
+        agent: u32,
+        waited: Duration,
+        server_seen: bool,
+    },
+    #[error("agent {agent}: config could not be encoded: {source}")]
+    Encode {
+        agent: u32,
+        #[source]
+        source: bincode::error::EncodeError,
+    },
+    #[error("agent {agent}: config from the coordinator could not be decoded: {source}")]
+    Decode {
+        agent: u32,
+        #[source]
+        source: bincode::error::DecodeError,
+    },
+    #[error("agent {agent}: config has {trailing} trailing bytes after decoding")]
+    TrailingBytes { agent: u32, trailing: usize },
+    #[error("agents {missing:?} not ready after {waited:?}")]
+    ReadyTimeout { missing: Vec<u32>, waited: Duration },
+    #[error("agent {agent} (pid {pid}) aborted during start-up with code {code}")]
+    AgentAborted { agent: u32, pid: u32, code: u32 },
+    #[error("stop requested by pid {pid} during start-up")]
+    StopRequested { pid: u32 },
+    #[error(transparent)]
+    Stream(#[from] StreamError),
+    #[error(transparent)]
+    Wake(#[from] WakeError),
+}
+
+fn config_service() -> Result<ServiceName, HandshakeError> {
+    ServiceName::new(service_names::CONFIG).map_err(|e| HandshakeError::OpenService {
+        service: service_names::CONFIG,
+        source: Box::new(e),
+    })
+}
+
+fn open_err<E: std::error::Error + Send + Sync + 'static>(e: E) -> HandshakeError {
+    HandshakeError::OpenService {
+        service: service_names::CONFIG,
+        source: Box::new(e),
+    }
+}
+
+fn port_err<E: std::error::Error + Send + Sync + 'static>(
+    port: &'static str,
+) -> impl FnOnce(E) -> HandshakeError {
+    move |e| HandshakeError::CreatePort {
+        service: service_names::CONFIG,
+        port,
+        source: Box::new(e),
+    }
+}
+
+fn transport<E: std::error::Error + Send + Sync + 'static>(
+    agent: u32,
+    what: &'static str,
+) -> impl FnOnce(E) -> HandshakeError {
+    move |e| HandshakeError::Transport {
+        service: service_names::CONFIG,
+        agent,
+        what,
+        source: Box::new(e),
+    }
+}
+
+fn bincode_config() -> bincode::config::Configuration {
+    bincode::config::standard()
+}
+
+type ConfigFactory = iceoryx2::service::port_factory::request_response::PortFactory<
+    ipc::Service,
+    Hello,
+    (),
+    [u8],
+    ConfigReplyHeader,
+>;
+
+fn open_config(node: &Node, n_agents: u32, extra: u32) -> Result<ConfigFactory, HandshakeError> {
+    let limits = config_limits(n_agents, extra);
+    node.service_builder(&config_service()?)
+        .request_response::<Hello, [u8]>()
+        .response_user_header::<ConfigReplyHeader>()
+        .max_servers(1)
+        .max_clients(limits.max_clients)
+        .max_nodes(limits.max_nodes)
+        .max_active_requests_per_client(2)
+        .max_response_buffer_size(2)
+        .open_or_create()
+        .map_err(open_err)
+}
+
+/// An agent the [`ConfigServer`] has admitted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Admitted {
+    pub agent: u32,
+    pub pid: u32,
+}
+
+/// The coordinator's side of `config`.
+pub struct ConfigServer {
+    run: RunId,
+    n_agents: u32,
+    port: Server<ipc::Service, Hello, (), [u8], ConfigReplyHeader>,
+    taken: HashMap<u32, u32>,
+}
+
+impl ConfigServer {
+    /// `extra` reserves client slots for outside tools; agents must pass the same value to
+    /// [`request_config`] (use [`crate::ipc::Topology::extra_readers`]).
+    pub fn create(
+        node: &Node,
+        run: RunId,
+        n_agents: u32,
+        extra: u32,
+    ) -> Result<Self, HandshakeError> {
+        let factory = open_config(node, n_agents, extra)?;
+        let port = factory
+            .server_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .set_request_degradation_handler(|_, _| DegradationAction::DegradeAndFail)
+            .set_response_degradation_handler(|_, _| DegradationAction::DegradeAndFail)
+            .create()
+            .map_err(port_err("server"))?;
+        Ok(Self {
+            run,
+            n_agents,
+            port,
+            taken: HashMap::new(),
+        })
+    }
+
+    /// Agents admitted so far.
+    pub fn admitted(&self) -> Vec<Admitted> {
+        let mut v: Vec<_> = self
+            .taken
+            .iter()
+            .map(|(&agent, &pid)| Admitted { agent, pid })
+            .collect();
+        v.sort_by_key(|a| a.agent);
+        v
+    }
+
+    /// Answers all pending hellos without blocking; returns the agents admitted by this call.
+    ///
+    /// `config_for` is asked for the config of an agent that passed the checks; returning
+    /// `Err(reason)` rejects it with [`RejectReason::Other`]. A second hello from the same
+    /// agent and pid (e.g. after a lost response) is answered again; one from another pid is
+    /// rejected as [`RejectReason::AgentIdTaken`].
+    pub fn poll<T, F>(&mut self, mut config_for: F) -> Result<Vec<Admitted>, HandshakeError>
+    where
+        T: Serialize,
+        F: FnMut(&Hello) -> Result<T, String>,
+    {
+        let mut admitted = Vec::new();
+        while let Some(request) = self
+            .port
+            .receive()
+            .map_err(transport(u32::MAX, "receive"))?
+        {
+            let hello = *request.payload();
+            let verdict = self
+                .check(&hello)
+                .and_then(|()| config_for(&hello).map_err(|msg| (RejectReason::Other, msg)));
+            let (status, bytes) = match verdict {
+                Ok(config) => {
+                    let bytes = bincode::serde::encode_to_vec(&config, bincode_config()).map_err(
+                        |source| HandshakeError::Encode {
+                            agent: hello.agent,
+                            source,
+                        },
+                    )?;
+                    (0, bytes)
+                }
+                Err((reason, msg)) => {
+                    tracing::warn!(agent = hello.agent, pid = hello.pid, ?reason, "{msg}");
+                    (reason as u32, msg.into_bytes())
+                }
+            };
+            let mut response = request
+                .loan_slice_uninit(bytes.len())
+                .map_err(transport(hello.agent, "loan response"))?;
+            *response.user_header_mut() = ConfigReplyHeader {
+                status,
+                _reserved: 0,
+            };
+            response
+                .write_from_slice(&bytes)
+                .send()
+                .map_err(transport(hello.agent, "send response"))?;
+            if status == 0 && self.taken.insert(hello.agent, hello.pid).is_none() {
+                admitted.push(Admitted {
+                    agent: hello.agent,
+                    pid: hello.pid,
+                });
+            }
+        }
+        Ok(admitted)
+    }
+
+    fn check(&self, hello: &Hello) -> Result<(), (RejectReason, String)> {
+        if hello.run_id != self.run.as_u64() {
+            return Err((
+                RejectReason::WrongRunId,
+                format!(
+                    "agent {} (pid {}) belongs to run {}, this is run {}",
+                    hello.agent,
+                    hello.pid,
+                    RunId::from_u64(hello.run_id),
+                    self.run
+                ),
+            ));
+        }
+        if hello.agent >= self.n_agents {
+            return Err((
+                RejectReason::AgentIdOutOfRange,
+                format!(
+                    "agent id {} is out of range, this run has agents 0..{}",
+                    hello.agent, self.n_agents
+                ),
+            ));
+        }
+        match self.taken.get(&hello.agent) {
+            Some(&pid) if pid != hello.pid => Err((
+                RejectReason::AgentIdTaken,
+                format!(
+                    "agent id {} is already taken by pid {pid} (hello from pid {})",
+                    hello.agent, hello.pid
+                ),
+            )),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// An agent's request for its config; blocks (polling every 200 µs) until the answer arrives
+/// or `timeout` passes.
+///
+/// While no coordinator server is connected the hello is resent every 10 ms, so agents may be
+/// started before the coordinator has opened `config`.
+pub fn request_config<T: DeserializeOwned>(
+    node: &Node,
+    run: RunId,
+    n_agents: u32,
+    extra: u32,
+    agent: u32,
+    timeout: Duration,
+) -> Result<T, HandshakeError> {
+    let hello = Hello {
+        run_id: run.as_u64(),
+        agent,
+        pid: std::process::id(),
+    };
+    request_config_with(node, n_agents, extra, hello, timeout)
+}
+
+/// [`request_config`] with a hand-made [`Hello`] (tools, tests).
+pub fn request_config_with<T: DeserializeOwned>(
+    node: &Node,
+    n_agents: u32,
+    extra: u32,
+    hello: Hello,
+    timeout: Duration,
+) -> Result<T, HandshakeError> {
+    let agent = hello.agent;
+    let start = Instant::now();
+    let deadline = start + timeout;
+    let factory = open_config(node, n_agents, extra)?;
+    let client: Client<ipc::Service, Hello, (), [u8], ConfigReplyHeader> = factory
+        .client_builder()
+        .set_request_degradation_handler(|_, _| DegradationAction::DegradeAndFail)
+        .set_response_degradation_handler(|_, _| DegradationAction::DegradeAndFail)
+        .create()
+        .map_err(port_err("client"))?;
+    let mut server_seen = false;
+    loop {
+        let pending = client
+            .send_copy(hello)
+            .map_err(transport(agent, "send hello"))?;
+        let resend_at = Instant::now() + Duration::from_millis(10);
+        loop {
+            if let Some(response) = pending
+                .receive()
+                .map_err(transport(agent, "receive config"))?
+            {
+                let status = response.user_header().status;
+                let bytes = response.payload();
+                if status != 0 {
+                    return Err(HandshakeError::Rejected {
+                        agent,
+                        reason: RejectReason::from_status(status),
+                        message: String::from_utf8_lossy(bytes).into_owned(),
+                    });
+                }
+                let (config, used) =
+                    bincode::serde::decode_from_slice::<T, _>(bytes, bincode_config())
+                        .map_err(|source| HandshakeError::Decode { agent, source })?;
+                if used != bytes.len() {
+                    return Err(HandshakeError::TrailingBytes {
+                        agent,
+                        trailing: bytes.len() - used,
+                    });
+                }
+                return Ok(config);
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Err(HandshakeError::Timeout {
+                    service: service_names::CONFIG,
+                    agent,
+                    waited: now - start,
+                    server_seen,
+                });
+            }
+            let connected = pending.number_of_server_connections() > 0;
+            server_seen |= connected;
+            if !connected && now >= resend_at {
+                break;
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+}
+
+/// An agent that reported `Ready`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReadyAgent {
+    pub agent: u32,
+    pub pid: u32,
+}
+
+/// The coordinator's wait until all `n_agents` agents have sent `Ready` on `control`.
+///
+/// Fails at once if an agent sends `Abort` or a tool sends `Stop`; on timeout the error lists
+/// the agents still missing.
+pub fn wait_all_ready(
+    control: &mut ControlSubscriber,
+    listener: &WakeListener,
+    strategy: WaitStrategy,
+    n_agents: u32,
+    timeout: Duration,
+) -> Result<Vec<ReadyAgent>, HandshakeError> {
+    let start = Instant::now();
+    let mut ready: Vec<Option<u32>> = vec![None; n_agents as usize];
+    let result = strategy.wait(listener, timeout, || {
+        while let Some(msg) = control.try_next()? {
+            let Ok(msg) = msg else {
+                tracing::warn!("ignoring control message of unknown kind during start-up");
+                continue;
+            };
+            match msg.kind {
+                ControlKind::Ready => match ready.get_mut(msg.msg.agent as usize) {
+                    Some(slot) => *slot = Some(msg.msg.pid),
+                    None => tracing::warn!(
+                        agent = msg.msg.agent,
+                        "ignoring Ready from an agent id outside the run"
+                    ),
+                },
+                ControlKind::Abort => {
+                    return Err(HandshakeError::AgentAborted {
+                        agent: msg.msg.agent,
+                        pid: msg.msg.pid,
+                        code: msg.msg.code,
+                    });
+                }
+                ControlKind::Stop => {
+                    return Err(HandshakeError::StopRequested { pid: msg.msg.pid });
+                }
+            }
+        }
+        Ok(ready.iter().all(Option::is_some).then_some(()))
+    });
+    match result {
+        Ok(()) => Ok((0u32..)
+            .zip(&ready)
+            .filter_map(|(agent, pid)| pid.map(|pid| ReadyAgent { agent, pid }))
+            .collect()),
+        Err(WaitError::Condition(e)) => Err(e),
+        Err(WaitError::Wake(e)) => Err(HandshakeError::Wake(e)),
+        Err(WaitError::Timeout { .. }) => Err(HandshakeError::ReadyTimeout {
+            missing: (0u32..)
+                .zip(&ready)
+                .filter(|(_, pid)| pid.is_none())
+                .map(|(agent, _)| agent)
+                .collect(),
+            waited: start.elapsed(),
+        }),
+    }
+}

@@ -1,0 +1,103 @@
+//! Inter-process transport of ptbc on iceoryx2 0.10 shared memory.
+//!
+//! This module owns everything that crosses a process boundary at run time: the per-run
+//! iceoryx2 namespace, the wire types, the services and their limits, the wake-up events, the
+//! wait strategy, the start-up handshake, peer liveness, removal of leftovers in `/dev/shm` and
+//! `/tmp/iceoryx2`, and the file-descriptor budget. Nothing outside this module should touch
+//! iceoryx2 directly, so that the layout described here stays the single source of truth.
+//!
+//! # Run namespace
+//!
+//! Every run has a random [`RunId`]; all iceoryx2 files of the run start with the prefix
+//! `ptbc_<16 hex digits>_` (see [`RunId::prefix`]), so concurrent runs never see each other.
+//! Service and node names below are *inside* that namespace.
+//!
+//! # Nodes
+//!
+//! | node name            | process                                  |
+//! |----------------------|------------------------------------------|
+//! | `ptbc-coordinator`   | the coordinator                          |
+//! | `ptbc-agent-<i>`     | agent `i` (0-based)                      |
+//! | anything else        | outside tools (viewers, `iox2`, Python)  |
+//!
+//! # Services
+//!
+//! N = number of agents, W = clock window, `deg_in(i)` = number of agents that list `i` as a
+//! neighbour (they read `i`'s estimate), `deg(i)` = number of neighbours of `i`, X = extra
+//! reader slots reserved for outside tools ([`Topology::extra_readers`], default 1).
+//! All pub/sub services have history 0 and safe overflow on; every sample carries a sequence
+//! number and the receiving side reports a gap as an error (metrics: counted, see below).
+//! Every user header / payload is `#[repr(C)]`, little-endian, natural alignment.
+//!
+//! | service               | pattern | publisher / notifier        | subscriber / listener           | payload (type name, size, align)                     | user header (type name, size, align)             | limits                                                   |
+//! |-----------------------|---------|-----------------------------|---------------------------------|------------------------------------------------------|--------------------------------------------------|----------------------------------------------------------|
+//! | `clock`               | pub/sub | coordinator                 | all agents (+X)                 | `ptbc::ClockEntry`, 80, 8 (fixed size)               | `ptbc::SeqHeader`, 8, 8                          | pub 1, sub N+X, nodes N+1+X, buffer W+2                   |
+//! | `agent/<i>/xhat`      | pub/sub | agent i                     | agents listing i as neighbour (+X) | slice of `f64` (type name `f64`, 8, 8), length n  | `ptbc::XhatHeader`, 24, 8                        | pub 1, sub deg_in(i)+X, nodes deg_in(i)+1+X, buffer 4     |
+//! | `agent/<i>/telemetry` | pub/sub | agent i                     | coordinator (+X)                | slice of `f64` (type name `f64`, 8, 8), length m     | `ptbc::TelemetryHeader`, 24, 8                   | pub 1, sub 1+X, nodes 2+X, buffer W+2                     |
+//! | `metrics`             | pub/sub | coordinator                 | outside readers (up to 1+X)     | `ptbc::MetricsSample`, 56, 8 (fixed size)            | `ptbc::SeqHeader`, 8, 8                          | pub 1, sub 1+X, nodes 2+X, buffer 64, lossy by contract   |
+//! | `control`             | pub/sub | agents, outside tools (X)   | coordinator (+X)                | `ptbc::ControlMsg`, 24, 8 (fixed size)               | `ptbc::SeqHeader`, 8, 8                          | pub N+X, sub 1+X, nodes N+1+2X, buffer 8                  |
+//! | `config`              | req/resp| agents (client) send `ptbc::Hello`, 16, 8 | coordinator (server) answers | response: slice of `u8` (`u8`, 1, 1): bincode config or UTF-8 reason | request header none; response header `ptbc::ConfigReplyHeader`, 8, 4 | servers 1, clients N+X, nodes N+1+X, 2 active requests/client |
+//! | `agent/<i>/wake`      | event   | coordinator, neighbours of i (+X) | agent i                    | event ids: 0 data, 1 notifier dead, 2 notifier dropped |                                               | notifiers deg(i)+1+X, listeners 1, nodes deg(i)+2+X       |
+//! | `coordinator/wake`    | event   | all agents (+X)             | coordinator                     | event ids as above                                   |                                                  | notifiers N+X, listeners 1, nodes N+1+X                   |
+//!
+//! Who wakes whom: the coordinator notifies `agent/<i>/wake` of every agent after publishing
+//! clock entries; agent i notifies `agent/<j>/wake` of every reader j of its estimate after
+//! publishing it, and `coordinator/wake` after publishing telemetry or a control message.
+//!
+//! # Start-up protocol
+//!
+//! 1. Coordinator creates its node, the `config` server, the `control` and telemetry
+//!    subscribers, the `clock` publisher and its wake listener, then spawns the agents.
+//! 2. Agent i creates its node and asks for its configuration on `config`
+//!    ([`request_config`]); the coordinator answers with the bincode of the caller's config
+//!    struct or a rejection ([`ConfigServer::poll`]).
+//! 3. Agent i creates all its ports (subscribers first), then publishes `ControlKind::Ready` on
+//!    `control` and notifies `coordinator/wake`.
+//! 4. The coordinator waits until all N agents are ready ([`wait_all_ready`]) and only then
+//!    publishes step 0. Because every subscriber exists before the first sample of any stream
+//!    is sent, no sample needs history (history does not reliably reach late subscribers).
+//! 5. The run ends with a clock entry of kind `Final` (or `Abort`); an agent that has to give up
+//!    publishes `ControlKind::Abort` on `control`.
+
+mod cleanup;
+mod fds;
+mod handshake;
+mod liveness;
+mod messages;
+mod run;
+mod streams;
+mod topology;
+mod wait;
+mod wake;
+
+pub use cleanup::{
+    CleanupError, CleanupReport, clean_stale, list_run_files, list_runs, list_stale_runs,
+    remove_run_resources,
+};
+pub use fds::{FdLimit, FdLimitError, PortCounts, ensure_fd_limit, estimate_fds, open_fd_count};
+pub use handshake::{
+    Admitted, ConfigServer, HandshakeError, ReadyAgent, RejectReason, request_config,
+    request_config_with, wait_all_ready,
+};
+pub use liveness::{
+    DeadNodeCleanup, LivenessError, NodeInfo, PeerState, cleanup_dead_nodes, list_nodes, peer_state,
+};
+pub use messages::{
+    ClockEntry, ClockKind, ConfigReplyHeader, ControlKind, ControlMsg, Hello, MetricsSample,
+    SeqHeader, TelemetryHeader, XhatHeader,
+};
+pub use run::{
+    COORDINATOR_NODE, Node, RunError, RunId, RunIdParseError, agent_node_name, create_node,
+    init_iceoryx2_logging, run_config,
+};
+pub use streams::{
+    ClockPublisher, ClockSubscriber, ControlPublisher, ControlSubscriber, MetricsPublisher,
+    MetricsSubscriber, ReceivedControl, StreamError, TelemetryPublisher, TelemetrySubscriber,
+    XhatPublisher, XhatSubscriber, service_names,
+};
+pub use topology::{Topology, TopologyError};
+pub use wait::{DEFAULT_SPIN, MAX_BLOCK_SLICE, WaitError, WaitStrategy, YIELD_POLL_BUDGET};
+pub use wake::{WakeError, WakeListener, Waker, event_ids};
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,769 @@
+//! Typed pub/sub ports of the run: clock, estimates (xhat), telemetry, metrics and control.
+//!
+//! Every publisher stamps a sequence number (0, 1, 2, ...) into the user header; every
+//! subscriber checks it and reports a missing or repeated number as [`StreamError::Gap`]. The
+//! services run with safe overflow, so a publisher never blocks on a slow reader; an overflow
+//! shows up at the reader as a gap instead of going unnoticed. Only `metrics` is lossy by
+//! contract: its reader counts lost samples ([`MetricsSubscriber::lost`]) instead of failing.
+//!
+//! Connection failures are not tolerated either: iceoryx2 0.10's default degradation handler
+//! only *warns* when a publisher cannot connect to a subscriber (e.g. out of file descriptors)
+//! and then delivers to fewer readers; here every port uses `DegradeAndFail`, so the send or
+//! receive returns an error.
+
+use std::collections::HashMap;
+use std::fmt::Debug;
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::{DegradationAction, LoanError, ReceiveError, SendError};
+use iceoryx2::prelude::{
+    AllocationStrategy, BackpressureStrategy, IceoryxSend, PortFactory, ServiceName, ZeroCopySend,
+    ipc,
+};
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+use super::messages::{
+    ClockEntry, ControlKind, ControlMsg, MetricsSample, SeqHeader, TelemetryHeader, XhatHeader,
+};
+use super::run::Node;
+use super::topology::{PubSubLimits, Topology};
+
+/// Names of the services inside a run's namespace.
+pub mod service_names {
+    pub const CLOCK: &str = "clock";
+    pub const METRICS: &str = "metrics";
+    pub const CONTROL: &str = "control";
+    pub const CONFIG: &str = "config";
+    pub const COORDINATOR_WAKE: &str = "coordinator/wake";
+
+    pub fn agent_xhat(agent: u32) -> String {
+        format!("agent/{agent}/xhat")
+    }
+
+    pub fn agent_telemetry(agent: u32) -> String {
+        format!("agent/{agent}/telemetry")
+    }
+
+    pub fn agent_wake(agent: u32) -> String {
+        format!("agent/{agent}/wake")
+    }
+}
+
+type BoxedError = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// Failures of the pub/sub streams. Each names the service it happened on.
+#[derive(Debug, thiserror::Error)]
+pub enum StreamError {
+    #[error("service {service:?}: invalid service name")]
+    ServiceName { service: String },
+    #[error("service {service:?}: open or create failed: {source}")]
+    OpenService {
+        service: String,
+        #[source]
+        source: BoxedError,
+    },
+    #[error(
+        "service {service:?}: creating the {port} failed: {source} (a low `ulimit -n` shows up here as an internal failure)"
+    )]
+    CreatePort {
+        service: String,
+        port: &'static str,
+        #[source]
+        source: BoxedError,
+    },
+    #[error("service {service:?}: loan failed: {source}")]
+    Loan {
+        service: String,
+        #[source]
+        source: LoanError,
+    },
+    #[error("service {service:?}: send failed: {source}")]
+    Send {
+        service: String,
+        #[source]
+        source: SendError,
+    },
+    #[error("service {service:?}: receive failed: {source}")]
+    Receive {
+        service: String,
+        #[source]
+        source: ReceiveError,
+    },
+    #[error(
+        "service {service:?}: sequence gap, expected sample {expected} but got {got} ({} lost or repeated)",
+        got.abs_diff(*expected)
+    )]
+    Gap {
+        service: String,
+        expected: u64,
+        got: u64,
+    },
+    #[error("service {service:?}: slice has {got} elements, the stream carries {expected}")]
+    LengthMismatch {
+        service: String,
+        expected: usize,
+        got: usize,
+    },
+    #[error("service {service:?}: sample claims to be from agent {got}, expected agent {expected}")]
+    WrongSender {
+        service: String,
+        expected: u32,
+        got: u32,
+    },
+}
+
+/// Expected next sequence number of one publisher.
+#[derive(Debug, Default)]
+struct SeqTracker {
+    next: u64,
+}
+
+impl SeqTracker {
+    /// Accepts exactly the next number. On a gap it re-synchronises behind `got`, so a caller that
+    /// chooses to carry on after the error is not flooded with follow-up gaps.
+    fn check(&mut self, service: &str, got: u64) -> Result<(), StreamError> {
+        let expected = self.next;
+        self.next = got.wrapping_add(1);
+        if got == expected {
+            Ok(())
+        } else {
+            Err(StreamError::Gap {
+                service: service.to_owned(),
+                expected,
+                got,
+            })
+        }
+    }
+}
+
+fn service_name(service: &str) -> Result<ServiceName, StreamError> {
+    ServiceName::new(service).map_err(|_| StreamError::ServiceName {
+        service: service.to_owned(),
+    })
+}
+
+fn open_err<E: std::error::Error + Send + Sync + 'static>(service: &str, e: E) -> StreamError {
+    StreamError::OpenService {
+        service: service.to_owned(),
+        source: Box::new(e),
+    }
+}
+
+fn port_err<E: std::error::Error + Send + Sync + 'static>(
+    service: &str,
+    port: &'static str,
+    e: E,
+) -> StreamError {
+    StreamError::CreatePort {
+        service: service.to_owned(),
+        port,
+        source: Box::new(e),
+    }
+}
+
+fn degrade_and_fail<A, B>(_: A, _: &B) -> DegradationAction {
+    DegradationAction::DegradeAndFail
+}
+
+fn open_fixed<T>(
+    node: &Node,
+    service: &str,
+    limits: PubSubLimits,
+) -> Result<PubSubFactory<ipc::Service, T, SeqHeader>, StreamError>
+where
+    T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static,
+{
+    node.service_builder(&service_name(service)?)
+        .publish_subscribe::<T>()
+        .user_header::<SeqHeader>()
+        .max_publishers(limits.max_publishers)
+        .max_subscribers(limits.max_subscribers)
+        .max_nodes(limits.max_nodes)
+        .history_size(0)
+        .subscriber_max_buffer_size(limits.buffer)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| open_err(service, e))
+}
+
+fn open_slice<H>(
+    node: &Node,
+    service: &str,
+    limits: PubSubLimits,
+) -> Result<PubSubFactory<ipc::Service, [f64], H>, StreamError>
+where
+    H: Debug + ZeroCopySend + Default + Copy + 'static,
+{
+    node.service_builder(&service_name(service)?)
+        .publish_subscribe::<[f64]>()
+        .user_header::<H>()
+        .max_publishers(limits.max_publishers)
+        .max_subscribers(limits.max_subscribers)
+        .max_nodes(limits.max_nodes)
+        .history_size(0)
+        .subscriber_max_buffer_size(limits.buffer)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| open_err(service, e))
+}
+
+/// Publisher side of a fixed-size stream with a [`SeqHeader`].
+struct FixedPub<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> {
+    service: String,
+    factory: PubSubFactory<ipc::Service, T, SeqHeader>,
+    port: Publisher<ipc::Service, T, SeqHeader>,
+    seq: u64,
+}
+
+impl<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> FixedPub<T> {
+    fn new(node: &Node, service: &str, limits: PubSubLimits) -> Result<Self, StreamError> {
+        let factory = open_fixed::<T>(node, service, limits)?;
+        let port = factory
+            .publisher_builder()
+            .max_loaned_samples(2)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .set_degradation_handler(degrade_and_fail)
+            .create()
+            .map_err(|e| port_err(service, "publisher", e))?;
+        Ok(Self {
+            service: service.to_owned(),
+            factory,
+            port,
+            seq: 0,
+        })
+    }
+
+    fn publish(&mut self, value: T) -> Result<usize, StreamError> {
+        let mut sample = self
+            .port
+            .loan_uninit()
+            .map_err(|source| StreamError::Loan {
+                service: self.service.clone(),
+                source,
+            })?;
+        sample.user_header_mut().seq = self.seq;
+        let delivered = sample
+            .write_payload(value)
+            .send()
+            .map_err(|source| StreamError::Send {
+                service: self.service.clone(),
+                source,
+            })?;
+        self.seq += 1;
+        Ok(delivered)
+    }
+
+    fn subscriber_count(&self) -> usize {
+        self.factory.dynamic_config().number_of_subscribers()
+    }
+}
+
+/// Subscriber side of a fixed-size stream with a [`SeqHeader`].
+struct FixedSub<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> {
+    service: String,
+    port: Subscriber<ipc::Service, T, SeqHeader>,
+}
+
+impl<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> FixedSub<T> {
+    fn new(node: &Node, service: &str, limits: PubSubLimits) -> Result<Self, StreamError> {
+        let factory = open_fixed::<T>(node, service, limits)?;
+        let port = factory
+            .subscriber_builder()
+            .buffer_size(limits.buffer)
+            .set_degradation_handler(degrade_and_fail)
+            .create()
+            .map_err(|e| port_err(service, "subscriber", e))?;
+        Ok(Self {
+            service: service.to_owned(),
+            port,
+        })
+    }
+
+    /// Next sample with its sequence number and publisher, without checking the sequence.
+    fn next_raw(
+        &self,
+    ) -> Result<Option<(u64, iceoryx2::identifiers::UniquePublisherId, T)>, StreamError> {
+        let sample = self.port.receive().map_err(|source| StreamError::Receive {
+            service: self.service.clone(),
+            source,
+        })?;
+        Ok(sample.map(|s| (s.user_header().seq, s.header().publisher_id(), *s.payload())))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// clock
+
+/// Coordinator side of `clock`.
+pub struct ClockPublisher(FixedPub<ClockEntry>);
+
+impl ClockPublisher {
+    pub fn create(node: &Node, topology: &Topology) -> Result<Self, StreamError> {
+        FixedPub::new(node, service_names::CLOCK, topology.clock_limits()).map(Self)
+    }
+
+    /// Publishes one entry; returns the number of agents (and tools) it was delivered to.
+    pub fn publish(&mut self, entry: &ClockEntry) -> Result<usize, StreamError> {
+        self.0.publish(*entry)
+    }
+
+    pub fn subscriber_count(&self) -> usize {
+        self.0.subscriber_count()
+    }
+}
+
+/// Agent side of `clock`.
+pub struct ClockSubscriber {
+    port: FixedSub<ClockEntry>,
+    seq: SeqTracker,
+}
+
+impl ClockSubscriber {
+    pub fn create(node: &Node, topology: &Topology) -> Result<Self, StreamError> {
+        Ok(Self {
+            port: FixedSub::new(node, service_names::CLOCK, topology.clock_limits())?,
+            seq: SeqTracker::default(),
+        })
+    }
+
+    /// The next clock entry, if one is pending.
+    pub fn try_next(&mut self) -> Result<Option<ClockEntry>, StreamError> {
+        match self.port.next_raw()? {
+            None => Ok(None),
+            Some((seq, _, entry)) => {
+                self.seq.check(&self.port.service, seq)?;
+                Ok(Some(entry))
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// metrics
+
+/// Coordinator side of `metrics`: never slows down, whatever the readers do.
+pub struct MetricsPublisher(FixedPub<MetricsSample>);
+
+impl MetricsPublisher {
+    pub fn create(node: &Node, topology: &Topology) -> Result<Self, StreamError> {
+        FixedPub::new(node, service_names::METRICS, topology.metrics_limits()).map(Self)
+    }
+
+    pub fn publish(&mut self, sample: &MetricsSample) -> Result<usize, StreamError> {
+        self.0.publish(*sample)
+    }
+}
+
+/// Reader of `metrics`. Lossy by contract: samples a slow reader misses are counted, not
+/// reported as errors.
+pub struct MetricsSubscriber {
+    port: FixedSub<MetricsSample>,
+    next: Option<u64>,
+    lost: u64,
+}
+
+impl MetricsSubscriber {
+    pub fn create(node: &Node, topology: &Topology) -> Result<Self, StreamError> {
+        Ok(Self {
+            port: FixedSub::new(node, service_names::METRICS, topology.metrics_limits())?,
+            next: None,
+            lost: 0,
+        })
+    }
+
+    pub fn try_next(&mut self) -> Result<Option<MetricsSample>, StreamError> {
+        let Some((seq, _, sample)) = self.port.next_raw()? else {
+            return Ok(None);
+        };
+        // A reader may join late, so the first number it sees is its starting point.
+        if let Some(expected) = self.next
+            && seq != expected
+        {
+            self.lost += seq.saturating_sub(expected);
+            tracing::debug!(expected, seq, "metrics reader fell behind");
+        }
+        self.next = Some(seq.wrapping_add(1));
+        Ok(Some(sample))
+    }
+
+    /// Samples missed since this reader saw its first one.
+    pub fn lost(&self) -> u64 {
+        self.lost
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// control
+
+/// Agent / tool side of `control`.
+pub struct ControlPublisher {
+    port: FixedPub<ControlMsg>,
+    agent: u32,
+}
+
+impl ControlPublisher {
+    /// `agent` is the sender's id, `u32::MAX` for an outside tool.
+    pub fn create(node: &Node, topology: &Topology, agent: u32) -> Result<Self, StreamError> {
+        Ok(Self {
+            port: FixedPub::new(node, service_names::CONTROL, topology.control_limits())?,
+            agent,
+        })
+    }
+
+    pub fn send(&mut self, kind: ControlKind, step: u64, code: u32) -> Result<usize, StreamError> {
+        self.port.publish(ControlMsg {
+            step,
+            kind: kind as u32,
+            agent: self.agent,
+            pid: std::process::id(),
+            code,
+        })
+    }
+}
+
+/// A control message as received by the coordinator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReceivedControl {
+    pub kind: ControlKind,
+    pub msg: ControlMsg,
+}
+
+/// Coordinator side of `control`. Several publishers share the service, so sequence numbers are
+/// checked per publisher.
+pub struct ControlSubscriber {
+    port: FixedSub<ControlMsg>,
+    seqs: HashMap<iceoryx2::identifiers::UniquePublisherId, SeqTracker>,
+}
+
+impl ControlSubscriber {
+    pub fn create(node: &Node, topology: &Topology) -> Result<Self, StreamError> {
+        Ok(Self {
+            port: FixedSub::new(node, service_names::CONTROL, topology.control_limits())?,
+            seqs: HashMap::new(),
+        })
+    }
+
+    /// The next control message. `Ok(Some(Err(msg)))` is a message of a kind this build does
+    /// not know (sequence already checked), so the caller can log it and go on.
+    pub fn try_next(&mut self) -> Result<Option<Result<ReceivedControl, ControlMsg>>, StreamError> {
+        let Some((seq, publisher, msg)) = self.port.next_raw()? else {
+            return Ok(None);
+        };
+        self.seqs
+            .entry(publisher)
+            .or_default()
+            .check(&self.port.service, seq)?;
+        Ok(Some(
+            msg.kind()
+                .map(|kind| ReceivedControl { kind, msg })
+                .map_err(|_| msg),
+        ))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// slices: xhat and telemetry
+
+fn slice_publisher<H>(
+    factory: &PubSubFactory<ipc::Service, [f64], H>,
+    service: &str,
+    len: usize,
+) -> Result<Publisher<ipc::Service, [f64], H>, StreamError>
+where
+    H: Debug + ZeroCopySend + Default + Copy + 'static,
+{
+    factory
+        .publisher_builder()
+        .initial_max_slice_len(len.max(1))
+        .allocation_strategy(AllocationStrategy::Static)
+        .max_loaned_samples(2)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .set_degradation_handler(degrade_and_fail)
+        .create()
+        .map_err(|e| port_err(service, "publisher", e))
+}
+
+fn slice_subscriber<H>(
+    factory: &PubSubFactory<ipc::Service, [f64], H>,
+    service: &str,
+    limits: PubSubLimits,
+) -> Result<Subscriber<ipc::Service, [f64], H>, StreamError>
+where
+    H: Debug + ZeroCopySend + Default + Copy + 'static,
+{
+    factory
+        .subscriber_builder()
+        .buffer_size(limits.buffer)
+        .set_degradation_handler(degrade_and_fail)
+        .create()
+        .map_err(|e| port_err(service, "subscriber", e))
+}
+
+fn send_slice<H>(
+    port: &Publisher<ipc::Service, [f64], H>,
+    service: &str,
+    header: H,
+    values: &[f64],
+) -> Result<usize, StreamError>
+where
+    H: Debug + ZeroCopySend + Default + Copy + 'static,
+{
+    let mut sample = port
+        .loan_slice_uninit(values.len())
+        .map_err(|source| StreamError::Loan {
+            service: service.to_owned(),
+            source,
+        })?;
+    *sample.user_header_mut() = header;
+    sample
+        .write_from_slice(values)
+        .send()
+        .map_err(|source| StreamError::Send {
+            service: service.to_owned(),
+            source,
+        })
+}
+
+/// Receives one slice sample into `out`; returns its header.
+fn receive_slice<H>(
+    port: &Subscriber<ipc::Service, [f64], H>,
+    service: &str,
+    out: &mut [f64],
+) -> Result<Option<H>, StreamError>
+where
+    H: Debug + ZeroCopySend + Default + Copy + 'static,
+{
+    let Some(sample) = port.receive().map_err(|source| StreamError::Receive {
+        service: service.to_owned(),
+        source,
+    })?
+    else {
+        return Ok(None);
+    };
+    let payload = sample.payload();
+    if payload.len() != out.len() {
+        return Err(StreamError::LengthMismatch {
+            service: service.to_owned(),
+            expected: out.len(),
+            got: payload.len(),
+        });
+    }
+    out.copy_from_slice(payload);
+    Ok(Some(*sample.user_header()))
+}
+
+fn check_len(service: &str, expected: usize, got: usize) -> Result<(), StreamError> {
+    if expected == got {
+        Ok(())
+    } else {
+        Err(StreamError::LengthMismatch {
+            service: service.to_owned(),
+            expected,
+            got,
+        })
+    }
+}
+
+/// Agent i's side of `agent/<i>/xhat`.
+pub struct XhatPublisher {
+    service: String,
+    factory: PubSubFactory<ipc::Service, [f64], XhatHeader>,
+    port: Publisher<ipc::Service, [f64], XhatHeader>,
+    agent: u32,
+    len: usize,
+    seq: u64,
+}
+
+impl XhatPublisher {
+    /// `len` is the fixed number of `f64` per estimate.
+    pub fn create(
+        node: &Node,
+        topology: &Topology,
+        agent: u32,
+        len: usize,
+    ) -> Result<Self, StreamError> {
+        let service = service_names::agent_xhat(agent);
+        let factory = open_slice::<XhatHeader>(node, &service, topology.xhat_limits(agent))?;
+        let port = slice_publisher(&factory, &service, len)?;
+        Ok(Self {
+            service,
+            factory,
+            port,
+            agent,
+            len,
+            seq: 0,
+        })
+    }
+
+    /// Publishes the estimate for (step, stage); returns the number of readers reached.
+    pub fn publish(&mut self, step: u64, stage: u32, values: &[f64]) -> Result<usize, StreamError> {
+        check_len(&self.service, self.len, values.len())?;
+        let header = XhatHeader {
+            seq: self.seq,
+            step,
+            stage,
+            agent: self.agent,
+        };
+        let delivered = send_slice(&self.port, &self.service, header, values)?;
+        self.seq += 1;
+        Ok(delivered)
+    }
+
+    pub fn subscriber_count(&self) -> usize {
+        self.factory.dynamic_config().number_of_subscribers()
+    }
+}
+
+/// A reader of `agent/<j>/xhat`.
+pub struct XhatSubscriber {
+    service: String,
+    port: Subscriber<ipc::Service, [f64], XhatHeader>,
+    agent: u32,
+    len: usize,
+    seq: SeqTracker,
+}
+
+impl XhatSubscriber {
+    /// Reads the estimate of agent `of_agent`.
+    pub fn create(
+        node: &Node,
+        topology: &Topology,
+        of_agent: u32,
+        len: usize,
+    ) -> Result<Self, StreamError> {
+        let service = service_names::agent_xhat(of_agent);
+        let limits = topology.xhat_limits(of_agent);
+        let factory = open_slice::<XhatHeader>(node, &service, limits)?;
+        let port = slice_subscriber(&factory, &service, limits)?;
+        Ok(Self {
+            service,
+            port,
+            agent: of_agent,
+            len,
+            seq: SeqTracker::default(),
+        })
+    }
+
+    pub fn agent(&self) -> u32 {
+        self.agent
+    }
+
+    /// Takes the oldest pending estimate (one sample only: a neighbour may already be one stage
+    /// ahead) and copies it into `out`, which must have the stream's length.
+    pub fn try_next_into(&mut self, out: &mut [f64]) -> Result<Option<XhatHeader>, StreamError> {
+        check_len(&self.service, self.len, out.len())?;
+        let Some(header) = receive_slice(&self.port, &self.service, out)? else {
+            return Ok(None);
+        };
+        self.seq.check(&self.service, header.seq)?;
+        if header.agent != self.agent {
+            return Err(StreamError::WrongSender {
+                service: self.service.clone(),
+                expected: self.agent,
+                got: header.agent,
+            });
+        }
+        Ok(Some(header))
+    }
+}
+
+/// Agent i's side of `agent/<i>/telemetry`.
+pub struct TelemetryPublisher {
+    service: String,
+    port: Publisher<ipc::Service, [f64], TelemetryHeader>,
+    agent: u32,
+    len: usize,
+    seq: u64,
+}
+
+impl TelemetryPublisher {
+    pub fn create(
+        node: &Node,
+        topology: &Topology,
+        agent: u32,
+        len: usize,
+    ) -> Result<Self, StreamError> {
+        let service = service_names::agent_telemetry(agent);
+        let factory = open_slice::<TelemetryHeader>(node, &service, topology.telemetry_limits())?;
+        let port = slice_publisher(&factory, &service, len)?;
+        Ok(Self {
+            service,
+            port,
+            agent,
+            len,
+            seq: 0,
+        })
+    }
+
+    pub fn publish(
+        &mut self,
+        step: u64,
+        status: u32,
+        values: &[f64],
+    ) -> Result<usize, StreamError> {
+        check_len(&self.service, self.len, values.len())?;
+        let header = TelemetryHeader {
+            seq: self.seq,
+            step,
+            agent: self.agent,
+            status,
+        };
+        let delivered = send_slice(&self.port, &self.service, header, values)?;
+        self.seq += 1;
+        Ok(delivered)
+    }
+}
+
+/// The coordinator's reader of `agent/<i>/telemetry`.
+pub struct TelemetrySubscriber {
+    service: String,
+    port: Subscriber<ipc::Service, [f64], TelemetryHeader>,
+    agent: u32,
+    len: usize,
+    seq: SeqTracker,
+}
+
+impl TelemetrySubscriber {
+    pub fn create(
+        node: &Node,
+        topology: &Topology,
+        of_agent: u32,
+        len: usize,
+    ) -> Result<Self, StreamError> {
+        let service = service_names::agent_telemetry(of_agent);
+        let limits = topology.telemetry_limits();
+        let factory = open_slice::<TelemetryHeader>(node, &service, limits)?;
+        let port = slice_subscriber(&factory, &service, limits)?;
+        Ok(Self {
+            service,
+            port,
+            agent: of_agent,
+            len,
+            seq: SeqTracker::default(),
+        })
+    }
+
+    pub fn agent(&self) -> u32 {
+        self.agent
+    }
+
+    pub fn try_next_into(
+        &mut self,
+        out: &mut [f64],
+    ) -> Result<Option<TelemetryHeader>, StreamError> {
+        check_len(&self.service, self.len, out.len())?;
+        let Some(header) = receive_slice(&self.port, &self.service, out)? else {
+            return Ok(None);
+        };
+        self.seq.check(&self.service, header.seq)?;
+        if header.agent != self.agent {
+            return Err(StreamError::WrongSender {
+                service: self.service.clone(),
+                expected: self.agent,
+                got: header.agent,
+            });
+        }
+        Ok(Some(header))
+    }
+}

@@ -1,0 +1,739 @@
+//! Integration tests of the transport: threads stand in for processes (each has its own node),
+//! plus one test that runs an agent in a child process.
+
+use std::sync::{Mutex, MutexGuard, mpsc};
+use std::thread;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use super::*;
+
+/// The tests share two cores and must not see each other's start-up files while one of them
+/// cleans stale runs, so they run one at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial() -> MutexGuard<'static, ()> {
+    SERIAL
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+type TestResult = Result<(), Box<dyn std::error::Error>>;
+
+const WAIT: Duration = Duration::from_secs(10);
+const XHAT_LEN: usize = 4;
+const TEL_LEN: usize = 3;
+const STAGES: u32 = 2;
+
+#[derive(Debug, thiserror::Error)]
+enum RingError {
+    #[error(transparent)]
+    Stream(#[from] StreamError),
+    #[error(transparent)]
+    Wake(#[from] WakeError),
+    #[error(transparent)]
+    Handshake(#[from] HandshakeError),
+    #[error(transparent)]
+    Run(#[from] RunError),
+    #[error("{0}")]
+    Protocol(String),
+}
+
+impl<E: std::error::Error + Into<RingError>> From<WaitError<E>> for RingError {
+    fn from(e: WaitError<E>) -> Self {
+        match e {
+            WaitError::Condition(e) => e.into(),
+            WaitError::Wake(e) => e.into(),
+            t @ WaitError::Timeout { .. } => RingError::Protocol(t.to_string()),
+        }
+    }
+}
+
+fn xhat_value(agent: u32, step: u64, stage: u32) -> [f64; XHAT_LEN] {
+    [
+        agent as f64,
+        step as f64,
+        stage as f64,
+        (agent as u64 * 1_000_003 + step * 7 + stage as u64) as f64,
+    ]
+}
+
+fn agent_thread(
+    run: RunId,
+    topo: Topology,
+    me: u32,
+    strategy: WaitStrategy,
+) -> Result<u64, RingError> {
+    let node = create_node(run, &agent_node_name(me))?;
+    // Subscribers first, so they exist before anyone can publish to them.
+    let mut clock = ClockSubscriber::create(&node, &topo)?;
+    let mut neighbours: Vec<XhatSubscriber> = topo
+        .neighbours(me)
+        .iter()
+        .map(|&j| XhatSubscriber::create(&node, &topo, j, XHAT_LEN))
+        .collect::<Result<_, _>>()?;
+    let listener = WakeListener::for_agent(&node, &topo, me)?;
+    let mut xhat = XhatPublisher::create(&node, &topo, me, XHAT_LEN)?;
+    let mut telemetry = TelemetryPublisher::create(&node, &topo, me, TEL_LEN)?;
+    let reader_wakers: Vec<Waker> = topo
+        .readers_of(me)
+        .iter()
+        .map(|&j| Waker::to_agent(&node, &topo, j))
+        .collect::<Result<_, _>>()?;
+    let coordinator = Waker::to_coordinator(&node, &topo)?;
+    let mut control = ControlPublisher::create(&node, &topo, me)?;
+    control.send(ControlKind::Ready, 0, 0)?;
+    coordinator.wake()?;
+
+    let mut expected_step = 0u64;
+    let mut buf = [0.0; XHAT_LEN];
+    loop {
+        let entry = strategy.wait(&listener, WAIT, || clock.try_next())?;
+        if entry.step != expected_step {
+            return Err(RingError::Protocol(format!(
+                "agent {me}: clock step {} but expected {expected_step}",
+                entry.step
+            )));
+        }
+        match entry.kind() {
+            Ok(ClockKind::Step | ClockKind::Final) => {}
+            Ok(ClockKind::Abort) => return Err(RingError::Protocol("aborted".into())),
+            other => return Err(RingError::Protocol(format!("bad kind {other:?}"))),
+        }
+        let mut sum = 0.0;
+        for stage in 0..STAGES {
+            xhat.publish(entry.step, stage, &xhat_value(me, entry.step, stage))?;
+            for w in &reader_wakers {
+                w.wake()?;
+            }
+            let mut got = vec![false; neighbours.len()];
+            strategy.wait(&listener, WAIT, || -> Result<Option<()>, RingError> {
+                for (k, sub) in neighbours.iter_mut().enumerate() {
+                    if got[k] {
+                        continue;
+                    }
+                    if let Some(h) = sub.try_next_into(&mut buf)? {
+                        let want = xhat_value(sub.agent(), entry.step, stage);
+                        if h.step != entry.step || h.stage != stage || buf != want {
+                            return Err(RingError::Protocol(format!(
+                                "agent {me}: from {} got step {} stage {} {buf:?}, want step {} stage {stage}",
+                                sub.agent(),
+                                h.step,
+                                h.stage,
+                                entry.step
+                            )));
+                        }
+                        sum += buf[3];
+                        got[k] = true;
+                    }
+                }
+                Ok(got.iter().all(|&g| g).then_some(()))
+            })?;
+        }
+        telemetry.publish(entry.step, 0, &[me as f64, entry.step as f64, sum])?;
+        coordinator.wake()?;
+        expected_step += 1;
+        if entry.kind() == Ok(ClockKind::Final) {
+            return Ok(expected_step);
+        }
+    }
+}
+
+struct RingStats {
+    rounds_per_s: f64,
+    fds_measured: Option<usize>,
+    fds_estimated: u64,
+}
+
+fn coordinator_thread(
+    run: RunId,
+    topo: Topology,
+    rounds: u64,
+    strategy: WaitStrategy,
+    up: mpsc::Sender<()>,
+) -> Result<RingStats, RingError> {
+    let fds_before = open_fd_count();
+    let node = create_node(run, COORDINATOR_NODE)?;
+    let n = topo.n_agents();
+    let mut control = ControlSubscriber::create(&node, &topo)?;
+    let mut telemetry: Vec<TelemetrySubscriber> = (0..n)
+        .map(|i| TelemetrySubscriber::create(&node, &topo, i, TEL_LEN))
+        .collect::<Result<_, _>>()?;
+    let listener = WakeListener::for_coordinator(&node, &topo)?;
+    let mut clock = ClockPublisher::create(&node, &topo)?;
+    let wakers: Vec<Waker> = (0..n)
+        .map(|i| Waker::to_agent(&node, &topo, i))
+        .collect::<Result<_, _>>()?;
+    let _ = up.send(());
+    wait_all_ready(&mut control, &listener, strategy, n, WAIT)?;
+    if clock.subscriber_count() < n as usize {
+        return Err(RingError::Protocol(
+            "clock readers missing after ready".into(),
+        ));
+    }
+    let fds_measured = match (fds_before, open_fd_count()) {
+        (Some(a), Some(b)) => Some(b.saturating_sub(a)),
+        _ => None,
+    };
+    let fds_estimated = (0..n).fold(PortCounts::coordinator(&topo), |acc, i| {
+        acc.plus(PortCounts::agent(&topo, i))
+    });
+
+    let start = Instant::now();
+    let w = topo.clock_window() as u64;
+    let (mut published, mut completed) = (0u64, 0u64);
+    let mut next_tel = vec![0u64; n as usize];
+    let mut buf = [0.0; TEL_LEN];
+    while completed < rounds {
+        let before = published;
+        while published < rounds && published < completed + w {
+            let kind = if published + 1 == rounds {
+                ClockKind::Final
+            } else {
+                ClockKind::Step
+            };
+            let delivered = clock.publish(&ClockEntry {
+                step: published,
+                kind: kind as u32,
+                t: published as f64 * 0.01,
+                h: 0.01,
+                ..ClockEntry::default()
+            })?;
+            if delivered != n as usize {
+                return Err(RingError::Protocol(format!(
+                    "clock delivered to {delivered} of {n}"
+                )));
+            }
+            published += 1;
+        }
+        if published > before {
+            for wk in &wakers {
+                wk.wake()?;
+            }
+        }
+        let target = completed + 1;
+        completed = strategy.wait(&listener, WAIT, || -> Result<Option<u64>, RingError> {
+            for sub in telemetry.iter_mut() {
+                let i = sub.agent() as usize;
+                while let Some(h) = sub.try_next_into(&mut buf)? {
+                    if h.step != next_tel[i] || buf[0] != i as f64 || buf[1] != h.step as f64 {
+                        return Err(RingError::Protocol(format!(
+                            "telemetry of {i}: step {} (want {}) {buf:?}",
+                            h.step, next_tel[i]
+                        )));
+                    }
+                    next_tel[i] += 1;
+                }
+            }
+            let done = next_tel.iter().copied().min().unwrap_or(0);
+            Ok((done >= target).then_some(done))
+        })?;
+    }
+    Ok(RingStats {
+        rounds_per_s: rounds as f64 / start.elapsed().as_secs_f64(),
+        fds_measured,
+        fds_estimated: estimate_fds(&fds_estimated),
+    })
+}
+
+fn run_ring(strategy: WaitStrategy, label: &str) -> TestResult {
+    const N: u32 = 10;
+    const ROUNDS: u64 = 1000;
+    let run = RunId::random();
+    let topo = Topology::ring(N, 16)?;
+    let (up_tx, up_rx) = mpsc::channel();
+    let coordinator = {
+        let topo = topo.clone();
+        thread::spawn(move || coordinator_thread(run, topo, ROUNDS, strategy, up_tx))
+    };
+    up_rx.recv_timeout(WAIT)?;
+    let agents: Vec<_> = (0..N)
+        .map(|i| {
+            let topo = topo.clone();
+            thread::spawn(move || agent_thread(run, topo, i, strategy))
+        })
+        .collect();
+    for (i, a) in agents.into_iter().enumerate() {
+        let steps = a.join().map_err(|_| format!("agent {i} panicked"))??;
+        assert_eq!(steps, ROUNDS, "agent {i}");
+    }
+    let stats = coordinator.join().map_err(|_| "coordinator panicked")??;
+    println!(
+        "ring N={N} rounds={ROUNDS} stages={STAGES} {label}: {:.0} rounds/s; fds measured {:?} vs estimated {}",
+        stats.rounds_per_s, stats.fds_measured, stats.fds_estimated
+    );
+    if let Some(m) = stats.fds_measured {
+        assert!(
+            (m as u64) <= stats.fds_estimated,
+            "fd estimate too low: {m} > {}",
+            stats.fds_estimated
+        );
+    }
+    let report = remove_run_resources(run)?;
+    assert!(list_run_files(run)?.is_empty(), "{report:?}");
+    Ok(())
+}
+
+#[test]
+fn ring_block() -> TestResult {
+    let _g = serial();
+    run_ring(WaitStrategy::Block, "block")
+}
+
+#[test]
+fn ring_spin_then_block() -> TestResult {
+    let _g = serial();
+    run_ring(WaitStrategy::default(), "spin-then-block(200us)")
+}
+
+#[test]
+fn ring_yield() -> TestResult {
+    let _g = serial();
+    run_ring(WaitStrategy::Yield, "yield")
+}
+
+#[test]
+fn gap_is_reported() -> TestResult {
+    let _g = serial();
+    let run = RunId::random();
+    let topo = Topology::ring(2, 2)?; // clock buffer W + 2 = 4
+    {
+        let node = create_node(run, COORDINATOR_NODE)?;
+        let mut sub = ClockSubscriber::create(&node, &topo)?;
+        let mut publ = ClockPublisher::create(&node, &topo)?;
+        for step in 0..3 {
+            publ.publish(&ClockEntry {
+                step,
+                ..ClockEntry::default()
+            })?;
+        }
+        for step in 0..3 {
+            assert_eq!(sub.try_next()?.map(|e| e.step), Some(step));
+        }
+        for step in 3..13 {
+            publ.publish(&ClockEntry {
+                step,
+                ..ClockEntry::default()
+            })?;
+        }
+        match sub.try_next() {
+            Err(StreamError::Gap {
+                service,
+                expected,
+                got,
+            }) => {
+                assert_eq!(service, "clock");
+                assert_eq!((expected, got), (3, 9));
+            }
+            other => panic!("expected a gap, got {other:?}"),
+        }
+        // After reporting, the reader is re-synchronised.
+        assert_eq!(sub.try_next()?.map(|e| e.step), Some(10));
+
+        let mut xp = XhatPublisher::create(&node, &topo, 0, 2)?;
+        let mut xs = XhatSubscriber::create(&node, &topo, 0, 2)?;
+        for s in 0..6 {
+            xp.publish(s, 0, &[1.0, 2.0])?;
+        }
+        let mut buf = [0.0; 2];
+        let e = xs.try_next_into(&mut buf).err().map(|e| e.to_string());
+        assert!(
+            e.as_deref()
+                .is_some_and(|m| m.contains("agent/0/xhat") && m.contains("expected sample 0")),
+            "{e:?}"
+        );
+        assert!(matches!(
+            xp.publish(0, 0, &[1.0]),
+            Err(StreamError::LengthMismatch { .. })
+        ));
+    }
+    remove_run_resources(run)?;
+    Ok(())
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct AgentConfig {
+    name: String,
+    gains: Vec<f64>,
+    topology: Topology,
+}
+
+#[test]
+fn config_handshake() -> TestResult {
+    let _g = serial();
+    let run = RunId::random();
+    let n = 3;
+    let topo = Topology::ring(n, 4)?;
+    let node = create_node(run, COORDINATOR_NODE)?;
+    let mut server = ConfigServer::create(&node, run, n, topo.extra_readers())?;
+    let make = |agent: u32| AgentConfig {
+        name: format!("agent {agent}"),
+        gains: vec![0.5, agent as f64],
+        topology: topo.clone(),
+    };
+
+    let client = |hello: Hello| {
+        thread::spawn(move || -> Result<AgentConfig, RingError> {
+            let node = create_node(run, &agent_node_name(hello.agent))?;
+            Ok(request_config_with(
+                &node,
+                3,
+                1,
+                hello,
+                Duration::from_secs(5),
+            )?)
+        })
+    };
+    let pid = std::process::id();
+    let good = client(Hello {
+        run_id: run.as_u64(),
+        agent: 1,
+        pid,
+    });
+    let serve_until = |server: &mut ConfigServer, done: &dyn Fn() -> bool| -> TestResult {
+        let end = Instant::now() + WAIT;
+        while !done() && Instant::now() < end {
+            server.poll(|h| {
+                if h.agent == 2 && h.pid == 7 {
+                    Err("agent 2 is switched off".to_owned())
+                } else {
+                    Ok(make(h.agent))
+                }
+            })?;
+            thread::sleep(Duration::from_micros(200));
+        }
+        Ok(())
+    };
+    serve_until(&mut server, &|| good.is_finished())?;
+    let got = good.join().map_err(|_| "client panicked")??;
+    assert_eq!(got, make(1));
+    assert_eq!(server.admitted(), vec![Admitted { agent: 1, pid }]);
+
+    let cases = [
+        (
+            Hello {
+                run_id: run.as_u64() ^ 1,
+                agent: 0,
+                pid,
+            },
+            RejectReason::WrongRunId,
+            "belongs to run",
+        ),
+        (
+            Hello {
+                run_id: run.as_u64(),
+                agent: 1,
+                pid: pid + 1,
+            },
+            RejectReason::AgentIdTaken,
+            "already taken",
+        ),
+        (
+            Hello {
+                run_id: run.as_u64(),
+                agent: 3,
+                pid,
+            },
+            RejectReason::AgentIdOutOfRange,
+            "out of range",
+        ),
+        (
+            Hello {
+                run_id: run.as_u64(),
+                agent: 2,
+                pid: 7,
+            },
+            RejectReason::Other,
+            "switched off",
+        ),
+    ];
+    for (hello, want_reason, want_text) in cases {
+        let h = client(hello);
+        serve_until(&mut server, &|| h.is_finished())?;
+        match h.join().map_err(|_| "client panicked")? {
+            Err(RingError::Handshake(HandshakeError::Rejected {
+                reason, message, ..
+            })) => {
+                assert_eq!(reason, want_reason, "{message}");
+                assert!(message.contains(want_text), "{message}");
+            }
+            other => panic!("expected rejection {want_reason:?}, got {other:?}"),
+        }
+    }
+    // The same agent and pid again (a lost answer) is served again.
+    let again = client(Hello {
+        run_id: run.as_u64(),
+        agent: 1,
+        pid,
+    });
+    serve_until(&mut server, &|| again.is_finished())?;
+    assert_eq!(again.join().map_err(|_| "client panicked")??, make(1));
+
+    // Without a server the client times out and says so.
+    drop(server);
+    let lonely = client(Hello {
+        run_id: run.as_u64(),
+        agent: 0,
+        pid,
+    })
+    .join()
+    .map_err(|_| "client panicked")?;
+    assert!(
+        matches!(
+            lonely,
+            Err(RingError::Handshake(HandshakeError::Timeout { .. }))
+        ),
+        "{lonely:?}"
+    );
+    drop(node);
+    remove_run_resources(run)?;
+    Ok(())
+}
+
+fn backdate(files: &[std::path::PathBuf]) -> TestResult {
+    let old = std::time::SystemTime::now() - Duration::from_secs(3600);
+    for f in files {
+        std::fs::File::options()
+            .write(true)
+            .open(f)?
+            .set_modified(old)?;
+    }
+    Ok(())
+}
+
+fn small_run(run: RunId) -> Result<Node, Box<dyn std::error::Error>> {
+    let topo = Topology::ring(2, 2)?;
+    let node = create_node(run, COORDINATOR_NODE)?;
+    let mut p = ClockPublisher::create(&node, &topo)?;
+    let mut s = ClockSubscriber::create(&node, &topo)?;
+    p.publish(&ClockEntry::default())?;
+    assert!(s.try_next()?.is_some());
+    let _l = WakeListener::for_coordinator(&node, &topo)?;
+    Ok(node)
+}
+
+#[test]
+fn cleanup_and_stale_runs() -> TestResult {
+    let _g = serial();
+    let dead = RunId::random();
+    let live = RunId::random();
+    drop(small_run(dead)?);
+    let live_node = small_run(live)?;
+
+    let dead_files = list_run_files(dead)?;
+    let live_files = list_run_files(live)?;
+    println!("after the run, files of {dead}:");
+    for f in &dead_files {
+        println!("  {}", f.display());
+    }
+    assert!(
+        dead_files
+            .iter()
+            .any(|f| f.to_string_lossy().ends_with(".global_mgmt")),
+        "the global_mgmt segment outlives a clean exit"
+    );
+    assert!(!live_files.is_empty());
+
+    // A live run is never a candidate and cannot be removed.
+    assert!(!list_stale_runs(Duration::ZERO)?.contains(&live));
+    assert!(matches!(
+        remove_run_resources(live),
+        Err(CleanupError::RunAlive { .. })
+    ));
+
+    // Fresh files are protected by the grace period, old ones are not.
+    assert!(!list_stale_runs(Duration::from_secs(60))?.contains(&dead));
+    backdate(&dead_files)?;
+    backdate(&live_files)?;
+    let cleaned = clean_stale(Duration::from_secs(60))?;
+    assert!(cleaned.iter().any(|(r, _)| *r == dead), "{cleaned:?}");
+    assert!(cleaned.iter().all(|(r, _)| *r != live));
+    assert!(list_run_files(dead)?.is_empty());
+    assert_eq!(list_run_files(live)?, live_files);
+    println!(
+        "after clean_stale: {} files of {dead}, {} of live {live}",
+        0,
+        live_files.len()
+    );
+
+    drop(live_node);
+    let report = remove_run_resources(live)?;
+    let left = list_run_files(live)?;
+    println!("remove_run_resources({live}): {report:?}, left: {left:?}");
+    assert!(left.is_empty());
+    assert!(!list_runs()?.contains(&live));
+    Ok(())
+}
+
+#[test]
+fn runs_are_isolated() -> TestResult {
+    let _g = serial();
+    let (a, b) = (RunId::random(), RunId::random());
+    let topo = Topology::ring(2, 2)?;
+    {
+        let na = create_node(a, COORDINATOR_NODE)?;
+        let nb = create_node(b, &agent_node_name(0))?;
+        let mut pa = ClockPublisher::create(&na, &topo)?;
+        let mut sb = ClockSubscriber::create(&nb, &topo)?;
+        assert_eq!(pa.publish(&ClockEntry::default())?, 0);
+        assert!(sb.try_next()?.is_none());
+        let names = |r| -> Result<Vec<String>, LivenessError> {
+            Ok(list_nodes(r)?.into_iter().map(|n| n.name).collect())
+        };
+        assert_eq!(names(a)?, vec![COORDINATOR_NODE.to_owned()]);
+        assert_eq!(names(b)?, vec![agent_node_name(0)]);
+        assert_eq!(peer_state(a, COORDINATOR_NODE)?, Some(PeerState::Alive));
+        assert_eq!(peer_state(b, COORDINATOR_NODE)?, None);
+    }
+    remove_run_resources(a)?;
+    remove_run_resources(b)?;
+    Ok(())
+}
+
+#[test]
+fn signal_dispositions_stay_with_the_process() -> TestResult {
+    let _g = serial();
+    let run = RunId::random();
+    let handler = |sig| {
+        // SAFETY: query only.
+        let mut old: libc::sigaction = unsafe { std::mem::zeroed() };
+        unsafe { libc::sigaction(sig, std::ptr::null(), &mut old) };
+        old.sa_sigaction
+    };
+    {
+        let node = create_node(run, COORDINATOR_NODE)?;
+        let topo = Topology::ring(2, 2)?;
+        let _l = WakeListener::for_coordinator(&node, &topo)?;
+        // A WaitSet wait is what makes iceoryx2 install its recording handlers.
+        let ws =
+            iceoryx2::prelude::WaitSetBuilder::new().create::<iceoryx2::prelude::ipc::Service>()?;
+        let _ = ws.wait_and_process_once_with_timeout(
+            |_| iceoryx2::prelude::CallbackProgression::Continue,
+            Duration::ZERO,
+        );
+    }
+    assert_eq!(handler(libc::SIGINT), libc::SIG_DFL);
+    assert_eq!(handler(libc::SIGTERM), libc::SIG_DFL);
+    remove_run_resources(run)?;
+    Ok(())
+}
+
+#[test]
+fn fd_limit() -> TestResult {
+    let small = ensure_fd_limit(16)?;
+    assert!(!small.raised);
+    let topo = Topology::ring(100, 16)?;
+    let need = estimate_fds(&PortCounts::coordinator(&topo));
+    println!("coordinator of a 100-ring needs about {need} fds");
+    assert!(need > 300);
+    let lim = ensure_fd_limit(need)?;
+    assert!(lim.soft >= need);
+    if lim.hard != libc::RLIM_INFINITY {
+        let e = ensure_fd_limit(lim.hard + 1).err().map(|e| e.to_string());
+        assert!(e.is_some_and(|m| m.contains("ulimit -n") && m.contains("RLIMIT_NOFILE")));
+    }
+    Ok(())
+}
+
+const CHILD_ENV: &str = "PTBC_IPC_TEST_CHILD_RUN";
+
+/// Body of the child process of `child_process_agent`; does nothing when run directly.
+#[test]
+#[ignore = "run as a child process by child_process_agent"]
+fn child_agent_main() -> TestResult {
+    let Ok(run) = std::env::var(CHILD_ENV) else {
+        return Ok(());
+    };
+    let run: RunId = run.parse()?;
+    let node = create_node(run, &agent_node_name(0))?;
+    let cfg: AgentConfig = request_config(&node, run, 1, 1, 0, WAIT)?;
+    let topo = cfg.topology;
+    let coordinator = Waker::to_coordinator(&node, &topo)?;
+    let mut control = ControlPublisher::create(&node, &topo, 0)?;
+    control.send(ControlKind::Ready, 0, 0)?;
+    coordinator.wake()?;
+    // Wait to be killed.
+    thread::sleep(Duration::from_secs(30));
+    Ok(())
+}
+
+#[test]
+fn child_process_agent() -> TestResult {
+    let _g = serial();
+    let run = RunId::random();
+    let topo = Topology::ring(1, 4)?;
+    let node = create_node(run, COORDINATOR_NODE)?;
+    let mut server = ConfigServer::create(&node, run, 1, topo.extra_readers())?;
+    let mut control = ControlSubscriber::create(&node, &topo)?;
+    let listener = WakeListener::for_coordinator(&node, &topo)?;
+
+    let mut child = std::process::Command::new(std::env::current_exe()?)
+        .args([
+            "--exact",
+            "ipc::tests::child_agent_main",
+            "--ignored",
+            "--nocapture",
+        ])
+        .env(CHILD_ENV, run.to_string())
+        .stdout(std::process::Stdio::null())
+        .spawn()?;
+    let child_pid = child.id();
+    let result = (|| -> TestResult {
+        let end = Instant::now() + WAIT;
+        while server.admitted().is_empty() && Instant::now() < end {
+            server.poll(|_| {
+                Ok(AgentConfig {
+                    name: "child".into(),
+                    gains: vec![1.0],
+                    topology: topo.clone(),
+                })
+            })?;
+            thread::sleep(Duration::from_millis(1));
+        }
+        assert_eq!(
+            server.admitted(),
+            vec![Admitted {
+                agent: 0,
+                pid: child_pid
+            }]
+        );
+        let ready = wait_all_ready(&mut control, &listener, WaitStrategy::Block, 1, WAIT)?;
+        assert_eq!(
+            ready,
+            vec![ReadyAgent {
+                agent: 0,
+                pid: child_pid
+            }]
+        );
+        assert_eq!(
+            peer_state(run, &agent_node_name(0))?,
+            Some(PeerState::Alive)
+        );
+        Ok(())
+    })();
+    assert!(!listener.peer_loss_seen());
+    // SIGKILL: the child gets no chance to clean up.
+    let _ = child.kill();
+    let _ = child.wait();
+    result?;
+
+    assert_eq!(peer_state(run, &agent_node_name(0))?, Some(PeerState::Dead));
+    assert!(!listener.peer_loss_seen(), "dead event before any cleanup");
+    thread::sleep(Duration::from_millis(100));
+    listener.drain()?;
+    assert!(!listener.peer_loss_seen(), "dead event before any cleanup");
+    let report = cleanup_dead_nodes(run)?;
+    assert_eq!(report.cleaned, 1, "{report:?}");
+    assert_eq!(peer_state(run, &agent_node_name(0))?, None);
+    // The cleanup made iceoryx2 send the notifier-dead event to our listener.
+    let t0 = Instant::now();
+    WaitStrategy::Block.wait(&listener, Duration::from_secs(2), || {
+        Ok::<_, std::convert::Infallible>(listener.peer_loss_seen().then_some(()))
+    })?;
+    println!("notifier-dead event {:?} after the cleanup", t0.elapsed());
+
+    drop((server, control, listener, node));
+    remove_run_resources(run)?;
+    Ok(())
+}
