@@ -1,1 +1,396 @@
-fn main() {}
+//! `ptbc-agent`: one agent of the network as its own OS process. It asks the coordinator for
+//! its configuration, simulates its own plant and exosystem, runs its own state observer,
+//! disturbance observer and protocol with the shared step function, publishes its estimate x̂
+//! at every stage, reads only its graph neighbours' estimates, and reports telemetry.
+//!
+//! Exit codes: 0 finished, 1 failed, 2 bad arguments or rejected by the coordinator,
+//! 3 stopped by the coordinator (abort), 128 + signal when interrupted.
+
+use anyhow::{Context, Result, anyhow};
+use clap::Parser;
+use ptbc_common::agent::{AgentStepper, StepError};
+use ptbc_common::clock::{ClockEntry, StepKind};
+use ptbc_common::ipc::{
+    self, ClockSubscriber, ControlKind, ControlPublisher, HandshakeError, PeerState, RunId,
+    TelemetryPublisher, WaitError, WaitStrategy, WakeListener, Waker, XhatPublisher,
+    XhatSubscriber,
+};
+use ptbc_common::runtime::{self, AgentBootstrap, abort_code};
+use ptbc_common::signals;
+use std::collections::VecDeque;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "ptbc-agent",
+    version,
+    about = "One agent process of a ptbc network (started by `ptbc run`; can be started by hand to join a run)",
+    after_help = "Example:\n  ptbc-agent --run-id 0123456789abcdef --agent 3 --agents 10"
+)]
+struct Args {
+    /// The run to join (16 hex digits, printed by `ptbc run` and the coordinator).
+    #[arg(long)]
+    run_id: String,
+    /// This agent's number, 1-based as in the scenario.
+    #[arg(long)]
+    agent: u32,
+    /// Number of agents in the run.
+    #[arg(long)]
+    agents: u32,
+    /// How to wait for neighbours and the clock: block, spin-block or yield.
+    #[arg(long, default_value = "spin-block")]
+    wait: String,
+    /// Spin budget of spin-block, in microseconds.
+    #[arg(long, default_value_t = 200)]
+    spin_us: u64,
+    /// How long to wait for the coordinator to answer the config request, in seconds.
+    #[arg(long, default_value_t = 10.0)]
+    connect_timeout: f64,
+}
+
+/// How the agent ended.
+enum Outcome {
+    Finished,
+    Aborted,
+}
+
+#[derive(Debug, thiserror::Error)]
+enum AgentError {
+    #[error("rejected by the coordinator: {0}")]
+    Rejected(String),
+    #[error("{0}")]
+    BadArgs(String),
+    #[error(transparent)]
+    Step(#[from] StepError),
+    #[error("the coordinator is gone ({0}); stopping")]
+    CoordinatorGone(String),
+    #[error("interrupted by signal {0}")]
+    Interrupted(i32),
+    #[error("{0}")]
+    Other(#[from] anyhow::Error),
+}
+
+fn main() -> ExitCode {
+    let args = match Args::try_parse() {
+        Ok(a) => a,
+        Err(e) => {
+            let _ = e.print();
+            return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
+        }
+    };
+    init_logging();
+    signals::install();
+    match run(&args) {
+        Ok(Outcome::Finished) => ExitCode::SUCCESS,
+        Ok(Outcome::Aborted) => {
+            tracing::info!(agent = args.agent, "stopped by the coordinator");
+            ExitCode::from(3)
+        }
+        Err(e) => {
+            eprintln!("ptbc-agent {}: error: {e:#}", args.agent);
+            ExitCode::from(match e {
+                AgentError::Rejected(_) | AgentError::BadArgs(_) => 2,
+                AgentError::Interrupted(s) => (128 + s).clamp(0, 255) as u8,
+                _ => 1,
+            })
+        }
+    }
+}
+
+fn init_logging() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("warn"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}
+
+fn run(args: &Args) -> Result<Outcome, AgentError> {
+    let run: RunId = args
+        .run_id
+        .parse()
+        .map_err(|e| AgentError::BadArgs(format!("--run-id: {e}")))?;
+    if args.agent == 0 {
+        return Err(AgentError::BadArgs(
+            "--agent: agents are numbered from 1".into(),
+        ));
+    }
+    let strategy = runtime::wait_strategy(&args.wait, args.spin_us).map_err(AgentError::BadArgs)?;
+    if !(args.connect_timeout.is_finite() && args.connect_timeout > 0.0) {
+        return Err(AgentError::BadArgs(
+            "--connect-timeout must be a positive number of seconds".into(),
+        ));
+    }
+    let id = args.agent - 1;
+    let node = ipc::create_node(run, &ipc::agent_node_name(id))
+        .with_context(|| format!("creating the iceoryx2 node of agent {}", args.agent))?;
+    let boot: AgentBootstrap = match ipc::request_config(
+        &node,
+        run,
+        args.agents,
+        runtime::EXTRA_READERS,
+        id,
+        Duration::from_secs_f64(args.connect_timeout),
+    ) {
+        Ok(b) => b,
+        Err(HandshakeError::Rejected { message, .. }) => return Err(AgentError::Rejected(message)),
+        Err(e) => {
+            return Err(anyhow!(e)
+                .context(format!(
+                    "asking the coordinator of run {run} for the configuration of agent {}",
+                    args.agent
+                ))
+                .into());
+        }
+    };
+    Network::connect(&node, run, boot, strategy)?.run()
+}
+
+/// Everything agent i holds while running.
+struct Network<'n> {
+    _node: &'n ipc::Node,
+    id: u32,
+    waiting: Waiting,
+    stepper: AgentStepper,
+    clock: ClockSubscriber,
+    pending: VecDeque<Option<ClockEntry>>,
+    neighbours: Vec<XhatSubscriber>,
+    xhat: XhatPublisher,
+    readers: Vec<Waker>,
+    telemetry: TelemetryPublisher,
+    coordinator: Waker,
+    control: ControlPublisher,
+    /// Grid point being worked on, for the abort report.
+    step: u64,
+}
+
+impl<'n> Network<'n> {
+    fn connect(
+        node: &'n ipc::Node,
+        run: RunId,
+        boot: AgentBootstrap,
+        strategy: WaitStrategy,
+    ) -> Result<Self, AgentError> {
+        let cfg = &boot.config;
+        let topo = &boot.topology;
+        let id = cfg.id as u32;
+        let stepper =
+            AgentStepper::new(cfg).context("building the agent from its configuration")?;
+        let n = cfg.n;
+        // Subscribers first: every reader must exist before the first sample is sent, since
+        // nothing relies on history.
+        let clock = ClockSubscriber::create(node, topo).context("clock subscriber")?;
+        let neighbours = cfg
+            .neighbours
+            .iter()
+            .map(|nb| XhatSubscriber::create(node, topo, nb.agent as u32, n))
+            .collect::<Result<Vec<_>, _>>()
+            .context("neighbour estimate subscribers")?;
+        let listener = WakeListener::for_agent(node, topo, id).context("wake listener")?;
+        let xhat = XhatPublisher::create(node, topo, id, n).context("estimate publisher")?;
+        let readers = topo
+            .readers_of(id)
+            .into_iter()
+            .map(|j| Waker::to_agent(node, topo, j))
+            .collect::<Result<Vec<_>, _>>()
+            .context("neighbour wakers")?;
+        let telemetry = TelemetryPublisher::create(node, topo, id, stepper.layout().len())
+            .context("telemetry publisher")?;
+        let coordinator = Waker::to_coordinator(node, topo).context("coordinator waker")?;
+        let mut control = ControlPublisher::create(node, topo, id).context("control publisher")?;
+        control
+            .send(ControlKind::Ready, 0, 0)
+            .context("reporting ready")?;
+        coordinator.wake().context("waking the coordinator")?;
+        tracing::debug!(agent = id + 1, neighbours = cfg.neighbours.len(), "ready");
+        Ok(Self {
+            _node: node,
+            id,
+            waiting: Waiting {
+                run,
+                listener,
+                strategy,
+                stall: Duration::from_millis(boot.stall_timeout_ms),
+            },
+            stepper,
+            clock,
+            pending: VecDeque::new(),
+            neighbours,
+            xhat,
+            readers,
+            telemetry,
+            coordinator,
+            control,
+            step: 0,
+        })
+    }
+
+    fn run(mut self) -> Result<Outcome, AgentError> {
+        let result = self.run_grid();
+        if let Err(e) = &result {
+            let code = match e {
+                AgentError::Step(s) => runtime::step_error_code(s),
+                AgentError::Interrupted(_) => abort_code::INTERRUPTED,
+                AgentError::CoordinatorGone(_) => return result,
+                _ => abort_code::UNSPECIFIED,
+            };
+            // Best effort: the coordinator names this agent and the reason.
+            let _ = self.control.send(ControlKind::Abort, self.step, code);
+            let _ = self.coordinator.wake();
+        }
+        result
+    }
+
+    fn run_grid(&mut self) -> Result<Outcome, AgentError> {
+        loop {
+            let Some(entry) = self.next_clock_entry()? else {
+                return Ok(Outcome::Aborted);
+            };
+            self.step = entry.index;
+            self.stepper.begin(&entry);
+            for stage in 0..self.stepper.stages(&entry) {
+                self.xhat
+                    .publish(entry.index, stage as u32, self.stepper.stage_xhat())
+                    .context("publishing the stage estimate")?;
+                for w in &self.readers {
+                    w.wake().context("waking a neighbour")?;
+                }
+                if !self.gather(entry.index, stage as u32)? {
+                    return Ok(Outcome::Aborted);
+                }
+                self.stepper.evaluate(&entry, stage)?;
+                if stage == 0 {
+                    self.telemetry
+                        .publish(entry.index, 0, self.stepper.telemetry())
+                        .context("publishing telemetry")?;
+                    self.coordinator.wake().context("waking the coordinator")?;
+                }
+            }
+            if entry.kind == StepKind::Final {
+                return Ok(Outcome::Finished);
+            }
+        }
+    }
+
+    /// Moves newly published clock entries into `pending`; `None` marks an abort.
+    fn drain_clock(
+        clock: &mut ClockSubscriber,
+        pending: &mut VecDeque<Option<ClockEntry>>,
+    ) -> Result<(), AgentError> {
+        while let Some(w) = clock.try_next().context("reading the clock")? {
+            let entry = runtime::from_wire(&w)
+                .map_err(|k| anyhow!("the clock sent an entry of unknown kind {k}"))?;
+            pending.push_back(entry);
+        }
+        Ok(())
+    }
+
+    fn next_clock_entry(&mut self) -> Result<Option<ClockEntry>, AgentError> {
+        let clock = &mut self.clock;
+        let pending = &mut self.pending;
+        let got = self.waiting.wait(|| {
+            Self::drain_clock(clock, pending)?;
+            Ok(pending.pop_front())
+        })?;
+        Ok(got)
+    }
+
+    /// Reads every neighbour's estimate of (step, stage) into the stepper; false on abort.
+    fn gather(&mut self, step: u64, stage: u32) -> Result<bool, AgentError> {
+        let n = self.stepper.layout().n;
+        let mut have = vec![false; self.neighbours.len()];
+        let subs = &mut self.neighbours;
+        let buf = self.stepper.neighbour_xhat_mut();
+        let clock = &mut self.clock;
+        let pending = &mut self.pending;
+        let id = self.id;
+        let result = self.waiting.wait(|| {
+                for (slot, sub) in subs.iter_mut().enumerate() {
+                    if have[slot] {
+                        continue;
+                    }
+                    if let Some(h) = sub
+                        .try_next_into(&mut buf[slot * n..(slot + 1) * n])
+                        .context("reading a neighbour's estimate")?
+                    {
+                        if h.step != step || h.stage != stage {
+                            return Err(anyhow!(
+                                "agent {}: expected step {step} stage {stage} from agent {}, got step {} stage {}",
+                                id + 1,
+                                sub.agent() + 1,
+                                h.step,
+                                h.stage
+                            )
+                            .into());
+                        }
+                        have[slot] = true;
+                    }
+                }
+                if have.iter().all(|&h| h) {
+                    return Ok(Some(true));
+                }
+                Self::drain_clock(clock, pending)?;
+                if pending.iter().any(Option::is_none) {
+                    return Ok(Some(false));
+                }
+                Ok(None)
+        })?;
+        Ok(result)
+    }
+}
+
+/// Waits cut in slices, checking between slices for signals and for the coordinator's death,
+/// and giving up after `stall` without progress.
+struct Waiting {
+    run: RunId,
+    listener: WakeListener,
+    strategy: WaitStrategy,
+    stall: Duration,
+}
+
+impl Waiting {
+    fn wait<T>(
+        &self,
+        mut ready: impl FnMut() -> Result<Option<T>, AgentError>,
+    ) -> Result<T, AgentError> {
+        let start = Instant::now();
+        loop {
+            if let Some(sig) = signals::received() {
+                return Err(AgentError::Interrupted(sig));
+            }
+            match self
+                .strategy
+                .wait(&self.listener, runtime::WAIT_SLICE, &mut ready)
+            {
+                Ok(v) => return Ok(v),
+                Err(WaitError::Condition(e)) => return Err(e),
+                Err(WaitError::Wake(e)) => {
+                    return Err(anyhow!(e).context("waiting for a wake-up").into());
+                }
+                Err(WaitError::Timeout { .. }) => {
+                    match ipc::peer_state(self.run, ipc::COORDINATOR_NODE) {
+                        Ok(Some(PeerState::Alive)) => {}
+                        Ok(Some(state)) => {
+                            return Err(AgentError::CoordinatorGone(format!(
+                                "its node is {state:?}"
+                            )));
+                        }
+                        Ok(None) => {
+                            return Err(AgentError::CoordinatorGone("its node has left".into()));
+                        }
+                        Err(e) => tracing::warn!("cannot check the coordinator's liveness: {e}"),
+                    }
+                    if start.elapsed() > self.stall {
+                        return Err(AgentError::Other(anyhow!(
+                            "no progress for {:?} although the coordinator is alive",
+                            self.stall
+                        )));
+                    }
+                }
+            }
+        }
+    }
+}

@@ -350,7 +350,7 @@ impl AgentStepper {
                     *z += h * k0;
                 }
             }
-            (StepKind::Step, Scheme::Rk4, 0 | 1 | 2) => {
+            (StepKind::Step, Scheme::Rk4, 0..=2) => {
                 let a = if stage == 2 { h } else { 0.5 * h };
                 let ks = &slope[stage * len..(stage + 1) * len];
                 for ((s, z), k) in self.stage_state.iter_mut().zip(&self.z).zip(ks) {
@@ -375,6 +375,8 @@ impl AgentStepper {
     }
 
     /// dz/dt at `stage_state` with gains c, g, written to `out`.
+    // Indexed loops keep the row-major matrix arithmetic readable and its order fixed.
+    #[allow(clippy::needless_range_loop)]
     fn derivative(&mut self, c: f64, g: f64, out: &mut [f64]) {
         let (n, m, l) = (self.n, self.m, self.l);
         let s = &self.stage_state;

@@ -5,7 +5,7 @@
 use crate::expr::{Dynamics, ExprError};
 use crate::graph::SignedGraph;
 use nalgebra::{DMatrix, SymmetricEigen};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Extreme eigenvalues of a symmetric matrix.
 fn sym_extremes(m: &DMatrix<f64>) -> (f64, f64) {
@@ -16,7 +16,7 @@ fn sym_extremes(m: &DMatrix<f64>) -> (f64, f64) {
 }
 
 /// ρ = sup ‖∂f/∂x‖₂, over the box the initial states span.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RhoEstimate {
     pub value: f64,
     /// True when the Jacobian is constant, so one evaluation is the supremum.
@@ -27,7 +27,7 @@ pub struct RhoEstimate {
 }
 
 /// Everything the gains, the step bound and the conditions need.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Spectra {
     pub laplacian_2: f64,
     pub laplacian_max: f64,
@@ -206,15 +206,15 @@ fn estimate_rho(dynamics: &Dynamics, lo: &[f64], hi: &[f64]) -> Result<RhoEstima
 }
 
 /// One row of the conditions table.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Condition {
-    pub id: &'static str,
+    pub id: String,
     pub statement: String,
     pub lhs: f64,
-    pub relation: &'static str,
+    pub relation: String,
     pub rhs: f64,
     pub holds: bool,
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub note: Option<String>,
 }
 
@@ -226,20 +226,20 @@ pub fn conditions(s: &crate::scenario::Scenario) -> Vec<Condition> {
     let mut out = Vec::new();
     let alpha_bound = (sp.cct_max + sp.cct_min) / (2.0 * sp.laplacian_2);
     out.push(Condition {
-        id: "1",
+        id: "1".into(),
         statement: "alpha >= (λmax(CCᵀ) + λmin(CCᵀ)) / (2·λ2(L))".into(),
         lhs: p.alpha,
-        relation: ">=",
+        relation: ">=".into(),
         rhs: alpha_bound,
         holds: p.alpha >= alpha_bound,
         note: None,
     });
     let tol = 1e-12 * sp.ktk_max.max(1.0);
     out.push(Condition {
-        id: "2",
+        id: "2".into(),
         statement: "λmax(KᵀK·Q + QᵀKᵀK − KᵀK) <= 0  (KᵀK·Q + QᵀKᵀK ≼ KᵀK)".into(),
         lhs: sp.observer_lmi_max,
-        relation: "<=",
+        relation: "<=".into(),
         rhs: 0.0,
         holds: sp.observer_lmi_max <= tol,
         note: None,
@@ -262,28 +262,28 @@ pub fn conditions(s: &crate::scenario::Scenario) -> Vec<Condition> {
         p.k1
     );
     out.push(Condition {
-        id: "3a",
+        id: "3a".into(),
         statement: format!("k1 > ({numer} + ρ²) / λmin(CCᵀ)"),
         lhs: p.k1,
-        relation: ">",
+        relation: ">".into(),
         rhs: k1_bound,
         holds: p.k1 > k1_bound,
         note: Some(rho_note),
     });
     out.push(Condition {
-        id: "3b",
+        id: "3b".into(),
         statement: "k2 > 0".into(),
         lhs: p.k2,
-        relation: ">",
+        relation: ">".into(),
         rhs: 0.0,
         holds: p.k2 > 0.0,
         note: None,
     });
-    let simple = |id, statement: &str, lhs: f64, rhs: f64| Condition {
-        id,
+    let simple = |id: &str, statement: &str, lhs: f64, rhs: f64| Condition {
+        id: id.into(),
         statement: statement.into(),
         lhs,
-        relation: ">",
+        relation: ">".into(),
         rhs,
         holds: lhs > rhs,
         note: None,
@@ -303,8 +303,5 @@ pub fn conditions(s: &crate::scenario::Scenario) -> Vec<Condition> {
         0.0,
     ));
     out.push(simple("4e", "λmin(KKᵀ) > 0", sp.kkt_min, 0.0));
-    if let Some(c) = out.iter_mut().find(|c| c.id == "4c") {
-        c.rhs = 0.0;
-    }
     out
 }

@@ -175,7 +175,7 @@ impl Dynamics {
                         if bound.state_index.is_empty() {
                             JacobianEntry::Constant(bound.flat.eval(&[]).unwrap_or(f64::NAN))
                         } else {
-                            JacobianEntry::Varying(bound)
+                            JacobianEntry::Varying(Box::new(bound))
                         }
                     }
                 };
@@ -195,7 +195,7 @@ impl Dynamics {
 enum JacobianEntry {
     Zero,
     Constant(f64),
-    Varying(BoundExpr),
+    Varying(Box<BoundExpr>),
 }
 
 /// ∂f/∂x as n×n expressions, row-major.

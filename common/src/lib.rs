@@ -9,7 +9,9 @@ pub mod expr;
 pub mod graph;
 pub mod ipc;
 pub mod results;
+pub mod runtime;
 pub mod scenario;
+pub mod signals;
 pub mod simulate;
 
 pub use agent::{AgentConfig, AgentStepper, StepError, TelemetryLayout};

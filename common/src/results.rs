@@ -9,7 +9,7 @@ use crate::agent::TelemetryLayout;
 use crate::clock::{Clock, ClockEntry};
 use crate::conditions::{Condition, Spectra, conditions};
 use crate::scenario::Scenario;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -104,7 +104,7 @@ pub fn metrics_row(t: f64, layout: TelemetryLayout, signs: &[i8], telemetry: &[f
 }
 
 /// Status of a finished run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Status {
     Completed,
@@ -113,11 +113,11 @@ pub enum Status {
 }
 
 /// How the run was executed, for the summary.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Execution {
     pub mode: String,
     /// PIDs of the agent processes, in agent order (empty in-process).
-    #[serde(skip_serializing_if = "Vec::is_empty")]
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub agent_pids: Vec<u32>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub coordinator_pid: Option<u32>,
@@ -128,15 +128,15 @@ pub struct Execution {
 }
 
 /// summary.json.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Summary {
     pub status: Status,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
     pub scenario: String,
     pub agents: usize,
-    pub protocol: &'static str,
-    pub scheme: &'static str,
+    pub protocol: String,
+    pub scheme: String,
     pub scheme_order: u32,
     pub steps: usize,
     pub grid_points: usize,
@@ -357,8 +357,8 @@ impl ResultWriter {
             reason,
             scenario: scenario.name.clone(),
             agents: scenario.n_agents(),
-            protocol: scenario.protocol.kind.as_str(),
-            scheme: scenario.solver.scheme.as_str(),
+            protocol: scenario.protocol.kind.as_str().into(),
+            scheme: scenario.solver.scheme.as_str().into(),
             scheme_order: scenario.solver.scheme.order(),
             steps: clock.steps(),
             grid_points: clock.len(),

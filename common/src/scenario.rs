@@ -1226,6 +1226,21 @@ impl std::str::FromStr for DisturbanceOverride {
     }
 }
 
+impl std::fmt::Display for DisturbanceOverride {
+    /// The `--disturb` text this parses from (f64 `Display` round-trips exactly).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.agent)?;
+        if let Some(t) = self.onset {
+            write!(f, "@{t}")?;
+        }
+        if let Some(d) = &self.d0 {
+            let parts: Vec<String> = d.iter().map(|v| v.to_string()).collect();
+            write!(f, "={}", parts.join(","))?;
+        }
+        Ok(())
+    }
+}
+
 /// Applies `--no-disturbance` and `--disturb` to a scenario file before validation, so their
 /// values are validated like the file's own (agent range, onset range, length of d0).
 pub fn apply_disturbance_overrides(

@@ -1,11 +1,10 @@
 //! Command-line surface of `ptbc` and the dispatch to each subcommand.
 
-use crate::{CliResult, EXIT_BAD_INPUT, EXIT_FAILED, report, signals};
+use crate::{CliResult, EXIT_BAD_INPUT, EXIT_FAILED, report};
 use anyhow::{Context, Result, anyhow};
 use clap::{Args, Parser, Subcommand};
-use ptbc_common::scenario::{
-    DisturbanceOverride, ScenarioError, apply_disturbance_overrides, read_file,
-};
+use ptbc_common::scenario::{DisturbanceOverride, ScenarioError};
+use ptbc_common::signals;
 use ptbc_common::{Clock, Scenario, Status};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -29,6 +28,11 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Run the network: one coordinator and one OS process per agent over iceoryx2.
+    #[command(
+        after_help = "Examples:\n  ptbc run\n  ptbc run scenarios/paper-example-1.toml --out results/net\n  ptbc run --no-disturbance --disturb 3@1.0=1,2,3,0   # only agent 3, from t = 1 s\n  ptbc run --wait block --json"
+    )]
+    Run(NetArgs),
     /// Run all agents in this process (the reference the distributed run must equal bit for bit).
     #[command(
         after_help = "Examples:\n  ptbc simulate\n  ptbc simulate scenarios/paper-example-1.toml --out results/ref --json\n  ptbc simulate --disturb 3@1.0=1,2,3,0 --no-disturbance"
@@ -68,6 +72,24 @@ pub struct RunArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct NetArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// How processes wait for data: block, spin-block (poll briefly, then block) or yield.
+    #[arg(long, default_value = "spin-block")]
+    pub wait: String,
+    /// Spin budget of spin-block, in microseconds.
+    #[arg(long, default_value_t = 200)]
+    pub spin_us: u64,
+    /// Grid points the clock may run ahead of the slowest agent.
+    #[arg(long, default_value_t = ptbc_common::runtime::DEFAULT_WINDOW)]
+    pub window: u32,
+    /// Seconds without progress before a live agent counts as hung.
+    #[arg(long, default_value_t = ptbc_common::runtime::DEFAULT_PROGRESS_TIMEOUT.as_secs_f64())]
+    pub progress_timeout: f64,
+}
+
+#[derive(Debug, Args)]
 pub struct CheckArgs {
     #[command(flatten)]
     pub scenario: ScenarioArgs,
@@ -90,10 +112,11 @@ pub fn exit_code_for(e: &anyhow::Error) -> u8 {
 }
 
 pub fn load_scenario(args: &ScenarioArgs) -> Result<Scenario> {
-    let (mut file, origin) = read_file(args.scenario.as_deref())?;
-    apply_disturbance_overrides(&mut file, args.no_disturbance, &args.disturb);
-    let scenario = Scenario::from_file(file).map_err(|kind| ScenarioError { origin, kind })?;
-    Ok(scenario)
+    Ok(ptbc_common::runtime::load_scenario(
+        args.scenario.as_deref(),
+        args.no_disturbance,
+        &args.disturb,
+    )?)
 }
 
 /// Refuses an --out that cannot be written before any work is done, so nothing is half-written.
@@ -142,6 +165,7 @@ pub fn dispatch(cli: Cli) -> CliResult {
             Ok(ExitCode::SUCCESS)
         }
         Command::Simulate(args) => simulate(args, cli.quiet),
+        Command::Run(args) => crate::run::run(args, cli.quiet),
     }
 }
 

@@ -4,7 +4,7 @@
 
 mod cli;
 mod report;
-mod signals;
+mod run;
 
 use anyhow::Result;
 use clap::Parser;

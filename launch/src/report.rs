@@ -163,7 +163,7 @@ pub fn summary_text(s: &Summary, out: &Path) -> String {
         .conditions
         .iter()
         .filter(|c| !c.holds)
-        .map(|c| c.id)
+        .map(|c| c.id.as_str())
         .collect();
     if !failing.is_empty() {
         let _ = writeln!(

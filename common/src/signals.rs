@@ -1,5 +1,5 @@
-//! SIGINT and SIGTERM become a flag the long-running loops poll, so every subcommand stops at a
-//! step boundary, flushes what it has and exits with 128 + signal.
+//! SIGINT and SIGTERM become a flag the long-running loops poll, so every process stops at a
+//! step boundary, flushes what it has and exits with 128 + signal. One handler per process.
 
 use std::sync::atomic::{AtomicI32, Ordering};
 
