@@ -1,0 +1,204 @@
+//! The network as real processes: `ptbc run` (a coordinator and one OS process per agent over
+//! iceoryx2) must write exactly the files `ptbc simulate` writes, converge at T, and leave
+//! nothing behind.
+
+use ptbc_tests::*;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+const TIMEOUT: Duration = Duration::from_secs(240);
+
+fn run_and_simulate(name: &str, extra: &[&str]) -> (PathBuf, PathBuf, serde_json::Value) {
+    let dir = tempdir(name);
+    let net = dir.join("run");
+    let sim = dir.join("simulate");
+    let net_s = net.to_string_lossy().to_string();
+    let sim_s = sim.to_string_lossy().to_string();
+    let mut a = vec!["run", "--out", &net_s, "--quiet"];
+    a.extend_from_slice(extra);
+    let out = ptbc(&a, TIMEOUT);
+    assert!(
+        out.status.success(),
+        "ptbc run {extra:?} failed: {}\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        String::from_utf8_lossy(&out.stdout)
+    );
+    let mut b = vec!["simulate", "--out", &sim_s, "--quiet"];
+    b.extend_from_slice(extra);
+    let out = ptbc(&b, TIMEOUT);
+    assert!(
+        out.status.success(),
+        "ptbc simulate failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for f in [
+        "metrics.csv",
+        "trajectory.csv",
+        "initial_conditions.json",
+        "scenario.toml",
+    ] {
+        assert_same_file(&net, &sim, f);
+    }
+    let s = summary(&net);
+    assert_eq!(s["status"], "completed", "{s}");
+    assert_eq!(s["execution"]["mode"], "run");
+    assert_nothing_left(&s);
+    (net, sim, s)
+}
+
+fn distinct_pids(s: &serde_json::Value, n: usize) {
+    let mut pids: Vec<u64> = s["execution"]["agent_pids"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p.as_u64().unwrap())
+        .collect();
+    assert_eq!(pids.len(), n);
+    assert!(pids.iter().all(|&p| p > 0));
+    pids.sort_unstable();
+    pids.dedup();
+    assert_eq!(pids.len(), n, "agent pids are not distinct: {s}");
+    let coordinator = s["execution"]["coordinator_pid"].as_u64().unwrap();
+    assert!(!pids.contains(&coordinator));
+}
+
+fn e_yhat_t_minus(s: &serde_json::Value) -> f64 {
+    s["e_yhat_t_minus"].as_f64().unwrap()
+}
+
+#[test]
+fn paper_example_over_ten_processes_equals_simulate() {
+    let (_, _, s) = run_and_simulate("paper", &[]);
+    distinct_pids(&s, 10);
+    assert!(
+        e_yhat_t_minus(&s) <= 1e-9,
+        "E_yhat(T-) = {}",
+        e_yhat_t_minus(&s)
+    );
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p.to_string_lossy().to_string()
+}
+
+#[test]
+fn asymptotic_baseline_equals_simulate() {
+    let dir = tempdir("asym-scenario");
+    let text = ptbc_common::scenario::PAPER_EXAMPLE
+        .replace(r#"kind = "prescribed""#, r#"kind = "asymptotic""#);
+    let path = write(&dir, "asym.toml", &text);
+    let (_, _, s) = run_and_simulate("asym", &[&path]);
+    assert_eq!(s["protocol"], "asymptotic");
+    // Far from consensus at T without the time-varying gain (MODEL.md §8).
+    assert!(e_yhat_t_minus(&s) > 1e-3, "{}", e_yhat_t_minus(&s));
+}
+
+#[test]
+fn without_disturbance_equals_simulate() {
+    let (net, _, s) = run_and_simulate("sigma0", &["--no-disturbance"]);
+    assert!(e_yhat_t_minus(&s) <= 1e-9);
+    assert!(
+        metrics(&net).iter().all(|r| r[4] == 0.0),
+        "σ = 0 must leave no disturbance error"
+    );
+}
+
+#[test]
+fn disturbance_injected_at_agent_3_is_estimated_before_t() {
+    let (net, _, s) = run_and_simulate(
+        "disturb3",
+        &["--no-disturbance", "--disturb", "3@1.0=4,-3,2,1"],
+    );
+    assert!(
+        e_yhat_t_minus(&s) <= 1e-9,
+        "E_yhat(T-) = {}",
+        e_yhat_t_minus(&s)
+    );
+    let (header, rows) = trajectory(&net);
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let (t, agent) = (col("t"), col("agent"));
+    let w: Vec<usize> = (1..=3).map(|k| col(&format!("w_{k}"))).collect();
+    let what: Vec<usize> = (1..=3).map(|k| col(&format!("what_{k}"))).collect();
+    let err = |r: &Vec<f64>| {
+        w.iter()
+            .zip(&what)
+            .map(|(&a, &b)| (r[a] - r[b]).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let agent3: Vec<&Vec<f64>> = rows.iter().filter(|r| r[agent] == 3.0).collect();
+    let at_onset = agent3
+        .iter()
+        .find(|r| r[t] == 1.0)
+        .expect("row at the onset");
+    assert!(
+        err(at_onset) > 1.0,
+        "the injected disturbance must show at its onset"
+    );
+    for r in agent3.iter().filter(|r| r[t] < 1.0) {
+        assert_eq!(
+            err(r),
+            0.0,
+            "no disturbance before the onset (t = {})",
+            r[t]
+        );
+    }
+    let before_t: Vec<f64> = agent3
+        .iter()
+        .filter(|r| r[t] >= 2.5 && r[t] < 3.0)
+        .map(|r| err(r))
+        .collect();
+    assert!(!before_t.is_empty());
+    assert!(
+        before_t.iter().all(|&e| e < 1e-6),
+        "agent 3's estimate error before T: {before_t:?}"
+    );
+    for r in rows.iter().filter(|r| r[agent] != 3.0) {
+        assert_eq!(err(r), 0.0, "only agent 3 is disturbed");
+    }
+}
+
+#[test]
+fn fifty_agents_on_a_random_balanced_signed_graph() {
+    let dir = tempdir("n50-scenario");
+    let path = write(&dir, "n50.toml", &random_balanced_scenario(50, 7, 3.2));
+    let (_, _, s) = run_and_simulate("n50", &[&path]);
+    distinct_pids(&s, 50);
+    assert!(
+        e_yhat_t_minus(&s) <= 1e-9,
+        "E_yhat(T-) = {}",
+        e_yhat_t_minus(&s)
+    );
+}
+
+#[test]
+fn two_runs_at_once_do_not_see_each_other() {
+    let dir = tempdir("concurrent");
+    let other = write(&dir, "n12.toml", &random_balanced_scenario(12, 3, 3.5));
+    let handles: Vec<_> = [vec![], vec![other.clone()]]
+        .into_iter()
+        .enumerate()
+        .map(|(k, extra)| {
+            std::thread::spawn(move || {
+                let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
+                run_and_simulate(&format!("concurrent-{k}"), &extra)
+            })
+        })
+        .collect();
+    let results: Vec<_> = handles
+        .into_iter()
+        .map(|h| h.join().expect("run thread"))
+        .collect();
+    let ids: Vec<&str> = results
+        .iter()
+        .map(|(_, _, s)| s["execution"]["run_id"].as_str().unwrap())
+        .collect();
+    assert_ne!(ids[0], ids[1]);
+    assert_eq!(results[0].2["agents"], 10);
+    assert_eq!(results[1].2["agents"], 12);
+    for (_, _, s) in &results {
+        assert!(e_yhat_t_minus(s) <= 1e-9);
+    }
+}
