@@ -119,12 +119,22 @@ pub struct Execution {
     /// PIDs of the agent processes, in agent order (empty in-process).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub agent_pids: Vec<u32>,
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub coordinator_pid: Option<u32>,
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub run_id: Option<String>,
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub wait_strategy: Option<String>,
+    /// Seconds from the coordinator's start to every agent connected and ready.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub startup_s: Option<f64>,
+    /// Seconds from step 0 to the last grid point collected.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run_phase_s: Option<f64>,
+    /// Exchange rounds done (grid points × stages): each round every agent publishes one
+    /// stage estimate and reads its neighbours'.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exchange_rounds: Option<u64>,
 }
 
 /// summary.json.

@@ -115,6 +115,7 @@ fn say(line: &str) {
 /// Setup errors (bad input, limits) return Err and exit 2; everything after the result files
 /// exist ends in a summary with a status.
 fn run(args: &Args) -> anyhow::Result<ExitCode> {
+    let launched = Instant::now();
     let run: RunId = args.run_id.parse().map_err(|e| anyhow!("--run-id: {e}"))?;
     let strategy = runtime::wait_strategy(&args.wait, args.spin_us).map_err(|e| anyhow!(e))?;
     let scenario =
@@ -151,7 +152,18 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
         done: 0,
     };
     let start = Instant::now();
-    let outcome = session.admit().and_then(|()| session.drive());
+    let admitted = session.admit();
+    let startup_s = admitted.is_ok().then(|| launched.elapsed().as_secs_f64());
+    let phase = Instant::now();
+    let outcome = admitted.and_then(|()| session.drive());
+    let run_phase_s = startup_s.map(|_| phase.elapsed().as_secs_f64());
+    let exchange_rounds: u64 = clock.entries()[..session.done]
+        .iter()
+        .map(|e| match e.kind {
+            ptbc_common::StepKind::Step => scenario.solver.scheme.stages() as u64,
+            _ => 1,
+        })
+        .sum();
     let (status, reason, code) = match &outcome {
         Ok(()) => (Status::Completed, None, ExitCode::SUCCESS),
         Err(Stop::Interrupted(sig)) => (
@@ -180,6 +192,9 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
             coordinator_pid: Some(std::process::id()),
             run_id: Some(run.to_string()),
             wait_strategy: Some(format!("{strategy:?}")),
+            startup_s,
+            run_phase_s,
+            exchange_rounds: Some(exchange_rounds),
         },
     )?;
     if let Some(r) = &reason {

@@ -41,6 +41,11 @@ pub enum Command {
     /// Print the spectra and Theorem 1's sufficient conditions of a scenario (warns, never refuses).
     #[command(after_help = "Examples:\n  ptbc check\n  ptbc check my.toml --json")]
     Check(CheckArgs),
+    /// Measure performance: step function, in-process reference, and the process network for several N.
+    #[command(
+        after_help = "Examples:\n  ptbc bench                                   # N = 10, 50, 100 with spin-block\n  ptbc bench --agents 10 --wait block,spin-block,yield\n  ptbc bench --agents 256 --repeat 1"
+    )]
+    Bench(crate::bench::BenchArgs),
     /// Print the default scenario (the paper's Example 1) as TOML.
     #[command(after_help = "Example:\n  ptbc example > my-scenario.toml")]
     Example,
@@ -166,6 +171,7 @@ pub fn dispatch(cli: Cli) -> CliResult {
         }
         Command::Simulate(args) => simulate(args, cli.quiet),
         Command::Run(args) => crate::run::run(args, cli.quiet),
+        Command::Bench(args) => crate::bench::bench(args),
     }
 }
 

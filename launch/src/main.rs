@@ -2,6 +2,7 @@
 //! reference (`simulate`), checks Theorem 1's conditions (`check`), prints the default scenario
 //! (`example`), and launches the multi-process network (`run`).
 
+mod bench;
 mod cli;
 mod report;
 mod run;

@@ -186,7 +186,7 @@ pub fn random_balanced_scenario(n: usize, seed: u64, t_end: f64) -> String {
     let mut rng = SplitMix64::new(seed);
     let group: Vec<i64> = (0..n)
         .map(|i| {
-            if i == 0 || rng.next_u64() % 2 == 0 {
+            if i == 0 || rng.next_u64().is_multiple_of(2) {
                 1
             } else {
                 -1

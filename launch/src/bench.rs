@@ -1,0 +1,296 @@
+//! `ptbc bench`: the performance figures of the README, reproducible with one command —
+//! expression and step-function cost, the in-process reference, and the multi-process network
+//! for several N (exchange rounds/s, steps/s, start-up, CPU use).
+
+use crate::cli::BadInput;
+use anyhow::{Context, Result, anyhow};
+use ptbc_common::scenario::{EdgeSpec, NetworkSection, PAPER_EXAMPLE, ScenarioFile};
+use ptbc_common::simulate::{Network, run_grid, simulate};
+use ptbc_common::{Clock, Scenario, StepKind};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::process::{Command, ExitCode, Stdio};
+use std::time::{Duration, Instant};
+
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    /// Network sizes for the multi-process runs (comma separated); empty to skip them.
+    #[arg(long, default_value = "10,50,100", value_delimiter = ',')]
+    pub agents: Vec<usize>,
+    /// Repetitions of each measurement (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub repeat: usize,
+    /// Wait strategies for the network runs (comma separated: block, spin-block, yield).
+    #[arg(long, default_value = "spin-block", value_delimiter = ',')]
+    pub wait: Vec<String>,
+    /// Simulated end time of the network runs for N > 10 (N = 10 runs the paper example to t = 10).
+    #[arg(long, default_value_t = 10.0)]
+    pub t_end: f64,
+    /// Directory for scratch results and bench.json.
+    #[arg(long, default_value = "results/bench")]
+    pub out: PathBuf,
+    /// Print the figures as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct Micro {
+    expression_eval_ns: f64,
+    agent_stage_ns: f64,
+    reference_grid_s: f64,
+    simulate_s: f64,
+    simulate_steps: usize,
+    simulate_steps_per_s: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct NetFigure {
+    agents: usize,
+    wait: String,
+    wall_s: f64,
+    startup_s: f64,
+    run_phase_s: f64,
+    steps: u64,
+    exchange_rounds: u64,
+    rounds_per_s: f64,
+    steps_per_s: f64,
+    cpu_cores_used: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct Report {
+    machine: String,
+    micro: Micro,
+    network: Vec<NetFigure>,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!("{cores} cores, {cpu}")
+}
+
+fn micro(repeat: usize, out: &Path) -> Result<Micro> {
+    let scenario = Scenario::paper_example()?;
+    let clock = Clock::new(&scenario)?;
+    // Expression evaluation: f(x) of the paper, one call = all three components.
+    let f = &scenario.dynamics;
+    let mut x = [0.3, -1.2, 2.5];
+    let mut outv = [0.0; 3];
+    let mut scratch = vec![0.0; f.scratch_len()];
+    let calls = 2_000_000;
+    let t = Instant::now();
+    for k in 0..calls {
+        x[0] = (k & 1023) as f64 * 1e-3;
+        f.eval_into(&x, &mut outv, &mut scratch);
+        std::hint::black_box(&outv);
+    }
+    let expression_eval_ns = t.elapsed().as_nanos() as f64 / calls as f64;
+
+    // One agent's stage evaluation (derivative, telemetry on stage 0, stage update).
+    let mut net = Network::new(&scenario)?;
+    let entry = *clock
+        .entries()
+        .iter()
+        .find(|e| e.kind == StepKind::Step && e.t > 1.0)
+        .ok_or_else(|| anyhow!("no step after t = 1"))?;
+    // Re-running the same entry keeps the state bounded (it only moves by one tiny step each
+    // time) while timing exactly what the agent processes do per stage.
+    let points = 20_000;
+    let t = Instant::now();
+    for _ in 0..points {
+        net.advance(&entry)?;
+    }
+    let agent_stages = points as f64 * 4.0 * scenario.n_agents() as f64;
+    let agent_stage_ns = t.elapsed().as_nanos() as f64 / agent_stages;
+
+    let reference_grid_s = median(
+        (0..repeat.max(1))
+            .map(|_| {
+                let t = Instant::now();
+                let _ = run_grid(&scenario, &clock, |_, _, _| Ok(()));
+                t.elapsed().as_secs_f64()
+            })
+            .collect(),
+    );
+    let dir = out.join("simulate");
+    let mut times = Vec::new();
+    for _ in 0..repeat.max(1) {
+        let t = Instant::now();
+        simulate(&scenario, &clock, &dir, |_| {}, || false)?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    let simulate_s = median(times);
+    Ok(Micro {
+        expression_eval_ns,
+        agent_stage_ns,
+        reference_grid_s,
+        simulate_s,
+        simulate_steps: clock.steps(),
+        simulate_steps_per_s: clock.steps() as f64 / simulate_s,
+    })
+}
+
+/// The paper's dynamics on a degree-3 graph: a ring with chords i – i + N/2, split into two
+/// halves with antagonistic edges between them.
+fn degree3_scenario(n: usize, t_end: f64) -> Result<ScenarioFile> {
+    let mut file: ScenarioFile = toml::from_str(PAPER_EXAMPLE).context("embedded scenario")?;
+    let half = n / 2;
+    let group = |i: usize| if i < half { 1i64 } else { -1 };
+    let mut edges = Vec::new();
+    let mut seen = std::collections::HashSet::new();
+    let mut add = |a: usize, b: usize| {
+        let key = (a.min(b), a.max(b));
+        if a != b && seen.insert(key) {
+            edges.push(EdgeSpec {
+                between: [key.0 + 1, key.1 + 1],
+                weight: 1.0,
+                sign: Some(group(key.0) * group(key.1)),
+            });
+        }
+    };
+    for i in 0..n {
+        add(i, (i + 1) % n);
+        if i < half {
+            add(i, i + half);
+        }
+    }
+    file.name = format!("degree3-{n}");
+    file.network = NetworkSection {
+        agents: n,
+        groups: None,
+        edges,
+    };
+    file.solver.t_end = t_end;
+    Ok(file)
+}
+
+fn children_cpu_s() -> f64 {
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: getrusage fills the struct we own.
+    unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut u) };
+    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    tv(u.ru_utime) + tv(u.ru_stime)
+}
+
+fn network(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<NetFigure> {
+    let exe = std::env::current_exe()?;
+    let scenario_path = out.join(format!("degree3-{n}.toml"));
+    let mut cmd = Command::new(&exe);
+    cmd.arg("run");
+    if n != 10 {
+        let file = degree3_scenario(n, t_end)?;
+        std::fs::write(&scenario_path, toml::to_string(&file)?)?;
+        cmd.arg(&scenario_path);
+    }
+    let dir = out.join(format!("run-{n}-{wait}"));
+    cmd.arg("--out")
+        .arg(&dir)
+        .arg("--quiet")
+        .arg("--wait")
+        .arg(wait)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null());
+    let cpu0 = children_cpu_s();
+    let t = Instant::now();
+    let status = cmd.status().context("running ptbc run")?;
+    let wall_s = t.elapsed().as_secs_f64();
+    let cpu = children_cpu_s() - cpu0;
+    if !status.success() {
+        return Err(anyhow!("ptbc run for N = {n} failed ({status})"));
+    }
+    let text = std::fs::read_to_string(dir.join("summary.json"))?;
+    let s: serde_json::Value = serde_json::from_str(&text)?;
+    let e = &s["execution"];
+    let run_phase_s = e["run_phase_s"].as_f64().unwrap_or(f64::NAN);
+    let rounds = e["exchange_rounds"].as_u64().unwrap_or(0);
+    let steps = s["steps"].as_u64().unwrap_or(0);
+    Ok(NetFigure {
+        agents: n,
+        wait: wait.to_string(),
+        wall_s,
+        startup_s: e["startup_s"].as_f64().unwrap_or(f64::NAN),
+        run_phase_s,
+        steps,
+        exchange_rounds: rounds,
+        rounds_per_s: rounds as f64 / run_phase_s,
+        steps_per_s: steps as f64 / run_phase_s,
+        cpu_cores_used: cpu / wall_s,
+    })
+}
+
+pub fn bench(args: BenchArgs) -> Result<ExitCode> {
+    if args.repeat == 0 {
+        return Err(BadInput("--repeat must be at least 1".into()).into());
+    }
+    std::fs::create_dir_all(&args.out)
+        .map_err(|e| BadInput(format!("--out {}: {e}", args.out.display())))?;
+    let micro = micro(args.repeat, &args.out)?;
+    if !args.json {
+        println!("machine: {}", machine());
+        println!(
+            "expression f(x) (3 components): {:.1} ns   agent stage: {:.0} ns   reference grid (no files): {:.3} s   simulate (with files): {:.3} s, {} steps, {:.0} steps/s",
+            micro.expression_eval_ns,
+            micro.agent_stage_ns,
+            micro.reference_grid_s,
+            micro.simulate_s,
+            micro.simulate_steps,
+            micro.simulate_steps_per_s
+        );
+        println!(
+            "{:>5} {:>10} {:>8} {:>9} {:>9} {:>11} {:>9} {:>6}",
+            "N", "wait", "wall s", "start s", "run s", "rounds/s", "steps/s", "cores"
+        );
+    }
+    let mut figures = Vec::new();
+    for &n in &args.agents {
+        for wait in &args.wait {
+            let runs: Vec<NetFigure> = (0..args.repeat)
+                .map(|_| network(n, wait, args.t_end, &args.out))
+                .collect::<Result<_>>()?;
+            let mut runs = runs;
+            runs.sort_by(|a, b| a.rounds_per_s.total_cmp(&b.rounds_per_s));
+            let m = runs.swap_remove(runs.len() / 2);
+            if !args.json {
+                println!(
+                    "{:>5} {:>10} {:>8.2} {:>9.2} {:>9.2} {:>11.0} {:>9.0} {:>6.2}",
+                    m.agents,
+                    m.wait,
+                    m.wall_s,
+                    m.startup_s,
+                    m.run_phase_s,
+                    m.rounds_per_s,
+                    m.steps_per_s,
+                    m.cpu_cores_used
+                );
+            }
+            figures.push(m);
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+    let report = Report {
+        machine: machine(),
+        micro,
+        network: figures,
+    };
+    let json = serde_json::to_string_pretty(&report)?;
+    std::fs::write(args.out.join("bench.json"), &json)?;
+    if args.json {
+        println!("{json}");
+    }
+    Ok(ExitCode::SUCCESS)
+}
