@@ -1,0 +1,130 @@
+//! ptbc against an independent solver: tools/reference.py re-implements MODEL.md with NumPy and
+//! integrates it with SciPy's DOP853 at rtol 1e-12 (in τ before T, as MODEL.md §9 says). It
+//! shares no code with ptbc, so agreement checks the equations, the signs, the gains, the clock
+//! and the metrics, not just self-consistency.
+
+use ptbc_tests::*;
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+fn python_has_scipy() -> bool {
+    Command::new("python3")
+        .args(["-c", "import numpy, scipy"])
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+fn reference(dir: &Path) -> serde_json::Value {
+    assert!(
+        python_has_scipy(),
+        "this test needs NumPy and SciPy: python3 -m pip install numpy scipy (.ci/run installs them)"
+    );
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tools/reference.py");
+    let out = run_with_deadline(
+        Command::new("python3").arg(script).arg(dir),
+        Duration::from_secs(300),
+    );
+    assert!(
+        out.status.success(),
+        "reference.py failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("reference JSON")
+}
+
+/// Compares metrics.csv with the reference at the checkpoints.
+fn compare(dir: &Path, rel: f64) {
+    let refs = reference(dir);
+    let rows = metrics(dir);
+    let t_minus = summary(dir)["t_minus"].as_f64().unwrap();
+    let names = [
+        "E_yhat",
+        "E_y",
+        "observer_error",
+        "disturbance_error",
+        "control_max",
+    ];
+    for (key, r) in refs.as_object().unwrap() {
+        let t = if key == "T-" {
+            t_minus
+        } else {
+            key.parse::<f64>().unwrap()
+        };
+        let row = rows
+            .iter()
+            .find(|x| x[0] == t)
+            .unwrap_or_else(|| panic!("no grid point at t = {t}"));
+        for (k, name) in names.iter().enumerate() {
+            let ours = row[k + 1];
+            let theirs = r[name].as_f64().unwrap();
+            let err = (ours - theirs).abs();
+            if *name == "disturbance_error" {
+                // The estimate converges within a fraction of a second; what is left is the
+                // solvers' own error in tracking ω (|ω| ~ 10).
+                assert!(
+                    err <= 1e-6,
+                    "{name} at t = {key}: ours {ours:e}, reference {theirs:e}"
+                );
+                continue;
+            }
+            let tol = if key == "T-" {
+                // E ≈ 2e-11 there: double-precision cancellation in ŷ1 − s·ŷj (values ~10)
+                // limits any solver to about 1e-3 relative.
+                1e-2 * theirs.abs() + 1e-13
+            } else {
+                rel * theirs.abs()
+            };
+            assert!(
+                err <= tol,
+                "{name} at t = {key}: ours {ours:e}, reference {theirs:e}, relative error {:e}",
+                err / theirs.abs()
+            );
+        }
+    }
+}
+
+#[test]
+fn paper_example_agrees_with_an_independent_solver() {
+    let dir = tempdir("reference-paper");
+    let d = dir.to_string_lossy().to_string();
+    let out = ptbc(
+        &["simulate", "--out", &d, "--quiet"],
+        Duration::from_secs(120),
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    compare(&dir, 1e-7);
+}
+
+#[test]
+fn asymptotic_baseline_agrees_with_an_independent_solver() {
+    let dir = tempdir("reference-asym");
+    let scenario = dir.join("asym.toml");
+    std::fs::write(
+        &scenario,
+        ptbc_common::scenario::PAPER_EXAMPLE
+            .replace(r#"kind = "prescribed""#, r#"kind = "asymptotic""#),
+    )
+    .unwrap();
+    let out_dir = dir.join("out");
+    let out = ptbc(
+        &[
+            "simulate",
+            &scenario.to_string_lossy(),
+            "--out",
+            &out_dir.to_string_lossy(),
+            "--quiet",
+        ],
+        Duration::from_secs(120),
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    compare(&out_dir, 1e-7);
+}

@@ -1,0 +1,236 @@
+#!/usr/bin/env python3
+"""Independent reference solution of a ptbc scenario with SciPy, written from MODEL.md alone.
+
+It shares no code with ptbc: the right-hand side, the gains, the time transformation and the
+metrics are re-implemented here with NumPy, and integrated by SciPy's DOP853 (an 8th-order
+Dormand–Prince method with error control) at tight tolerances. Before T it integrates in
+τ = ln(T / (T + t0 − t)), where (T + t0 − t)·c(t) stays bounded, up to τ_max; then it restarts
+at t0 + T with μ = 1, exactly as MODEL.md §9 prescribes.
+
+Input: a ptbc results directory (its scenario.toml has every initial value written out).
+Output (stdout, JSON): the metrics of MODEL.md §7 at the requested times.
+
+    python3 tools/reference.py results/paper-example-1 --times 1 2 2.9 2.99 2.999 T- 3.5 5 10
+"""
+
+import argparse
+import json
+import math
+import re
+import sys
+import tomllib
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+FUNCS = {
+    "sin": np.sin, "cos": np.cos, "tan": np.tan, "exp": np.exp, "ln": np.log, "log": np.log,
+    "sqrt": np.sqrt, "abs": np.abs, "tanh": np.tanh, "sinh": np.sinh, "cosh": np.cosh,
+    "asin": np.arcsin, "acos": np.arccos, "atan": np.arctan, "PI": math.pi, "E": math.e,
+}
+
+
+def compile_f(exprs):
+    """Each expression in x1..xn becomes a NumPy function of an (N, n) array."""
+    code = []
+    for e in exprs:
+        py = re.sub(r"\bx(\d+)\b", lambda m: f"X[:, {int(m.group(1)) - 1}]", e).replace("^", "**")
+        code.append(compile(py, "<f>", "eval"))
+
+    def f(X):
+        env = dict(FUNCS, X=X)
+        return np.stack([np.broadcast_to(eval(c, {"__builtins__": {}}, env), X.shape[:1]) for c in code], axis=1)
+
+    return f
+
+
+class Problem:
+    def __init__(self, scenario):
+        s = scenario
+        net = s["network"]
+        self.N = net["agents"]
+        self.f = compile_f(s["dynamics"]["f"])
+        self.C = np.array(s["dynamics"]["C"], dtype=float)
+        self.Q = np.array(s["exosystem"]["Q"], dtype=float)
+        self.K = np.array(s["exosystem"]["K"], dtype=float)
+        self.m, self.n = self.C.shape
+        self.l = self.Q.shape[0]
+        p = s["protocol"]
+        self.kind = p.get("kind", "prescribed")
+        self.T, self.t0, self.h = p["T"], p.get("t0", 0.0), p["h"]
+        self.k1, self.k2, self.alpha = p["k1"], p["k2"], p["alpha"]
+        A = np.zeros((self.N, self.N))
+        edges = net["edges"]
+        for e in edges:
+            i, j = e["between"][0] - 1, e["between"][1] - 1
+            A[i, j] = A[j, i] = e.get("weight", 1.0)
+        self.A = A
+        sgn = np.ones(self.N)
+        if "groups" in net:
+            for i in net["groups"][1]:
+                sgn[i - 1] = -1.0
+        else:
+            # 2-colouring from the edge signs (BFS from agent 1).
+            sgn[:] = 0
+            sgn[0] = 1
+            adj = {i: [] for i in range(self.N)}
+            for e in edges:
+                i, j = e["between"][0] - 1, e["between"][1] - 1
+                adj[i].append((j, e.get("sign", 1)))
+                adj[j].append((i, e.get("sign", 1)))
+            queue = [0]
+            while queue:
+                v = queue.pop(0)
+                for w, sg in adj[v]:
+                    if sgn[w] == 0:
+                        sgn[w] = sgn[v] * sg
+                        queue.append(w)
+        self.s = sgn
+        self.Sij = np.outer(sgn, sgn)  # s_ij
+        L = np.diag(A.sum(axis=1)) - A
+        ev = np.linalg.eigvalsh(L)
+        lmax_L = ev[-1]
+        cct = np.linalg.eigvalsh(self.C @ self.C.T)
+        ctc = np.linalg.eigvalsh(self.C.T @ self.C)
+        kkt = np.linalg.eigvalsh(self.K @ self.K.T)
+        self.g0 = (cct[0] + lmax_L**2 * ctc[-1]) / (2 * kkt[0])
+        init = {a["id"] - 1: a for a in s["initial"]["agents"]}
+        dist = {a["id"] - 1: a for a in s.get("disturbance", {}).get("agents", [])}
+        self.x0 = np.array([init[i]["x0"] for i in range(self.N)])
+        self.xh0 = np.array([init[i].get("xhat0", [0.0] * self.n) for i in range(self.N)])
+        self.d0 = np.array([init[i]["d0"] for i in range(self.N)])
+        self.dh0 = np.array([init[i].get("dhat0", [0.0] * self.l) for i in range(self.N)])
+        enabled = s.get("disturbance", {}).get("enabled", True)
+        self.onset = []
+        for i in range(self.N):
+            a = dist.get(i)
+            if a is None:
+                self.onset.append(self.t0 if enabled else None)
+            elif a.get("sigma", True):
+                self.onset.append(a.get("onset", self.t0))
+            else:
+                self.onset.append(None)
+        if any(o is not None and o > self.t0 for o in self.onset):
+            raise SystemExit("reference.py: onsets after t0 are not supported here")
+        self.sigma = np.array([1.0 if o is not None else 0.0 for o in self.onset])
+        self.t_end = s.get("solver", {}).get("t_end", 10.0)
+        self.tau_max = s.get("solver", {}).get("tau_max", 25.0)
+
+    def unpack(self, z):
+        N, n, l = self.N, self.n, self.l
+        z = z.reshape(N, 2 * n + 2 * l)
+        return z[:, :n], z[:, n:2 * n], z[:, 2 * n:2 * n + l], z[:, 2 * n + l:]
+
+    def signals(self, z, c):
+        x, xh, d, dh = self.unpack(z)
+        sig = self.sigma[:, None]
+        w = sig * (d @ self.K.T)
+        wh = sig * (dh @ self.K.T)
+        # Σ_j a_ij (x̂_i − s_ij x̂_j)
+        cons = self.A.sum(axis=1)[:, None] * xh - (self.A * self.Sij) @ xh
+        u = -self.alpha * c * cons - wh
+        y = x @ self.C.T
+        yh = xh @ self.C.T
+        return x, xh, d, dh, w, wh, u, y, yh
+
+    def rhs_t(self, z, c, g):
+        x, xh, d, dh, w, wh, u, y, yh = self.signals(z, c)
+        sig = self.sigma[:, None]
+        dx = self.f(x) + u + w
+        dxh = u + self.f(xh) + wh + c * ((y - yh) @ self.C)
+        dd = sig * (d @ self.Q.T)
+        ddh = sig * (dh @ self.Q.T + g * ((w - wh) @ self.K))
+        return np.concatenate([dx, dxh, dd, ddh], axis=1).ravel()
+
+    def metrics(self, z, c):
+        x, xh, d, dh, w, wh, u, y, yh = self.signals(z, c)
+        s1j = self.s[0] * self.s
+        e_yhat = np.linalg.norm(yh[0] - s1j[1:, None] * yh[1:], axis=1).sum()
+        e_y = np.linalg.norm(y[0] - s1j[1:, None] * y[1:], axis=1).sum()
+        return {
+            "E_yhat": float(e_yhat),
+            "E_y": float(e_y),
+            "observer_error": float(np.linalg.norm(y - yh, axis=1).max()),
+            "disturbance_error": float(np.linalg.norm(w - wh, axis=1).max()),
+            "control_max": float(np.linalg.norm(u, axis=1).max()),
+        }
+
+
+def solve(p, times, rtol, atol):
+    z0 = np.concatenate([p.x0, p.xh0, p.d0, p.dh0], axis=1).ravel()
+    T, t0 = p.T, p.t0
+    out = {}
+    if p.kind == "asymptotic":
+        def f(t, z):
+            return p.rhs_t(z, 1.0, p.g0)
+        # Without the singular gain "T−" is simply t0 + T.
+        as_float = [t0 + T if t == "T-" else t for t in times]
+        ts = sorted(set(as_float))
+        sol = solve_ivp(f, (t0, max(ts)), z0, method="DOP853", rtol=rtol, atol=atol, t_eval=ts)
+        if not sol.success:
+            raise SystemExit(f"reference.py: integration failed: {sol.message}")
+        at = {t: p.metrics(z, 1.0) for t, z in zip(sol.t, sol.y.T)}
+        return {
+            ("T-" if t == "T-" else repr(t)): at[min(at, key=lambda k: abs(k - v))]
+            for t, v in zip(times, as_float)
+        }
+
+    def c_of_r(r):  # r = T + t0 − t
+        return p.k1 + p.k2 * p.h / r
+
+    # Before T, in τ: dz/dτ = r·F(t, z), r = T·e^{−τ}.
+    def f_tau(tau, z):
+        r = T * math.exp(-tau)
+        c = c_of_r(r)
+        return r * p.rhs_t(z, c, p.g0 * c)
+
+    pre = [t for t in times if t != "T-" and t < t0 + T]
+    taus = sorted(math.log(T / (T + t0 - t)) for t in pre if t > t0)
+    taus.append(p.tau_max)
+    sol = solve_ivp(f_tau, (0.0, p.tau_max), z0, method="DOP853", rtol=rtol, atol=atol,
+                    t_eval=taus, dense_output=False)
+    if not sol.success:
+        raise SystemExit(f"reference.py: pre-T integration failed: {sol.message}")
+    for tau, z in zip(sol.t, sol.y.T):
+        r = T * math.exp(-tau)
+        key = "T-" if tau == p.tau_max else t0 + T - r
+        out[key] = p.metrics(z, c_of_r(r))
+    zT = sol.y[:, -1]
+    post = sorted(t for t in times if t != "T-" and t >= t0 + T)
+    if post:
+        def f_post(t, z):
+            return p.rhs_t(z, p.k1, p.g0 * p.k1)
+        sol = solve_ivp(f_post, (t0 + T, max(post)), zT, method="DOP853", rtol=rtol, atol=atol,
+                        t_eval=post)
+        if not sol.success:
+            raise SystemExit(f"reference.py: post-T integration failed: {sol.message}")
+        for t, z in zip(sol.t, sol.y.T):
+            out[t] = p.metrics(z, p.k1)
+    # Map the grid's floating-point checkpoint times back onto the requested ones.
+    result = {}
+    for t in times:
+        if t == "T-":
+            result["T-"] = out["T-"]
+        else:
+            key = min((k for k in out if k != "T-"), key=lambda k: abs(k - t))
+            result[repr(t)] = out[key]
+    return result
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("results", help="a ptbc results directory (reads its scenario.toml)")
+    ap.add_argument("--times", nargs="+", default=["1", "2", "2.9", "2.99", "2.999", "T-", "3.5", "5", "10"])
+    ap.add_argument("--rtol", type=float, default=1e-12)
+    ap.add_argument("--atol", type=float, default=1e-14)
+    a = ap.parse_args()
+    with open(f"{a.results}/scenario.toml", "rb") as fh:
+        scenario = tomllib.load(fh)
+    p = Problem(scenario)
+    times = [t if t == "T-" else float(t) for t in a.times]
+    json.dump(solve(p, times, a.rtol, a.atol), sys.stdout, indent=1)
+    print()
+
+
+if __name__ == "__main__":
+    main()
