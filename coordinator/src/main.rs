@@ -8,6 +8,8 @@
 //! `progress <done> <total> <t>` lines, then `done <status>`.
 //! Exit codes: 0 completed, 1 failed, 2 bad input, 128 + signal when interrupted.
 
+mod run_info;
+
 use anyhow::{Context, anyhow};
 use clap::Parser;
 use ptbc_common::clock::Clock;
@@ -136,6 +138,8 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let ports = Ports::create(&node, run, &topo, &scenario)
         .context("creating the coordinator's services")?;
     let writer = ResultWriter::create(&args.out, &scenario, &clock)?;
+    // Outside readers (examples/python/live_metrics.py) find the run id here while it runs.
+    run_info::write(&args.out, run, &scenario, &clock)?;
     say(&format!("ready {run}"));
     tracing::info!(%run, agents = scenario.n_agents(), points = clock.len(), "coordinator ready");
 

@@ -1,0 +1,45 @@
+//! `DIR/run.json`: what an outside reader needs to attach to the run while it is going.
+//!
+//! Written once, right after the coordinator has created its services (so a reader that finds
+//! the file can open `metrics` and the telemetry streams at once) and before any agent is
+//! admitted. The run id is otherwise only known at the end (`summary.json`, `execution.run_id`).
+//! Written to a temporary file and renamed, so a reader never sees half a file; a run.json left
+//! by an earlier run in the same directory is replaced.
+//!
+//! ```json
+//! {
+//!   "run_id": "0123456789abcdef",
+//!   "iceoryx2_prefix": "ptbc_0123456789abcdef_",
+//!   "coordinator_pid": 4242,
+//!   "agents": 10,
+//!   "grid_points": 9680,
+//!   "telemetry": { "n": 3, "m": 2, "len": 19, "layout": "y(m) yhat(m) x(n) xhat(n) u(n) w(n) what(n)" }
+//! }
+//! ```
+
+use anyhow::Context;
+use ptbc_common::ipc::RunId;
+use ptbc_common::{Clock, Scenario};
+use std::path::Path;
+
+pub fn write(dir: &Path, run: RunId, scenario: &Scenario, clock: &Clock) -> anyhow::Result<()> {
+    let (n, m) = (scenario.n(), scenario.m());
+    let info = serde_json::json!({
+        "run_id": run.to_string(),
+        "iceoryx2_prefix": run.prefix(),
+        "coordinator_pid": std::process::id(),
+        "agents": scenario.n_agents(),
+        "grid_points": clock.len(),
+        "telemetry": {
+            "n": n,
+            "m": m,
+            "len": 2 * m + 5 * n,
+            "layout": "y(m) yhat(m) x(n) xhat(n) u(n) w(n) what(n)",
+        },
+    });
+    let path = dir.join("run.json");
+    let tmp = dir.join(".run.json.tmp");
+    let text = serde_json::to_string_pretty(&info).context("serialising run.json")?;
+    std::fs::write(&tmp, text + "\n").with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))
+}
