@@ -288,11 +288,22 @@ async fn terminate_all(l: &mut Launched, pgid: i32) {
     }
 }
 
+/// How long the end of a run waits for outside readers (examples/python/live_metrics.py,
+/// `iox2`) to leave: while one is attached the run's files cannot be removed, and if it left
+/// after the removal it would leave iceoryx2's management segment of the run behind.
+const READER_GRACE: Duration = Duration::from_secs(2);
+
 fn cleanup(run: RunId) -> Result<()> {
     let _ = ipc::cleanup_dead_nodes(run);
-    ipc::remove_run_resources(run)
-        .map(|_| ())
-        .map_err(|e| anyhow!(e))
+    let deadline = Instant::now() + READER_GRACE;
+    loop {
+        match ipc::remove_run_resources(run) {
+            Err(ipc::CleanupError::RunAlive { .. }) if Instant::now() < deadline => {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            r => return r.map(|_| ()).map_err(|e| anyhow!(e)),
+        }
+    }
 }
 
 fn read_summary(out: &Path) -> Option<Summary> {
