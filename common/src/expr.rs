@@ -427,6 +427,8 @@ fn b(a: Ast) -> Box<Ast> {
 
 /// Constant folding and the identities 0·a, 1·a, a + 0, a − 0, a/1, a^1, a^0 (which keep the
 /// compiled programs and the derivatives short).
+// Comparisons rather than float literal patterns: they say that -0.0 counts as zero.
+#[allow(clippy::redundant_guards)]
 fn fold(a: Ast) -> Ast {
     use Ast::*;
     match a {
@@ -701,7 +703,7 @@ fn emit(a: &Ast, code: &mut Vec<Instr>) -> usize {
         Mul(x, y) => binary(x, y, Instr::Mul, code),
         Div(x, y) => binary(x, y, Instr::Div, code),
         Pow(x, y) => match **y {
-            Num(k) if k == 2.0 => {
+            Num(2.0) => {
                 let d = emit(x, code);
                 code.push(Instr::Square);
                 d
