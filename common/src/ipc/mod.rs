@@ -65,6 +65,7 @@ mod handshake;
 mod liveness;
 mod messages;
 mod run;
+mod sleepers;
 mod streams;
 mod topology;
 mod wait;
@@ -76,8 +77,8 @@ pub use cleanup::{
 };
 pub use fds::{FdLimit, FdLimitError, PortCounts, ensure_fd_limit, estimate_fds, open_fd_count};
 pub use handshake::{
-    Admitted, ConfigServer, HandshakeError, ReadyAgent, RejectReason, request_config,
-    request_config_with, wait_all_ready,
+    Admitted, ConfigServer, GIVE_UP_CHECK, HandshakeError, ReadyAgent, RejectReason,
+    request_config, request_config_checked, request_config_with, wait_all_ready,
 };
 pub use liveness::{
     DeadNodeCleanup, LivenessError, NodeInfo, PeerState, cleanup_dead_nodes, list_nodes, peer_state,
@@ -90,13 +91,16 @@ pub use run::{
     COORDINATOR_NODE, Node, RunError, RunId, RunIdParseError, agent_node_name, create_node,
     init_iceoryx2_logging, run_config,
 };
+pub use sleepers::{SleepBoard, SleepBoardError, announce_awake, announce_sleep, is_sleeping};
 pub use streams::{
     ClockPublisher, ClockSubscriber, ControlPublisher, ControlSubscriber, MetricsPublisher,
     MetricsSubscriber, ReceivedControl, StreamError, TelemetryPublisher, TelemetrySubscriber,
     XhatPublisher, XhatSubscriber, service_names,
 };
 pub use topology::{Topology, TopologyError};
-pub use wait::{DEFAULT_SPIN, MAX_BLOCK_SLICE, WaitError, WaitStrategy, YIELD_POLL_BUDGET};
+pub use wait::{
+    DEFAULT_SPIN, MAX_BLOCK_SLICE, SpinAdapt, WaitError, WaitStrategy, YIELD_POLL_BUDGET,
+};
 pub use wake::{WakeError, WakeListener, Waker, event_ids};
 
 #[cfg(test)]

@@ -9,6 +9,9 @@
 
 use std::time::{Duration, Instant};
 
+use std::sync::atomic::AtomicU32;
+
+use super::sleepers::{announce_awake, announce_sleep};
 use super::wake::{WakeError, WakeListener};
 
 /// Spin budget of the default strategy. On two cores a wake-up through the kernel costs
@@ -59,18 +62,81 @@ pub enum WaitError<E: std::error::Error + 'static> {
     Wake(#[from] WakeError),
 }
 
+/// Adapts the polling phase to how productive it is. On a quiet machine a neighbour answers
+/// within the spin budget and polling saves a kernel wake-up per hop; when other work loads the
+/// cores (or more processes than cores wait), the peer is not scheduled during the budget, the
+/// spin is pure loss, and blocking at once is faster. So: over each window of waits that needed
+/// to wait at all, if fewer than a quarter were answered while polling, polling is switched off
+/// for the next [`SpinAdapt::OFF_WAITS`] waits, then tried again.
+#[derive(Debug, Clone, Default)]
+pub struct SpinAdapt {
+    window: u32,
+    hits: u32,
+    off_for: u32,
+    /// Waits answered while polling / waits that had to block, since creation.
+    pub spin_hits: u64,
+    pub blocked: u64,
+}
+
+impl SpinAdapt {
+    const WINDOW: u32 = 32;
+    pub const OFF_WAITS: u32 = 512;
+
+    fn budget(&mut self, configured: Duration) -> Duration {
+        if self.off_for > 0 {
+            self.off_for -= 1;
+            Duration::ZERO
+        } else {
+            configured
+        }
+    }
+
+    fn record(&mut self, polled: bool, hit: bool) {
+        if hit {
+            self.spin_hits += 1;
+        } else {
+            self.blocked += 1;
+        }
+        if !polled {
+            return;
+        }
+        self.window += 1;
+        self.hits += u32::from(hit);
+        if self.window >= Self::WINDOW {
+            if self.hits * 4 < self.window {
+                self.off_for = Self::OFF_WAITS;
+            }
+            self.window = 0;
+            self.hits = 0;
+        }
+    }
+}
+
 impl WaitStrategy {
-    /// Waits until `ready` returns `Ok(Some(v))` and returns `v`.
-    ///
-    /// `ready` is the "is my data there?" check; it may consume data (e.g. receive samples) and
-    /// return `Ok(None)` while it needs more. Its errors end the wait as
-    /// [`WaitError::Condition`]; a stop flag set by the process' signal handler is best checked
-    /// there. After `timeout` the condition is checked one last time, then
-    /// [`WaitError::Timeout`] is returned.
+    /// [`Self::wait_with`] without a sleep flag and without adaptation.
     pub fn wait<T, E, F>(
         &self,
         listener: &WakeListener,
         timeout: Duration,
+        ready: F,
+    ) -> Result<T, WaitError<E>>
+    where
+        E: std::error::Error + 'static,
+        F: FnMut() -> Result<Option<T>, E>,
+    {
+        self.wait_with(listener, timeout, None, &mut SpinAdapt::default(), ready)
+    }
+
+    /// Waits until `ready` yields a value or `timeout` passes. `sleep_flag` is this waiter's
+    /// slot on the run's [`super::SleepBoard`]: raised just before blocking (and the condition
+    /// checked once more), so notifiers can skip the wake-up while it polls. `adapt` carries the
+    /// spin statistics across waits (used by [`Self::SpinThenBlock`]).
+    pub fn wait_with<T, E, F>(
+        &self,
+        listener: &WakeListener,
+        timeout: Duration,
+        sleep_flag: Option<&AtomicU32>,
+        adapt: &mut SpinAdapt,
         mut ready: F,
     ) -> Result<T, WaitError<E>>
     where
@@ -79,25 +145,28 @@ impl WaitStrategy {
     {
         let start = Instant::now();
         let deadline = start + timeout;
-        let poll_budget = match *self {
-            Self::Block => Duration::ZERO,
-            Self::SpinThenBlock { spin } => spin,
-            Self::Yield => YIELD_POLL_BUDGET,
-        };
 
         if let Some(v) = ready().map_err(WaitError::Condition)? {
             return Ok(v);
         }
 
-        if !poll_budget.is_zero() {
+        let poll_budget = match *self {
+            Self::Block => Duration::ZERO,
+            Self::SpinThenBlock { spin } => adapt.budget(spin),
+            Self::Yield => YIELD_POLL_BUDGET,
+        };
+        let polled = !poll_budget.is_zero();
+        if polled {
             let poll_end = (start + poll_budget).min(deadline);
             while Instant::now() < poll_end {
                 std::thread::yield_now();
                 if let Some(v) = ready().map_err(WaitError::Condition)? {
+                    adapt.record(true, true);
                     return Ok(v);
                 }
             }
         }
+        adapt.record(polled, false);
 
         loop {
             let now = Instant::now();
@@ -108,7 +177,24 @@ impl WaitStrategy {
                     peer_loss_seen: listener.peer_loss_seen(),
                 });
             }
-            listener.block((deadline - now).min(MAX_BLOCK_SLICE))?;
+            if let Some(flag) = sleep_flag {
+                announce_sleep(flag);
+                // The Dekker check: data published before the notifier read our flag is seen here.
+                match ready() {
+                    Ok(None) => {}
+                    found => {
+                        announce_awake(flag);
+                        if let Some(v) = found.map_err(WaitError::Condition)? {
+                            return Ok(v);
+                        }
+                    }
+                }
+            }
+            let blocked = listener.block((deadline - now).min(MAX_BLOCK_SLICE));
+            if let Some(flag) = sleep_flag {
+                announce_awake(flag);
+            }
+            blocked?;
             if let Some(v) = ready().map_err(WaitError::Condition)? {
                 return Ok(v);
             }

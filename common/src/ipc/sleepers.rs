@@ -1,0 +1,207 @@
+//! The sleep board: one flag per waiter (agents 0..N−1, the coordinator at N) in a small shared
+//! memory segment `/dev/shm/<prefix>sleepers`, so a publisher notifies a reader's wake event only
+//! when that reader is about to block — a reader that is still polling sees the data without
+//! a system call on either side.
+//!
+//! Race-freedom is Dekker's: the waiter stores its flag, fences, and checks for data once more
+//! before it blocks; the notifier publishes its data, fences, and reads the flag. With both
+//! fences sequentially consistent at least one side sees the other's write, so either the waiter
+//! finds the data or the notifier sees the flag and notifies (events are kept until the next
+//! wait, so a notification that lands before the waiter blocks is not lost).
+
+use std::ffi::CString;
+use std::sync::atomic::{AtomicU32, Ordering, fence};
+
+use super::run::RunId;
+
+/// Flags are a cache line apart so waiters do not slow each other down.
+const SLOT_BYTES: usize = 64;
+
+#[derive(Debug, thiserror::Error)]
+pub enum SleepBoardError {
+    #[error("sleep board {name}: {what} failed: {source}")]
+    Os {
+        name: String,
+        what: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("sleep board {name}: holds {got} bytes, expected {want} (another run's file?)")]
+    Size { name: String, got: u64, want: u64 },
+}
+
+/// A mapped sleep board.
+pub struct SleepBoard {
+    name: String,
+    base: *mut u8,
+    slots: usize,
+    owner: bool,
+}
+
+// SAFETY: the mapping is only accessed through atomics.
+unsafe impl Send for SleepBoard {}
+unsafe impl Sync for SleepBoard {}
+
+impl SleepBoard {
+    fn shm_name(run: RunId) -> String {
+        format!("/{}sleepers", run.prefix())
+    }
+
+    /// Creates the board of a run (the coordinator): `slots` = N + 1.
+    pub fn create(run: RunId, slots: usize) -> Result<Self, SleepBoardError> {
+        Self::map(run, slots, true)
+    }
+
+    /// Opens the board the coordinator created (an agent).
+    pub fn open(run: RunId, slots: usize) -> Result<Self, SleepBoardError> {
+        Self::map(run, slots, false)
+    }
+
+    fn map(run: RunId, slots: usize, create: bool) -> Result<Self, SleepBoardError> {
+        let name = Self::shm_name(run);
+        let os = |what: &'static str| {
+            let name = name.clone();
+            move || SleepBoardError::Os {
+                name,
+                what,
+                source: std::io::Error::last_os_error(),
+            }
+        };
+        let cname = CString::new(name.clone()).map_err(|_| SleepBoardError::Os {
+            name: name.clone(),
+            what: "naming",
+            source: std::io::Error::from(std::io::ErrorKind::InvalidInput),
+        })?;
+        let len = slots * SLOT_BYTES;
+        let flags = if create {
+            libc::O_RDWR | libc::O_CREAT | libc::O_EXCL
+        } else {
+            libc::O_RDWR
+        };
+        // SAFETY: plain POSIX calls on a descriptor this function owns and closes.
+        unsafe {
+            let fd = libc::shm_open(cname.as_ptr(), flags, 0o600);
+            if fd < 0 {
+                return Err(os("shm_open")());
+            }
+            let close_with = |e: SleepBoardError| {
+                libc::close(fd);
+                if create {
+                    libc::shm_unlink(cname.as_ptr());
+                }
+                e
+            };
+            if create {
+                if libc::ftruncate(fd, len as libc::off_t) != 0 {
+                    return Err(close_with(os("ftruncate")()));
+                }
+            } else {
+                let mut st: libc::stat = std::mem::zeroed();
+                if libc::fstat(fd, &mut st) != 0 {
+                    return Err(close_with(os("fstat")()));
+                }
+                if st.st_size as u64 != len as u64 {
+                    return Err(close_with(SleepBoardError::Size {
+                        name: name.clone(),
+                        got: st.st_size as u64,
+                        want: len as u64,
+                    }));
+                }
+            }
+            let base = libc::mmap(
+                std::ptr::null_mut(),
+                len,
+                libc::PROT_READ | libc::PROT_WRITE,
+                libc::MAP_SHARED,
+                fd,
+                0,
+            );
+            libc::close(fd);
+            if base == libc::MAP_FAILED {
+                if create {
+                    libc::shm_unlink(cname.as_ptr());
+                }
+                return Err(os("mmap")());
+            }
+            Ok(Self {
+                name,
+                base: base.cast(),
+                slots,
+                owner: create,
+            })
+        }
+    }
+
+    pub fn slots(&self) -> usize {
+        self.slots
+    }
+
+    /// The flag of waiter `i` (agent index, or N for the coordinator).
+    pub fn flag(&self, i: usize) -> Option<&AtomicU32> {
+        (i < self.slots).then(|| {
+            // SAFETY: in bounds of the mapping, aligned to 64 bytes, shared only via atomics.
+            unsafe { &*self.base.add(i * SLOT_BYTES).cast::<AtomicU32>() }
+        })
+    }
+}
+
+impl Drop for SleepBoard {
+    fn drop(&mut self) {
+        // SAFETY: unmapping our own mapping; the creator also removes the name.
+        unsafe {
+            libc::munmap(self.base.cast(), self.slots * SLOT_BYTES);
+            if self.owner
+                && let Ok(c) = CString::new(self.name.clone())
+            {
+                libc::shm_unlink(c.as_ptr());
+            }
+        }
+    }
+}
+
+/// The waiter's side: "I am about to block".
+#[inline]
+pub fn announce_sleep(flag: &AtomicU32) {
+    flag.store(1, Ordering::SeqCst);
+    fence(Ordering::SeqCst);
+}
+
+/// The waiter's side after waking or finding data.
+#[inline]
+pub fn announce_awake(flag: &AtomicU32) {
+    flag.store(0, Ordering::Relaxed);
+}
+
+/// The notifier's side, after publishing: does the reader need a wake-up?
+#[inline]
+pub fn is_sleeping(flag: &AtomicU32) -> bool {
+    fence(Ordering::SeqCst);
+    flag.load(Ordering::SeqCst) != 0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn board_is_shared_and_removed_by_its_creator() {
+        let run = RunId::random();
+        let a = SleepBoard::create(run, 3).unwrap();
+        let b = SleepBoard::open(run, 3).unwrap();
+        assert!(
+            SleepBoard::open(run, 4).is_err(),
+            "size mismatch must be refused"
+        );
+        announce_sleep(a.flag(2).unwrap());
+        assert!(is_sleeping(b.flag(2).unwrap()));
+        announce_awake(b.flag(2).unwrap());
+        assert!(!is_sleeping(a.flag(2).unwrap()));
+        assert!(a.flag(3).is_none());
+        let path = format!("/dev/shm/{}sleepers", run.prefix());
+        assert!(std::path::Path::new(&path).exists());
+        drop(b);
+        drop(a);
+        assert!(!std::path::Path::new(&path).exists());
+        assert!(SleepBoard::open(run, 3).is_err());
+    }
+}
