@@ -49,6 +49,16 @@ pub enum Command {
     /// Print the default scenario (the paper's Example 1) as TOML.
     #[command(after_help = "Example:\n  ptbc example > my-scenario.toml")]
     Example,
+    /// Redraw DIR/plots/ (PNG and SVG, one per figure of the paper) from the result files alone.
+    #[command(
+        after_help = "Examples:\n  ptbc plot results/paper-example-1\n  ptbc simulate --out results/ref --no-plots && ptbc plot results/ref"
+    )]
+    Plot(crate::plot::PlotArgs),
+    /// Run the prescribed and the asymptotic protocol on one scenario and compare them.
+    #[command(
+        after_help = "Examples:\n  ptbc compare                       # the paper's Example 1 into results/paper-example-1-compare\n  ptbc compare my.toml --out results/cmp\n  ptbc compare --json                # the table as JSON on stdout"
+    )]
+    Compare(crate::compare::CompareArgs),
 }
 
 #[derive(Debug, Args)]
@@ -74,6 +84,9 @@ pub struct RunArgs {
     /// Print summary.json on stdout instead of the human summary.
     #[arg(long)]
     pub json: bool,
+    /// Do not draw DIR/plots/ at the end (`ptbc plot DIR` draws them later).
+    #[arg(long)]
+    pub no_plots: bool,
 }
 
 #[derive(Debug, Args)]
@@ -172,6 +185,8 @@ pub fn dispatch(cli: Cli) -> CliResult {
         Command::Simulate(args) => simulate(args, cli.quiet),
         Command::Run(args) => crate::run::run(args, cli.quiet),
         Command::Bench(args) => crate::bench::bench(args),
+        Command::Plot(args) => crate::plot::plot_command(args, cli.quiet),
+        Command::Compare(args) => crate::compare::compare(args, cli.quiet),
     }
 }
 
@@ -189,15 +204,18 @@ fn simulate(args: RunArgs, quiet: bool) -> CliResult {
     signals::install();
     let tty = std::io::stderr().is_terminal() && !quiet && !args.json;
     let mut bar = report::Progress::new(tty, clock.len());
-    let summary = ptbc_common::simulate::simulate(
+    let result = ptbc_common::simulate::simulate(
         &scenario,
         &clock,
         &out,
         |p| bar.update(p.point, p.t),
         || signals::received().is_some(),
-    )
-    .with_context(|| format!("simulation of {}", scenario.name))?;
+    );
     bar.finish();
+    if !args.no_plots {
+        crate::plot::after_run(&out);
+    }
+    let summary = result.with_context(|| format!("simulation of {}", scenario.name))?;
     if args.json {
         println!(
             "{}",

@@ -4,6 +4,8 @@
 
 mod bench;
 mod cli;
+mod compare;
+mod plot;
 mod report;
 mod run;
 

@@ -217,6 +217,9 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
         tracing::warn!("cleaning up run {run}: {e}");
     }
 
+    if !args.no_plots {
+        crate::plot::after_run(&out);
+    }
     let summary = read_summary(&out);
     for f in &agent_failures {
         tracing::debug!("{f}");

@@ -1,0 +1,274 @@
+//! Reading a results directory back: metrics.csv, trajectory.csv, scenario.toml and (when the
+//! run got that far) summary.json. Nothing else is consulted, so `ptbc plot DIR` works on a
+//! copied directory. A run that died mid-write may end in a torn line: such lines are skipped
+//! and counted, never guessed.
+
+use anyhow::{Context, Result, anyhow};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// metrics.csv, one entry per grid point.
+#[derive(Debug, Default, Clone)]
+pub struct Metrics {
+    pub t: Vec<f64>,
+    pub e_yhat: Vec<f64>,
+    pub e_y: Vec<f64>,
+    pub observer_error: Vec<f64>,
+    pub disturbance_error: Vec<f64>,
+    pub control_max: Vec<f64>,
+    /// Lines that did not parse (a torn last line of a killed run).
+    pub skipped: usize,
+}
+
+impl Metrics {
+    pub fn len(&self) -> usize {
+        self.t.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.t.is_empty()
+    }
+}
+
+fn column(header: &[&str], name: &str, file: &str) -> Result<usize> {
+    header
+        .iter()
+        .position(|h| *h == name)
+        .ok_or_else(|| anyhow!("{file}: no column {name:?} in the header"))
+}
+
+pub fn read_metrics(path: &Path) -> Result<Metrics> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines
+        .next()
+        .ok_or_else(|| anyhow!("{}: empty file", path.display()))?
+        .split(',')
+        .collect();
+    let f = "metrics.csv";
+    let idx = [
+        column(&header, "t", f)?,
+        column(&header, "E_yhat", f)?,
+        column(&header, "E_y", f)?,
+        column(&header, "observer_error", f)?,
+        column(&header, "disturbance_error", f)?,
+        column(&header, "control_max", f)?,
+    ];
+    let mut m = Metrics::default();
+    let mut vals: Vec<f64> = Vec::with_capacity(header.len());
+    for line in lines {
+        vals.clear();
+        let ok = line.split(',').all(|v| match v.parse::<f64>() {
+            Ok(x) => {
+                vals.push(x);
+                true
+            }
+            Err(_) => false,
+        });
+        if !ok || vals.len() != header.len() {
+            m.skipped += 1;
+            continue;
+        }
+        m.t.push(vals[idx[0]]);
+        m.e_yhat.push(vals[idx[1]]);
+        m.e_y.push(vals[idx[2]]);
+        m.observer_error.push(vals[idx[3]]);
+        m.disturbance_error.push(vals[idx[4]]);
+        m.control_max.push(vals[idx[5]]);
+    }
+    Ok(m)
+}
+
+/// One agent's recorded trajectory: `comp[k][j]` is component k at recording point j.
+#[derive(Debug, Default, Clone)]
+pub struct AgentTrack {
+    pub id: usize,
+    /// 1 (V1) or 2 (V2).
+    pub group: u8,
+    pub t: Vec<f64>,
+    pub y: Vec<Vec<f64>>,
+    pub yhat: Vec<Vec<f64>>,
+    pub u: Vec<Vec<f64>>,
+    pub w: Vec<Vec<f64>>,
+    pub what: Vec<Vec<f64>>,
+}
+
+/// trajectory.csv, split per agent (agents in id order).
+#[derive(Debug, Default, Clone)]
+pub struct Trajectory {
+    pub n: usize,
+    pub m: usize,
+    pub agents: Vec<AgentTrack>,
+    pub skipped: usize,
+}
+
+/// Indices of `name_1 .. name_k` in the header.
+fn components(header: &[&str], name: &str) -> Vec<usize> {
+    let mut out = Vec::new();
+    for k in 1.. {
+        let col = format!("{name}_{k}");
+        match header.iter().position(|h| *h == col) {
+            Some(i) => out.push(i),
+            None => break,
+        }
+    }
+    out
+}
+
+pub fn read_trajectory(path: &Path) -> Result<Trajectory> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines
+        .next()
+        .ok_or_else(|| anyhow!("{}: empty file", path.display()))?
+        .split(',')
+        .collect();
+    let f = "trajectory.csv";
+    let (it, ia, ig) = (
+        column(&header, "t", f)?,
+        column(&header, "agent", f)?,
+        column(&header, "group", f)?,
+    );
+    let (iy, iyh, iu, iw, iwh) = (
+        components(&header, "y"),
+        components(&header, "yhat"),
+        components(&header, "u"),
+        components(&header, "w"),
+        components(&header, "what"),
+    );
+    let (m, n) = (iy.len(), iu.len());
+    if m == 0 || n == 0 || iyh.len() != m || iw.len() != n || iwh.len() != n {
+        return Err(anyhow!(
+            "{}: header does not have y_k, yhat_k, u_k, w_k, what_k columns",
+            path.display()
+        ));
+    }
+    let mut agents: BTreeMap<usize, AgentTrack> = BTreeMap::new();
+    let mut skipped = 0;
+    let mut vals: Vec<f64> = Vec::with_capacity(header.len());
+    for line in lines {
+        vals.clear();
+        let ok = line.split(',').all(|v| match v.parse::<f64>() {
+            Ok(x) => {
+                vals.push(x);
+                true
+            }
+            Err(_) => false,
+        });
+        let id = vals.get(ia).copied().unwrap_or(0.0);
+        if !ok || vals.len() != header.len() || id < 1.0 || id.fract() != 0.0 {
+            skipped += 1;
+            continue;
+        }
+        let id = id as usize;
+        let a = agents.entry(id).or_insert_with(|| AgentTrack {
+            id,
+            group: if vals[ig] == 2.0 { 2 } else { 1 },
+            y: vec![Vec::new(); m],
+            yhat: vec![Vec::new(); m],
+            u: vec![Vec::new(); n],
+            w: vec![Vec::new(); n],
+            what: vec![Vec::new(); n],
+            ..Default::default()
+        });
+        a.t.push(vals[it]);
+        for (dst, src) in [
+            (&mut a.y, &iy),
+            (&mut a.yhat, &iyh),
+            (&mut a.u, &iu),
+            (&mut a.w, &iw),
+            (&mut a.what, &iwh),
+        ] {
+            for (d, &i) in dst.iter_mut().zip(src.iter()) {
+                d.push(vals[i]);
+            }
+        }
+    }
+    Ok(Trajectory {
+        n,
+        m,
+        agents: agents.into_values().collect(),
+        skipped,
+    })
+}
+
+/// What the figures need to know about the run besides the series.
+#[derive(Debug, Clone)]
+pub struct RunInfo {
+    pub name: String,
+    /// "prescribed" or "asymptotic".
+    pub protocol: String,
+    /// The prescribed time T (a duration) and t0 + T (an instant).
+    pub t_prescribed: f64,
+    pub t_star: f64,
+    pub t0: f64,
+    pub t_end: Option<f64>,
+    /// The last grid point before T (summary.json); `None` before the run wrote its summary.
+    pub t_minus: Option<f64>,
+    /// "completed", "failed", "interrupted", or `None` without summary.json.
+    pub status: Option<String>,
+    pub reason: Option<String>,
+}
+
+impl RunInfo {
+    pub fn prescribed(&self) -> bool {
+        self.protocol != "asymptotic"
+    }
+}
+
+pub fn read_info(dir: &Path) -> Result<RunInfo> {
+    let summary: Option<serde_json::Value> = std::fs::read_to_string(dir.join("summary.json"))
+        .ok()
+        .and_then(|s| serde_json::from_str(&s).ok());
+    let file = ptbc_common::scenario::read_file(Some(&dir.join("scenario.toml")))
+        .ok()
+        .map(|(f, _)| f);
+    let s_str = |k: &str| {
+        summary
+            .as_ref()
+            .and_then(|s| s.get(k))
+            .and_then(|v| v.as_str())
+            .map(str::to_string)
+    };
+    let s_f64 = |k: &str| {
+        summary
+            .as_ref()
+            .and_then(|s| s.get(k))
+            .and_then(serde_json::Value::as_f64)
+    };
+    let info = match &file {
+        Some(f) => RunInfo {
+            name: f.name.clone(),
+            protocol: f.protocol.kind.as_str().to_string(),
+            t_prescribed: f.protocol.t_prescribed,
+            t_star: f.protocol.t0 + f.protocol.t_prescribed,
+            t0: f.protocol.t0,
+            t_end: Some(f.solver.t_end),
+            t_minus: s_f64("t_minus"),
+            status: s_str("status"),
+            reason: s_str("reason"),
+        },
+        None => {
+            let t_star = s_f64("t_prescribed").ok_or_else(|| {
+                anyhow!(
+                    "{}: neither a readable scenario.toml nor summary.json",
+                    dir.display()
+                )
+            })?;
+            RunInfo {
+                name: s_str("scenario").unwrap_or_else(|| "unnamed".into()),
+                protocol: s_str("protocol").unwrap_or_else(|| "prescribed".into()),
+                t_prescribed: t_star,
+                t_star,
+                t0: 0.0,
+                t_end: s_f64("t_reached"),
+                t_minus: s_f64("t_minus"),
+                status: s_str("status"),
+                reason: s_str("reason"),
+            }
+        }
+    };
+    Ok(info)
+}

@@ -1,0 +1,770 @@
+//! The paper's figures, for any scenario, from the result files: ŷ per agent (Fig. 2, or Fig. 3
+//! for the asymptotic protocol), observer errors (Fig. 4a), disturbance estimate errors
+//! (Fig. 4b), E(t) (Fig. 4c) and control inputs (Fig. 5).
+
+use super::data::{AgentTrack, Metrics, RunInfo, Trajectory};
+use super::decimate::{Pts, clip_x, log10_pos, segments};
+use super::render::{Axis, Figure, Line, Panel, Row, Scale, human, subscript};
+use plotters::prelude::RGBColor;
+
+pub const WIDTH: u32 = 1200;
+const ROW: u32 = 290;
+
+pub const BLACK: RGBColor = RGBColor(25, 25, 25);
+pub const GREY: RGBColor = RGBColor(110, 110, 110);
+pub const E_YHAT: RGBColor = RGBColor(31, 78, 160);
+pub const E_Y: RGBColor = RGBColor(200, 60, 40);
+
+/// Agent colours: blues for V1, oranges for V2, darker to lighter by position in the group.
+pub fn agent_color(group: u8, rank: usize, count: usize) -> RGBColor {
+    let (a, b) = if group == 2 {
+        ((166.0, 54.0, 3.0), (253.0, 150.0, 60.0))
+    } else {
+        ((8.0, 56.0, 130.0), (95.0, 165.0, 215.0))
+    };
+    let f = if count <= 1 {
+        0.5
+    } else {
+        rank as f64 / (count - 1) as f64
+    };
+    let mix = |x: f64, y: f64| (x + (y - x) * f).round() as u8;
+    RGBColor(mix(a.0, b.0), mix(a.1, b.1), mix(a.2, b.2))
+}
+
+/// "1–4, 7" for a list of agent ids.
+pub fn id_ranges(ids: &[usize]) -> String {
+    let mut parts = Vec::new();
+    let mut i = 0;
+    while i < ids.len() {
+        let mut j = i;
+        while j + 1 < ids.len() && ids[j + 1] == ids[j] + 1 {
+            j += 1;
+        }
+        parts.push(if j > i + 1 {
+            format!("{}–{}", ids[i], ids[j])
+        } else if j == i + 1 {
+            format!("{}, {}", ids[i], ids[j])
+        } else {
+            ids[i].to_string()
+        });
+        i = j + 1;
+    }
+    let s = parts.join(", ");
+    if s.chars().count() > 40 {
+        format!("{} agents", ids.len())
+    } else {
+        s
+    }
+}
+
+pub fn group_label(traj: &Trajectory, g: u8) -> String {
+    let ids: Vec<usize> = traj
+        .agents
+        .iter()
+        .filter(|a| a.group == g)
+        .map(|a| a.id)
+        .collect();
+    format!("V{}: agents {}", subscript(usize::from(g)), id_ranges(&ids))
+}
+
+pub fn protocol_text(info: &RunInfo) -> String {
+    if info.prescribed() {
+        format!(
+            "prescribed-time protocol, T = {} s",
+            t_text(info.t_prescribed)
+        )
+    } else {
+        "asymptotic protocol (c(t) ≡ 1)".to_string()
+    }
+}
+
+pub fn t_text(v: f64) -> String {
+    let s = human(v, 4);
+    if s.contains('.') && !s.contains('×') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
+}
+
+/// Time range of the figures: t0 to the last time any file reached.
+pub fn time_range(
+    info: &RunInfo,
+    metrics: Option<&Metrics>,
+    traj: Option<&Trajectory>,
+) -> (f64, f64) {
+    let mut hi = f64::NEG_INFINITY;
+    if let Some(&t) = metrics.and_then(|m| m.t.last()) {
+        hi = hi.max(t);
+    }
+    if let Some(tr) = traj {
+        for a in &tr.agents {
+            if let Some(&t) = a.t.last() {
+                hi = hi.max(t);
+            }
+        }
+    }
+    let lo = info.t0;
+    if hi.partial_cmp(&lo) != Some(std::cmp::Ordering::Greater) {
+        hi = info.t_end.filter(|&e| e > lo).unwrap_or(lo + 1.0);
+    }
+    (lo, hi)
+}
+
+/// Padded linear range of every finite y in `lines`.
+pub fn linear_range(lines: &[Line]) -> (f64, f64) {
+    let mut lo = f64::INFINITY;
+    let mut hi = f64::NEG_INFINITY;
+    for l in lines {
+        for s in &l.segs {
+            for &(_, y) in s {
+                lo = lo.min(y);
+                hi = hi.max(y);
+            }
+        }
+    }
+    if !lo.is_finite() || !hi.is_finite() {
+        return (-1.0, 1.0);
+    }
+    if hi - lo <= f64::EPSILON * hi.abs().max(lo.abs()).max(1e-300) {
+        let d = if lo == 0.0 { 1.0 } else { lo.abs() * 0.1 };
+        return (lo - d, hi + d);
+    }
+    let pad = 0.05 * (hi - lo);
+    (lo - pad, hi + pad)
+}
+
+/// Decade range of every y (already log10) in `lines`.
+pub fn log_range(lines: &[Line]) -> (f64, f64) {
+    let (lo, hi) = lines
+        .iter()
+        .flat_map(|l| l.segs.iter().flatten())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+            (a.min(p.1), b.max(p.1))
+        });
+    if !lo.is_finite() || !hi.is_finite() {
+        return (-1.0, 1.0);
+    }
+    let (mut a, mut b) = (lo.floor(), hi.ceil());
+    if b - a < 1.0 {
+        a -= 0.5;
+        b += 0.5;
+    }
+    if hi >= b - 0.02 {
+        b += 0.5;
+    }
+    (a, b)
+}
+
+/// A vertical dashed line at T across `y`.
+pub fn t_marker(info: &RunInfo, y: (f64, f64)) -> Line {
+    let label = if info.prescribed() {
+        format!("prescribed time T = {} s", t_text(info.t_star))
+    } else {
+        format!("T = {} s (not used by this protocol)", t_text(info.t_star))
+    };
+    Line {
+        label: Some(label),
+        color: GREY,
+        width: 1.3,
+        dashed: true,
+        segs: vec![vec![(info.t_star, y.0), (info.t_star, y.1)]],
+    }
+}
+
+pub fn lin_segs(t: &[f64], v: &[f64]) -> (Vec<Pts>, usize) {
+    segments(t, v, Some)
+}
+
+/// Zeros cannot go on a log axis: the legend says how many were left out.
+fn dropped_note(label: &str, dropped: usize, nonfinite: usize) -> String {
+    let mut s = label.to_string();
+    let zeros = dropped - nonfinite;
+    if zeros > 0 {
+        s += &format!(
+            " ({zeros} zero value{} not drawn)",
+            if zeros == 1 { "" } else { "s" }
+        );
+    }
+    if nonfinite > 0 {
+        s += &format!(" ({nonfinite} non-finite not drawn)");
+    }
+    s
+}
+
+pub fn log_line(t: &[f64], v: &[f64], label: &str, color: RGBColor, width: f64) -> Line {
+    let (segs, dropped) = segments(t, v, log10_pos);
+    let nonfinite = v.iter().filter(|x| !x.is_finite()).count();
+    Line {
+        label: Some(dropped_note(label, dropped, nonfinite)),
+        color,
+        width,
+        dashed: false,
+        segs,
+    }
+}
+
+pub fn t_axis(range: (f64, f64)) -> Axis {
+    Axis {
+        scale: Scale::Linear,
+        range,
+        desc: "t [s]".into(),
+    }
+}
+
+/// One panel per component k of `series(agent, k)`.
+#[allow(clippy::too_many_arguments)]
+fn agent_panels(
+    info: &RunInfo,
+    traj: &Trajectory,
+    trange: (f64, f64),
+    count: usize,
+    series: &dyn Fn(&AgentTrack, usize) -> Vec<f64>,
+    y_desc: &dyn Fn(usize) -> String,
+    zoom_note: Option<&str>,
+) -> Vec<Panel> {
+    let groups: Vec<(u8, usize)> = [1u8, 2]
+        .iter()
+        .map(|&g| (g, traj.agents.iter().filter(|a| a.group == g).count()))
+        .collect();
+    (0..count)
+        .map(|k| {
+            let mut lines = Vec::new();
+            let mut rank = [0usize; 3];
+            let mut labelled = [false; 3];
+            let mut nonfinite = 0;
+            for a in &traj.agents {
+                let g = usize::from(a.group.min(2));
+                let v = series(a, k);
+                nonfinite += v.iter().filter(|x| !x.is_finite()).count();
+                let segs = clip_x(lin_segs(&a.t, &v).0, trange.0, trange.1);
+                let label = (!labelled[g] && k == 0).then(|| group_label(traj, a.group));
+                labelled[g] = true;
+                lines.push(Line {
+                    label,
+                    color: agent_color(a.group, rank[g], groups[g - 1].1),
+                    width: 1.25,
+                    dashed: false,
+                    segs,
+                });
+                rank[g] += 1;
+            }
+            // Draw V1 over V2 in the order of the legend.
+            let y = linear_range(&lines);
+            if info.t_star >= trange.0 && info.t_star <= trange.1 {
+                let mut marker = t_marker(info, y);
+                if k != 0 {
+                    marker.label = None;
+                }
+                lines.push(marker);
+            }
+            let mut notes = Vec::new();
+            if k == 0
+                && let Some(n) = zoom_note
+            {
+                notes.push(n.to_string());
+            }
+            if nonfinite > 0 {
+                notes.push(format!("{nonfinite} non-finite values not drawn"));
+            }
+            Panel {
+                caption: None,
+                x: t_axis(trange),
+                y: Axis {
+                    scale: Scale::Linear,
+                    range: y,
+                    desc: y_desc(k),
+                },
+                lines,
+                legend: k == 0,
+                notes,
+            }
+        })
+        .collect()
+}
+
+fn comp(k: usize) -> String {
+    format!("ᵢ{}", subscript(k + 1))
+}
+
+fn header(
+    info: &RunInfo,
+    what: &str,
+    paper: &str,
+    traj: Option<&Trajectory>,
+) -> (String, Vec<String>) {
+    let title = format!("{} — {what}", info.name);
+    let mut sub = vec![match traj {
+        Some(tr) => format!(
+            "{}; N = {} agents, {} (blue), {} (orange); cf. Wang & Guo 2025, {paper}",
+            protocol_text(info),
+            tr.agents.len(),
+            group_label(tr, 1),
+            group_label(tr, 2)
+        ),
+        None => format!("{}; cf. Wang & Guo 2025, {paper}", protocol_text(info)),
+    }];
+    match info.status.as_deref() {
+        Some("completed") => {}
+        Some(st) => sub.push(format!(
+            "run {st}{}: the figure shows what was written",
+            info.reason
+                .as_ref()
+                .map(|r| format!(" ({r})"))
+                .unwrap_or_default()
+        )),
+        None => sub.push(
+            "no summary.json: the run did not finish; the figure shows what was written".into(),
+        ),
+    }
+    (title, sub)
+}
+
+fn stack(panels: Vec<Panel>) -> Vec<Row> {
+    panels
+        .into_iter()
+        .map(|p| Row {
+            height: ROW,
+            panels: vec![p],
+        })
+        .collect()
+}
+
+/// Fig. 2 / Fig. 3: ŷ_i per component.
+pub fn yhat(info: &RunInfo, traj: &Trajectory, trange: (f64, f64)) -> Figure {
+    let paper = if info.prescribed() {
+        "Fig. 2"
+    } else {
+        "Fig. 3"
+    };
+    let (title, subtitle) = header(info, "observer outputs ŷᵢ(t) = C x̂ᵢ(t)", paper, Some(traj));
+    let panels = agent_panels(
+        info,
+        traj,
+        trange,
+        traj.m,
+        &|a, k| a.yhat[k].clone(),
+        &|k| format!("ŷ{}(t) [output units]", comp(k)),
+        None,
+    );
+    Figure {
+        title,
+        subtitle,
+        width: WIDTH,
+        rows: stack(panels),
+    }
+}
+
+/// A log panel of one metrics.csv column at every grid point.
+fn metric_log_panel(
+    info: &RunInfo,
+    m: &Metrics,
+    v: &[f64],
+    label: &str,
+    desc: &str,
+    trange: (f64, f64),
+) -> Panel {
+    let mut lines = vec![log_line(&m.t, v, label, BLACK, 1.4)];
+    let y = log_range(&lines);
+    lines.push(t_marker(info, y));
+    Panel {
+        caption: None,
+        x: t_axis(trange),
+        y: Axis {
+            scale: Scale::Log,
+            range: y,
+            desc: desc.into(),
+        },
+        lines,
+        legend: true,
+        notes: vec![format!(
+            "metrics.csv: all {} grid points, log axis",
+            m.len()
+        )],
+    }
+}
+
+/// Fig. 4a: y_i − ŷ_i per component, and max_i ‖y_i − ŷ_i‖ on a log axis.
+pub fn observer_error(
+    info: &RunInfo,
+    traj: &Trajectory,
+    m: Option<&Metrics>,
+    trange: (f64, f64),
+) -> Figure {
+    let (title, subtitle) = header(
+        info,
+        "observer output errors yᵢ − ŷᵢ",
+        "Fig. 4a",
+        Some(traj),
+    );
+    let mut panels = agent_panels(
+        info,
+        traj,
+        trange,
+        traj.m,
+        &|a, k| a.y[k].iter().zip(&a.yhat[k]).map(|(y, h)| y - h).collect(),
+        &|k| format!("y{0} − ŷ{0} [output units]", comp(k)),
+        None,
+    );
+    if let Some(m) = m {
+        panels.push(metric_log_panel(
+            info,
+            m,
+            &m.observer_error,
+            "maxᵢ ‖yᵢ − ŷᵢ‖",
+            "maxᵢ ‖yᵢ − ŷᵢ‖ [output units]",
+            trange,
+        ));
+    }
+    Figure {
+        title,
+        subtitle,
+        width: WIDTH,
+        rows: stack(panels),
+    }
+}
+
+/// Median spacing of the recording points.
+fn recording_interval(traj: &Trajectory) -> Option<f64> {
+    let t = &traj.agents.first()?.t;
+    let mut d: Vec<f64> = t
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .filter(|d| *d > 0.0)
+        .collect();
+    if d.is_empty() {
+        return None;
+    }
+    d.sort_by(f64::total_cmp);
+    Some(d[d.len() / 2])
+}
+
+/// Last recording time at which any |series| exceeds 10⁻³ of its peak over all agents.
+fn active_until(
+    traj: &Trajectory,
+    series: &dyn Fn(&AgentTrack, usize) -> Vec<f64>,
+    count: usize,
+) -> Option<f64> {
+    let all: Vec<(&AgentTrack, Vec<Vec<f64>>)> = traj
+        .agents
+        .iter()
+        .map(|a| (a, (0..count).map(|k| series(a, k)).collect()))
+        .collect();
+    let peak = all
+        .iter()
+        .flat_map(|(_, v)| v.iter().flatten())
+        .filter(|x| x.is_finite())
+        .fold(0.0f64, |m, x| m.max(x.abs()));
+    if peak == 0.0 {
+        return None;
+    }
+    let mut last: Option<f64> = None;
+    for (a, v) in &all {
+        for comp in v {
+            for (j, x) in comp.iter().enumerate() {
+                // NaN counts as active.
+                if x.abs() >= 1e-3 * peak || x.is_nan() {
+                    last = Some(last.map_or(a.t[j], |l: f64| l.max(a.t[j])));
+                }
+            }
+        }
+    }
+    last
+}
+
+/// Fig. 4b: ω_i − ω̂_i per component, and max_i ‖ω_i − ω̂_i‖ on a log axis.
+pub fn disturbance_error(
+    info: &RunInfo,
+    traj: &Trajectory,
+    m: Option<&Metrics>,
+    trange: (f64, f64),
+) -> Figure {
+    let (title, subtitle) = header(
+        info,
+        "disturbance estimate errors ωᵢ − ω̂ᵢ",
+        "Fig. 4b",
+        Some(traj),
+    );
+    let err = |a: &AgentTrack, k: usize| -> Vec<f64> {
+        a.w[k].iter().zip(&a.what[k]).map(|(w, h)| w - h).collect()
+    };
+    // The observer error typically dies out in a fraction of a second: zoom the per-agent
+    // panels onto it when it does (the log panel keeps the whole run).
+    let (zr, note) = match active_until(traj, &err, traj.n) {
+        Some(ta) if ta < trange.0 + 0.2 * (trange.1 - trange.0) => {
+            // At least 30 recording intervals, so the window is not two or three samples wide.
+            let rec = recording_interval(traj).unwrap_or(0.0);
+            let span = (1.5 * (ta - trange.0)).max(30.0 * rec).max(1e-9);
+            let hi = (trange.0 + super::render::nice_ceil(span)).min(trange.1);
+            (
+                (trange.0, hi),
+                Some(format!(
+                    "zoomed to t ≤ {} s: afterwards |ωᵢ − ω̂ᵢ| < 10⁻³ of its peak (whole run: log panel, every grid point)",
+                    t_text(hi)
+                )),
+            )
+        }
+        _ => (trange, None),
+    };
+    let mut panels = agent_panels(
+        info,
+        traj,
+        zr,
+        traj.n,
+        &err,
+        &|k| format!("ω{0} − ω̂{0} [x units/s]", comp(k)),
+        note.as_deref(),
+    );
+    if let Some(m) = m {
+        panels.push(metric_log_panel(
+            info,
+            m,
+            &m.disturbance_error,
+            "maxᵢ ‖ωᵢ − ω̂ᵢ‖",
+            "maxᵢ ‖ωᵢ − ω̂ᵢ‖ [x units/s]",
+            trange,
+        ));
+    }
+    Figure {
+        title,
+        subtitle,
+        width: WIDTH,
+        rows: stack(panels),
+    }
+}
+
+/// Fig. 5: u_i per component, and max_i ‖u_i‖ at every grid point.
+pub fn control(
+    info: &RunInfo,
+    traj: &Trajectory,
+    m: Option<&Metrics>,
+    trange: (f64, f64),
+) -> Figure {
+    let (title, subtitle) = header(info, "control inputs uᵢ(t)", "Fig. 5", Some(traj));
+    let mut panels = agent_panels(
+        info,
+        traj,
+        trange,
+        traj.n,
+        &|a, k| a.u[k].clone(),
+        &|k| format!("u{}(t) [x units/s]", comp(k)),
+        None,
+    );
+    if let Some(m) = m {
+        let (segs, _) = lin_segs(&m.t, &m.control_max);
+        let mut lines = vec![Line {
+            label: Some("maxᵢ ‖uᵢ‖ at every grid point".into()),
+            color: BLACK,
+            width: 1.4,
+            dashed: false,
+            segs,
+        }];
+        let y = linear_range(&lines);
+        lines.push(t_marker(info, y));
+        panels.push(Panel {
+            caption: None,
+            x: t_axis(trange),
+            y: Axis {
+                scale: Scale::Linear,
+                range: y,
+                desc: "maxᵢ ‖uᵢ‖ [x units/s]".into(),
+            },
+            lines,
+            legend: true,
+            notes: vec![format!("metrics.csv: all {} grid points", m.len())],
+        });
+    }
+    Figure {
+        title,
+        subtitle,
+        width: WIDTH,
+        rows: stack(panels),
+    }
+}
+
+/// Value of `v` at the grid point t == `at` exactly.
+pub fn at_time(m: &Metrics, v: &[f64], at: f64) -> Option<f64> {
+    m.t.iter().position(|&t| t == at).map(|i| v[i])
+}
+
+/// Fig. 4c: E(t) on a linear axis, on a log axis, and before T against T − t (log–log).
+pub fn consensus_error(
+    info: &RunInfo,
+    m: &Metrics,
+    traj: Option<&Trajectory>,
+    trange: (f64, f64),
+) -> Figure {
+    let (title, subtitle) = header(
+        info,
+        "consensus error E(t) = Σⱼ≠₁ ‖ŷ₁ − s₁ⱼ ŷⱼ‖ (and E_y on y)",
+        "Fig. 4c",
+        traj,
+    );
+    let name_yhat = "E(t) on ŷ (the paper's E)";
+    let name_y = "E_y(t) on the true outputs y";
+    // Linear.
+    let lin = |v: &[f64], label: &str, color| Line {
+        label: Some(label.to_string()),
+        color,
+        width: 1.5,
+        dashed: false,
+        segs: lin_segs(&m.t, v).0,
+    };
+    let mut lines = vec![lin(&m.e_y, name_y, E_Y), lin(&m.e_yhat, name_yhat, E_YHAT)];
+    let y = linear_range(&lines);
+    lines.push(t_marker(info, y));
+    let mut rows = vec![Row {
+        height: ROW,
+        panels: vec![Panel {
+            caption: None,
+            x: t_axis(trange),
+            y: Axis {
+                scale: Scale::Linear,
+                range: y,
+                desc: "E(t) [output units]".into(),
+            },
+            lines,
+            legend: true,
+            notes: vec![],
+        }],
+    }];
+    // Log.
+    let mut lines = vec![
+        log_line(&m.t, &m.e_y, name_y, E_Y, 1.5),
+        log_line(&m.t, &m.e_yhat, name_yhat, E_YHAT, 1.5),
+    ];
+    let y = log_range(&lines);
+    lines.push(t_marker(info, y));
+    let mut notes = vec![format!(
+        "metrics.csv: all {} grid points; each pixel column draws its min and max",
+        m.len()
+    )];
+    if let Some(tm) = info.t_minus
+        && let (Some(a), Some(b)) = (at_time(m, &m.e_yhat, tm), at_time(m, &m.e_y, tm))
+    {
+        notes.push(format!(
+            "at T− (the last grid point before T, t = T − {} s): E = {}, E_y = {}",
+            human(info.t_star - tm, 2),
+            human(a, 2),
+            human(b, 2)
+        ));
+    }
+    let after: Vec<usize> = (0..m.len()).filter(|&i| m.t[i] >= info.t_star).collect();
+    if !after.is_empty() {
+        let mx = |v: &[f64]| {
+            after
+                .iter()
+                .map(|&i| v[i])
+                .fold(f64::NEG_INFINITY, f64::max)
+        };
+        notes.push(format!(
+            "max after T: E = {}, E_y = {}",
+            human(mx(&m.e_yhat), 2),
+            human(mx(&m.e_y), 2)
+        ));
+    }
+    rows.push(Row {
+        height: ROW + 30,
+        panels: vec![Panel {
+            caption: None,
+            x: t_axis(trange),
+            y: Axis {
+                scale: Scale::Log,
+                range: y,
+                desc: "E(t) [output units], log".into(),
+            },
+            lines,
+            legend: true,
+            notes,
+        }],
+    });
+    // Before T against the time to go.
+    if info.prescribed() {
+        let pre: Vec<usize> = (0..m.len())
+            .filter(|&i| m.t[i] < info.t_star && m.t[i] >= info.t0)
+            .collect();
+        if pre.len() >= 2 {
+            let x: Vec<f64> = pre
+                .iter()
+                .map(|&i| -(info.t_star - m.t[i]).log10())
+                .collect();
+            let pick = |v: &[f64]| pre.iter().map(|&i| v[i]).collect::<Vec<f64>>();
+            let mk = |v: &[f64], label: &str, color| {
+                let (segs, dropped) = segments(&x, v, log10_pos);
+                let nonfinite = v.iter().filter(|a| !a.is_finite()).count();
+                Line {
+                    label: Some(dropped_note(label, dropped, nonfinite)),
+                    color,
+                    width: 1.5,
+                    dashed: false,
+                    segs,
+                }
+            };
+            let (ey, eyh) = (pick(&m.e_y), pick(&m.e_yhat));
+            let mut lines = vec![mk(&ey, "E_y", E_Y), mk(&eyh, "E (on ŷ)", E_YHAT)];
+            let yr = log_range(&lines);
+            let xr = {
+                let lo = x.iter().copied().fold(f64::INFINITY, f64::min);
+                let hi = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                (lo - 0.1, hi.ceil().max(hi + 0.1))
+            };
+            // Reference slope 1 through the last point before T.
+            if let Some(&(x_last, y_last)) = lines[1].segs.last().and_then(|s| s.last()) {
+                let mut pts = Vec::new();
+                for xv in [xr.0, x_last] {
+                    let yv = y_last + (x_last - xv);
+                    pts.push((xv, yv));
+                }
+                // Clip to the panel.
+                let pts: Vec<(f64, f64)> = pts
+                    .into_iter()
+                    .map(|(xv, yv)| {
+                        if yv > yr.1 {
+                            (x_last - (yr.1 - y_last), yr.1)
+                        } else {
+                            (xv, yv)
+                        }
+                    })
+                    .collect();
+                lines.push(Line {
+                    label: Some("slope 1: ∝ (T − t)".into()),
+                    color: GREY,
+                    width: 1.2,
+                    dashed: true,
+                    segs: vec![pts],
+                });
+            }
+            rows.push(Row {
+                height: ROW + 20,
+                panels: vec![Panel {
+                    caption: None,
+                    x: Axis {
+                        scale: Scale::NegLog,
+                        range: xr,
+                        desc: format!(
+                            "time to go T − t [s] (log, t → T⁻ to the right; last point T − t = {})",
+                            human(info.t_star - m.t[*pre.last().unwrap_or(&0)], 2)
+                        ),
+                    },
+                    y: Axis {
+                        scale: Scale::Log,
+                        range: yr,
+                        desc: "E(t) [output units], log".into(),
+                    },
+                    lines,
+                    legend: true,
+                    notes: vec![format!(
+                        "before T only ({} grid points); E ∝ (T − t) near T",
+                        pre.len()
+                    )],
+                }],
+            });
+        }
+    }
+    Figure {
+        title,
+        subtitle,
+        width: WIDTH,
+        rows,
+    }
+}
