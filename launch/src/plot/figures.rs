@@ -642,12 +642,15 @@ pub fn consensus_error(
     if let Some(tm) = info.t_minus
         && let (Some(a), Some(b)) = (at_time(m, &m.e_yhat, tm), at_time(m, &m.e_y, tm))
     {
-        notes.push(format!(
-            "at T− (the last grid point before T, t = T − {} s): E = {}, E_y = {}",
-            human(info.t_star - tm, 2),
-            human(a, 2),
-            human(b, 2)
-        ));
+        let at = if tm < info.t_star {
+            format!(
+                "at T− (the last grid point before T, t = T − {} s)",
+                human(info.t_star - tm, 2)
+            )
+        } else {
+            format!("at T (t = {} s)", t_text(tm))
+        };
+        notes.push(format!("{at}: E = {}, E_y = {}", human(a, 2), human(b, 2)));
     }
     let after: Vec<usize> = (0..m.len()).filter(|&i| m.t[i] >= info.t_star).collect();
     if !after.is_empty() {
