@@ -108,8 +108,22 @@ fn row_json(r: &Row1, dir: &str) -> Value {
     v
 }
 
+/// `1.9760e-11`, `1.5186e+02`: four decimals, a signed two-digit exponent.
 fn num(v: Option<f64>) -> String {
-    v.map_or_else(|| "–".to_string(), |x| format!("{x:.4e}"))
+    match v {
+        None => "–".to_string(),
+        Some(x) if !x.is_finite() => format!("{x}"),
+        Some(x) => {
+            let s = format!("{x:.4e}");
+            match s.split_once('e') {
+                Some((m, e)) => {
+                    let e: i32 = e.parse().unwrap_or(0);
+                    format!("{m}e{}{:02}", if e < 0 { '-' } else { '+' }, e.abs())
+                }
+                None => s,
+            }
+        }
+    }
 }
 
 fn time(v: Option<f64>) -> String {
@@ -123,9 +137,9 @@ fn table(name: &str, t_star: f64, p: &Row1, a: &Row1, out: &Path) -> String {
         o,
         "{name}: prescribed-time vs asymptotic protocol (same scenario, same initial values)"
     );
-    let _ = writeln!(o, "  {:<34} {:>14} {:>14}", "", "prescribed", "asymptotic");
+    let _ = writeln!(o, "  {:<34} {:>20} {:>20}", "", "prescribed", "asymptotic");
     let line = |o: &mut String, label: &str, x: String, y: String| {
-        let _ = writeln!(o, "  {label:<34} {x:>14} {y:>14}");
+        let _ = writeln!(o, "  {label:<34} {x:>20} {y:>20}");
     };
     line(&mut o, "E_y(0)", num(p.e_y0), num(a.e_y0));
     for ((t, x), (_, y)) in p.at.iter().zip(&a.at) {
@@ -137,7 +151,8 @@ fn table(name: &str, t_star: f64, p: &Row1, a: &Row1, out: &Path) -> String {
         num(p.e_yhat_t_minus),
         num(a.e_yhat_t_minus),
     );
-    line(&mut o, "  at t =", time(p.t_minus), time(a.t_minus));
+    let full = |v: Option<f64>| v.map_or_else(|| "–".to_string(), |x| format!("{x}"));
+    line(&mut o, "  at t =", full(p.t_minus), full(a.t_minus));
     line(
         &mut o,
         "E_yhat(t_end)",
@@ -167,7 +182,11 @@ fn table(name: &str, t_star: f64, p: &Row1, a: &Row1, out: &Path) -> String {
     if let (Some(x), Some(y)) = (p.e_yhat_t_minus, a.e_yhat_t_minus)
         && x > 0.0
     {
-        let _ = writeln!(o, "  E_yhat(T−) asymptotic / prescribed = {:.3e}", y / x);
+        let _ = writeln!(
+            o,
+            "  E_yhat(T−) asymptotic / prescribed = {}",
+            num(Some(y / x))
+        );
     }
     if p.status != "completed" || a.status != "completed" {
         let _ = writeln!(

@@ -239,6 +239,27 @@ fn paper_example_plots_are_valid_and_redrawn_byte_for_byte() {
 }
 
 #[test]
+fn the_network_run_draws_the_same_figures_as_the_reference() {
+    // `ptbc run` equals `ptbc simulate` bit for bit in metrics.csv and trajectory.csv; the
+    // figures, drawn from those files, must then be the same bytes too.
+    let net = tempdir("plots-net");
+    ok(
+        &ptbc(&["run", "--out", net.to_str().unwrap(), "-q"], T),
+        "run",
+    );
+    let reference = tempdir("plots-ref");
+    ok(
+        &ptbc(&["simulate", "--out", reference.to_str().unwrap(), "-q"], T),
+        "simulate",
+    );
+    assert_same_plots(
+        &plot_bytes(&reference),
+        &plot_bytes(&net),
+        "ptbc run vs ptbc simulate",
+    );
+}
+
+#[test]
 fn no_plots_flag_and_bad_directory() {
     let dir = tempdir("plots-none");
     ok(
