@@ -60,8 +60,16 @@ impl PortCounts {
     /// The ports of the coordinator (clock, metrics, control, config, N telemetry readers,
     /// N agent wakers, its own listener).
     pub fn coordinator(topology: &Topology) -> Self {
-        let n = topology.n_agents() as usize;
-        let x = topology.extra_readers() as usize;
+        Self::coordinator_for(
+            topology.n_agents() as usize,
+            topology.extra_readers() as usize,
+        )
+    }
+
+    /// [`Self::coordinator`] from the number of agents and extra reader slots alone: the
+    /// coordinator's ports do not depend on the graph, so a launcher can check its budget
+    /// before the scenario (and its O(N³) spectra) is validated.
+    pub fn coordinator_for(n: usize, x: usize) -> Self {
         Self {
             nodes: 1,
             services: 5 + 2 * n,

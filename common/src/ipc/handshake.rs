@@ -100,6 +100,18 @@ pub enum HandshakeError {
     },
     #[error("agent {agent}: config has {trailing} trailing bytes after decoding")]
     TrailingBytes { agent: u32, trailing: usize },
+    #[error(
+        "this run has {} agents, not {requested} (the coordinator's `config` service {}); check --agents",
+        actual.map_or_else(|| "fewer".to_owned(), |a| a.to_string()),
+        if actual.is_some() { "is sized for that many" } else { "refuses more clients" }
+    )]
+    AgentCountMismatch {
+        requested: u32,
+        /// The run's agent count when it can be read from the service.
+        actual: Option<u32>,
+    },
+    #[error("agent {agent}: gave up waiting for the config: {reason}")]
+    GaveUp { agent: u32, reason: String },
     #[error("agents {missing:?} not ready after {waited:?}")]
     ReadyTimeout { missing: Vec<u32>, waited: Duration },
     #[error("agent {agent} (pid {pid}) aborted during start-up with code {code}")]
@@ -262,18 +274,32 @@ impl ConfigServer {
                     (reason as u32, msg.into_bytes())
                 }
             };
-            let mut response = request
-                .loan_slice_uninit(bytes.len())
-                .map_err(transport(hello.agent, "loan response"))?;
-            *response.user_header_mut() = ConfigReplyHeader {
-                status,
-                _reserved: 0,
+            // A failed answer concerns that one caller only (it may have gone away meanwhile);
+            // it asks again if it is still there, so the server carries on.
+            let sent = match request.loan_slice_uninit(bytes.len()) {
+                Ok(mut response) => {
+                    *response.user_header_mut() = ConfigReplyHeader {
+                        status,
+                        _reserved: 0,
+                    };
+                    response.write_from_slice(&bytes).send().map_err(|e| {
+                        tracing::warn!(
+                            agent = hello.agent,
+                            pid = hello.pid,
+                            "sending the config answer failed: {e:?}"
+                        );
+                    })
+                }
+                Err(e) => {
+                    tracing::warn!(
+                        agent = hello.agent,
+                        pid = hello.pid,
+                        "loaning the config answer failed: {e:?}"
+                    );
+                    Err(())
+                }
             };
-            response
-                .write_from_slice(&bytes)
-                .send()
-                .map_err(transport(hello.agent, "send response"))?;
-            if status == 0 && self.taken.insert(hello.agent, hello.pid).is_none() {
+            if sent.is_ok() && status == 0 && self.taken.insert(hello.agent, hello.pid).is_none() {
                 admitted.push(Admitted {
                     agent: hello.agent,
                     pid: hello.pid,
@@ -284,12 +310,13 @@ impl ConfigServer {
     }
 
     fn check(&self, hello: &Hello) -> Result<(), (RejectReason, String)> {
+        // Messages use the 1-based agent numbers people type (`--agent 3` is id 2 on the wire).
+        let number = u64::from(hello.agent) + 1;
         if hello.run_id != self.run.as_u64() {
             return Err((
                 RejectReason::WrongRunId,
                 format!(
-                    "agent {} (pid {}) belongs to run {}, this is run {}",
-                    hello.agent,
+                    "agent {number} (pid {}) belongs to run {}, this is run {}",
                     hello.pid,
                     RunId::from_u64(hello.run_id),
                     self.run
@@ -300,8 +327,8 @@ impl ConfigServer {
             return Err((
                 RejectReason::AgentIdOutOfRange,
                 format!(
-                    "agent id {} is out of range, this run has agents 0..{}",
-                    hello.agent, self.n_agents
+                    "agent {number} is out of range: run {} has agents 1..={}",
+                    self.run, self.n_agents
                 ),
             ));
         }
@@ -309,8 +336,8 @@ impl ConfigServer {
             Some(&pid) if pid != hello.pid => Err((
                 RejectReason::AgentIdTaken,
                 format!(
-                    "agent id {} is already taken by pid {pid} (hello from pid {})",
-                    hello.agent, hello.pid
+                    "agent {number} of run {} is already taken by pid {pid} (hello from pid {})",
+                    self.run, hello.pid
                 ),
             )),
             _ => Ok(()),
@@ -331,13 +358,31 @@ pub fn request_config<T: DeserializeOwned>(
     agent: u32,
     timeout: Duration,
 ) -> Result<T, HandshakeError> {
+    request_config_checked(node, run, n_agents, extra, agent, timeout, || None)
+}
+
+/// [`request_config`] that also asks `give_up` every [`GIVE_UP_CHECK`] whether to stop waiting
+/// (e.g. because the coordinator's node died); `Some(reason)` ends the wait with
+/// [`HandshakeError::GaveUp`].
+pub fn request_config_checked<T: DeserializeOwned>(
+    node: &Node,
+    run: RunId,
+    n_agents: u32,
+    extra: u32,
+    agent: u32,
+    timeout: Duration,
+    give_up: impl FnMut() -> Option<String>,
+) -> Result<T, HandshakeError> {
     let hello = Hello {
         run_id: run.as_u64(),
         agent,
         pid: std::process::id(),
     };
-    request_config_with(node, n_agents, extra, hello, timeout)
+    request_config_inner(node, n_agents, extra, hello, timeout, give_up)
 }
+
+/// How often [`request_config_checked`] consults its `give_up` check.
+pub const GIVE_UP_CHECK: Duration = Duration::from_millis(100);
 
 /// [`request_config`] with a hand-made [`Hello`] (tools, tests).
 pub fn request_config_with<T: DeserializeOwned>(
@@ -347,10 +392,53 @@ pub fn request_config_with<T: DeserializeOwned>(
     hello: Hello,
     timeout: Duration,
 ) -> Result<T, HandshakeError> {
+    request_config_inner(node, n_agents, extra, hello, timeout, || None)
+}
+
+fn request_config_inner<T: DeserializeOwned>(
+    node: &Node,
+    n_agents: u32,
+    extra: u32,
+    hello: Hello,
+    timeout: Duration,
+    mut give_up: impl FnMut() -> Option<String>,
+) -> Result<T, HandshakeError> {
+    use iceoryx2::prelude::PortFactory as _;
+    use iceoryx2::service::builder::request_response::{
+        RequestResponseOpenError as Open, RequestResponseOpenOrCreateError as OpenOrCreate,
+    };
     let agent = hello.agent;
     let start = Instant::now();
     let deadline = start + timeout;
-    let factory = open_config(node, n_agents, extra)?;
+    let mut next_check = start + GIVE_UP_CHECK;
+    // The service of a running coordinator is sized for its N: asking for more clients or
+    // nodes than it has fails, and a service with more clients than we expect means a bigger
+    // run. Either way `--agents` does not match the run.
+    let factory = match open_config(node, n_agents, extra) {
+        Err(HandshakeError::OpenService { source, .. })
+            if matches!(
+                source.downcast_ref::<OpenOrCreate>(),
+                Some(OpenOrCreate::RequestResponseOpenError(
+                    Open::DoesNotSupportRequestedAmountOfClients
+                        | Open::DoesNotSupportRequestedAmountOfNodes
+                ))
+            ) =>
+        {
+            return Err(HandshakeError::AgentCountMismatch {
+                requested: n_agents,
+                actual: None,
+            });
+        }
+        other => other?,
+    };
+    let expected_clients = config_limits(n_agents, extra).max_clients;
+    let actual_clients = factory.static_config().max_clients();
+    if actual_clients != expected_clients {
+        return Err(HandshakeError::AgentCountMismatch {
+            requested: n_agents,
+            actual: u32::try_from(actual_clients.saturating_sub(extra as usize)).ok(),
+        });
+    }
     let client: Client<ipc::Service, Hello, (), [u8], ConfigReplyHeader> = factory
         .client_builder()
         .set_request_degradation_handler(|_, _| DegradationAction::DegradeAndFail)
@@ -389,6 +477,12 @@ pub fn request_config_with<T: DeserializeOwned>(
                 return Ok(config);
             }
             let now = Instant::now();
+            if now >= next_check {
+                next_check = now + GIVE_UP_CHECK;
+                if let Some(reason) = give_up() {
+                    return Err(HandshakeError::GaveUp { agent, reason });
+                }
+            }
             if now >= deadline {
                 return Err(HandshakeError::Timeout {
                     service: service_names::CONFIG,
