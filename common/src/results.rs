@@ -135,6 +135,10 @@ pub struct Execution {
     /// stage estimate and reads its neighbours'.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub exchange_rounds: Option<u64>,
+    /// When the run was stopped early (Unix time, seconds): the moment the coordinator detected
+    /// the failure or saw the signal. Absent for a completed run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stopped_at_unix_s: Option<f64>,
 }
 
 /// summary.json.

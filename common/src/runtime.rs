@@ -6,7 +6,8 @@ use crate::agent::{AgentConfig, StepError};
 use crate::clock::{ClockEntry, StepKind};
 use crate::ipc::{self, Topology, WaitStrategy};
 use crate::scenario::{
-    DisturbanceOverride, Scenario, ScenarioError, apply_disturbance_overrides, read_file,
+    DisturbanceOverride, Scenario, ScenarioError, ScenarioFile, apply_disturbance_overrides,
+    read_file,
 };
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -41,9 +42,120 @@ pub fn load_scenario(
     no_disturbance: bool,
     overrides: &[DisturbanceOverride],
 ) -> Result<Scenario, ScenarioError> {
+    let (file, origin) = read_scenario(path, no_disturbance, overrides)?;
+    validate_scenario(file, origin)
+}
+
+/// First half of [`load_scenario`]: the parsed file with the overrides applied, not yet
+/// validated (validation computes O(N³) spectra; check cheap limits on the file first).
+pub fn read_scenario(
+    path: Option<&Path>,
+    no_disturbance: bool,
+    overrides: &[DisturbanceOverride],
+) -> Result<(ScenarioFile, String), ScenarioError> {
     let (mut file, origin) = read_file(path)?;
     apply_disturbance_overrides(&mut file, no_disturbance, overrides);
+    Ok((file, origin))
+}
+
+/// Second half of [`load_scenario`].
+pub fn validate_scenario(file: ScenarioFile, origin: String) -> Result<Scenario, ScenarioError> {
     Scenario::from_file(file).map_err(|kind| ScenarioError { origin, kind })
+}
+
+/// What this machine must allow for a process network of `n_agents` agents: the transport's
+/// own cap, the coordinator's file descriptors (the soft limit is raised up to the hard limit
+/// on the way, and children inherit it), and room for N + 2 processes. Depends on N only, so
+/// it runs before the scenario is validated. The error names every limit that is too low and
+/// how to raise it.
+pub fn check_network_limits(n_agents: usize) -> Result<ipc::FdLimit, String> {
+    let mut problems = Vec::new();
+    if n_agents > Topology::MAX_AGENTS {
+        problems.push(format!(
+            "the iceoryx2 transport of this build supports at most {} agents per run (its \
+             service limits grow with N; the cap is compiled in, see Topology::MAX_AGENTS)",
+            Topology::MAX_AGENTS
+        ));
+    }
+    let need = ipc::estimate_fds(&ipc::PortCounts::coordinator_for(
+        n_agents,
+        EXTRA_READERS as usize,
+    ));
+    let fds = match ipc::ensure_fd_limit(need) {
+        Ok(l) => Some(l),
+        Err(e) => {
+            let nr_open = std::fs::read_to_string("/proc/sys/fs/nr_open")
+                .ok()
+                .and_then(|t| t.trim().parse::<u64>().ok())
+                .filter(|&cap| cap < need)
+                .map_or_else(String::new, |cap| {
+                    format!(
+                        "; no RLIMIT_NOFILE can exceed the kernel's fs.nr_open = {cap}: raise that \
+                         first (`sysctl -w fs.nr_open={}` as root)",
+                        need.next_power_of_two()
+                    )
+                });
+            problems.push(format!(
+                "file descriptors (RLIMIT_NOFILE) for the coordinator of {n_agents} agents: \
+                 {e}{nr_open}"
+            ));
+            None
+        }
+    };
+    let procs = n_agents as u64 + 2;
+    let mut nproc = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit writes into the struct we own.
+    let ok = unsafe { libc::getrlimit(libc::RLIMIT_NPROC, &mut nproc) } == 0;
+    if ok && nproc.rlim_cur != libc::RLIM_INFINITY && procs > nproc.rlim_cur {
+        problems.push(format!(
+            "processes (RLIMIT_NPROC): the run needs {procs} processes but the limit is {}; \
+             raise it with `ulimit -u {procs}` (hard limit: /etc/security/limits.conf `nproc`)",
+            nproc.rlim_cur
+        ));
+    }
+    for (key, file) in [
+        ("kernel.pid_max", "/proc/sys/kernel/pid_max"),
+        ("kernel.threads-max", "/proc/sys/kernel/threads-max"),
+    ] {
+        let Some(max) = std::fs::read_to_string(file)
+            .ok()
+            .and_then(|t| t.trim().parse::<u64>().ok())
+        else {
+            continue;
+        };
+        let in_use = std::fs::read_dir("/proc").map_or(0, |rd| {
+            rd.flatten()
+                .filter(|e| {
+                    e.file_name()
+                        .to_string_lossy()
+                        .bytes()
+                        .all(|b| b.is_ascii_digit())
+                })
+                .count() as u64
+        });
+        if procs + in_use > max {
+            problems.push(format!(
+                "processes ({key}): the run needs {procs} more processes, {in_use} exist and the \
+                 kernel allows {max}; raise it with `sysctl -w {key}={}` (as root)",
+                (procs + in_use).next_power_of_two()
+            ));
+        }
+    }
+    match (problems.is_empty(), fds) {
+        (true, Some(l)) => Ok(l),
+        _ => Err(format!(
+            "{n_agents} agents do not fit this machine's limits for a process network: {}{}",
+            problems.join("; "),
+            if n_agents <= crate::scenario::MAX_AGENTS {
+                " (`ptbc simulate` runs the same scenario in one process)"
+            } else {
+                ""
+            }
+        )),
+    }
 }
 
 /// The communication topology of a scenario: agent i reads exactly its graph neighbours.
@@ -105,7 +217,8 @@ const QUANTITIES: [&str; 11] = [
 ];
 
 /// Abort codes: 0 unspecified, 1 interrupted, 2 transport failure, 3 protocol violation,
-/// 1000·(q + 1) + component for a non-finite value of quantity q.
+/// 4 configuration; for a non-finite value of quantity q (index into the quantity list) at
+/// 1-based component c: 100000·v + 1000·(q + 1) + c, with v = 1 NaN, 2 +inf, 3 −inf.
 pub mod abort_code {
     pub const UNSPECIFIED: u32 = 0;
     pub const INTERRUPTED: u32 = 1;
@@ -119,10 +232,18 @@ pub fn step_error_code(e: &StepError) -> u32 {
         StepError::NonFinite {
             quantity,
             component,
+            value,
             ..
         } => {
             let q = QUANTITIES.iter().position(|n| n == quantity).unwrap_or(9) as u32;
-            1000 * (q + 1) + (*component as u32).min(999)
+            let v = if value.is_nan() {
+                1
+            } else if *value > 0.0 {
+                2
+            } else {
+                3
+            };
+            100_000 * v + 1000 * (q + 1) + (*component as u32).min(999)
         }
         StepError::BadStage { .. } => abort_code::PROTOCOL,
     }
@@ -137,13 +258,32 @@ pub fn describe_abort_code(code: u32) -> String {
         abort_code::PROTOCOL => "saw a protocol violation (see its log)".into(),
         abort_code::CONFIG => "could not use its configuration (see its log)".into(),
         c if c >= 1000 => {
-            let q = QUANTITIES
-                .get((c / 1000 - 1) as usize)
+            let (v, rest) = (c / 100_000, c % 100_000);
+            let q = (rest / 1000)
+                .checked_sub(1)
+                .and_then(|i| QUANTITIES.get(i as usize))
                 .unwrap_or(&"a value");
-            format!("computed a non-finite {q}[{}]", c % 1000)
+            let value = match v {
+                1 => " (NaN)",
+                2 => " (+inf)",
+                3 => " (-inf)",
+                _ => "",
+            };
+            format!("computed a non-finite {q}[{}]{value}", rest % 1000)
         }
         c => format!("aborted with code {c}"),
     }
+}
+
+/// Writes one line to stderr in a single `write`, so that the lines of processes sharing one
+/// pipe (the agents of a run all inherit the launcher's stderr) never interleave mid-line;
+/// pipes keep writes of up to 4096 bytes whole. `eprintln!` writes piece by piece.
+pub fn eprint_line(line: &str) {
+    use std::io::Write;
+    let mut buf = String::with_capacity(line.len() + 1);
+    buf.push_str(line);
+    buf.push('\n');
+    let _ = std::io::stderr().lock().write_all(buf.as_bytes());
 }
 
 /// `block`, `spin-block`, `yield` with a spin budget in microseconds.

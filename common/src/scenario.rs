@@ -18,6 +18,12 @@ pub const PAPER_EXAMPLE: &str = include_str!("../../scenarios/paper-example-1.to
 /// Scenario files larger than this are refused before parsing.
 pub const MAX_SCENARIO_BYTES: u64 = 16 * 1024 * 1024;
 
+/// Largest network a scenario may describe. Validation computes dense eigenvalues of N×N
+/// matrices (O(N³)): about 1 s at N = 1000 and 10 s at N = 2000 on two cores, so a larger N is
+/// refused before any matrix is built. The process network has its own, usually lower, limits
+/// (file descriptors, processes; see `ptbc run`).
+pub const MAX_AGENTS: usize = 2000;
+
 /// Gains, weights and matrix entries beyond this magnitude are refused: the step schedule they
 /// imply would not finish, and products of them overflow.
 pub const MAX_MAGNITUDE: f64 = 1e9;
@@ -613,10 +619,13 @@ fn validate(file: ScenarioFile) -> Result<Scenario, ScenarioErrorKind> {
             format!("{n_agents} agents: consensus needs at least 2"),
         ));
     }
-    if n_agents > 1_000_000 {
+    if n_agents > MAX_AGENTS {
         return Err(invalid(
             "network.agents",
-            format!("{n_agents} agents is beyond what ptbc supports (1,000,000)"),
+            format!(
+                "{n_agents} agents is beyond what ptbc supports ({MAX_AGENTS}): validation \
+                 computes dense spectra of the N×N Laplacian (O(N³) time, O(N²) memory)"
+            ),
         ));
     }
 
