@@ -61,6 +61,9 @@ enum AgentError {
     Rejected(String),
     #[error("{0}")]
     BadArgs(String),
+    /// Nobody serves the run's `config` service: wrong run id, or the run is over.
+    #[error("{0}")]
+    NoSuchRun(String),
     #[error(transparent)]
     Step(#[from] StepError),
     #[error("the coordinator is gone ({0}); stopping")]
@@ -88,9 +91,9 @@ fn main() -> ExitCode {
             ExitCode::from(3)
         }
         Err(e) => {
-            eprintln!("ptbc-agent {}: error: {e:#}", args.agent);
+            runtime::eprint_line(&format!("ptbc-agent {}: error: {e:#}", args.agent));
             ExitCode::from(match e {
-                AgentError::Rejected(_) | AgentError::BadArgs(_) => 2,
+                AgentError::Rejected(_) | AgentError::BadArgs(_) | AgentError::NoSuchRun(_) => 2,
                 AgentError::Interrupted(s) => (128 + s).clamp(0, 255) as u8,
                 _ => 1,
             })
@@ -118,25 +121,97 @@ fn run(args: &Args) -> Result<Outcome, AgentError> {
             "--agent: agents are numbered from 1".into(),
         ));
     }
+    if args.agent > args.agents {
+        return Err(AgentError::BadArgs(format!(
+            "--agent {} is beyond --agents {}: agents are numbered 1..={}",
+            args.agent, args.agents, args.agents
+        )));
+    }
     let strategy = runtime::wait_strategy(&args.wait, args.spin_us).map_err(AgentError::BadArgs)?;
     if !(args.connect_timeout.is_finite() && args.connect_timeout > 0.0) {
         return Err(AgentError::BadArgs(
             "--connect-timeout must be a positive number of seconds".into(),
         ));
     }
+    let result = join(args, run, strategy);
+    if matches!(result, Err(AgentError::NoSuchRun(_))) {
+        // This process created the run's namespace itself; leave nothing behind. Refused (and
+        // harmless) should a process of that run be alive after all.
+        if let Err(e) = ipc::remove_run_resources(run) {
+            tracing::debug!("not removing the files of run {run}: {e}");
+        }
+    }
+    result
+}
+
+/// Runs with a live coordinator on this machine, for the "no such run" message.
+fn live_runs(except: RunId) -> Vec<String> {
+    ipc::list_runs()
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|&r| r != except)
+        .filter(|&r| {
+            matches!(
+                ipc::peer_state(r, ipc::COORDINATOR_NODE),
+                Ok(Some(PeerState::Alive))
+            )
+        })
+        .map(|r| r.to_string())
+        .collect()
+}
+
+fn join(args: &Args, run: RunId, strategy: WaitStrategy) -> Result<Outcome, AgentError> {
     let id = args.agent - 1;
     let node = ipc::create_node(run, &ipc::agent_node_name(id))
         .with_context(|| format!("creating the iceoryx2 node of agent {}", args.agent))?;
-    let boot: AgentBootstrap = match ipc::request_config(
+    let timeout = Duration::from_secs_f64(args.connect_timeout);
+    // The coordinator may start after us; once seen, its death ends the wait at once.
+    let mut coordinator_seen = false;
+    let give_up = || match ipc::peer_state(run, ipc::COORDINATOR_NODE) {
+        Ok(Some(PeerState::Alive)) => {
+            coordinator_seen = true;
+            None
+        }
+        Ok(Some(PeerState::Dead)) => Some("the coordinator's node is dead".to_owned()),
+        Ok(None) if coordinator_seen => Some("the coordinator has left the run".to_owned()),
+        _ => None,
+    };
+    let boot: AgentBootstrap = match ipc::request_config_checked(
         &node,
         run,
         args.agents,
         runtime::EXTRA_READERS,
         id,
-        Duration::from_secs_f64(args.connect_timeout),
+        timeout,
+        give_up,
     ) {
         Ok(b) => b,
         Err(HandshakeError::Rejected { message, .. }) => return Err(AgentError::Rejected(message)),
+        Err(e @ HandshakeError::AgentCountMismatch { .. }) => {
+            return Err(AgentError::BadArgs(format!("cannot join run {run}: {e}")));
+        }
+        Err(HandshakeError::GaveUp { reason, .. }) => {
+            return Err(AgentError::CoordinatorGone(format!(
+                "{reason} (during the config handshake)"
+            )));
+        }
+        Err(HandshakeError::Timeout {
+            server_seen: false,
+            waited,
+            ..
+        }) => {
+            let others = live_runs(run);
+            return Err(AgentError::NoSuchRun(format!(
+                "no coordinator of run {run} answered within {:.1} s: no such run is going on \
+                 here; check --run-id (`ptbc run` logs it at start-up, summary.json has it){}",
+                waited.as_secs_f64(),
+                if others.is_empty() {
+                    " — no ptbc run is going on right now".to_owned()
+                } else {
+                    format!(" — runs going on now: {}", others.join(", "))
+                }
+            )));
+        }
         Err(e) => {
             return Err(anyhow!(e)
                 .context(format!(
@@ -146,6 +221,13 @@ fn run(args: &Args) -> Result<Outcome, AgentError> {
                 .into());
         }
     };
+    let actual = boot.topology.n_agents();
+    if actual != args.agents {
+        return Err(AgentError::BadArgs(format!(
+            "--agents {} does not match run {run}, which has {actual} agents",
+            args.agents
+        )));
+    }
     Network::connect(&node, run, boot, strategy)?.run()
 }
 
@@ -373,6 +455,10 @@ impl Waiting {
                 Err(WaitError::Timeout { .. }) => {
                     match ipc::peer_state(self.run, ipc::COORDINATOR_NODE) {
                         Ok(Some(PeerState::Alive)) => {}
+                        Ok(Some(PeerState::Inaccessible | PeerState::Undefined)) => {
+                            // Transient (node being torn down) or not ours to judge: the stall
+                            // timeout below still bounds the wait.
+                        }
                         Ok(Some(state)) => {
                             return Err(AgentError::CoordinatorGone(format!(
                                 "its node is {state:?}"
