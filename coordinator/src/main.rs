@@ -25,7 +25,7 @@ use ptbc_common::{AgentConfig, Scenario, signals};
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -89,12 +89,43 @@ fn main() -> ExitCode {
     };
     init_logging();
     signals::install();
-    match run(&args) {
+    let parent = std::os::unix::process::parent_id();
+    let code = match run(&args) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("ptbc-coordinator: error: {e:#}");
+            runtime::eprint_line(&format!("ptbc-coordinator: error: {e:#}"));
             ExitCode::from(2)
         }
+    };
+    if std::os::unix::process::parent_id() != parent
+        && let Ok(run) = args.run_id.parse::<RunId>()
+    {
+        clean_up_without_launcher(run);
+    }
+    code
+}
+
+/// The launcher removes a run's iceoryx2 files once every process has ended. When it is gone
+/// (killed; the coordinator then got SIGTERM through its parent-death signal), the coordinator
+/// does it: it waits a little for the agents to leave, then removes the files, which iceoryx2
+/// refuses while any node of the run is still alive.
+fn clean_up_without_launcher(run: RunId) {
+    let deadline = Instant::now() + Duration::from_secs(3);
+    loop {
+        let alive = ipc::list_nodes(run)
+            .map(|nodes| nodes.iter().any(|n| n.state == PeerState::Alive))
+            .unwrap_or(false);
+        if !alive || Instant::now() >= deadline {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    match ipc::remove_run_resources(run) {
+        Ok(_) => tracing::info!(%run, "the launcher is gone; removed the run's files"),
+        Err(e) => runtime::eprint_line(&format!(
+            "ptbc-coordinator: the launcher is gone and the run's files could not be removed \
+             ({e}); `ptbc clean` removes them later"
+        )),
     }
 }
 
@@ -154,6 +185,7 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
         writer: Some(writer),
         pids: vec![0; scenario.n_agents()],
         done: 0,
+        last_report: Instant::now(),
     };
     let start = Instant::now();
     let admitted = session.admit();
@@ -177,6 +209,11 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
         ),
         Err(Stop::Failed(why)) => (Status::Failed, Some(why.clone()), ExitCode::from(1)),
     };
+    let stopped_at_unix_s = outcome.is_err().then(|| {
+        SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64())
+    });
     if outcome.is_err() {
         session.abort_agents();
     }
@@ -199,10 +236,11 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
             startup_s,
             run_phase_s,
             exchange_rounds: Some(exchange_rounds),
+            stopped_at_unix_s,
         },
     )?;
     if let Some(r) = &reason {
-        eprintln!("ptbc-coordinator: {r}");
+        runtime::eprint_line(&format!("ptbc-coordinator: {r}"));
     }
     say(&format!(
         "done {}",
@@ -258,8 +296,80 @@ struct Session<'a> {
     ports: Ports,
     writer: Option<ResultWriter>,
     pids: Vec<u32>,
-    /// Grid points fully collected.
+    /// Grid points written.
     done: usize,
+    /// Last progress line to the launcher (and flush of the result files).
+    last_report: Instant,
+}
+
+/// What one wait of the drive loop brought.
+enum Event {
+    /// Every agent's telemetry of the current grid point is in.
+    Complete,
+    Abort {
+        agent: u32,
+        pid: u32,
+        code: u32,
+        step: u64,
+    },
+    StopRequested {
+        pid: u32,
+    },
+}
+
+/// State of the drive loop.
+struct Drive {
+    /// Telemetry of grid point `collected`, filling up.
+    telemetry: Vec<f64>,
+    /// A complete grid point (index `Session::done`) waiting until every agent has finished it.
+    held: Vec<f64>,
+    holding: bool,
+    /// Which agents' telemetry of `collected` is in.
+    have: Vec<bool>,
+    collected: usize,
+    /// Step at which each agent gave up, if it did.
+    aborted_at: Vec<Option<u64>>,
+    /// The first agent (by step) that gave up.
+    failing: Option<Failing>,
+}
+
+/// After an agent gave up, how long the coordinator still waits for the other agents'
+/// telemetry of the points before (it is normally there within microseconds).
+const DRAIN_GRACE: Duration = Duration::from_secs(1);
+
+/// The first agent (by step) that gave up.
+struct Failing {
+    agent: u32,
+    pid: u32,
+    code: u32,
+    step: u64,
+}
+
+/// How often late config requests (hand-started agents) are answered during the run.
+const CONFIG_POLL: Duration = Duration::from_millis(20);
+
+/// How often the results on disk are brought up to date, so a coordinator killed mid-run
+/// leaves what it gathered (the progress line to the launcher goes out at the same rate).
+const FLUSH_EVERY: Duration = Duration::from_millis(100);
+
+/// A person's name for an agent id someone else sent: agent ids on the wire are 0-based and
+/// may be anything.
+fn agent_label(agent: u32, n: usize, pid: u32) -> String {
+    if (agent as usize) < n {
+        format!("agent {}", agent as u64 + 1)
+    } else {
+        format!("process {pid} (claiming agent id {agent}, not of this run)")
+    }
+}
+
+/// Process state letter from /proc (R, S, D, T stopped, t traced, Z zombie, ...).
+fn process_state(pid: u32) -> Option<char> {
+    if pid == 0 {
+        return None;
+    }
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name is in parentheses and may contain spaces: the state follows the last ')'.
+    stat.rsplit_once(')')?.1.trim_start().chars().next()
 }
 
 impl Session<'_> {
@@ -270,26 +380,36 @@ impl Session<'_> {
         }
     }
 
+    fn stall_timeout_ms(&self) -> u64 {
+        (self.args.progress_timeout * 5000.0).max(20_000.0) as u64
+    }
+
+    /// Answers pending config requests: admits agents during start-up, and rejects every
+    /// later hello (the id is taken, out of range, or of another run) with a reason the
+    /// hand-started agent prints.
+    fn answer_hellos(&mut self) -> Result<Vec<ipc::Admitted>, ipc::HandshakeError> {
+        let scenario = self.scenario;
+        let topo = self.topo;
+        let stall_timeout_ms = self.stall_timeout_ms();
+        self.ports.server.poll(|hello| {
+            Ok(AgentBootstrap {
+                config: AgentConfig::from_scenario(scenario, hello.agent as usize),
+                topology: topo.clone(),
+                stall_timeout_ms,
+            })
+        })
+    }
+
     /// Answers config requests and waits until every agent reported ready.
     fn admit(&mut self) -> Result<(), Stop> {
         let n = self.scenario.n_agents();
         let deadline = Instant::now() + Duration::from_secs_f64(self.args.startup_timeout.max(0.1));
         let mut ready = vec![false; n];
-        let scenario = self.scenario;
-        let topo = self.topo;
-        let stall_timeout_ms = (self.args.progress_timeout * 5000.0).max(20_000.0) as u64;
+        let mut last_liveness = Instant::now();
         loop {
             self.check_signal()?;
             let admitted = self
-                .ports
-                .server
-                .poll(|hello| {
-                    Ok(AgentBootstrap {
-                        config: AgentConfig::from_scenario(scenario, hello.agent as usize),
-                        topology: topo.clone(),
-                        stall_timeout_ms,
-                    })
-                })
+                .answer_hellos()
                 .map_err(|e| Stop::Failed(format!("config handshake: {e}")))?;
             for a in admitted {
                 tracing::debug!(agent = a.agent + 1, pid = a.pid, "admitted");
@@ -308,8 +428,8 @@ impl Session<'_> {
                     ControlKind::Ready => {}
                     ControlKind::Abort => {
                         return Err(Stop::Failed(format!(
-                            "agent {} {} during start-up",
-                            agent + 1,
+                            "{} {} during start-up",
+                            agent_label(msg.msg.agent, n, msg.msg.pid),
                             runtime::describe_abort_code(msg.msg.code)
                         )));
                     }
@@ -325,6 +445,10 @@ impl Session<'_> {
                 tracing::info!("all {n} agents connected and ready");
                 return Ok(());
             }
+            if last_liveness.elapsed() >= runtime::WAIT_SLICE {
+                last_liveness = Instant::now();
+                self.check_admitted_alive()?;
+            }
             if Instant::now() > deadline {
                 let missing: Vec<String> = (0..n)
                     .filter(|&i| !ready[i])
@@ -339,6 +463,28 @@ impl Session<'_> {
             // Config requests do not wake the listener; poll them with a bounded sleep.
             std::thread::sleep(Duration::from_micros(300));
         }
+    }
+
+    /// During start-up: an admitted agent whose process died fails the run at once instead of
+    /// after the start-up timeout.
+    fn check_admitted_alive(&self) -> Result<(), Stop> {
+        let nodes = ipc::list_nodes(self.run).map_err(|e| Stop::Failed(format!("{e}")))?;
+        for (i, &pid) in self.pids.iter().enumerate() {
+            if pid == 0 {
+                continue;
+            }
+            let name = ipc::agent_node_name(i as u32);
+            let dead = nodes.iter().any(|nd| {
+                nd.name == name && nd.pid == Some(pid as i32) && nd.state == PeerState::Dead
+            });
+            if dead {
+                return Err(Stop::Failed(format!(
+                    "agent {} (pid {pid}) died during start-up (its iceoryx2 node is dead: killed or crashed)",
+                    i + 1
+                )));
+            }
+        }
+        Ok(())
     }
 
     fn publish_ahead(&mut self, next: &mut usize) -> Result<(), Stop> {
@@ -362,29 +508,116 @@ impl Session<'_> {
     }
 
     /// The clock and the collection of telemetry, point by point.
+    ///
+    /// A grid point's row is written once every agent has shown that it *finished* that step:
+    /// by its telemetry of the next point, or by giving up at a later step. So the rows on disk
+    /// are exactly those `ptbc simulate` writes, also when an agent fails in the middle of a
+    /// step (its telemetry of that point is already out then). The last point has no next one
+    /// and is written as soon as it is complete.
     fn drive(&mut self) -> Result<(), Stop> {
+        let n = self.scenario.n_agents();
+        let len = self.ports.telemetry_len;
+        let mut d = Drive {
+            telemetry: vec![0.0; n * len],
+            held: vec![0.0; n * len],
+            holding: false,
+            have: vec![false; n],
+            collected: 0,
+            aborted_at: vec![None; n],
+            failing: None,
+        };
+        let result = self.drive_points(&mut d);
+        // A stop for any other reason than an agent giving up keeps the complete point too.
+        if result.is_err() && d.holding && d.failing.is_none() {
+            self.write_row(&d.held)?;
+        }
+        result
+    }
+
+    fn write_row(&mut self, telemetry: &[f64]) -> Result<(), Stop> {
+        let total = self.clock.len();
+        let entry = &self.clock.entries()[self.done];
+        let recorded = self.clock.is_recorded(self.done);
+        let writer = self.writer.as_mut().ok_or_else(|| anyhow!("no writer"))?;
+        let row = writer
+            .push(entry, recorded, telemetry)
+            .map_err(anyhow::Error::from)?;
+        let _ = self.ports.metrics.publish(&MetricsSample {
+            step: entry.index,
+            t: row.t,
+            e_yhat: row.e_yhat,
+            e_y: row.e_y,
+            observer_error: row.observer_error,
+            disturbance_error: row.disturbance_error,
+            control_max: row.control_max,
+        });
+        self.done += 1;
+        if self.last_report.elapsed() >= FLUSH_EVERY || self.done == total {
+            self.last_report = Instant::now();
+            writer.flush().map_err(anyhow::Error::from)?;
+            say(&format!("progress {} {total} {}", self.done, row.t));
+        }
+        Ok(())
+    }
+
+    fn drive_points(&mut self, d: &mut Drive) -> Result<(), Stop> {
         let n = self.scenario.n_agents();
         let len = self.ports.telemetry_len;
         let total = self.clock.len();
         let window = self.topo.clock_window() as usize;
         let progress_timeout = Duration::from_secs_f64(self.args.progress_timeout.max(0.1));
-        let mut telemetry = vec![0.0; n * len];
-        let mut have = vec![false; n];
         let mut next = 0usize;
         let mut last_progress = Instant::now();
-        let mut last_report = Instant::now();
+        let mut last_config_poll = Instant::now();
+        let mut config_warned = false;
         self.publish_ahead(&mut next)?;
         while self.done < total {
             self.check_signal()?;
             let done = self.done as u64;
+            if d.holding && (0..n).all(|i| d.have[i] || d.aborted_at[i].is_some_and(|s| s > done)) {
+                let held = std::mem::take(&mut d.held);
+                let written = self.write_row(&held);
+                d.held = held;
+                written?;
+                d.holding = false;
+                continue;
+            }
+            if let Some(f) = &d.failing
+                && done >= f.step
+            {
+                return Err(self.agent_gave_up(f));
+            }
+            if last_config_poll.elapsed() >= CONFIG_POLL {
+                last_config_poll = Instant::now();
+                // A broken config service must not stop a run that no longer needs it.
+                if let Err(e) = self.answer_hellos()
+                    && !config_warned
+                {
+                    config_warned = true;
+                    tracing::warn!("answering late config requests: {e}");
+                }
+            }
+            let collecting = d.collected as u64;
             let ports = &mut self.ports;
+            let (telemetry, have) = (&mut d.telemetry, &mut d.have);
             let result = self
                 .strategy
                 .wait(&ports.listener, runtime::WAIT_SLICE, || {
                     while let Some(msg) = ports.control.try_next()? {
                         let Ok(msg) = msg else { continue };
-                        if msg.kind == ControlKind::Abort {
-                            return Ok(Some(Err((msg.msg.agent, msg.msg.code, msg.msg.step))));
+                        match msg.kind {
+                            ControlKind::Abort => {
+                                return Ok(Some(Event::Abort {
+                                    agent: msg.msg.agent,
+                                    pid: msg.msg.pid,
+                                    code: msg.msg.code,
+                                    step: msg.msg.step,
+                                }));
+                            }
+                            ControlKind::Stop => {
+                                return Ok(Some(Event::StopRequested { pid: msg.msg.pid }));
+                            }
+                            ControlKind::Ready => {}
                         }
                     }
                     for (i, sub) in ports.telemetry.iter_mut().enumerate() {
@@ -394,56 +627,68 @@ impl Session<'_> {
                         if let Some(h) =
                             sub.try_next_into(&mut telemetry[i * len..(i + 1) * len])?
                         {
-                            if h.step != done {
+                            if h.step != collecting {
                                 return Err(ipc::StreamError::Gap {
                                     service: ipc::service_names::agent_telemetry(i as u32),
-                                    expected: done,
+                                    expected: collecting,
                                     got: h.step,
                                 });
                             }
                             have[i] = true;
                         }
                     }
-                    Ok(have.iter().all(|&h| h).then_some(Ok(())))
+                    Ok(have.iter().all(|&h| h).then_some(Event::Complete))
                 });
             match result {
-                Ok(Ok(())) => {
-                    let entry = &self.clock.entries()[self.done];
-                    let recorded = self.clock.is_recorded(self.done);
-                    let writer = self.writer.as_mut().ok_or_else(|| anyhow!("no writer"))?;
-                    let row = writer
-                        .push(entry, recorded, &telemetry)
-                        .map_err(anyhow::Error::from)?;
-                    let _ = self.ports.metrics.publish(&MetricsSample {
-                        step: entry.index,
-                        t: row.t,
-                        e_yhat: row.e_yhat,
-                        e_y: row.e_y,
-                        observer_error: row.observer_error,
-                        disturbance_error: row.disturbance_error,
-                        control_max: row.control_max,
-                    });
-                    have.fill(false);
-                    self.done += 1;
+                Ok(Event::Complete) => {
                     last_progress = Instant::now();
-                    if next - self.done <= window / 2 {
+                    if d.holding {
+                        // This complete point shows every agent finished the held one.
+                        let held = std::mem::take(&mut d.held);
+                        let written = self.write_row(&held);
+                        d.held = held;
+                        written?;
+                    }
+                    if d.collected + 1 == total {
+                        let telemetry = std::mem::take(&mut d.telemetry);
+                        let written = self.write_row(&telemetry);
+                        d.telemetry = telemetry;
+                        written?;
+                        d.holding = false;
+                    } else {
+                        std::mem::swap(&mut d.held, &mut d.telemetry);
+                        d.holding = true;
+                    }
+                    d.collected += 1;
+                    d.have.fill(false);
+                    if d.failing.is_none() && next - d.collected <= window / 2 {
                         self.publish_ahead(&mut next)?;
                     }
-                    if last_report.elapsed() >= Duration::from_millis(100) || self.done == total {
-                        last_report = Instant::now();
-                        say(&format!("progress {} {total} {}", self.done, row.t));
+                }
+                Ok(Event::Abort {
+                    agent,
+                    pid,
+                    code,
+                    step,
+                }) => {
+                    last_progress = Instant::now();
+                    if let Some(slot) = d.aborted_at.get_mut(agent as usize) {
+                        *slot = Some(slot.map_or(step, |s| s.min(step)));
+                    }
+                    if d.failing.as_ref().is_none_or(|f| step < f.step) {
+                        d.failing = Some(Failing {
+                            agent,
+                            pid,
+                            code,
+                            step,
+                        });
                     }
                 }
-                Ok(Err((agent, code, step))) => {
-                    let t = self
-                        .clock
-                        .entries()
-                        .get(step as usize)
-                        .map_or(f64::NAN, |e| e.t);
+                Ok(Event::StopRequested { pid }) => {
+                    let entry = &self.clock.entries()[self.done];
                     return Err(Stop::Failed(format!(
-                        "agent {} {} at grid point {step} (t = {t}); the run stopped there",
-                        agent + 1,
-                        runtime::describe_abort_code(code)
+                        "stop requested by process {pid} at step {} (t = {}); the run stopped there",
+                        entry.index, entry.t
                     )));
                 }
                 Err(WaitError::Condition(e)) => {
@@ -451,49 +696,106 @@ impl Session<'_> {
                 }
                 Err(WaitError::Wake(e)) => return Err(Stop::Failed(format!("wake-up: {e}"))),
                 Err(WaitError::Timeout { .. }) => {
-                    self.check_peers(&have, last_progress.elapsed(), progress_timeout)?;
+                    if let Some(f) = &d.failing {
+                        // The run is going down: what is still on its way gets a moment (the
+                        // agents that gave up have left, so their nodes are no sign of death).
+                        if last_progress.elapsed() > DRAIN_GRACE {
+                            return Err(self.agent_gave_up(f));
+                        }
+                        continue;
+                    }
+                    self.check_peers(
+                        &d.have,
+                        d.collected,
+                        last_progress.elapsed(),
+                        progress_timeout,
+                    )?;
                 }
             }
         }
         Ok(())
     }
 
+    fn agent_gave_up(&self, f: &Failing) -> Stop {
+        let t = self
+            .clock
+            .entries()
+            .get(f.step as usize)
+            .map_or(f64::NAN, |e| e.t);
+        Stop::Failed(format!(
+            "{} {} at step {} (t = {t}); the run stopped there",
+            agent_label(f.agent, self.scenario.n_agents(), f.pid),
+            runtime::describe_abort_code(f.code),
+            f.step
+        ))
+    }
+
     /// After a quiet slice: a dead agent fails the run at once, a live one that has not
-    /// reported for `progress_timeout` counts as hung.
+    /// reported for `progress_timeout` counts as hung. Every agent is checked, not only those
+    /// missing from the current grid point: a peer that died after its report stalls the
+    /// others.
     fn check_peers(
         &self,
         have: &[bool],
+        collecting: usize,
         quiet: Duration,
         progress_timeout: Duration,
     ) -> Result<(), Stop> {
-        let entry = &self.clock.entries()[self.done];
+        let entries = self.clock.entries();
+        let entry = &entries[collecting.min(entries.len() - 1)];
         let nodes = ipc::list_nodes(self.run).map_err(|e| Stop::Failed(format!("{e}")))?;
-        let missing: Vec<usize> = (0..have.len()).filter(|&i| !have[i]).collect();
-        for &i in &missing {
+        let at = format!("at step {} (t = {})", entry.index, entry.t);
+        let noticed = format!(
+            "noticed {:.2} s after the last grid point was collected",
+            quiet.as_secs_f64()
+        );
+        for (i, &pid) in self.pids.iter().enumerate() {
             let name = ipc::agent_node_name(i as u32);
-            let state = nodes.iter().find(|n| n.name == name).map(|n| n.state);
+            // Match on the pid too: a hand-started process may carry the same node name.
+            let state = nodes
+                .iter()
+                .filter(|nd| nd.name == name && (pid == 0 || nd.pid == Some(pid as i32)))
+                .map(|nd| nd.state)
+                .max_by_key(|&s| s == PeerState::Alive);
             let gone = match state {
-                Some(PeerState::Dead) => Some("died"),
-                None if quiet > Duration::from_secs(1) => Some("left the run"),
+                Some(PeerState::Dead) => {
+                    Some("died: its iceoryx2 node is dead (the process was killed or crashed)")
+                }
+                None if quiet > Duration::from_secs(1) => {
+                    Some("left the run: its iceoryx2 node is gone")
+                }
                 _ => None,
             };
             if let Some(how) = gone {
                 return Err(Stop::Failed(format!(
-                    "agent {} (pid {}) {how} at grid point {} (t = {}); the run stopped there",
-                    i + 1,
-                    self.pids[i],
-                    entry.index,
-                    entry.t
+                    "agent {} (pid {pid}) {how} {at}; {noticed}; the run stopped there",
+                    i + 1
                 )));
             }
         }
         if quiet > progress_timeout {
-            let ids: Vec<String> = missing.iter().map(|i| (i + 1).to_string()).collect();
+            let stopped: Vec<String> = (0..self.pids.len())
+                .filter(|&i| matches!(process_state(self.pids[i]), Some('T' | 't')))
+                .map(|i| format!("agent {} (pid {})", i + 1, self.pids[i]))
+                .collect();
+            if !stopped.is_empty() {
+                return Err(Stop::Failed(format!(
+                    "no progress for {:.1} s {at}: {} stopped (SIGSTOP or a debugger; alive to iceoryx2 but not running); the run stopped there",
+                    quiet.as_secs_f64(),
+                    if stopped.len() == 1 {
+                        format!("{} is", stopped[0])
+                    } else {
+                        format!("{} are", stopped.join(", "))
+                    }
+                )));
+            }
+            let ids: Vec<String> = (0..have.len())
+                .filter(|&i| !have[i])
+                .map(|i| (i + 1).to_string())
+                .collect();
             return Err(Stop::Failed(format!(
-                "no progress for {:.1} s at grid point {} (t = {}): agent(s) {} are alive but have not reported (stopped or hung?)",
+                "no progress for {:.1} s {at}: agent(s) {} are alive but have not reported (hung?); the run stopped there",
                 quiet.as_secs_f64(),
-                entry.index,
-                entry.t,
                 ids.join(", ")
             )));
         }
