@@ -46,6 +46,11 @@ pub enum Command {
         after_help = "Examples:\n  ptbc bench                                   # N = 10, 50, 100 with spin-block\n  ptbc bench --agents 10 --wait block,spin-block,yield\n  ptbc bench --agents 256 --repeat 1"
     )]
     Bench(crate::bench::BenchArgs),
+    /// Remove what dead runs left under /dev/shm and /tmp/iceoryx2 (never touches a live run).
+    #[command(
+        after_help = "Examples:\n  ptbc clean\n  ptbc clean --dry-run\n  ptbc clean --grace 0"
+    )]
+    Clean(crate::run::CleanArgs),
     /// Print the default scenario (the paper's Example 1) as TOML.
     #[command(after_help = "Example:\n  ptbc example > my-scenario.toml")]
     Example,
@@ -184,6 +189,7 @@ pub fn dispatch(cli: Cli) -> CliResult {
         }
         Command::Simulate(args) => simulate(args, cli.quiet),
         Command::Run(args) => crate::run::run(args, cli.quiet),
+        Command::Clean(args) => crate::run::clean(args, cli.quiet),
         Command::Bench(args) => crate::bench::bench(args),
         Command::Plot(args) => crate::plot::plot_command(args, cli.quiet),
         Command::Compare(args) => crate::compare::compare(args, cli.quiet),

@@ -1,13 +1,14 @@
 //! `ptbc run`: starts the coordinator and one process per agent, supervises them, forwards
 //! Ctrl-C / SIGTERM, and makes sure no process and no iceoryx2 resource of the run outlives it.
 
-use crate::cli::{BadInput, NetArgs, load_scenario, prepare_out_dir};
+use crate::cli::{BadInput, NetArgs, prepare_out_dir};
 use crate::report;
 use anyhow::{Context, Result, anyhow};
-use ptbc_common::ipc::{self, PortCounts, RunId};
+use ptbc_common::ipc::{self, RunId};
 use ptbc_common::runtime;
 use ptbc_common::{Clock, Summary};
 use std::io::IsTerminal;
+use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{ExitCode, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -34,31 +35,6 @@ fn sibling(name: &str) -> Result<PathBuf> {
     Ok(path)
 }
 
-/// Checks what this machine allows before anything is spawned.
-fn check_limits(n_agents: usize, topo: &ipc::Topology) -> Result<()> {
-    let need = ipc::estimate_fds(&PortCounts::coordinator(topo));
-    ipc::ensure_fd_limit(need).map_err(|e| {
-        BadInput(format!(
-            "{n_agents} agents need about {need} open files in the coordinator: {e}"
-        ))
-    })?;
-    let mut nproc = libc::rlimit {
-        rlim_cur: 0,
-        rlim_max: 0,
-    };
-    // SAFETY: getrlimit writes into the struct we own.
-    let ok = unsafe { libc::getrlimit(libc::RLIMIT_NPROC, &mut nproc) } == 0;
-    if ok && nproc.rlim_cur != libc::RLIM_INFINITY && (n_agents as u64 + 2) > nproc.rlim_cur {
-        return Err(BadInput(format!(
-            "{n_agents} agents need {} processes but RLIMIT_NPROC allows {}; raise it with `ulimit -u`",
-            n_agents + 2,
-            nproc.rlim_cur
-        ))
-        .into());
-    }
-    Ok(())
-}
-
 struct Launched {
     coordinator: Child,
     agents: Vec<Child>,
@@ -79,13 +55,39 @@ pub fn run(net: NetArgs, quiet: bool) -> Result<ExitCode> {
     rt.block_on(run_async(net, quiet))
 }
 
+/// Makes a child die with the launcher: if `ptbc run` is killed (even with SIGKILL), the
+/// coordinator gets SIGTERM and stops the run in order instead of running on unsupervised.
+fn stop_with_launcher(cmd: &mut Command) {
+    let launcher = std::process::id() as libc::pid_t;
+    // SAFETY: between fork and exec only async-signal-safe calls (prctl, getppid, raise).
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The launcher may have died between fork and prctl.
+            if libc::getppid() != launcher {
+                libc::raise(libc::SIGTERM);
+            }
+            Ok(())
+        });
+    }
+}
+
 async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
     let args = &net.run;
-    let scenario = load_scenario(&args.scenario)?;
+    let (file, origin) = runtime::read_scenario(
+        args.scenario.scenario.as_deref(),
+        args.scenario.no_disturbance,
+        &args.scenario.disturb,
+    )?;
+    // Limits that depend on N only come before validation, whose spectra cost O(N³): a huge N
+    // is refused at once, and nothing is spawned or written for a network that cannot run.
+    runtime::check_network_limits(file.network.agents).map_err(BadInput)?;
+    let scenario = runtime::validate_scenario(file, origin)?;
     let clock = Clock::new(&scenario).map_err(|e| BadInput(e.to_string()))?;
     runtime::wait_strategy(&net.wait, net.spin_us).map_err(BadInput)?;
-    let topo = runtime::topology(&scenario, net.window).map_err(|e| BadInput(e.to_string()))?;
-    check_limits(scenario.n_agents(), &topo)?;
+    runtime::topology(&scenario, net.window).map_err(|e| BadInput(e.to_string()))?;
     let out = prepare_out_dir(args.out.as_deref(), &scenario)?;
     let coordinator_exe = sibling("ptbc-coordinator")?;
     let agent_exe = sibling("ptbc-agent")?;
@@ -117,6 +119,7 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
         cmd.arg("--no-disturbance");
     }
     common_args(&mut cmd, &net);
+    stop_with_launcher(&mut cmd);
     // Own process group: a terminal's Ctrl-C reaches only the launcher, which stops the run
     // in order (coordinator first) instead of every process dying at once.
     cmd.process_group(0)
@@ -142,6 +145,9 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
             .arg("--agents")
             .arg(n.to_string());
         common_args(&mut cmd, &net);
+        // No parent-death signal here: should the launcher die, the coordinator (which gets
+        // one) stops the agents in order; a signal of their own would make them abort first
+        // and the run would read "failed" instead of "interrupted".
         cmd.process_group(pgid)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
@@ -168,6 +174,7 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
     let mut last_log = Instant::now();
     let mut launcher_signal: Option<i32> = None;
     let mut stdout_open = true;
+    let mut last_progress: Option<(usize, f64)> = None;
     let coordinator_status: ExitStatus = loop {
         tokio::select! {
             status = launched.coordinator.wait() => break status.context("waiting for the coordinator")?,
@@ -177,6 +184,7 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
                         let f: Vec<&str> = rest.split_whitespace().collect();
                         if let (Some(done), Some(t)) = (f.first().and_then(|v| v.parse::<usize>().ok()), f.get(2).and_then(|v| v.parse::<f64>().ok())) {
                             bar.update(done, t);
+                            last_progress = Some((done, t));
                             if !tty && !quiet && last_log.elapsed() >= Duration::from_secs(2) {
                                 last_log = Instant::now();
                                 let rate = done as f64 / started.elapsed().as_secs_f64().max(1e-9);
@@ -195,23 +203,7 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
     };
     bar.finish();
 
-    // Agents stop on the coordinator's final or abort entry, or notice its death themselves.
-    let deadline = tokio::time::Instant::now() + AGENT_GRACE;
-    let mut agent_failures = Vec::new();
-    for (i, a) in launched.agents.iter_mut().enumerate() {
-        match tokio::time::timeout_at(deadline, a.wait()).await {
-            Ok(Ok(s)) if s.success() => {}
-            Ok(Ok(s)) => {
-                agent_failures.push(format!("agent {} exited with {}", i + 1, describe(s)))
-            }
-            Ok(Err(e)) => agent_failures.push(format!("agent {}: {e}", i + 1)),
-            Err(_) => agent_failures.push(format!(
-                "agent {} did not exit within {:?} and was killed",
-                i + 1,
-                AGENT_GRACE
-            )),
-        }
-    }
+    let agents = wait_for_agents(&mut launched).await;
     terminate_all(&mut launched, pgid).await;
     if let Err(e) = cleanup(run) {
         tracing::warn!("cleaning up run {run}: {e}");
@@ -221,8 +213,14 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
         crate::plot::after_run(&out);
     }
     let summary = read_summary(&out);
-    for f in &agent_failures {
-        tracing::debug!("{f}");
+    if coordinator_status.success() {
+        for f in &agents.failures {
+            tracing::warn!("{f}");
+        }
+    } else {
+        for f in &agents.failures {
+            tracing::debug!("{f}");
+        }
     }
     if let Some(s) = &summary {
         if args.json {
@@ -236,7 +234,7 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
             "ptbc run: interrupted by signal {sig}; results so far are in {}",
             out.display()
         );
-        return Ok(ExitCode::from((128 + sig) as u8));
+        return Ok(ExitCode::from((128 + sig).clamp(0, 255) as u8));
     }
     if coordinator_status.success() {
         return Ok(ExitCode::SUCCESS);
@@ -244,8 +242,14 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
     let why = match (&summary, coordinator_status.code()) {
         (Some(s), Some(_)) => s.reason.clone().unwrap_or_else(|| "the run failed".into()),
         (_, None) => format!(
-            "the coordinator was killed ({}); the agents stopped on their own. Results gathered so far are in {} (no summary.json)",
+            "the coordinator died ({}){}; {}. Results gathered up to then are in {} \
+             (metrics.csv, trajectory.csv; no summary.json)",
             describe(coordinator_status),
+            last_progress.map_or_else(String::new, |(done, t)| format!(
+                " after {done} of {} grid points (t = {t})",
+                clock.len()
+            )),
+            agents.describe(),
             out.display()
         ),
         (None, Some(c)) => format!("the coordinator exited with code {c} before writing a summary"),
@@ -257,11 +261,111 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
     }))
 }
 
+/// How the agents ended after the coordinator did.
+struct AgentsEnded {
+    n: usize,
+    /// Agents that exited by themselves, and the latest time one of them was seen gone.
+    on_their_own: usize,
+    within: Duration,
+    /// Agents the launcher had to kill (stopped, or still running after the grace period).
+    killed: Vec<usize>,
+    failures: Vec<String>,
+}
+
+impl AgentsEnded {
+    fn describe(&self) -> String {
+        if self.killed.is_empty() {
+            format!(
+                "all {} agents stopped on their own within {:.2} s",
+                self.n,
+                self.within.as_secs_f64()
+            )
+        } else {
+            let ids: Vec<String> = self.killed.iter().map(usize::to_string).collect();
+            format!(
+                "{} of {} agents stopped on their own; agent(s) {} did not and were killed",
+                self.on_their_own,
+                self.n,
+                ids.join(", ")
+            )
+        }
+    }
+}
+
+/// Process state letter from /proc (R, S, D, T, t, Z, ...).
+fn process_state(pid: u32) -> Option<char> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name is in parentheses and may contain spaces: the state follows the last ')'.
+    stat.rsplit_once(')')?.1.trim_start().chars().next()
+}
+
+/// Agents stop on the coordinator's final or abort entry, or notice its death themselves; a
+/// stopped (SIGSTOP) agent never can, so it is killed at once instead of after the grace.
+async fn wait_for_agents(l: &mut Launched) -> AgentsEnded {
+    let start = Instant::now();
+    let mut ended = AgentsEnded {
+        n: l.agents.len(),
+        on_their_own: 0,
+        within: Duration::ZERO,
+        killed: Vec::new(),
+        failures: Vec::new(),
+    };
+    for (i, a) in l.agents.iter_mut().enumerate() {
+        if let Some(pid) = a.id()
+            && matches!(process_state(pid), Some('T' | 't'))
+        {
+            // SAFETY: plain syscall on our own child.
+            unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+            ended.killed.push(i + 1);
+            ended.failures.push(format!(
+                "agent {} was stopped (SIGSTOP) and was killed",
+                i + 1
+            ));
+        }
+    }
+    let deadline = tokio::time::Instant::now() + AGENT_GRACE;
+    for (i, a) in l.agents.iter_mut().enumerate() {
+        if ended.killed.contains(&(i + 1)) {
+            let _ = a.wait().await;
+            continue;
+        }
+        match tokio::time::timeout_at(deadline, a.wait()).await {
+            Ok(Ok(s)) => {
+                ended.on_their_own += 1;
+                ended.within = start.elapsed();
+                if !s.success() {
+                    ended
+                        .failures
+                        .push(format!("agent {} exited with {}", i + 1, describe(s)));
+                }
+            }
+            Ok(Err(e)) => ended.failures.push(format!("agent {}: {e}", i + 1)),
+            Err(_) => {
+                ended.killed.push(i + 1);
+                ended.failures.push(format!(
+                    "agent {} did not exit within {:?} and was killed",
+                    i + 1,
+                    AGENT_GRACE
+                ));
+            }
+        }
+    }
+    ended
+}
+
 fn describe(s: ExitStatus) -> String {
-    use std::os::unix::process::ExitStatusExt;
+    let name = |sig: i32| match sig {
+        libc::SIGKILL => " (SIGKILL)",
+        libc::SIGTERM => " (SIGTERM)",
+        libc::SIGINT => " (SIGINT)",
+        libc::SIGSEGV => " (SIGSEGV)",
+        libc::SIGABRT => " (SIGABRT)",
+        libc::SIGBUS => " (SIGBUS)",
+        _ => "",
+    };
     match (s.code(), s.signal()) {
         (Some(c), _) => format!("exit code {c}"),
-        (None, Some(sig)) => format!("signal {sig}"),
+        (None, Some(sig)) => format!("killed by signal {sig}{}", name(sig)),
         _ => "unknown status".into(),
     }
 }
@@ -312,4 +416,66 @@ fn cleanup(run: RunId) -> Result<()> {
 fn read_summary(out: &Path) -> Option<Summary> {
     let text = std::fs::read_to_string(out.join("summary.json")).ok()?;
     serde_json::from_str(&text).ok()
+}
+
+/// `ptbc clean`: what dead runs left in /dev/shm and the iceoryx2 root.
+#[derive(Debug, clap::Args)]
+pub struct CleanArgs {
+    /// Leave runs alone whose newest file is younger than this many seconds (a run that is
+    /// just starting has files before its first node is registered).
+    #[arg(long, default_value_t = 10.0, value_name = "SECONDS")]
+    pub grace: f64,
+    /// Only list what would be removed.
+    #[arg(long)]
+    pub dry_run: bool,
+}
+
+/// Removes the iceoryx2 files of every ptbc run that has no live process left; a run with a
+/// live (or not yet inspectable) node is never touched.
+pub fn clean(args: CleanArgs, quiet: bool) -> Result<ExitCode> {
+    if !(args.grace.is_finite() && args.grace >= 0.0) {
+        return Err(BadInput(format!(
+            "--grace {}: give a number of seconds >= 0",
+            args.grace
+        ))
+        .into());
+    }
+    let grace = Duration::from_secs_f64(args.grace);
+    let runs = ipc::list_runs().context("listing ptbc runs under /dev/shm and /tmp/iceoryx2")?;
+    let stale = ipc::list_stale_runs(grace).context("inspecting ptbc runs")?;
+    let mut removed = Vec::new();
+    if args.dry_run {
+        for &run in &stale {
+            let files = ipc::list_run_files(run).map_err(|e| anyhow!(e))?;
+            println!("run {run}: would remove {} files", files.len());
+            if !quiet {
+                for f in files {
+                    println!("  {}", f.display());
+                }
+            }
+        }
+    } else {
+        removed = ipc::clean_stale(grace).context("removing stale runs")?;
+        for (run, report) in &removed {
+            println!(
+                "run {run}: removed {} files and {} folders ({} dead nodes cleaned up)",
+                report.removed_files, report.removed_dirs, report.dead_nodes_cleaned
+            );
+        }
+    }
+    if !quiet {
+        for run in &runs {
+            let done = stale.contains(run) || removed.iter().any(|(r, _)| r == run);
+            if !done {
+                println!(
+                    "run {run}: live or younger than {} s, left alone",
+                    args.grace
+                );
+            }
+        }
+        if runs.is_empty() {
+            println!("nothing to clean");
+        }
+    }
+    Ok(ExitCode::SUCCESS)
 }
