@@ -705,6 +705,29 @@ pub fn png(fig: &Figure) -> Result<Vec<u8>> {
     Ok(bytes)
 }
 
+/// plotters writes `font-size="13.499999999999998"` (size / 1.24 in floating point): round
+/// those to two decimals.
+fn tidy_font_sizes(svg: &str) -> String {
+    const KEY: &str = "font-size=\"";
+    let mut out = String::with_capacity(svg.len());
+    let mut rest = svg;
+    while let Some(i) = rest.find(KEY) {
+        let (head, tail) = rest.split_at(i + KEY.len());
+        out.push_str(head);
+        let end = tail.find('"').unwrap_or(0);
+        match tail[..end].parse::<f64>() {
+            Ok(v) => {
+                let r = format!("{v:.2}");
+                out.push_str(r.trim_end_matches('0').trim_end_matches('.'));
+            }
+            Err(_) => out.push_str(&tail[..end]),
+        }
+        rest = &tail[end..];
+    }
+    out.push_str(rest);
+    out
+}
+
 /// The figure as an SVG document.
 pub fn svg(fig: &Figure) -> Result<String> {
     let mut s = String::new();
@@ -717,7 +740,7 @@ pub fn svg(fig: &Figure) -> Result<String> {
         draw_figure(fig, &root, 1.0).map_err(|e| anyhow!("drawing: {e}"))?;
         root.present().map_err(|e| anyhow!("drawing: {e}"))?;
     }
-    Ok(s)
+    Ok(tidy_font_sizes(&s))
 }
 
 #[cfg(test)]
