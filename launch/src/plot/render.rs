@@ -274,19 +274,27 @@ pub fn human(v: f64, digits: usize) -> String {
 }
 
 fn label_linear(v: f64, t: &Ticks) -> String {
-    let (v, suffix) = match t.sci {
-        Some(e) => (v / 10f64.powi(e), format!("×{}", pow10(e as i64))),
-        None => (v, String::new()),
+    // A common power of ten goes into the axis description (see `desc`).
+    let v = match t.sci {
+        Some(e) => v / 10f64.powi(e),
+        None => v,
     };
-    let mut s = format!("{:.*}", t.decimals, v);
+    let s = format!("{:.*}", t.decimals, v);
     if s.trim_start_matches('-')
         .chars()
         .all(|c| c == '0' || c == '.')
     {
         return "0".into();
     }
-    s = s.replace('-', "−");
-    s + &suffix
+    s.replace('-', "−")
+}
+
+/// The axis description, with the power of ten the linear tick labels leave out.
+fn desc(a: &Axis, t: &Ticks) -> String {
+    match t.sci {
+        Some(e) => format!("{}, ×{}", a.desc, pow10(i64::from(e))),
+        None => a.desc.clone(),
+    }
 }
 
 fn label(v: f64, a: &Axis, t: &Ticks) -> String {
@@ -495,8 +503,8 @@ fn draw_panel<DB: DrawingBackend>(
     let yf = |v: &f64| label(*v, &p.y, &yt);
     chart
         .configure_mesh()
-        .x_desc(p.x.desc.as_str())
-        .y_desc(p.y.desc.as_str())
+        .x_desc(desc(&p.x, &xt))
+        .y_desc(desc(&p.y, &yt))
         .x_label_formatter(&xf)
         .y_label_formatter(&yf)
         .label_style(font(s, TICK_EM))
