@@ -131,6 +131,8 @@ fn micro(repeat: usize, out: &Path) -> Result<Micro> {
     let mut times = Vec::new();
     for _ in 0..repeat.max(1) {
         let t = Instant::now();
+        // The library call, as `ptbc simulate --no-plots` does it: the figures are measured
+        // by their own tests, not here.
         simulate(&scenario, &clock, &dir, |_| {}, || false)?;
         times.push(t.elapsed().as_secs_f64());
     }
@@ -201,6 +203,7 @@ fn network(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<NetFigure> {
     cmd.arg("--out")
         .arg(&dir)
         .arg("--quiet")
+        .arg("--no-plots")
         .arg("--wait")
         .arg(wait)
         .stdin(Stdio::null())
