@@ -12,13 +12,14 @@ use ptbc_common::agent::{AgentStepper, StepError};
 use ptbc_common::clock::{ClockEntry, StepKind};
 use ptbc_common::ipc::{
     self, ClockSubscriber, ControlKind, ControlPublisher, HandshakeError, PeerState, RunId,
-    TelemetryPublisher, WaitError, WaitStrategy, WakeListener, Waker, XhatPublisher,
-    XhatSubscriber,
+    SleepBoard, SpinAdapt, TelemetryPublisher, WaitError, WaitStrategy, WakeListener, Waker,
+    XhatPublisher, XhatSubscriber,
 };
 use ptbc_common::runtime::{self, AgentBootstrap, abort_code};
 use ptbc_common::signals;
 use std::collections::VecDeque;
 use std::process::ExitCode;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 #[derive(Debug, Parser)]
@@ -70,7 +71,8 @@ enum AgentError {
     CoordinatorGone(String),
     #[error("interrupted by signal {0}")]
     Interrupted(i32),
-    #[error("{0}")]
+    /// The whole chain of causes, not only the outermost context.
+    #[error("{0:#}")]
     Other(#[from] anyhow::Error),
 }
 
@@ -241,7 +243,11 @@ struct Network<'n> {
     pending: VecDeque<Option<ClockEntry>>,
     neighbours: Vec<XhatSubscriber>,
     xhat: XhatPublisher,
-    readers: Vec<Waker>,
+    /// Wakers of the agents that read this agent's estimate, with their sleep-board slots.
+    readers: Vec<(Waker, usize)>,
+    board: Option<Arc<SleepBoard>>,
+    /// The coordinator's slot on the sleep board (N).
+    coordinator_slot: usize,
     telemetry: TelemetryPublisher,
     coordinator: Waker,
     control: ControlPublisher,
@@ -276,9 +282,18 @@ impl<'n> Network<'n> {
         let readers = topo
             .readers_of(id)
             .into_iter()
-            .map(|j| Waker::to_agent(node, topo, j))
+            .map(|j| Waker::to_agent(node, topo, j).map(|w| (w, j as usize)))
             .collect::<Result<Vec<_>, _>>()
             .context("neighbour wakers")?;
+        let slots = topo.n_agents() as usize + 1;
+        // Without the board every publish notifies its readers: slower, never wrong.
+        let board = match SleepBoard::open(run, slots) {
+            Ok(b) => Some(Arc::new(b)),
+            Err(e) => {
+                tracing::warn!("no sleep board, notifying on every publish: {e}");
+                None
+            }
+        };
         let telemetry = TelemetryPublisher::create(node, topo, id, stepper.layout().len())
             .context("telemetry publisher")?;
         let coordinator = Waker::to_coordinator(node, topo).context("coordinator waker")?;
@@ -296,6 +311,9 @@ impl<'n> Network<'n> {
                 listener,
                 strategy,
                 stall: Duration::from_millis(boot.stall_timeout_ms),
+                board: board.clone(),
+                slot: id as usize,
+                adapt: SpinAdapt::default(),
             },
             stepper,
             clock,
@@ -303,6 +321,8 @@ impl<'n> Network<'n> {
             neighbours,
             xhat,
             readers,
+            board,
+            coordinator_slot: slots - 1,
             telemetry,
             coordinator,
             control,
@@ -326,6 +346,14 @@ impl<'n> Network<'n> {
         result
     }
 
+    /// Only a reader about to block needs a kernel wake-up (see ipc::SleepBoard).
+    fn needs_wake(&self, slot: usize) -> bool {
+        match self.board.as_ref().and_then(|b| b.flag(slot)) {
+            Some(flag) => ipc::is_sleeping(flag),
+            None => true,
+        }
+    }
+
     fn run_grid(&mut self) -> Result<Outcome, AgentError> {
         loop {
             let Some(entry) = self.next_clock_entry()? else {
@@ -337,8 +365,10 @@ impl<'n> Network<'n> {
                 self.xhat
                     .publish(entry.index, stage as u32, self.stepper.stage_xhat())
                     .context("publishing the stage estimate")?;
-                for w in &self.readers {
-                    w.wake().context("waking a neighbour")?;
+                for (w, slot) in &self.readers {
+                    if self.needs_wake(*slot) {
+                        w.wake().context("waking a neighbour")?;
+                    }
                 }
                 if !self.gather(entry.index, stage as u32)? {
                     return Ok(Outcome::Aborted);
@@ -348,7 +378,9 @@ impl<'n> Network<'n> {
                     self.telemetry
                         .publish(entry.index, 0, self.stepper.telemetry())
                         .context("publishing telemetry")?;
-                    self.coordinator.wake().context("waking the coordinator")?;
+                    if self.needs_wake(self.coordinator_slot) {
+                        self.coordinator.wake().context("waking the coordinator")?;
+                    }
                 }
             }
             if entry.kind == StepKind::Final {
@@ -431,11 +463,14 @@ struct Waiting {
     listener: WakeListener,
     strategy: WaitStrategy,
     stall: Duration,
+    board: Option<Arc<SleepBoard>>,
+    slot: usize,
+    adapt: SpinAdapt,
 }
 
 impl Waiting {
     fn wait<T>(
-        &self,
+        &mut self,
         mut ready: impl FnMut() -> Result<Option<T>, AgentError>,
     ) -> Result<T, AgentError> {
         let start = Instant::now();
@@ -443,10 +478,14 @@ impl Waiting {
             if let Some(sig) = signals::received() {
                 return Err(AgentError::Interrupted(sig));
             }
-            match self
-                .strategy
-                .wait(&self.listener, runtime::WAIT_SLICE, &mut ready)
-            {
+            let flag = self.board.as_ref().and_then(|b| b.flag(self.slot));
+            match self.strategy.wait_with(
+                &self.listener,
+                runtime::WAIT_SLICE,
+                flag,
+                &mut self.adapt,
+                &mut ready,
+            ) {
                 Ok(v) => return Ok(v),
                 Err(WaitError::Condition(e)) => return Err(e),
                 Err(WaitError::Wake(e)) => {

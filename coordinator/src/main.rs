@@ -15,8 +15,8 @@ use clap::Parser;
 use ptbc_common::clock::Clock;
 use ptbc_common::ipc::{
     self, ClockPublisher, ConfigServer, ControlKind, ControlSubscriber, MetricsPublisher,
-    MetricsSample, PeerState, PortCounts, RunId, TelemetrySubscriber, Topology, WaitError,
-    WaitStrategy, WakeListener, Waker,
+    MetricsSample, PeerState, PortCounts, RunId, SleepBoard, SpinAdapt, TelemetrySubscriber,
+    Topology, WaitError, WaitStrategy, WakeListener, Waker,
 };
 use ptbc_common::results::{Execution, ResultWriter, Status};
 use ptbc_common::runtime::{self, AgentBootstrap};
@@ -258,6 +258,9 @@ struct Ports {
     agents: Vec<Waker>,
     metrics: MetricsPublisher,
     telemetry_len: usize,
+    /// One flag per waiter (agents 0..N−1, this coordinator at N): wake only who is blocking.
+    board: SleepBoard,
+    adapt: SpinAdapt,
 }
 
 impl Ports {
@@ -282,6 +285,8 @@ impl Ports {
                 .collect::<Result<_, _>>()?,
             metrics: MetricsPublisher::create(node, topo)?,
             telemetry_len,
+            board: SleepBoard::create(run, n as usize + 1)?,
+            adapt: SpinAdapt::default(),
         })
     }
 }
@@ -499,9 +504,12 @@ impl Session<'_> {
             *next += 1;
         }
         if *next > before {
-            for w in &self.ports.agents {
-                w.wake()
-                    .map_err(|e| Stop::Failed(format!("waking agents: {e}")))?;
+            for (i, w) in self.ports.agents.iter().enumerate() {
+                // Agents still polling see the entries without a kernel wake-up.
+                if self.ports.board.flag(i).is_none_or(ipc::is_sleeping) {
+                    w.wake()
+                        .map_err(|e| Stop::Failed(format!("waking agents: {e}")))?;
+                }
             }
         }
         Ok(())
@@ -600,9 +608,13 @@ impl Session<'_> {
             let collecting = d.collected as u64;
             let ports = &mut self.ports;
             let (telemetry, have) = (&mut d.telemetry, &mut d.have);
-            let result = self
-                .strategy
-                .wait(&ports.listener, runtime::WAIT_SLICE, || {
+            let own_flag = ports.board.flag(ports.agents.len());
+            let result = self.strategy.wait_with(
+                &ports.listener,
+                runtime::WAIT_SLICE,
+                own_flag,
+                &mut ports.adapt,
+                || {
                     while let Some(msg) = ports.control.try_next()? {
                         let Ok(msg) = msg else { continue };
                         match msg.kind {
@@ -638,7 +650,8 @@ impl Session<'_> {
                         }
                     }
                     Ok(have.iter().all(|&h| h).then_some(Event::Complete))
-                });
+                },
+            );
             match result {
                 Ok(Event::Complete) => {
                     last_progress = Instant::now();
