@@ -93,6 +93,10 @@ impl Spectra {
 }
 
 fn spectral_norm(j: &[f64], n: usize) -> f64 {
+    // nalgebra's SVD panics on a non-finite entry (f = x1^1000 overflows on the box).
+    if !j.iter().all(|v| v.is_finite()) {
+        return f64::NAN;
+    }
     DMatrix::from_row_slice(n, n, j)
         .svd(false, false)
         .singular_values

@@ -15,9 +15,19 @@
 use std::fmt;
 use thiserror::Error;
 
+/// Expressions longer than this many characters are refused before they are tokenised.
+pub const MAX_EXPRESSION_CHARS: usize = 8192;
+
+/// Expressions of more tokens than this are refused. Parsing, folding and differentiation recurse
+/// over the expression tree, and the derivative of a nested expression grows quadratically with
+/// its length: a much longer f overflows the stack or takes minutes to check.
+pub const MAX_EXPRESSION_TOKENS: usize = 256;
+
 /// Why an expression of f was refused.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum ExprError {
+    #[error("dynamics.f[{component}] is too long: {what}")]
+    TooLong { component: usize, what: String },
     #[error("dynamics.f[{component}] = \"{text}\" does not parse: {reason}")]
     Parse {
         component: usize,
@@ -388,7 +398,24 @@ fn parse(component: usize, text: &str, n: usize) -> Result<Ast, ExprError> {
         text: text.to_string(),
         reason,
     };
+    let chars = text.chars().count();
+    if chars > MAX_EXPRESSION_CHARS {
+        return Err(ExprError::TooLong {
+            component,
+            what: format!("{chars} characters; at most {MAX_EXPRESSION_CHARS} are supported"),
+        });
+    }
     let tokens = tokenize(text).map_err(parse_err)?;
+    if tokens.len() > MAX_EXPRESSION_TOKENS {
+        return Err(ExprError::TooLong {
+            component,
+            what: format!(
+                "{} tokens (numbers, variables, operators, functions, parentheses); at most \
+                 {MAX_EXPRESSION_TOKENS} are supported",
+                tokens.len()
+            ),
+        });
+    }
     if tokens.is_empty() {
         return Err(parse_err("the expression is empty".into()));
     }

@@ -47,15 +47,29 @@ fn group_number(s: i8) -> u8 {
     if s > 0 { 1 } else { 2 }
 }
 
+/// At most this many components, and this many agents of each, are listed in a message.
+const LISTED: usize = 8;
+
 fn format_components(components: &[Vec<usize>]) -> String {
-    components
+    let mut parts: Vec<String> = components
         .iter()
+        .take(LISTED)
         .map(|c| {
-            let ids: Vec<String> = c.iter().map(|a| (a + 1).to_string()).collect();
+            let mut ids: Vec<String> = c.iter().take(LISTED).map(|a| (a + 1).to_string()).collect();
+            if c.len() > LISTED {
+                ids.push(format!("… ({} agents)", c.len()));
+            }
             format!("{{{}}}", ids.join(", "))
         })
-        .collect::<Vec<_>>()
-        .join(" and ")
+        .collect();
+    if components.len() > LISTED {
+        parts.push(format!(
+            "{} more ({} components in all)",
+            components.len() - LISTED,
+            components.len()
+        ));
+    }
+    parts.join(" and ")
 }
 
 fn format_cycle(cycle: &[usize]) -> String {

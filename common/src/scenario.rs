@@ -9,6 +9,7 @@ use crate::expr::{Dynamics, ExprError};
 use crate::graph::{Edge, GraphError, SignedGraph};
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
+use std::io::Read;
 use std::path::Path;
 use thiserror::Error;
 
@@ -27,6 +28,18 @@ pub const MAX_AGENTS: usize = 2000;
 /// Gains, weights and matrix entries beyond this magnitude are refused: the step schedule they
 /// imply would not finish, and products of them overflow.
 pub const MAX_MAGNITUDE: f64 = 1e9;
+
+/// State, output and exosystem dimensions (n, m, l) beyond this are refused: the conditions check
+/// differentiates f symbolically (n² derivatives) and samples its Jacobian, and every spectrum is
+/// dense, so a larger model would take minutes or exhaust memory before anything runs.
+pub const MAX_DIMENSION: usize = 64;
+
+/// solver.max_steps beyond this is refused: the whole step schedule is held in memory (about
+/// 100 bytes a grid point), so a larger budget would exhaust it rather than fail cleanly.
+pub const MAX_STEPS_LIMIT: u64 = 100_000_000;
+
+/// Longest scenario name, in characters: the name is the default results directory.
+pub const MAX_NAME_LEN: usize = 128;
 
 #[derive(Debug, Error)]
 pub enum ScenarioErrorKind {
@@ -105,6 +118,7 @@ pub struct NetworkSection {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct EdgeSpec {
+    #[serde(deserialize_with = "exactly_two")]
     pub between: [usize; 2],
     #[serde(default = "one")]
     pub weight: f64,
@@ -114,6 +128,18 @@ pub struct EdgeSpec {
 
 fn one() -> f64 {
     1.0
+}
+
+/// A pair from an array of exactly two entries: toml hands a fixed-size array the first two
+/// entries of a longer one and drops the rest without a word (`between = [2, 3, 4]`).
+fn exactly_two<'de, D, T>(d: D) -> Result<[T; 2], D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Deserialize<'de>,
+{
+    let v = Vec::<T>::deserialize(d)?;
+    let len = v.len();
+    <[T; 2]>::try_from(v).map_err(|_| serde::de::Error::invalid_length(len, &"exactly two entries"))
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -172,9 +198,9 @@ pub struct ProtocolSection {
 pub struct InitialSection {
     #[serde(default = "default_seed")]
     pub seed: u64,
-    #[serde(default = "default_range")]
+    #[serde(default = "default_range", deserialize_with = "exactly_two")]
     pub x_range: [f64; 2],
-    #[serde(default = "default_range")]
+    #[serde(default = "default_range", deserialize_with = "exactly_two")]
     pub d_range: [f64; 2],
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub agents: Vec<InitialAgent>,
@@ -486,12 +512,18 @@ impl Scenario {
 }
 
 /// toml's messages span several lines with a source excerpt; keep the excerpt but on one
-/// paragraph so a terminal user sees one block.
+/// paragraph so a terminal user sees one block, and cut excerpt lines of absurd length (a
+/// 100 kB line of brackets) so the message stays readable.
 fn one_paragraph(message: &str) -> String {
-    let lines: Vec<&str> = message
+    const MAX_LINE_CHARS: usize = 160;
+    let lines: Vec<String> = message
         .lines()
         .map(str::trim_end)
         .filter(|l| !l.trim().is_empty())
+        .map(|l| match l.char_indices().nth(MAX_LINE_CHARS) {
+            Some((cut, _)) => format!("{}…", &l[..cut]),
+            None => l.to_string(),
+        })
         .collect();
     lines.join(" | ")
 }
@@ -607,10 +639,41 @@ impl SplitMix64 {
     }
 }
 
-fn validate(file: ScenarioFile) -> Result<Scenario, ScenarioErrorKind> {
-    if file.name.trim().is_empty() {
+/// The name is the default results directory, results/<name>: it must be one path component.
+fn check_name(name: &str) -> Result<(), ScenarioErrorKind> {
+    if name.trim().is_empty() {
         return Err(invalid("name", "must not be empty"));
     }
+    let chars = name.chars().count();
+    if chars > MAX_NAME_LEN {
+        return Err(invalid(
+            "name",
+            format!("is {chars} characters long; at most {MAX_NAME_LEN}"),
+        ));
+    }
+    if let Some(c) = name
+        .chars()
+        .find(|&c| c == '/' || c == '\\' || c.is_control())
+    {
+        return Err(invalid(
+            "name",
+            format!(
+                "{name:?} contains {c:?}: the name is the results directory results/<name>, so it \
+                 cannot hold path separators or control characters"
+            ),
+        ));
+    }
+    if name == "." || name == ".." {
+        return Err(invalid(
+            "name",
+            format!("{name:?} is not a usable results directory name (results/<name>)"),
+        ));
+    }
+    Ok(())
+}
+
+fn validate(file: ScenarioFile) -> Result<Scenario, ScenarioErrorKind> {
+    check_name(&file.name)?;
     let net = &file.network;
     let n_agents = net.agents;
     if n_agents < 2 {
@@ -739,6 +802,12 @@ fn validate(file: ScenarioFile) -> Result<Scenario, ScenarioErrorKind> {
         ));
     }
     let n = fx.len();
+    if n > MAX_DIMENSION {
+        return Err(invalid(
+            "dynamics.f",
+            format!("{n} components: the state dimension n is limited to {MAX_DIMENSION}"),
+        ));
+    }
     let dynamics = Dynamics::compile(fx)?;
     let c = matrix(
         "dynamics.C",
@@ -746,8 +815,23 @@ fn validate(file: ScenarioFile) -> Result<Scenario, ScenarioErrorKind> {
         None,
         Some((n, "n, the number of expressions in dynamics.f")),
     )?;
+    if c.nrows() > MAX_DIMENSION {
+        return Err(invalid(
+            "dynamics.C",
+            format!(
+                "has {} rows: the output dimension m is limited to {MAX_DIMENSION}",
+                c.nrows()
+            ),
+        ));
+    }
     let q = matrix("exosystem.Q", &file.exosystem.q, None, None)?;
     let l = q.nrows();
+    if l > MAX_DIMENSION {
+        return Err(invalid(
+            "exosystem.Q",
+            format!("has {l} rows: the exosystem dimension l is limited to {MAX_DIMENSION}"),
+        ));
+    }
     if q.ncols() != l {
         return Err(invalid(
             "exosystem.Q",
@@ -1050,6 +1134,18 @@ fn validate_solver(s: &SolverSection, p: &Protocol) -> Result<Solver, ScenarioEr
             format!("{} is outside (0, 1]", s.stability_fraction),
         ));
     }
+    if s.step_scale * s.stability_fraction > 1.0 {
+        return Err(invalid(
+            "solver.step_scale",
+            format!(
+                "{} × stability_fraction = {} > 1: the derived steps would put the stiffest mode \
+                 outside the scheme's stability region; use at most {}",
+                s.step_scale,
+                s.step_scale * s.stability_fraction,
+                1.0 / s.stability_fraction
+            ),
+        ));
+    }
     if !(s.start_fraction > 0.0 && s.start_fraction <= s.stability_fraction) {
         return Err(invalid(
             "solver.start_fraction",
@@ -1077,6 +1173,16 @@ fn validate_solver(s: &SolverSection, p: &Protocol) -> Result<Solver, ScenarioEr
         return Err(invalid(
             "solver.max_steps",
             "0: the run needs at least one step",
+        ));
+    }
+    if s.max_steps > MAX_STEPS_LIMIT {
+        return Err(invalid(
+            "solver.max_steps",
+            format!(
+                "{} is beyond what ptbc supports ({MAX_STEPS_LIMIT}): the step schedule is held in \
+                 memory, about 100 bytes a grid point",
+                s.max_steps
+            ),
         ));
     }
     let mut checkpoints = Vec::with_capacity(s.checkpoints.len());
@@ -1296,7 +1402,17 @@ pub fn read_file(path: Option<&Path>) -> Result<(ScenarioFile, String), Scenario
             if meta.len() > MAX_SCENARIO_BYTES {
                 return Err(wrap(ScenarioErrorKind::TooLarge { size: meta.len() }));
             }
-            let bytes = std::fs::read(p).map_err(|e| wrap(e.into()))?;
+            // At most one byte past the limit: a device or a pipe (/dev/zero) reports size 0
+            // and would otherwise be read until memory runs out.
+            let mut bytes = Vec::new();
+            std::fs::File::open(p)
+                .and_then(|f| f.take(MAX_SCENARIO_BYTES + 1).read_to_end(&mut bytes))
+                .map_err(|e| wrap(e.into()))?;
+            if bytes.len() as u64 > MAX_SCENARIO_BYTES {
+                return Err(wrap(ScenarioErrorKind::Io(std::io::Error::other(format!(
+                    "it holds more than {MAX_SCENARIO_BYTES} bytes, the limit for a scenario file"
+                )))));
+            }
             let text = String::from_utf8(bytes).map_err(|e| {
                 wrap(ScenarioErrorKind::NotText {
                     offset: e.utf8_error().valid_up_to(),
