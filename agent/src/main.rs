@@ -3,8 +3,9 @@
 //! disturbance observer and protocol with the shared step function, publishes its estimate x̂
 //! at every stage, reads only its graph neighbours' estimates, and reports telemetry.
 //!
-//! Exit codes: 0 finished, 1 failed, 2 bad arguments or rejected by the coordinator,
-//! 3 stopped by the coordinator (abort), 128 + signal when interrupted.
+//! Exit codes: 0 finished, 1 failed (also: the coordinator died), 2 bad arguments, rejected by
+//! the coordinator, `--agents` not matching the run, or no such run (nobody answered within
+//! `--connect-timeout`), 3 stopped by the coordinator (abort), 128 + signal when interrupted.
 
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
@@ -46,7 +47,7 @@ struct Args {
     #[arg(long, default_value_t = 200)]
     spin_us: u64,
     /// How long to wait for the coordinator to answer the config request, in seconds.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 30.0)]
     connect_timeout: f64,
 }
 
@@ -314,6 +315,7 @@ impl<'n> Network<'n> {
                 board: board.clone(),
                 slot: id as usize,
                 adapt: SpinAdapt::default(),
+                coordinator: None,
             },
             stepper,
             clock,
@@ -466,9 +468,59 @@ struct Waiting {
     board: Option<Arc<SleepBoard>>,
     slot: usize,
     adapt: SpinAdapt,
+    /// The coordinator's process (pid, start time), once seen alive: checking it in /proc is
+    /// one small read, where listing the run's nodes reads every node's files — N agents do
+    /// this every quiet slice.
+    coordinator: Option<(u32, u64)>,
+}
+
+/// (state, start time) of a process from /proc/<pid>/stat.
+fn proc_stat(pid: u32) -> Option<(char, u64)> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let (_, rest) = text.rsplit_once(')')?;
+    let mut f = rest.split_whitespace();
+    let state = f.next()?.chars().next()?;
+    Some((state, f.nth(18)?.parse().ok()?))
 }
 
 impl Waiting {
+    /// Fails with [`AgentError::CoordinatorGone`] when the coordinator has died or left.
+    fn check_coordinator(&mut self) -> Result<(), AgentError> {
+        if let Some((pid, started)) = self.coordinator {
+            return match proc_stat(pid) {
+                Some((state, s)) if s == started && state != 'Z' && state != 'X' => Ok(()),
+                _ => Err(AgentError::CoordinatorGone(format!(
+                    "its process (pid {pid}) has ended"
+                ))),
+            };
+        }
+        let nodes = match ipc::list_nodes(self.run) {
+            Ok(n) => n,
+            Err(e) => {
+                tracing::warn!("cannot check the coordinator's liveness: {e}");
+                return Ok(());
+            }
+        };
+        let mine: Vec<_> = nodes
+            .iter()
+            .filter(|n| n.name == ipc::COORDINATOR_NODE)
+            .collect();
+        if let Some(alive) = mine.iter().find(|n| n.state == PeerState::Alive) {
+            self.coordinator = alive
+                .pid
+                .and_then(|p| u32::try_from(p).ok())
+                .and_then(|p| proc_stat(p).map(|(_, s)| (p, s)));
+            return Ok(());
+        }
+        match mine.first().map(|n| n.state) {
+            // Transient (node being torn down) or not ours to judge: the stall timeout still
+            // bounds the wait.
+            Some(PeerState::Inaccessible | PeerState::Undefined) => Ok(()),
+            Some(state) => Err(AgentError::CoordinatorGone(format!("its node is {state:?}"))),
+            None => Err(AgentError::CoordinatorGone("its node has left".into())),
+        }
+    }
+
     fn wait<T>(
         &mut self,
         mut ready: impl FnMut() -> Result<Option<T>, AgentError>,
@@ -492,22 +544,7 @@ impl Waiting {
                     return Err(anyhow!(e).context("waiting for a wake-up").into());
                 }
                 Err(WaitError::Timeout { .. }) => {
-                    match ipc::peer_state(self.run, ipc::COORDINATOR_NODE) {
-                        Ok(Some(PeerState::Alive)) => {}
-                        Ok(Some(PeerState::Inaccessible | PeerState::Undefined)) => {
-                            // Transient (node being torn down) or not ours to judge: the stall
-                            // timeout below still bounds the wait.
-                        }
-                        Ok(Some(state)) => {
-                            return Err(AgentError::CoordinatorGone(format!(
-                                "its node is {state:?}"
-                            )));
-                        }
-                        Ok(None) => {
-                            return Err(AgentError::CoordinatorGone("its node has left".into()));
-                        }
-                        Err(e) => tracing::warn!("cannot check the coordinator's liveness: {e}"),
-                    }
+                    self.check_coordinator()?;
                     if start.elapsed() > self.stall {
                         return Err(AgentError::Other(anyhow!(
                             "no progress for {:?} although the coordinator is alive",

@@ -60,7 +60,7 @@ struct Args {
     #[arg(long, default_value_t = runtime::DEFAULT_PROGRESS_TIMEOUT.as_secs_f64())]
     progress_timeout: f64,
     /// Seconds for all agents to connect and report ready.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 60.0)]
     startup_timeout: f64,
 }
 
@@ -350,6 +350,10 @@ struct Failing {
     step: u64,
 }
 
+/// How often start-up checks that admitted agents are still alive (listing N nodes is not
+/// free on a loaded machine).
+const ADMIT_LIVENESS_CHECK: Duration = Duration::from_millis(500);
+
 /// How often late config requests (hand-started agents) are answered during the run.
 const CONFIG_POLL: Duration = Duration::from_millis(20);
 
@@ -450,7 +454,7 @@ impl Session<'_> {
                 tracing::info!("all {n} agents connected and ready");
                 return Ok(());
             }
-            if last_liveness.elapsed() >= runtime::WAIT_SLICE {
+            if last_liveness.elapsed() >= ADMIT_LIVENESS_CHECK {
                 last_liveness = Instant::now();
                 self.check_admitted_alive()?;
             }
