@@ -178,6 +178,7 @@ fn degree3_scenario(n: usize, t_end: f64) -> Result<ScenarioFile> {
         edges,
     };
     file.solver.t_end = t_end;
+    file.solver.checkpoints.retain(|&t| t <= t_end);
     Ok(file)
 }
 
