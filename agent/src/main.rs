@@ -516,7 +516,9 @@ impl Waiting {
             // Transient (node being torn down) or not ours to judge: the stall timeout still
             // bounds the wait.
             Some(PeerState::Inaccessible | PeerState::Undefined) => Ok(()),
-            Some(state) => Err(AgentError::CoordinatorGone(format!("its node is {state:?}"))),
+            Some(state) => Err(AgentError::CoordinatorGone(format!(
+                "its node is {state:?}"
+            ))),
             None => Err(AgentError::CoordinatorGone("its node has left".into())),
         }
     }

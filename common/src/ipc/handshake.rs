@@ -345,8 +345,8 @@ impl ConfigServer {
     }
 }
 
-/// An agent's request for its config; blocks (polling every 200 µs) until the answer arrives
-/// or `timeout` passes.
+/// An agent's request for its config; blocks (polling every 200 µs, backing off to 5 ms) until
+/// the answer arrives or `timeout` passes.
 ///
 /// While no coordinator server is connected the hello is resent every 10 ms, so agents may be
 /// started before the coordinator has opened `config`.
@@ -381,8 +381,9 @@ pub fn request_config_checked<T: DeserializeOwned>(
     request_config_inner(node, n_agents, extra, hello, timeout, give_up)
 }
 
-/// How often [`request_config_checked`] consults its `give_up` check.
-pub const GIVE_UP_CHECK: Duration = Duration::from_millis(100);
+/// How often [`request_config_checked`] consults its `give_up` check (listing a run's nodes is
+/// not free; N agents do it at once).
+pub const GIVE_UP_CHECK: Duration = Duration::from_millis(500);
 
 /// [`request_config`] with a hand-made [`Hello`] (tools, tests).
 pub fn request_config_with<T: DeserializeOwned>(
@@ -496,7 +497,16 @@ fn request_config_inner<T: DeserializeOwned>(
             if !connected && now >= resend_at {
                 break;
             }
-            std::thread::sleep(Duration::from_micros(200));
+            // Poll fast at first (the answer usually comes within a millisecond), then back
+            // off: N agents polling every 200 µs would starve a coordinator on a loaded machine.
+            let waited = now - start;
+            std::thread::sleep(if waited < Duration::from_millis(20) {
+                Duration::from_micros(200)
+            } else if waited < Duration::from_millis(500) {
+                Duration::from_millis(1)
+            } else {
+                Duration::from_millis(5)
+            });
         }
     }
 }

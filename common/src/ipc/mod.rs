@@ -47,7 +47,9 @@
 //! # Start-up protocol
 //!
 //! 1. Coordinator creates its node, the `config` server, the `control` and telemetry
-//!    subscribers, the `clock` publisher and its wake listener, then spawns the agents.
+//!    subscribers, the `clock` publisher and its wake listener, then prints `ready <run>`;
+//!    only then does `ptbc run` spawn the agents (so their connect timeout covers the
+//!    handshake alone, not the coordinator's set-up).
 //! 2. Agent i creates its node and asks for its configuration on `config`
 //!    ([`request_config`]); the coordinator answers with the bincode of the caller's config
 //!    struct or a rejection ([`ConfigServer::poll`]).
@@ -58,6 +60,29 @@
 //!    is sent, no sample needs history (history does not reliably reach late subscribers).
 //! 5. The run ends with a clock entry of kind `Final` (or `Abort`); an agent that has to give up
 //!    publishes `ControlKind::Abort` on `control`.
+//!
+//! The coordinator keeps answering `config` during the run: a late hello (an agent started by
+//! hand) is rejected with a reason — id taken, id out of range, wrong run — and the run goes on.
+//! An agent whose `--agents` does not match the run finds out from the service's limits before
+//! it sends anything ([`HandshakeError::AgentCountMismatch`]).
+//!
+//! # Faults
+//!
+//! Every wait is cut into slices of `runtime::WAIT_SLICE`; after a quiet slice each process
+//! checks what can have gone wrong, so nothing waits unboundedly.
+//!
+//! | fault                          | noticed by  | how                                                                 |
+//! |--------------------------------|-------------|---------------------------------------------------------------------|
+//! | agent killed / crashed         | coordinator | its node is `Dead` in [`list_nodes`] (matched by name and pid)       |
+//! | agent stopped / hung           | coordinator | no grid point for `--progress-timeout`; `/proc` state `T` names it   |
+//! | agent gives up (non-finite, …) | coordinator | `ControlKind::Abort` with step and code (quantity, component, NaN/±inf) |
+//! | coordinator killed             | agents      | [`peer_state`] of `ptbc-coordinator` is `Dead` or gone               |
+//! | coordinator stopped / hung     | `ptbc run`, agents | launcher: `/proc` state `T` and no output for the progress timeout; agents: no progress for their stall timeout |
+//! | launcher killed                | coordinator | parent-death signal (SIGTERM): stops in order, then removes the run's files itself |
+//!
+//! A stopped run's coordinator publishes an `Abort` clock entry; agents exit on it. Leftovers of
+//! runs whose processes were all killed are removed by `ptbc clean` ([`clean_stale`]), which
+//! never touches a run with a live node.
 
 mod cleanup;
 mod fds;
