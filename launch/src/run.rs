@@ -19,6 +19,11 @@ use tokio::signal::unix::{SignalKind, signal};
 /// How long agents get to exit on their own after the coordinator has ended.
 const AGENT_GRACE: Duration = Duration::from_secs(3);
 
+/// How long a coordinator may outlive all its agents before it counts as hung: longer than
+/// its own start-up timeout (30 s) and progress deadline, so it normally ends the run itself
+/// and writes its summary first.
+const ORPHANED_COORDINATOR_GRACE: Duration = Duration::from_secs(40);
+
 fn sibling(name: &str) -> Result<PathBuf> {
     let exe = std::env::current_exe().context("locating the ptbc executable")?;
     let dir = exe
@@ -136,7 +141,48 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
         coordinator,
         agents: Vec::with_capacity(n),
     };
+    let stdout = launched
+        .coordinator
+        .stdout
+        .take()
+        .ok_or_else(|| anyhow!("coordinator stdout not captured"))?;
+    let mut lines = BufReader::new(stdout).lines();
+    let mut launcher_signal: Option<i32> = None;
+    let mut stdout_open = true;
+    // A coordinator that can no longer end the run itself is ended here (see `Watchdog`).
+    let mut watchdog = Watchdog::new(Duration::from_secs_f64(net.progress_timeout.max(0.1)));
+    let mut tick = tokio::time::interval(Duration::from_millis(250));
+
+    // Agents start once the coordinator's services exist ("ready"): their connect timeout then
+    // covers the handshake alone, not the coordinator's set-up, which takes seconds for a
+    // large N on a loaded machine. A coordinator that fails its set-up ends the run before any
+    // agent is started.
+    let mut ended_early: Option<ExitStatus> = None;
+    loop {
+        tokio::select! {
+            status = launched.coordinator.wait() => {
+                ended_early = Some(status.context("waiting for the coordinator")?);
+                break;
+            }
+            _ = tick.tick() => watchdog.check(&mut launched),
+            line = lines.next_line(), if stdout_open => match line {
+                Ok(Some(l)) => {
+                    watchdog.heard();
+                    if let Some(r) = l.strip_prefix("ready ") {
+                        tracing::debug!(run = r, "coordinator ready");
+                        break;
+                    }
+                }
+                _ => stdout_open = false,
+            },
+            _ = sigint.recv() => forward(&mut launched, pgid, libc::SIGINT, &mut launcher_signal),
+            _ = sigterm.recv() => forward(&mut launched, pgid, libc::SIGTERM, &mut launcher_signal),
+        }
+    }
     for i in 0..n {
+        if ended_early.is_some() || launcher_signal.is_some() {
+            break;
+        }
         let mut cmd = Command::new(&agent_exe);
         cmd.arg("--run-id")
             .arg(run.to_string())
@@ -163,42 +209,40 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
         }
     }
 
-    let stdout = launched
-        .coordinator
-        .stdout
-        .take()
-        .ok_or_else(|| anyhow!("coordinator stdout not captured"))?;
-    let mut lines = BufReader::new(stdout).lines();
     let tty = std::io::stderr().is_terminal() && !quiet && !args.json;
     let mut bar = report::Progress::new(tty, clock.len());
     let mut last_log = Instant::now();
-    let mut launcher_signal: Option<i32> = None;
-    let mut stdout_open = true;
     let mut last_progress: Option<(usize, f64)> = None;
-    let coordinator_status: ExitStatus = loop {
-        tokio::select! {
-            status = launched.coordinator.wait() => break status.context("waiting for the coordinator")?,
-            line = lines.next_line(), if stdout_open => match line {
-                Ok(Some(l)) => {
-                    if let Some(rest) = l.strip_prefix("progress ") {
-                        let f: Vec<&str> = rest.split_whitespace().collect();
-                        if let (Some(done), Some(t)) = (f.first().and_then(|v| v.parse::<usize>().ok()), f.get(2).and_then(|v| v.parse::<f64>().ok())) {
-                            bar.update(done, t);
-                            last_progress = Some((done, t));
-                            if !tty && !quiet && last_log.elapsed() >= Duration::from_secs(2) {
-                                last_log = Instant::now();
-                                let rate = done as f64 / started.elapsed().as_secs_f64().max(1e-9);
-                                tracing::info!("t = {t:.6}  ({done}/{} grid points, {rate:.0} steps/s)", clock.len());
+    let coordinator_status: ExitStatus = if let Some(s) = ended_early {
+        s
+    } else {
+        loop {
+            tokio::select! {
+                status = launched.coordinator.wait() => break status.context("waiting for the coordinator")?,
+                _ = tick.tick() => watchdog.check(&mut launched),
+                line = lines.next_line(), if stdout_open => match line {
+                    Ok(Some(l)) => {
+                        watchdog.heard();
+                        if let Some(rest) = l.strip_prefix("progress ") {
+                            let f: Vec<&str> = rest.split_whitespace().collect();
+                            if let (Some(done), Some(t)) = (f.first().and_then(|v| v.parse::<usize>().ok()), f.get(2).and_then(|v| v.parse::<f64>().ok())) {
+                                bar.update(done, t);
+                                last_progress = Some((done, t));
+                                if !tty && !quiet && last_log.elapsed() >= Duration::from_secs(2) {
+                                    last_log = Instant::now();
+                                    let rate = done as f64 / started.elapsed().as_secs_f64().max(1e-9);
+                                    tracing::info!("t = {t:.6}  ({done}/{} grid points, {rate:.0} steps/s)", clock.len());
+                                }
                             }
+                        } else if let Some(r) = l.strip_prefix("ready ") {
+                            tracing::debug!(run = r, "coordinator ready");
                         }
-                    } else if let Some(r) = l.strip_prefix("ready ") {
-                        tracing::debug!(run = r, "coordinator ready");
                     }
-                }
-                _ => stdout_open = false,
-            },
-            _ = sigint.recv() => forward(&mut launched, pgid, libc::SIGINT, &mut launcher_signal),
-            _ = sigterm.recv() => forward(&mut launched, pgid, libc::SIGTERM, &mut launcher_signal),
+                    _ => stdout_open = false,
+                },
+                _ = sigint.recv() => forward(&mut launched, pgid, libc::SIGINT, &mut launcher_signal),
+                _ = sigterm.recv() => forward(&mut launched, pgid, libc::SIGTERM, &mut launcher_signal),
+            }
         }
     };
     bar.finish();
@@ -241,6 +285,17 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
     }
     let why = match (&summary, coordinator_status.code()) {
         (Some(s), Some(_)) => s.reason.clone().unwrap_or_else(|| "the run failed".into()),
+        (_, None) if watchdog.verdict.is_some() => format!(
+            "{}, so ptbc run killed it{}; {}. Results gathered up to then are in {} \
+             (metrics.csv, trajectory.csv; no summary.json)",
+            watchdog.verdict.as_deref().unwrap_or_default(),
+            last_progress.map_or_else(String::new, |(done, t)| format!(
+                " after {done} of {} grid points (t = {t})",
+                clock.len()
+            )),
+            agents.describe(),
+            out.display()
+        ),
         (_, None) => format!(
             "the coordinator died ({}){}; {}. Results gathered up to then are in {} \
              (metrics.csv, trajectory.csv; no summary.json)",
@@ -259,6 +314,73 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
         Some(2) => 2,
         _ => 1,
     }))
+}
+
+/// Ends a coordinator that cannot end the run itself: one stopped with SIGSTOP (alive to
+/// iceoryx2, so nothing else notices) that has said nothing for the progress timeout, or one
+/// still there [`ORPHANED_COORDINATOR_GRACE`] after every agent has ended (they give up on a
+/// coordinator that makes no progress). A traced process (a debugger) is left alone.
+struct Watchdog {
+    progress_timeout: Duration,
+    last_heard: Instant,
+    agents_ended: Option<Instant>,
+    verdict: Option<String>,
+}
+
+impl Watchdog {
+    fn new(progress_timeout: Duration) -> Self {
+        Self {
+            progress_timeout,
+            last_heard: Instant::now(),
+            agents_ended: None,
+            verdict: None,
+        }
+    }
+
+    fn heard(&mut self) {
+        self.last_heard = Instant::now();
+    }
+
+    fn check(&mut self, l: &mut Launched) {
+        if self.verdict.is_some() {
+            return;
+        }
+        let Some(pid) = l.coordinator.id() else {
+            return;
+        };
+        let quiet = self.last_heard.elapsed();
+        if process_state(pid) == Some('T') && quiet > self.progress_timeout {
+            self.verdict = Some(format!(
+                "the coordinator (pid {pid}) is stopped (SIGSTOP) and said nothing for {:.1} s",
+                quiet.as_secs_f64()
+            ));
+        } else if !l.agents.is_empty()
+            && l.agents
+                .iter_mut()
+                .all(|a| matches!(a.try_wait(), Ok(Some(_))))
+        {
+            let since = *self.agents_ended.get_or_insert_with(Instant::now);
+            if since.elapsed() > ORPHANED_COORDINATOR_GRACE {
+                let mut ends: Vec<String> = l
+                    .agents
+                    .iter_mut()
+                    .filter_map(|a| a.try_wait().ok().flatten().map(describe))
+                    .collect();
+                ends.sort();
+                ends.dedup();
+                self.verdict = Some(format!(
+                    "the coordinator (pid {pid}) was still there {:.1} s after every agent had \
+                     ended ({})",
+                    since.elapsed().as_secs_f64(),
+                    ends.join(", ")
+                ));
+            }
+        }
+        if self.verdict.is_some() {
+            // SAFETY: plain syscall on our own child; SIGKILL also ends a stopped process.
+            unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+        }
+    }
 }
 
 /// How the agents ended after the coordinator did.

@@ -656,6 +656,40 @@ fn coordinator_killed_mid_run_every_agent_exits_on_its_own_within_two_seconds() 
     net.assert_nothing_left();
 }
 
+#[test]
+fn coordinator_stopped_mid_run_is_killed_by_ptbc_run_after_the_progress_deadline() {
+    let dir = tempdir("fault-stop-coordinator");
+    let scenario = long_scenario(&dir);
+    let mut net = Net::start(
+        &scenario,
+        &dir.join("out"),
+        &["--wait", "block", "--progress-timeout", "2"],
+    );
+    net.discover(10);
+    net.wait_rows(300);
+    let coordinator = net.coordinator();
+    coordinator.signal(libc::SIGSTOP);
+    let end = net.finish();
+    coordinator.signal(libc::SIGKILL);
+    assert_eq!(end.code(), Some(1), "{}", end.stderr);
+    for want in [
+        format!(
+            "ptbc run: error: the coordinator (pid {}) is stopped (SIGSTOP)",
+            coordinator.pid
+        ),
+        "so ptbc run killed it".to_owned(),
+        "all 10 agents stopped on their own".to_owned(),
+    ] {
+        assert!(
+            end.stderr.contains(&want),
+            "stderr lacks {want:?}:\n{}",
+            end.stderr
+        );
+    }
+    assert!(metrics_rows(&net.out) >= 300);
+    net.assert_nothing_left();
+}
+
 // ---------------------------------------------------------------------------------------------
 // 4. SIGINT / SIGTERM to `ptbc run`
 // ---------------------------------------------------------------------------------------------
