@@ -20,9 +20,9 @@ use tokio::signal::unix::{SignalKind, signal};
 const AGENT_GRACE: Duration = Duration::from_secs(3);
 
 /// How long a coordinator may outlive all its agents before it counts as hung: longer than
-/// its own start-up timeout (30 s) and progress deadline, so it normally ends the run itself
+/// its own start-up timeout (60 s) and progress deadline, so it normally ends the run itself
 /// and writes its summary first.
-const ORPHANED_COORDINATOR_GRACE: Duration = Duration::from_secs(40);
+const ORPHANED_COORDINATOR_GRACE: Duration = Duration::from_secs(70);
 
 fn sibling(name: &str) -> Result<PathBuf> {
     let exe = std::env::current_exe().context("locating the ptbc executable")?;
