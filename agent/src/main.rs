@@ -12,9 +12,9 @@ use clap::Parser;
 use ptbc_common::agent::{AgentStepper, StepError};
 use ptbc_common::clock::{ClockEntry, StepKind};
 use ptbc_common::ipc::{
-    self, ClockSubscriber, ControlKind, ControlPublisher, HandshakeError, PeerState, RunId,
-    SleepBoard, SpinAdapt, TelemetryPublisher, WaitError, WaitStrategy, WakeListener, Waker,
-    XhatPublisher, XhatSubscriber,
+    self, ClockSubscriber, ControlKind, ControlPublisher, Counter, Doorbell, HandshakeError,
+    PeerState, RunId, SleepBoard, SpinAdapt, TelemetryPublisher, WaitError, WaitStrategy,
+    WakeListener, Waker, XhatPublisher, XhatSubscriber,
 };
 use ptbc_common::runtime::{self, AgentBootstrap, abort_code};
 use ptbc_common::signals;
@@ -49,6 +49,10 @@ struct Args {
     /// How long to wait for the coordinator to answer the config request, in seconds.
     #[arg(long, default_value_t = 30.0)]
     connect_timeout: f64,
+    /// The coordinator's pid, if known (`ptbc run` passes it): its liveness is then checked in
+    /// /proc during the handshake instead of by listing the run's iceoryx2 nodes.
+    #[arg(long)]
+    coordinator_pid: Option<u32>,
 }
 
 /// How the agent ended.
@@ -168,18 +172,11 @@ fn join(args: &Args, run: RunId, strategy: WaitStrategy) -> Result<Outcome, Agen
     let node = ipc::create_node(run, &ipc::agent_node_name(id))
         .with_context(|| format!("creating the iceoryx2 node of agent {}", args.agent))?;
     let timeout = Duration::from_secs_f64(args.connect_timeout);
-    // The coordinator may start after us; once seen, its death ends the wait at once.
-    let mut coordinator_seen = false;
-    let give_up = || match ipc::peer_state(run, ipc::COORDINATOR_NODE) {
-        Ok(Some(PeerState::Alive)) => {
-            coordinator_seen = true;
-            None
-        }
-        Ok(Some(PeerState::Dead)) => Some("the coordinator's node is dead".to_owned()),
-        Ok(None) if coordinator_seen => Some("the coordinator has left the run".to_owned()),
-        _ => None,
-    };
-    let boot: AgentBootstrap = match ipc::request_config_checked(
+    let mut watch = CoordinatorWatch::new(run, args.coordinator_pid);
+    // The coordinator may start after us (a hand-started agent); once seen, its death ends
+    // the wait at once.
+    let give_up = || watch.check().err();
+    let (boot, lease): (AgentBootstrap, ipc::ConfigLease) = match ipc::request_config_checked(
         &node,
         run,
         args.agents,
@@ -231,7 +228,70 @@ fn join(args: &Args, run: RunId, strategy: WaitStrategy) -> Result<Outcome, Agen
             args.agents
         )));
     }
-    Network::connect(&node, run, boot, strategy)?.run()
+    if watch.pid.is_none() {
+        watch.pid =
+            proc_stat(boot.coordinator_pid).map(|(_, started)| (boot.coordinator_pid, started));
+    }
+    let outcome = Network::connect(&node, run, boot, strategy, watch)?.run();
+    drop(lease);
+    outcome
+}
+
+/// Whether the coordinator is still there. Once its process is known (pid and start time, so a
+/// reused pid is not mistaken for it), checking is one small read of /proc; before that the
+/// run's nodes are listed, which reads every node's files (N agents do this at once).
+struct CoordinatorWatch {
+    run: RunId,
+    pid: Option<(u32, u64)>,
+    seen: bool,
+}
+
+impl CoordinatorWatch {
+    fn new(run: RunId, pid: Option<u32>) -> Self {
+        let pid = pid.and_then(|p| proc_stat(p).map(|(_, started)| (p, started)));
+        Self {
+            run,
+            seen: pid.is_some(),
+            pid,
+        }
+    }
+
+    /// `Err(why)` when the coordinator has died or left.
+    fn check(&mut self) -> Result<(), String> {
+        if let Some((pid, started)) = self.pid {
+            return match proc_stat(pid) {
+                Some((state, s)) if s == started && state != 'Z' && state != 'X' => Ok(()),
+                _ => Err(format!("its process (pid {pid}) has ended")),
+            };
+        }
+        let nodes = match ipc::list_nodes(self.run) {
+            Ok(n) => n,
+            Err(e) => {
+                tracing::warn!("cannot check the coordinator's liveness: {e}");
+                return Ok(());
+            }
+        };
+        let mine: Vec<_> = nodes
+            .iter()
+            .filter(|n| n.name == ipc::COORDINATOR_NODE)
+            .collect();
+        if let Some(alive) = mine.iter().find(|n| n.state == PeerState::Alive) {
+            self.seen = true;
+            self.pid = alive
+                .pid
+                .and_then(|p| u32::try_from(p).ok())
+                .and_then(|p| proc_stat(p).map(|(_, s)| (p, s)));
+            return Ok(());
+        }
+        match mine.first().map(|n| n.state) {
+            // Transient (node being torn down) or not ours to judge: the timeouts still bound
+            // the wait.
+            Some(PeerState::Inaccessible | PeerState::Undefined) => Ok(()),
+            Some(state) => Err(format!("its node is {state:?}")),
+            None if self.seen => Err("its node has left".into()),
+            None => Ok(()),
+        }
+    }
 }
 
 /// Everything agent i holds while running.
@@ -262,6 +322,7 @@ impl<'n> Network<'n> {
         run: RunId,
         boot: AgentBootstrap,
         strategy: WaitStrategy,
+        watch: CoordinatorWatch,
     ) -> Result<Self, AgentError> {
         let cfg = &boot.config;
         let topo = &boot.topology;
@@ -271,15 +332,15 @@ impl<'n> Network<'n> {
         let n = cfg.n;
         // Subscribers first: every reader must exist before the first sample is sent, since
         // nothing relies on history.
-        let clock = ClockSubscriber::create(node, topo).context("clock subscriber")?;
-        let neighbours = cfg
+        let mut clock = ClockSubscriber::create(node, topo).context("clock subscriber")?;
+        let mut neighbours = cfg
             .neighbours
             .iter()
             .map(|nb| XhatSubscriber::create(node, topo, nb.agent as u32, n))
             .collect::<Result<Vec<_>, _>>()
             .context("neighbour estimate subscribers")?;
         let listener = WakeListener::for_agent(node, topo, id).context("wake listener")?;
-        let xhat = XhatPublisher::create(node, topo, id, n).context("estimate publisher")?;
+        let mut xhat = XhatPublisher::create(node, topo, id, n).context("estimate publisher")?;
         let readers = topo
             .readers_of(id)
             .into_iter()
@@ -295,8 +356,20 @@ impl<'n> Network<'n> {
                 None
             }
         };
-        let telemetry = TelemetryPublisher::create(node, topo, id, stepper.layout().len())
+        let mut telemetry = TelemetryPublisher::create(node, topo, id, stepper.layout().len())
             .context("telemetry publisher")?;
+        if let Some(board) = &board {
+            let bell = |slot: usize, which| {
+                Doorbell::new(board.clone(), slot, which)
+                    .ok_or_else(|| anyhow!("sleep board has no slot {slot}"))
+            };
+            xhat.set_doorbell(bell(id as usize, Counter::Stream)?);
+            telemetry.set_doorbell(bell(id as usize, Counter::Telemetry)?);
+            clock.set_doorbell(bell(slots - 1, Counter::Stream)?);
+            for sub in &mut neighbours {
+                sub.set_doorbell(bell(sub.agent() as usize, Counter::Stream)?);
+            }
+        }
         let coordinator = Waker::to_coordinator(node, topo).context("coordinator waker")?;
         let mut control = ControlPublisher::create(node, topo, id).context("control publisher")?;
         control
@@ -308,14 +381,13 @@ impl<'n> Network<'n> {
             _node: node,
             id,
             waiting: Waiting {
-                run,
                 listener,
                 strategy,
                 stall: Duration::from_millis(boot.stall_timeout_ms),
                 board: board.clone(),
                 slot: id as usize,
-                adapt: SpinAdapt::default(),
-                coordinator: None,
+                adapt: SpinAdapt::for_processes(slots),
+                coordinator: watch,
             },
             stepper,
             clock,
@@ -334,6 +406,16 @@ impl<'n> Network<'n> {
 
     fn run(mut self) -> Result<Outcome, AgentError> {
         let result = self.run_grid();
+        let a = &self.waiting.adapt;
+        tracing::debug!(
+            agent = self.id + 1,
+            spin_hits = a.spin_hits,
+            blocked = a.blocked,
+            fallbacks = a.fallbacks,
+            disturbed = a.disturbed_waits,
+            typical_wait_us = a.typical_wait().as_micros() as u64,
+            "waits"
+        );
         if let Err(e) = &result {
             let code = match e {
                 AgentError::Step(s) => runtime::step_error_code(s),
@@ -461,17 +543,13 @@ impl<'n> Network<'n> {
 /// Waits cut in slices, checking between slices for signals and for the coordinator's death,
 /// and giving up after `stall` without progress.
 struct Waiting {
-    run: RunId,
     listener: WakeListener,
     strategy: WaitStrategy,
     stall: Duration,
     board: Option<Arc<SleepBoard>>,
     slot: usize,
     adapt: SpinAdapt,
-    /// The coordinator's process (pid, start time), once seen alive: checking it in /proc is
-    /// one small read, where listing the run's nodes reads every node's files — N agents do
-    /// this every quiet slice.
-    coordinator: Option<(u32, u64)>,
+    coordinator: CoordinatorWatch,
 }
 
 /// (state, start time) of a process from /proc/<pid>/stat.
@@ -484,45 +562,6 @@ fn proc_stat(pid: u32) -> Option<(char, u64)> {
 }
 
 impl Waiting {
-    /// Fails with [`AgentError::CoordinatorGone`] when the coordinator has died or left.
-    fn check_coordinator(&mut self) -> Result<(), AgentError> {
-        if let Some((pid, started)) = self.coordinator {
-            return match proc_stat(pid) {
-                Some((state, s)) if s == started && state != 'Z' && state != 'X' => Ok(()),
-                _ => Err(AgentError::CoordinatorGone(format!(
-                    "its process (pid {pid}) has ended"
-                ))),
-            };
-        }
-        let nodes = match ipc::list_nodes(self.run) {
-            Ok(n) => n,
-            Err(e) => {
-                tracing::warn!("cannot check the coordinator's liveness: {e}");
-                return Ok(());
-            }
-        };
-        let mine: Vec<_> = nodes
-            .iter()
-            .filter(|n| n.name == ipc::COORDINATOR_NODE)
-            .collect();
-        if let Some(alive) = mine.iter().find(|n| n.state == PeerState::Alive) {
-            self.coordinator = alive
-                .pid
-                .and_then(|p| u32::try_from(p).ok())
-                .and_then(|p| proc_stat(p).map(|(_, s)| (p, s)));
-            return Ok(());
-        }
-        match mine.first().map(|n| n.state) {
-            // Transient (node being torn down) or not ours to judge: the stall timeout still
-            // bounds the wait.
-            Some(PeerState::Inaccessible | PeerState::Undefined) => Ok(()),
-            Some(state) => Err(AgentError::CoordinatorGone(format!(
-                "its node is {state:?}"
-            ))),
-            None => Err(AgentError::CoordinatorGone("its node has left".into())),
-        }
-    }
-
     fn wait<T>(
         &mut self,
         mut ready: impl FnMut() -> Result<Option<T>, AgentError>,
@@ -546,7 +585,9 @@ impl Waiting {
                     return Err(anyhow!(e).context("waiting for a wake-up").into());
                 }
                 Err(WaitError::Timeout { .. }) => {
-                    self.check_coordinator()?;
+                    self.coordinator
+                        .check()
+                        .map_err(AgentError::CoordinatorGone)?;
                     if start.elapsed() > self.stall {
                         return Err(AgentError::Other(anyhow!(
                             "no progress for {:?} although the coordinator is alive",

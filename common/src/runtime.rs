@@ -33,6 +33,9 @@ pub struct AgentBootstrap {
     pub topology: Topology,
     /// Agents give up when nothing moves for this long and the coordinator still looks alive.
     pub stall_timeout_ms: u64,
+    /// The coordinator's process, so agents check its liveness in `/proc` (one small read)
+    /// instead of listing the run's nodes (which reads every node's files, N agents at once).
+    pub coordinator_pid: u32,
 }
 
 /// Loads a scenario with the command line's disturbance overrides, exactly as every ptbc

@@ -14,9 +14,9 @@ use anyhow::{Context, anyhow};
 use clap::Parser;
 use ptbc_common::clock::Clock;
 use ptbc_common::ipc::{
-    self, ClockPublisher, ConfigServer, ControlKind, ControlSubscriber, MetricsPublisher,
-    MetricsSample, PeerState, PortCounts, RunId, SleepBoard, SpinAdapt, TelemetrySubscriber,
-    Topology, WaitError, WaitStrategy, WakeListener, Waker,
+    self, ClockPublisher, ConfigServer, ControlKind, ControlSubscriber, Counter, Doorbell,
+    MetricsPublisher, MetricsSample, PeerState, PortCounts, RunId, SleepBoard, SpinAdapt,
+    TelemetrySubscriber, Topology, WaitError, WaitStrategy, WakeListener, Waker,
 };
 use ptbc_common::results::{Execution, ResultWriter, Status};
 use ptbc_common::runtime::{self, AgentBootstrap};
@@ -25,6 +25,7 @@ use ptbc_common::{AgentConfig, Scenario, signals};
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 #[derive(Debug, Parser)]
@@ -166,7 +167,12 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let need = ipc::estimate_fds(&PortCounts::coordinator(&topo));
     ipc::ensure_fd_limit(need)?;
     let node = ipc::create_node(run, ipc::COORDINATOR_NODE)?;
-    let ports = Ports::create(&node, run, &topo, &scenario)
+    let stall = stall_timeout_ms(args);
+    let mut max_reply = 0;
+    for i in 0..scenario.n_agents() {
+        max_reply = max_reply.max(ipc::encoded_len(&bootstrap(&scenario, &topo, i, stall))?);
+    }
+    let ports = Ports::create(&node, run, &topo, &scenario, max_reply)
         .context("creating the coordinator's services")?;
     let writer = ResultWriter::create(&args.out, &scenario, &clock)?;
     // Outside readers (examples/python/live_metrics.py) find the run id here while it runs.
@@ -258,8 +264,9 @@ struct Ports {
     agents: Vec<Waker>,
     metrics: MetricsPublisher,
     telemetry_len: usize,
-    /// One flag per waiter (agents 0..N−1, this coordinator at N): wake only who is blocking.
-    board: SleepBoard,
+    /// One flag per waiter (agents 0..N−1, this coordinator at N): wake only who is blocking;
+    /// and the publication counters that spare empty receives.
+    board: Arc<SleepBoard>,
     adapt: SpinAdapt,
 }
 
@@ -269,24 +276,36 @@ impl Ports {
         run: RunId,
         topo: &Topology,
         scenario: &Scenario,
+        max_reply: usize,
     ) -> anyhow::Result<Self> {
         let n = scenario.n_agents() as u32;
         let telemetry_len = 2 * scenario.m() + 5 * scenario.n();
+        let board = Arc::new(SleepBoard::create(run, n as usize + 1)?);
+        let bell = |slot: usize, which| {
+            Doorbell::new(board.clone(), slot, which)
+                .ok_or_else(|| anyhow!("sleep board has no slot {slot}"))
+        };
+        let mut telemetry = Vec::with_capacity(n as usize);
+        for i in 0..n {
+            let mut sub = TelemetrySubscriber::create(node, topo, i, telemetry_len)?;
+            sub.set_doorbell(bell(i as usize, Counter::Telemetry)?);
+            telemetry.push(sub);
+        }
+        let mut clock = ClockPublisher::create(node, topo)?;
+        clock.set_doorbell(bell(n as usize, Counter::Stream)?);
         Ok(Self {
-            server: ConfigServer::create(node, run, n, runtime::EXTRA_READERS)?,
+            server: ConfigServer::create(node, run, n, runtime::EXTRA_READERS, max_reply)?,
             control: ControlSubscriber::create(node, topo)?,
-            telemetry: (0..n)
-                .map(|i| TelemetrySubscriber::create(node, topo, i, telemetry_len))
-                .collect::<Result<_, _>>()?,
-            clock: ClockPublisher::create(node, topo)?,
+            telemetry,
+            clock,
             listener: WakeListener::for_coordinator(node, topo)?,
             agents: (0..n)
                 .map(|i| Waker::to_agent(node, topo, i))
                 .collect::<Result<_, _>>()?,
             metrics: MetricsPublisher::create(node, topo)?,
             telemetry_len,
-            board: SleepBoard::create(run, n as usize + 1)?,
-            adapt: SpinAdapt::default(),
+            board,
+            adapt: SpinAdapt::for_processes(n as usize + 1),
         })
     }
 }
@@ -381,6 +400,25 @@ fn process_state(pid: u32) -> Option<char> {
     stat.rsplit_once(')')?.1.trim_start().chars().next()
 }
 
+fn stall_timeout_ms(args: &Args) -> u64 {
+    (args.progress_timeout * 5000.0).max(20_000.0) as u64
+}
+
+/// What agent `agent` (0-based, checked by the config server) gets in the handshake.
+fn bootstrap(
+    scenario: &Scenario,
+    topo: &Topology,
+    agent: usize,
+    stall_timeout_ms: u64,
+) -> AgentBootstrap {
+    AgentBootstrap {
+        config: AgentConfig::from_scenario(scenario, agent),
+        topology: topo.clone(),
+        stall_timeout_ms,
+        coordinator_pid: std::process::id(),
+    }
+}
+
 impl Session<'_> {
     fn check_signal(&self) -> Result<(), Stop> {
         match signals::received() {
@@ -389,23 +427,20 @@ impl Session<'_> {
         }
     }
 
-    fn stall_timeout_ms(&self) -> u64 {
-        (self.args.progress_timeout * 5000.0).max(20_000.0) as u64
-    }
-
     /// Answers pending config requests: admits agents during start-up, and rejects every
     /// later hello (the id is taken, out of range, or of another run) with a reason the
     /// hand-started agent prints.
     fn answer_hellos(&mut self) -> Result<Vec<ipc::Admitted>, ipc::HandshakeError> {
         let scenario = self.scenario;
         let topo = self.topo;
-        let stall_timeout_ms = self.stall_timeout_ms();
+        let stall_timeout_ms = stall_timeout_ms(self.args);
         self.ports.server.poll(|hello| {
-            Ok(AgentBootstrap {
-                config: AgentConfig::from_scenario(scenario, hello.agent as usize),
-                topology: topo.clone(),
+            Ok(bootstrap(
+                scenario,
+                topo,
+                hello.agent as usize,
                 stall_timeout_ms,
-            })
+            ))
         })
     }
 

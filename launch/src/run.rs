@@ -189,7 +189,9 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
             .arg("--agent")
             .arg((i + 1).to_string())
             .arg("--agents")
-            .arg(n.to_string());
+            .arg(n.to_string())
+            .arg("--coordinator-pid")
+            .arg(pgid.to_string());
         common_args(&mut cmd, &net);
         // No parent-death signal here: should the launcher die, the coordinator (which gets
         // one) stops the agents in order; a signal of their own would make them abort first

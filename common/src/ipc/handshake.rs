@@ -20,7 +20,7 @@ use serde::de::DeserializeOwned;
 use super::messages::{ConfigReplyHeader, ControlKind, Hello};
 use super::run::{Node, RunId};
 use super::streams::{ControlSubscriber, StreamError, service_names};
-use super::topology::config_limits;
+use super::topology::{LATE_CONFIG_CLIENTS, config_limits};
 use super::wait::{WaitError, WaitStrategy};
 use super::wake::{WakeError, WakeListener};
 
@@ -92,6 +92,15 @@ pub enum HandshakeError {
         #[source]
         source: bincode::error::EncodeError,
     },
+    #[error(
+        "agent {agent}: the encoded config has {len} bytes, more than the {capacity} the config \
+         server was created for (pass the largest config's `encoded_len` to ConfigServer::create)"
+    )]
+    ReplyTooLarge {
+        agent: u32,
+        len: usize,
+        capacity: usize,
+    },
     #[error("agent {agent}: config from the coordinator could not be decoded: {source}")]
     Decode {
         agent: u32,
@@ -110,6 +119,11 @@ pub enum HandshakeError {
         /// The run's agent count when it can be read from the service.
         actual: Option<u32>,
     },
+    #[error(
+        "agent {agent}: the run's config service has no free slot (its agents and {late} late \
+         callers are connected); try again once other hand-started agents or tools have left"
+    )]
+    ConfigServiceFull { agent: u32, late: usize },
     #[error("agent {agent}: gave up waiting for the config: {reason}")]
     GaveUp { agent: u32, reason: String },
     #[error("agents {missing:?} not ready after {waited:?}")]
@@ -164,6 +178,19 @@ fn bincode_config() -> bincode::config::Configuration {
     bincode::config::standard()
 }
 
+/// Bytes of `config` on the wire: the server's reply capacity must cover the largest one.
+pub fn encoded_len<T: Serialize>(config: &T) -> Result<usize, HandshakeError> {
+    bincode::serde::encode_to_vec(config, bincode_config())
+        .map(|b| b.len())
+        .map_err(|source| HandshakeError::Encode {
+            agent: u32::MAX,
+            source,
+        })
+}
+
+/// Room for a rejection's reason (they are one sentence).
+const MIN_REPLY_CAPACITY: usize = 1024;
+
 type ConfigFactory = iceoryx2::service::port_factory::request_response::PortFactory<
     ipc::Service,
     Hello,
@@ -198,23 +225,32 @@ pub struct ConfigServer {
     run: RunId,
     n_agents: u32,
     port: Server<ipc::Service, Hello, (), [u8], ConfigReplyHeader>,
+    /// Largest reply the static response segment holds.
+    capacity: usize,
     taken: HashMap<u32, u32>,
 }
 
 impl ConfigServer {
     /// `extra` reserves client slots for outside tools; agents must pass the same value to
     /// [`request_config`] (use [`crate::ipc::Topology::extra_readers`]).
+    ///
+    /// `max_reply_len` is the largest config's [`encoded_len`]. The reply segment is static (one
+    /// segment of exactly that size): with a growing segment iceoryx2 0.10 keeps bookkeeping
+    /// for every possible reallocation, and tearing down a client's connection walks all of it
+    /// (tens of ms each at N = 100).
     pub fn create(
         node: &Node,
         run: RunId,
         n_agents: u32,
         extra: u32,
+        max_reply_len: usize,
     ) -> Result<Self, HandshakeError> {
         let factory = open_config(node, n_agents, extra)?;
+        let capacity = max_reply_len.max(MIN_REPLY_CAPACITY);
         let port = factory
             .server_builder()
-            .initial_max_slice_len(4096)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .initial_max_slice_len(capacity)
+            .allocation_strategy(AllocationStrategy::Static)
             .set_request_degradation_handler(|_, _| DegradationAction::DegradeAndFail)
             .set_response_degradation_handler(|_, _| DegradationAction::DegradeAndFail)
             .create()
@@ -223,6 +259,7 @@ impl ConfigServer {
             run,
             n_agents,
             port,
+            capacity,
             taken: HashMap::new(),
         })
     }
@@ -267,10 +304,24 @@ impl ConfigServer {
                             source,
                         },
                     )?;
+                    if bytes.len() > self.capacity {
+                        return Err(HandshakeError::ReplyTooLarge {
+                            agent: hello.agent,
+                            len: bytes.len(),
+                            capacity: self.capacity,
+                        });
+                    }
                     (0, bytes)
                 }
-                Err((reason, msg)) => {
+                Err((reason, mut msg)) => {
                     tracing::warn!(agent = hello.agent, pid = hello.pid, ?reason, "{msg}");
+                    if msg.len() > self.capacity {
+                        let mut end = self.capacity;
+                        while !msg.is_char_boundary(end) {
+                            end -= 1;
+                        }
+                        msg.truncate(end);
+                    }
                     (reason as u32, msg.into_bytes())
                 }
             };
@@ -358,8 +409,18 @@ pub fn request_config<T: DeserializeOwned>(
     agent: u32,
     timeout: Duration,
 ) -> Result<T, HandshakeError> {
-    request_config_checked(node, run, n_agents, extra, agent, timeout, || None)
+    request_config_checked(node, run, n_agents, extra, agent, timeout, || None).map(|(c, _)| c)
 }
+
+/// The config client of an admitted agent. Keep it for the life of the process: when a client
+/// goes away, iceoryx2 0.10's server tears down its connection on the next `receive`, which
+/// scans the whole response segment — at N = 100 agents dropping their clients right after
+/// the handshake this was most of the coordinator's start-up time.
+pub struct ConfigLease {
+    _client: ConfigClient,
+}
+
+type ConfigClient = Client<ipc::Service, Hello, (), [u8], ConfigReplyHeader>;
 
 /// [`request_config`] that also asks `give_up` every [`GIVE_UP_CHECK`] whether to stop waiting
 /// (e.g. because the coordinator's node died); `Some(reason)` ends the wait with
@@ -372,7 +433,7 @@ pub fn request_config_checked<T: DeserializeOwned>(
     agent: u32,
     timeout: Duration,
     give_up: impl FnMut() -> Option<String>,
-) -> Result<T, HandshakeError> {
+) -> Result<(T, ConfigLease), HandshakeError> {
     let hello = Hello {
         run_id: run.as_u64(),
         agent,
@@ -393,7 +454,7 @@ pub fn request_config_with<T: DeserializeOwned>(
     hello: Hello,
     timeout: Duration,
 ) -> Result<T, HandshakeError> {
-    request_config_inner(node, n_agents, extra, hello, timeout, || None)
+    request_config_inner(node, n_agents, extra, hello, timeout, || None).map(|(c, _)| c)
 }
 
 fn request_config_inner<T: DeserializeOwned>(
@@ -403,7 +464,7 @@ fn request_config_inner<T: DeserializeOwned>(
     hello: Hello,
     timeout: Duration,
     mut give_up: impl FnMut() -> Option<String>,
-) -> Result<T, HandshakeError> {
+) -> Result<(T, ConfigLease), HandshakeError> {
     use iceoryx2::prelude::PortFactory as _;
     use iceoryx2::service::builder::request_response::{
         RequestResponseOpenError as Open, RequestResponseOpenOrCreateError as OpenOrCreate,
@@ -430,6 +491,19 @@ fn request_config_inner<T: DeserializeOwned>(
                 actual: None,
             });
         }
+        Err(HandshakeError::OpenService { source, .. })
+            if matches!(
+                source.downcast_ref::<OpenOrCreate>(),
+                Some(OpenOrCreate::RequestResponseOpenError(
+                    Open::ExceedsMaxNumberOfNodes
+                ))
+            ) =>
+        {
+            return Err(HandshakeError::ConfigServiceFull {
+                agent,
+                late: LATE_CONFIG_CLIENTS,
+            });
+        }
         other => other?,
     };
     let expected_clients = config_limits(n_agents, extra).max_clients;
@@ -437,15 +511,29 @@ fn request_config_inner<T: DeserializeOwned>(
     if actual_clients != expected_clients {
         return Err(HandshakeError::AgentCountMismatch {
             requested: n_agents,
-            actual: u32::try_from(actual_clients.saturating_sub(extra as usize)).ok(),
+            actual: u32::try_from(
+                actual_clients.saturating_sub(extra as usize + LATE_CONFIG_CLIENTS),
+            )
+            .ok(),
         });
     }
-    let client: Client<ipc::Service, Hello, (), [u8], ConfigReplyHeader> = factory
+    let client: ConfigClient = match factory
         .client_builder()
         .set_request_degradation_handler(|_, _| DegradationAction::DegradeAndFail)
         .set_response_degradation_handler(|_, _| DegradationAction::DegradeAndFail)
         .create()
-        .map_err(port_err("client"))?;
+    {
+        Ok(c) => c,
+        Err(
+            iceoryx2::service::port_factory::client::ClientCreateError::ExceedsMaxSupportedClients,
+        ) => {
+            return Err(HandshakeError::ConfigServiceFull {
+                agent,
+                late: LATE_CONFIG_CLIENTS,
+            });
+        }
+        Err(e) => return Err(port_err("client")(e)),
+    };
     let mut server_seen = false;
     loop {
         let pending = client
@@ -475,7 +563,9 @@ fn request_config_inner<T: DeserializeOwned>(
                         trailing: bytes.len() - used,
                     });
                 }
-                return Ok(config);
+                drop(response);
+                drop(pending);
+                return Ok((config, ConfigLease { _client: client }));
             }
             let now = Instant::now();
             if now >= next_check {

@@ -36,7 +36,7 @@
 //! | `agent/<i>/telemetry` | pub/sub | agent i                     | coordinator (+X)                | slice of `f64` (type name `f64`, 8, 8), length m     | `ptbc::TelemetryHeader`, 24, 8                   | pub 1, sub 1+X, nodes 2+X, buffer W+2                     |
 //! | `metrics`             | pub/sub | coordinator                 | outside readers (up to 1+X)     | `ptbc::MetricsSample`, 56, 8 (fixed size)            | `ptbc::SeqHeader`, 8, 8                          | pub 1, sub 1+X, nodes 2+X, buffer 64, lossy by contract   |
 //! | `control`             | pub/sub | agents, outside tools (X)   | coordinator (+X)                | `ptbc::ControlMsg`, 24, 8 (fixed size)               | `ptbc::SeqHeader`, 8, 8                          | pub N+X, sub 1+X, nodes N+1+2X, buffer 8                  |
-//! | `config`              | req/resp| agents (client) send `ptbc::Hello`, 16, 8 | coordinator (server) answers | response: slice of `u8` (`u8`, 1, 1): bincode config or UTF-8 reason | request header none; response header `ptbc::ConfigReplyHeader`, 8, 4 | servers 1, clients N+X, nodes N+1+X, 2 active requests/client |
+//! | `config`              | req/resp| agents (client) send `ptbc::Hello`, 16, 8 | coordinator (server) answers | response: slice of `u8` (`u8`, 1, 1): bincode config or UTF-8 reason | request header none; response header `ptbc::ConfigReplyHeader`, 8, 4 | servers 1, clients N+X+8, nodes N+1+X+8 (agents keep their client for the run; 8 for late callers), 2 active requests/client |
 //! | `agent/<i>/wake`      | event   | coordinator, neighbours of i (+X) | agent i                    | event ids: 0 data, 1 notifier dead, 2 notifier dropped |                                               | notifiers deg(i)+1+X, listeners 1, nodes deg(i)+2+X       |
 //! | `coordinator/wake`    | event   | all agents (+X)             | coordinator                     | event ids as above                                   |                                                  | notifiers N+X, listeners 1, nodes N+1+X                   |
 //!
@@ -102,8 +102,8 @@ pub use cleanup::{
 };
 pub use fds::{FdLimit, FdLimitError, PortCounts, ensure_fd_limit, estimate_fds, open_fd_count};
 pub use handshake::{
-    Admitted, ConfigServer, GIVE_UP_CHECK, HandshakeError, ReadyAgent, RejectReason,
-    request_config, request_config_checked, request_config_with, wait_all_ready,
+    Admitted, ConfigLease, ConfigServer, GIVE_UP_CHECK, HandshakeError, ReadyAgent, RejectReason,
+    encoded_len, request_config, request_config_checked, request_config_with, wait_all_ready,
 };
 pub use liveness::{
     DeadNodeCleanup, LivenessError, NodeInfo, PeerState, cleanup_dead_nodes, list_nodes, peer_state,
@@ -116,7 +116,9 @@ pub use run::{
     COORDINATOR_NODE, Node, RunError, RunId, RunIdParseError, agent_node_name, create_node,
     init_iceoryx2_logging, run_config,
 };
-pub use sleepers::{SleepBoard, SleepBoardError, announce_awake, announce_sleep, is_sleeping};
+pub use sleepers::{
+    Counter, Doorbell, SleepBoard, SleepBoardError, announce_awake, announce_sleep, is_sleeping,
+};
 pub use streams::{
     ClockPublisher, ClockSubscriber, ControlPublisher, ControlSubscriber, MetricsPublisher,
     MetricsSubscriber, ReceivedControl, StreamError, TelemetryPublisher, TelemetrySubscriber,

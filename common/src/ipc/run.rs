@@ -148,6 +148,14 @@ pub fn run_config(run: RunId) -> Result<Config, RunError> {
     // Start-up of large runs opens many services at once; the 1 s default was measured to be
     // tight at N = 100 on two cores.
     cfg.global.creation_timeout = Duration::from_secs(5);
+    // iceoryx2 scans for dead nodes whenever a node is created or dropped and whenever a
+    // service is opened; each scan reads every node's details file, so N agents opening ~13
+    // services each cost O(N²) file reads (most of the start-up at N = 100). A run's prefix is
+    // fresh, so there is nothing to find at start-up; dead peers are cleaned where a death is
+    // suspected (`cleanup_dead_nodes`), and `ptbc run`/`ptbc clean` remove the run's files.
+    cfg.global.node.cleanup_dead_nodes_on_creation = false;
+    cfg.global.node.cleanup_dead_nodes_on_destruction = false;
+    cfg.global.service.cleanup_dead_nodes_on_open = false;
     Ok(cfg)
 }
 

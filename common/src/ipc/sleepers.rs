@@ -8,9 +8,22 @@
 //! fences sequentially consistent at least one side sees the other's write, so either the waiter
 //! finds the data or the notifier sees the flag and notifies (events are kept until the next
 //! wait, so a notification that lands before the waiter blocks is not lost).
+//!
+//! Each slot also holds its owner's publication counters ([`Counter`], used through
+//! [`Doorbell`]): how many samples it has sent on its x̂ and telemetry streams (the
+//! coordinator's slot: clock entries). A polling reader compares the counter with the samples
+//! it has taken and calls iceoryx2's `receive` only when something is there; an empty
+//! `receive` costs far more than one shared load, and a waiter polls many times per round.
+//! The data itself still travels on the iceoryx2 streams; a reader without a doorbell (an
+//! outside tool) just receives.
+//!
+//! Slot layout (64 bytes, one cache line, written only by the slot's owner):
+//! offset 0 `u32` sleep flag, offset 8 `u64` [`Counter::Stream`], offset 16 `u64`
+//! [`Counter::Telemetry`].
 
 use std::ffi::CString;
-use std::sync::atomic::{AtomicU32, Ordering, fence};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering, fence};
 
 use super::run::RunId;
 
@@ -145,6 +158,81 @@ impl SleepBoard {
     }
 }
 
+/// A publication counter in a board slot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Counter {
+    /// Agent slots: x̂ samples sent; the coordinator's slot: clock entries sent.
+    Stream = 1,
+    /// Agent slots: telemetry samples sent.
+    Telemetry = 2,
+}
+
+impl SleepBoard {
+    /// Counter `which` of slot `i`.
+    pub fn counter(&self, i: usize, which: Counter) -> Option<&AtomicU64> {
+        (i < self.slots).then(|| {
+            // SAFETY: offsets 8 and 16 are inside the 64-byte slot and 8-byte aligned; the
+            // memory is shared only via atomics.
+            unsafe {
+                &*self
+                    .base
+                    .add(i * SLOT_BYTES + 8 * which as usize)
+                    .cast::<AtomicU64>()
+            }
+        })
+    }
+}
+
+/// One stream's publication counter, as held by its publisher and by each of its readers.
+#[derive(Clone)]
+pub struct Doorbell {
+    board: Arc<SleepBoard>,
+    slot: usize,
+    which: Counter,
+}
+
+impl std::fmt::Debug for Doorbell {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "Doorbell({}, slot {}, {:?})",
+            self.board.name, self.slot, self.which
+        )
+    }
+}
+
+impl Doorbell {
+    /// `None` if `slot` is not on the board.
+    pub fn new(board: Arc<SleepBoard>, slot: usize, which: Counter) -> Option<Self> {
+        board.counter(slot, which)?;
+        Some(Self { board, slot, which })
+    }
+
+    fn cell(&self) -> &AtomicU64 {
+        // In range: checked in `new`, and the board's size never changes.
+        let base = self.board.base;
+        // SAFETY: as in `SleepBoard::counter`.
+        unsafe {
+            &*base
+                .add(self.slot * SLOT_BYTES + 8 * self.which as usize)
+                .cast::<AtomicU64>()
+        }
+    }
+
+    /// Publisher, after each send: `sent` samples are out. Release: a reader that sees the
+    /// count also sees the sample in the iceoryx2 queue.
+    #[inline]
+    pub fn ring(&self, sent: u64) {
+        self.cell().store(sent, Ordering::Release);
+    }
+
+    /// Reader: has sample number `next` (0-based) been sent?
+    #[inline]
+    pub fn rung(&self, next: u64) -> bool {
+        self.cell().load(Ordering::Acquire) > next
+    }
+}
+
 impl Drop for SleepBoard {
     fn drop(&mut self) {
         // SAFETY: unmapping our own mapping; the creator also removes the name.
@@ -197,6 +285,22 @@ mod tests {
         announce_awake(b.flag(2).unwrap());
         assert!(!is_sleeping(a.flag(2).unwrap()));
         assert!(a.flag(3).is_none());
+        let a = Arc::new(a);
+        let ring = Doorbell::new(a.clone(), 1, Counter::Stream).unwrap();
+        let b = Arc::new(b);
+        let reader = Doorbell::new(b.clone(), 1, Counter::Stream).unwrap();
+        let other = Doorbell::new(b.clone(), 1, Counter::Telemetry).unwrap();
+        assert!(!reader.rung(0));
+        ring.ring(1);
+        assert!(reader.rung(0) && !reader.rung(1));
+        assert!(!other.rung(0), "counters of a slot are separate");
+        assert!(
+            !is_sleeping(b.flag(1).unwrap()),
+            "counters do not touch the flag"
+        );
+        assert!(Doorbell::new(b.clone(), 3, Counter::Stream).is_none());
+        drop((ring, reader, other));
+        let (a, b) = (Arc::into_inner(a).unwrap(), Arc::into_inner(b).unwrap());
         let path = format!("/dev/shm/{}sleepers", run.prefix());
         assert!(std::path::Path::new(&path).exists());
         drop(b);

@@ -27,6 +27,7 @@ use super::messages::{
     ClockEntry, ControlKind, ControlMsg, MetricsSample, SeqHeader, TelemetryHeader, XhatHeader,
 };
 use super::run::Node;
+use super::sleepers::Doorbell;
 use super::topology::{PubSubLimits, Topology};
 
 /// Names of the services inside a run's namespace.
@@ -214,6 +215,7 @@ struct FixedPub<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> {
     factory: PubSubFactory<ipc::Service, T, SeqHeader>,
     port: Publisher<ipc::Service, T, SeqHeader>,
     seq: u64,
+    doorbell: Option<Doorbell>,
 }
 
 impl<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> FixedPub<T> {
@@ -231,6 +233,7 @@ impl<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> FixedPub<T> {
             factory,
             port,
             seq: 0,
+            doorbell: None,
         })
     }
 
@@ -251,6 +254,9 @@ impl<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> FixedPub<T> {
                 source,
             })?;
         self.seq += 1;
+        if let Some(d) = &self.doorbell {
+            d.ring(self.seq);
+        }
         Ok(delivered)
     }
 
@@ -308,6 +314,12 @@ impl ClockPublisher {
         self.0.publish(*entry)
     }
 
+    /// Counts every entry on `doorbell` (the coordinator's [`super::Counter::Stream`]).
+    pub fn set_doorbell(&mut self, doorbell: Doorbell) {
+        doorbell.ring(self.0.seq);
+        self.0.doorbell = Some(doorbell);
+    }
+
     pub fn subscriber_count(&self) -> usize {
         self.0.subscriber_count()
     }
@@ -317,6 +329,7 @@ impl ClockPublisher {
 pub struct ClockSubscriber {
     port: FixedSub<ClockEntry>,
     seq: SeqTracker,
+    doorbell: Option<Doorbell>,
 }
 
 impl ClockSubscriber {
@@ -324,11 +337,22 @@ impl ClockSubscriber {
         Ok(Self {
             port: FixedSub::new(node, service_names::CLOCK, topology.clock_limits())?,
             seq: SeqTracker::default(),
+            doorbell: None,
         })
+    }
+
+    /// Looks at `doorbell` (the clock publisher's) before receiving.
+    pub fn set_doorbell(&mut self, doorbell: Doorbell) {
+        self.doorbell = Some(doorbell);
     }
 
     /// The next clock entry, if one is pending.
     pub fn try_next(&mut self) -> Result<Option<ClockEntry>, StreamError> {
+        if let Some(d) = &self.doorbell
+            && !d.rung(self.seq.next)
+        {
+            return Ok(None);
+        }
         match self.port.next_raw()? {
             None => Ok(None),
             Some((seq, _, entry)) => {
@@ -573,6 +597,7 @@ pub struct XhatPublisher {
     agent: u32,
     len: usize,
     seq: u64,
+    doorbell: Option<Doorbell>,
 }
 
 impl XhatPublisher {
@@ -593,7 +618,14 @@ impl XhatPublisher {
             agent,
             len,
             seq: 0,
+            doorbell: None,
         })
+    }
+
+    /// Counts every estimate on `doorbell` (this agent's [`super::Counter::Stream`]).
+    pub fn set_doorbell(&mut self, doorbell: Doorbell) {
+        doorbell.ring(self.seq);
+        self.doorbell = Some(doorbell);
     }
 
     /// Publishes the estimate for (step, stage); returns the number of readers reached.
@@ -607,6 +639,9 @@ impl XhatPublisher {
         };
         let delivered = send_slice(&self.port, &self.service, header, values)?;
         self.seq += 1;
+        if let Some(d) = &self.doorbell {
+            d.ring(self.seq);
+        }
         Ok(delivered)
     }
 
@@ -615,14 +650,84 @@ impl XhatPublisher {
     }
 }
 
-/// A reader of `agent/<j>/xhat`.
-pub struct XhatSubscriber {
+/// Headers of the per-agent slice streams: a sequence number and the sending agent.
+trait AgentStamped: Debug + ZeroCopySend + Default + Copy + 'static {
+    fn seq(&self) -> u64;
+    fn agent(&self) -> u32;
+}
+
+impl AgentStamped for XhatHeader {
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn agent(&self) -> u32 {
+        self.agent
+    }
+}
+
+impl AgentStamped for TelemetryHeader {
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn agent(&self) -> u32 {
+        self.agent
+    }
+}
+
+/// Reader of one agent's fixed-length slice stream: checks length, sequence and sender.
+struct SliceReader<H: AgentStamped> {
     service: String,
-    port: Subscriber<ipc::Service, [f64], XhatHeader>,
+    port: Subscriber<ipc::Service, [f64], H>,
     agent: u32,
     len: usize,
     seq: SeqTracker,
+    doorbell: Option<Doorbell>,
 }
+
+impl<H: AgentStamped> SliceReader<H> {
+    fn create(
+        node: &Node,
+        service: String,
+        limits: PubSubLimits,
+        agent: u32,
+        len: usize,
+    ) -> Result<Self, StreamError> {
+        let factory = open_slice::<H>(node, &service, limits)?;
+        let port = slice_subscriber(&factory, &service, limits)?;
+        Ok(Self {
+            service,
+            port,
+            agent,
+            len,
+            seq: SeqTracker::default(),
+            doorbell: None,
+        })
+    }
+
+    fn try_next_into(&mut self, out: &mut [f64]) -> Result<Option<H>, StreamError> {
+        check_len(&self.service, self.len, out.len())?;
+        if let Some(d) = &self.doorbell
+            && !d.rung(self.seq.next)
+        {
+            return Ok(None);
+        }
+        let Some(header) = receive_slice(&self.port, &self.service, out)? else {
+            return Ok(None);
+        };
+        self.seq.check(&self.service, header.seq())?;
+        if header.agent() != self.agent {
+            return Err(StreamError::WrongSender {
+                service: self.service.clone(),
+                expected: self.agent,
+                got: header.agent(),
+            });
+        }
+        Ok(Some(header))
+    }
+}
+
+/// A reader of `agent/<j>/xhat`.
+pub struct XhatSubscriber(SliceReader<XhatHeader>);
 
 impl XhatSubscriber {
     /// Reads the estimate of agent `of_agent`.
@@ -634,37 +739,22 @@ impl XhatSubscriber {
     ) -> Result<Self, StreamError> {
         let service = service_names::agent_xhat(of_agent);
         let limits = topology.xhat_limits(of_agent);
-        let factory = open_slice::<XhatHeader>(node, &service, limits)?;
-        let port = slice_subscriber(&factory, &service, limits)?;
-        Ok(Self {
-            service,
-            port,
-            agent: of_agent,
-            len,
-            seq: SeqTracker::default(),
-        })
+        SliceReader::create(node, service, limits, of_agent, len).map(Self)
     }
 
     pub fn agent(&self) -> u32 {
-        self.agent
+        self.0.agent
+    }
+
+    /// Looks at `doorbell` (agent `of_agent`'s [`super::Counter::Stream`]) before receiving.
+    pub fn set_doorbell(&mut self, doorbell: Doorbell) {
+        self.0.doorbell = Some(doorbell);
     }
 
     /// Takes the oldest pending estimate (one sample only: a neighbour may already be one stage
     /// ahead) and copies it into `out`, which must have the stream's length.
     pub fn try_next_into(&mut self, out: &mut [f64]) -> Result<Option<XhatHeader>, StreamError> {
-        check_len(&self.service, self.len, out.len())?;
-        let Some(header) = receive_slice(&self.port, &self.service, out)? else {
-            return Ok(None);
-        };
-        self.seq.check(&self.service, header.seq)?;
-        if header.agent != self.agent {
-            return Err(StreamError::WrongSender {
-                service: self.service.clone(),
-                expected: self.agent,
-                got: header.agent,
-            });
-        }
-        Ok(Some(header))
+        self.0.try_next_into(out)
     }
 }
 
@@ -675,6 +765,7 @@ pub struct TelemetryPublisher {
     agent: u32,
     len: usize,
     seq: u64,
+    doorbell: Option<Doorbell>,
 }
 
 impl TelemetryPublisher {
@@ -693,7 +784,14 @@ impl TelemetryPublisher {
             agent,
             len,
             seq: 0,
+            doorbell: None,
         })
+    }
+
+    /// Counts every sample on `doorbell` (this agent's [`super::Counter::Telemetry`]).
+    pub fn set_doorbell(&mut self, doorbell: Doorbell) {
+        doorbell.ring(self.seq);
+        self.doorbell = Some(doorbell);
     }
 
     pub fn publish(
@@ -711,18 +809,15 @@ impl TelemetryPublisher {
         };
         let delivered = send_slice(&self.port, &self.service, header, values)?;
         self.seq += 1;
+        if let Some(d) = &self.doorbell {
+            d.ring(self.seq);
+        }
         Ok(delivered)
     }
 }
 
 /// The coordinator's reader of `agent/<i>/telemetry`.
-pub struct TelemetrySubscriber {
-    service: String,
-    port: Subscriber<ipc::Service, [f64], TelemetryHeader>,
-    agent: u32,
-    len: usize,
-    seq: SeqTracker,
-}
+pub struct TelemetrySubscriber(SliceReader<TelemetryHeader>);
 
 impl TelemetrySubscriber {
     pub fn create(
@@ -732,38 +827,22 @@ impl TelemetrySubscriber {
         len: usize,
     ) -> Result<Self, StreamError> {
         let service = service_names::agent_telemetry(of_agent);
-        let limits = topology.telemetry_limits();
-        let factory = open_slice::<TelemetryHeader>(node, &service, limits)?;
-        let port = slice_subscriber(&factory, &service, limits)?;
-        Ok(Self {
-            service,
-            port,
-            agent: of_agent,
-            len,
-            seq: SeqTracker::default(),
-        })
+        SliceReader::create(node, service, topology.telemetry_limits(), of_agent, len).map(Self)
     }
 
     pub fn agent(&self) -> u32 {
-        self.agent
+        self.0.agent
+    }
+
+    /// Looks at `doorbell` (agent `of_agent`'s [`super::Counter::Telemetry`]) before receiving.
+    pub fn set_doorbell(&mut self, doorbell: Doorbell) {
+        self.0.doorbell = Some(doorbell);
     }
 
     pub fn try_next_into(
         &mut self,
         out: &mut [f64],
     ) -> Result<Option<TelemetryHeader>, StreamError> {
-        check_len(&self.service, self.len, out.len())?;
-        let Some(header) = receive_slice(&self.port, &self.service, out)? else {
-            return Ok(None);
-        };
-        self.seq.check(&self.service, header.seq)?;
-        if header.agent != self.agent {
-            return Err(StreamError::WrongSender {
-                service: self.service.clone(),
-                expected: self.agent,
-                got: header.agent,
-            });
-        }
-        Ok(Some(header))
+        self.0.try_next_into(out)
     }
 }

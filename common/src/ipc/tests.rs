@@ -366,7 +366,7 @@ fn config_handshake() -> TestResult {
     let n = 3;
     let topo = Topology::ring(n, 4)?;
     let node = create_node(run, COORDINATOR_NODE)?;
-    let mut server = ConfigServer::create(&node, run, n, topo.extra_readers())?;
+    let mut server = ConfigServer::create(&node, run, n, topo.extra_readers(), 4096)?;
     let make = |agent: u32| AgentConfig {
         name: format!("agent {agent}"),
         gains: vec![0.5, agent as f64],
@@ -664,7 +664,7 @@ fn child_process_agent() -> TestResult {
     let run = RunId::random();
     let topo = Topology::ring(1, 4)?;
     let node = create_node(run, COORDINATOR_NODE)?;
-    let mut server = ConfigServer::create(&node, run, 1, topo.extra_readers())?;
+    let mut server = ConfigServer::create(&node, run, 1, topo.extra_readers(), 4096)?;
     let mut control = ControlSubscriber::create(&node, &topo)?;
     let listener = WakeListener::for_coordinator(&node, &topo)?;
 

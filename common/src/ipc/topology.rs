@@ -241,11 +241,16 @@ impl Topology {
 
 /// Limits of `config` depend on N only: agents know N from their command line before they have
 /// a topology.
+/// Config clients beyond the N agents and the extra readers: agents keep their config client
+/// for the whole run (see `ConfigLease`), so hand-started agents and tools asking later need
+/// slots of their own to be told why they are turned away.
+pub(crate) const LATE_CONFIG_CLIENTS: usize = 8;
+
 pub(crate) fn config_limits(n_agents: u32, extra: u32) -> ReqRespLimits {
     let (n, x) = (n_agents as usize, extra as usize);
     ReqRespLimits {
-        max_clients: n + x,
-        max_nodes: n + 1 + x,
+        max_clients: n + x + LATE_CONFIG_CLIENTS,
+        max_nodes: n + 1 + x + LATE_CONFIG_CLIENTS,
     }
 }
 

@@ -62,53 +62,166 @@ pub enum WaitError<E: std::error::Error + 'static> {
     Wake(#[from] WakeError),
 }
 
-/// Adapts the polling phase to how productive it is. On a quiet machine a neighbour answers
-/// within the spin budget and polling saves a kernel wake-up per hop; when other work loads the
-/// cores (or more processes than cores wait), the peer is not scheduled during the budget, the
-/// spin is pure loss, and blocking at once is faster. So: over each window of waits that needed
-/// to wait at all, if fewer than a quarter were answered while polling, polling is switched off
-/// for the next [`SpinAdapt::OFF_WAITS`] waits, then tried again.
-#[derive(Debug, Clone, Default)]
+/// A single `yield_now` that takes longer than this means the core went to a process that does
+/// not give it back (a CPU hog, a build) for a scheduler slice (measured here: 1–6 ms with two
+/// busy loops on two cores). Cooperating ptbc processes each hand the core on after a poll or
+/// a stage (up to ~50 µs at N = 100, with publishes and the coordinator's row writing), so the
+/// bound grows with how many share a core ([`SpinAdapt::for_processes`]).
+pub const LONG_YIELD: Duration = Duration::from_millis(1);
+
+/// Upper bound of one cooperating process' turn on a core, for [`SpinAdapt::for_processes`].
+const TURN: Duration = Duration::from_micros(50);
+
+/// Adapts the polling phase of [`WaitStrategy::SpinThenBlock`] to what it buys.
+///
+/// * **Budget.** Polling pays off when the data comes while polling; how long that takes grows
+///   with the number of processes sharing the cores (at N = 50 on two cores a round takes
+///   ~150 µs when everyone polls). So the budget follows the typical wait (an average over
+///   recent waits that had to wait): four times it, at least the configured spin, at most
+///   [`SpinAdapt::CAP_FACTOR`] times it. When the typical wait is longer than that cap (a slow
+///   agent, a paced clock) the budget drops back to the configured spin, so idle waiting
+///   costs little CPU.
+/// * **Fallback.** When other work loads the cores, a yield hands the core to a process that
+///   keeps it for a whole slice ([`LONG_YIELD`]); polling then only delays the peers, and
+///   blocking (whose wake-ups preempt such processes) is faster. A wait that sees a long
+///   yield blocks at once; once an eighth of a window of 32 polled waits saw one, or a window
+///   ends with fewer than a quarter answered while polling, polling is switched off for
+///   [`SpinAdapt::OFF_WAITS`] waits, doubling with every failed retry (measured with two busy
+///   loops beside N = 10: fixed pauses left spin-block at 40 % of `block`, doubling at 85–90 %).
+///   The first two windows give no verdict: page faults and cold caches at the start of a run
+///   look like contention.
+#[derive(Debug, Clone)]
 pub struct SpinAdapt {
+    /// A yield longer than this counts as disturbed.
+    long_yield: Duration,
     window: u32,
     hits: u32,
+    disturbed: u32,
     off_for: u32,
+    backoff: u32,
+    /// Polled waits so far.
+    polled: u64,
+    /// Average time until the data came, over waits that had to wait (exponential, 1/16);
+    /// `None` until the first budget is asked for.
+    typical: Option<Duration>,
+    /// Largest budget, as of the last [`Self::budget`].
+    cap: Duration,
     /// Waits answered while polling / waits that had to block, since creation.
     pub spin_hits: u64,
     pub blocked: u64,
+    /// Times polling was switched off.
+    pub fallbacks: u64,
+    /// Polled waits that saw a long yield.
+    pub disturbed_waits: u64,
+}
+
+impl Default for SpinAdapt {
+    fn default() -> Self {
+        Self::for_processes(1)
+    }
 }
 
 impl SpinAdapt {
-    const WINDOW: u32 = 32;
-    pub const OFF_WAITS: u32 = 512;
-
-    fn budget(&mut self, configured: Duration) -> Duration {
-        if self.off_for > 0 {
-            self.off_for -= 1;
-            Duration::ZERO
-        } else {
-            configured
+    /// For a waiter among `processes` cooperating processes (a run's agents and coordinator)
+    /// on this machine's cores.
+    pub fn for_processes(processes: usize) -> Self {
+        let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+        let per_core = u32::try_from(processes.div_ceil(cores)).unwrap_or(u32::MAX);
+        Self {
+            long_yield: LONG_YIELD.max(TURN.saturating_mul(per_core)),
+            window: 0,
+            hits: 0,
+            disturbed: 0,
+            off_for: 0,
+            backoff: 0,
+            polled: 0,
+            typical: None,
+            cap: Duration::ZERO,
+            spin_hits: 0,
+            blocked: 0,
+            fallbacks: 0,
+            disturbed_waits: 0,
         }
     }
 
-    fn record(&mut self, polled: bool, hit: bool) {
+    const WINDOW: u32 = 32;
+    /// Polling pauses for this many waits after a failed window, doubling up to
+    /// `OFF_WAITS << MAX_BACKOFF` while probes keep failing.
+    pub const OFF_WAITS: u32 = 512;
+    const MAX_BACKOFF: u32 = 6;
+    /// Polled waits before the first verdict: the first steps of a run see page faults and
+    /// cold caches in every process, which look like contention.
+    const WARM_UP: u64 = 2 * Self::WINDOW as u64;
+    /// Largest budget, in multiples of the configured spin.
+    pub const CAP_FACTOR: u32 = 16;
+
+    /// The poll budget of the next wait.
+    pub fn budget(&mut self, configured: Duration) -> Duration {
+        if self.off_for > 0 {
+            self.off_for -= 1;
+            return Duration::ZERO;
+        }
+        let cap = configured * Self::CAP_FACTOR;
+        self.cap = cap;
+        // Optimistic start (the full budget): starting low would see the slow, mostly
+        // blocking regime of a large N and switch polling off before it could pay.
+        let typical = *self.typical.get_or_insert(cap / 4);
+        if typical > cap {
+            configured
+        } else {
+            (typical * 4).clamp(configured, cap)
+        }
+    }
+
+    /// One wait that had to wait: `polled` whether it polled at all, `hit` whether the data came
+    /// while polling, `waited` how long until the data came (or the wait gave up), `disturbed`
+    /// whether a yield took longer than the long-yield bound.
+    fn record(&mut self, polled: bool, hit: bool, waited: Duration, disturbed: bool) {
         if hit {
             self.spin_hits += 1;
         } else {
             self.blocked += 1;
+        }
+        // Exponential average; one long wait (the start barrier, a stall) counts as twice the
+        // cap, so only lasting long waits push the budget back to the configured spin.
+        if let Some(typical) = self.typical.as_mut() {
+            let waited = waited.min(self.cap * 2);
+            *typical = if waited > *typical {
+                *typical + (waited - *typical) / 16
+            } else {
+                *typical - (*typical - waited) / 16
+            };
         }
         if !polled {
             return;
         }
         self.window += 1;
         self.hits += u32::from(hit);
-        if self.window >= Self::WINDOW {
-            if self.hits * 4 < self.window {
-                self.off_for = Self::OFF_WAITS;
+        self.disturbed += u32::from(disturbed);
+        self.disturbed_waits += u64::from(disturbed);
+        // Contention shows within a few waits; each polled wait under it costs milliseconds.
+        let contended = self.disturbed * 8 >= Self::WINDOW && self.polled > Self::WARM_UP;
+        self.polled += 1;
+        if contended || self.window >= Self::WINDOW {
+            let warm = self.polled > Self::WARM_UP;
+            if contended || (warm && self.hits * 4 < self.window) {
+                // Each failed probe doubles the pause: under lasting contention the probes
+                // themselves would otherwise be the main cost.
+                self.off_for = Self::OFF_WAITS << self.backoff;
+                self.backoff = (self.backoff + 1).min(Self::MAX_BACKOFF);
+                self.fallbacks += 1;
+            } else {
+                self.backoff = 0;
             }
             self.window = 0;
             self.hits = 0;
+            self.disturbed = 0;
         }
+    }
+
+    /// The current average wait (see the type's docs).
+    pub fn typical_wait(&self) -> Duration {
+        self.typical.unwrap_or_default()
     }
 }
 
@@ -156,18 +269,41 @@ impl WaitStrategy {
             Self::Yield => YIELD_POLL_BUDGET,
         };
         let polled = !poll_budget.is_zero();
+        let mut disturbed = false;
         if polled {
             let poll_end = (start + poll_budget).min(deadline);
-            while Instant::now() < poll_end {
+            let mut last = start;
+            loop {
                 std::thread::yield_now();
+                let now = Instant::now();
+                disturbed = now - last > adapt.long_yield;
+                last = now;
                 if let Some(v) = ready().map_err(WaitError::Condition)? {
-                    adapt.record(true, true);
+                    adapt.record(true, true, now - start, disturbed);
                     return Ok(v);
+                }
+                // After a long yield the cores are contended: blocking lets the peers run.
+                if disturbed || now >= poll_end {
+                    break;
                 }
             }
         }
-        adapt.record(polled, false);
+        let result = Self::block_until(listener, start, deadline, sleep_flag, &mut ready);
+        adapt.record(polled, false, start.elapsed(), disturbed);
+        result
+    }
 
+    fn block_until<T, E, F>(
+        listener: &WakeListener,
+        start: Instant,
+        deadline: Instant,
+        sleep_flag: Option<&AtomicU32>,
+        ready: &mut F,
+    ) -> Result<T, WaitError<E>>
+    where
+        E: std::error::Error + 'static,
+        F: FnMut() -> Result<Option<T>, E>,
+    {
         loop {
             let now = Instant::now();
             if now >= deadline {
@@ -199,5 +335,100 @@ impl WaitStrategy {
                 return Ok(v);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SPIN: Duration = Duration::from_micros(200);
+    const US: Duration = Duration::from_micros(1);
+
+    #[test]
+    fn budget_starts_full_and_follows_the_typical_wait() {
+        let mut a = SpinAdapt::for_processes(11);
+        let cap = SPIN * SpinAdapt::CAP_FACTOR;
+        assert_eq!(a.budget(SPIN), cap, "optimistic start");
+        for _ in 0..200 {
+            a.budget(SPIN);
+            a.record(true, true, 100 * US, false);
+        }
+        let b = a.budget(SPIN);
+        assert!(b >= 4 * 100 * US && b <= 4 * 110 * US, "4 × typical: {b:?}");
+        for _ in 0..200 {
+            a.budget(SPIN);
+            a.record(true, true, 10 * US, false);
+        }
+        assert_eq!(a.budget(SPIN), SPIN, "never below the configured spin");
+        // A slow peer: waits far beyond the cap bring the budget back to the configured spin
+        // (answered while polling here, so that the hit-rate fallback stays out of it).
+        for _ in 0..200 {
+            a.budget(SPIN);
+            a.record(true, true, Duration::from_secs(1), false);
+        }
+        assert!(a.typical_wait() > cap);
+        assert_eq!(a.budget(SPIN), SPIN);
+    }
+
+    #[test]
+    fn contention_switches_polling_off_with_growing_pauses_after_warm_up() {
+        let mut a = SpinAdapt::for_processes(11);
+        // Warm-up: disturbed waits give no verdict.
+        for _ in 0..SpinAdapt::WARM_UP {
+            assert!(!a.budget(SPIN).is_zero());
+            a.record(true, true, 50 * US, true);
+        }
+        assert_eq!(a.fallbacks, 0);
+        let mut pauses = Vec::new();
+        for _ in 0..3 {
+            // Four disturbed waits in a row are enough.
+            for _ in 0..4 {
+                assert!(!a.budget(SPIN).is_zero());
+                a.record(true, true, 50 * US, true);
+            }
+            let mut off = 0;
+            while a.budget(SPIN).is_zero() {
+                a.record(false, false, 50 * US, false);
+                off += 1;
+            }
+            pauses.push(off);
+        }
+        let o = SpinAdapt::OFF_WAITS;
+        assert_eq!(pauses, vec![o, 2 * o, 4 * o]);
+        // A good window resets the pause.
+        for _ in 0..SpinAdapt::WINDOW {
+            assert!(!a.budget(SPIN).is_zero());
+            a.record(true, true, 50 * US, false);
+        }
+        for _ in 0..4 {
+            a.budget(SPIN);
+            a.record(true, true, 50 * US, true);
+        }
+        let mut off = 0;
+        while a.budget(SPIN).is_zero() {
+            off += 1;
+        }
+        assert_eq!(off, o);
+    }
+
+    #[test]
+    fn rare_hits_switch_polling_off_after_a_full_window() {
+        let mut a = SpinAdapt::for_processes(3);
+        for _ in 0..SpinAdapt::WARM_UP + u64::from(SpinAdapt::WINDOW) {
+            if a.budget(SPIN).is_zero() {
+                break;
+            }
+            a.record(true, false, 5 * SPIN, false);
+        }
+        assert_eq!(a.fallbacks, 1);
+    }
+
+    #[test]
+    fn long_yield_bound_grows_with_processes_per_core() {
+        let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+        assert_eq!(SpinAdapt::for_processes(1).long_yield, LONG_YIELD);
+        let big = SpinAdapt::for_processes(200 * cores);
+        assert_eq!(big.long_yield, TURN * 200);
     }
 }
