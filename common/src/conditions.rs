@@ -92,15 +92,61 @@ impl Spectra {
     }
 }
 
-fn spectral_norm(j: &[f64], n: usize) -> f64 {
-    // nalgebra's SVD panics on a non-finite entry (f = x1^1000 overflows on the box).
+/// ‖J‖₂ of the n×n row-major `j`: the square root of the largest eigenvalue of JᵀJ, found by
+/// cyclic Jacobi rotations in `scratch` (n² long). Exact to round-off (relative error ~1e-15 for
+/// the largest singular value), and without allocation: ρ's search evaluates it some 10⁵ times,
+/// where a general SVD per point was most of a `ptbc simulate` of the paper example. NaN if
+/// `j` has a non-finite entry (f = x1^1000 overflows on the box).
+fn spectral_norm(j: &[f64], n: usize, scratch: &mut [f64]) -> f64 {
     if !j.iter().all(|v| v.is_finite()) {
         return f64::NAN;
     }
-    DMatrix::from_row_slice(n, n, j)
-        .svd(false, false)
-        .singular_values
-        .max()
+    let a = &mut scratch[..n * n];
+    // A = JᵀJ, symmetric positive semi-definite.
+    for r in 0..n {
+        for c in r..n {
+            let v: f64 = (0..n).map(|k| j[k * n + r] * j[k * n + c]).sum();
+            a[r * n + c] = v;
+            a[c * n + r] = v;
+        }
+    }
+    for _sweep in 0..60 {
+        let off: f64 = (0..n)
+            .flat_map(|r| (r + 1..n).map(move |c| (r, c)))
+            .map(|(r, c)| a[r * n + c] * a[r * n + c])
+            .sum();
+        let diag: f64 = (0..n).map(|r| a[r * n + r] * a[r * n + r]).sum();
+        if off <= diag * 1e-32 || off == 0.0 {
+            break;
+        }
+        for p in 0..n {
+            for q in p + 1..n {
+                let apq = a[p * n + q];
+                if apq == 0.0 {
+                    continue;
+                }
+                let tau = (a[q * n + q] - a[p * n + p]) / (2.0 * apq);
+                let t = tau.signum() / (tau.abs() + (1.0 + tau * tau).sqrt());
+                let t = if tau == 0.0 { 1.0 } else { t };
+                let c = 1.0 / (1.0 + t * t).sqrt();
+                let sn = t * c;
+                // A ← RᵀAR with the rotation in the (p, q) plane.
+                for k in 0..n {
+                    let akp = a[k * n + p];
+                    let akq = a[k * n + q];
+                    a[k * n + p] = c * akp - sn * akq;
+                    a[k * n + q] = sn * akp + c * akq;
+                }
+                for k in 0..n {
+                    let apk = a[p * n + k];
+                    let aqk = a[q * n + k];
+                    a[p * n + k] = c * apk - sn * aqk;
+                    a[q * n + k] = sn * apk + c * aqk;
+                }
+            }
+        }
+    }
+    (0..n).map(|r| a[r * n + r]).fold(0.0f64, f64::max).sqrt()
 }
 
 /// Sup of ‖J(x)‖₂ over the box: a grid (or seeded random points when n is large), then a
@@ -109,9 +155,10 @@ fn estimate_rho(dynamics: &Dynamics, lo: &[f64], hi: &[f64]) -> Result<RhoEstima
     let jac = dynamics.jacobian()?;
     let n = jac.dim();
     let mut buf = vec![0.0; n * n];
+    let mut scratch = vec![0.0; n * n];
     let mut norm_at = |x: &[f64]| {
         jac.eval(x, &mut buf);
-        let v = spectral_norm(&buf, n);
+        let v = spectral_norm(&buf, n, &mut scratch);
         if v.is_finite() { v } else { 0.0 }
     };
     if jac.is_constant() {
@@ -308,4 +355,38 @@ pub fn conditions(s: &crate::scenario::Scenario) -> Vec<Condition> {
     ));
     out.push(simple("4e", "λmin(KKᵀ) > 0", sp.kkt_min, 0.0));
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spectral_norm_matches_an_svd() {
+        let mut rng = crate::scenario::SplitMix64::new(7);
+        for n in 1..=9 {
+            for trial in 0..50 {
+                let mut j: Vec<f64> = (0..n * n).map(|_| rng.uniform(-3.0, 3.0)).collect();
+                if trial == 0 {
+                    // Rank one and a zero matrix: degenerate spectra.
+                    let u: Vec<f64> = (0..n).map(|_| rng.uniform(-1.0, 1.0)).collect();
+                    j = (0..n * n).map(|k| u[k / n] * u[k % n]).collect();
+                } else if trial == 1 {
+                    j.fill(0.0);
+                }
+                let want = DMatrix::from_row_slice(n, n, &j)
+                    .svd(false, false)
+                    .singular_values
+                    .max();
+                let mut scratch = vec![0.0; n * n];
+                let got = spectral_norm(&j, n, &mut scratch);
+                assert!(
+                    (got - want).abs() <= 1e-12 * want.max(1e-300),
+                    "n = {n}, trial {trial}: {got} vs {want}"
+                );
+            }
+        }
+        let mut scratch = [0.0; 4];
+        assert!(spectral_norm(&[1.0, f64::INFINITY, 0.0, 1.0], 2, &mut scratch).is_nan());
+    }
 }

@@ -3,7 +3,10 @@
 //! `scenario.toml` (the scenario with every initial value explicit) and `summary.json`.
 //!
 //! Rows are streamed and flushed as they come, so a run that fails keeps everything it gathered;
-//! `finish` writes the summary with the status and reason.
+//! `finish` writes the summary with the status and reason. Formatting and writing the rows
+//! happen on a writer thread of their own: they cost about as much as the numerics of the
+//! paper example, and in the coordinator they would otherwise sit on the lock-step's critical
+//! path. A bounded queue keeps memory flat when the disk is slow.
 
 use crate::agent::TelemetryLayout;
 use crate::clock::{Clock, ClockEntry};
@@ -13,6 +16,8 @@ use serde::{Deserialize, Serialize};
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+use std::thread::JoinHandle;
 use thiserror::Error;
 
 pub const METRICS_HEADER: &str = "t,E_yhat,E_y,observer_error,disturbance_error,control_max";
@@ -25,6 +30,8 @@ pub enum ResultsError {
         #[source]
         source: std::io::Error,
     },
+    #[error("results directory {path}: the writer thread {what}")]
+    Writer { path: PathBuf, what: &'static str },
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ResultsError + '_ {
@@ -34,15 +41,27 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ResultsError + '_ {
     }
 }
 
-/// Shortest text that reads back as the same f64, with an exponent for very small or large
-/// magnitudes (Rust's `{}` never uses one, which turns 1e-300 into 300 zeros).
-pub fn fmt_f64(v: f64) -> String {
-    let a = v.abs();
-    if v == 0.0 || (1e-4..1e15).contains(&a) || !v.is_finite() {
-        format!("{v}")
+/// Shortest text that reads back as the same f64 (Ryū), with an exponent below 1e-5 and from
+/// 1e16 on (Rust's `{}` never uses one, which turns 1e-300 into 300 zeros); `NaN`, `inf`,
+/// `-inf` otherwise. Formatting dominated writing the result files with `{}` (grisu plus an
+/// allocation per number); this is several times faster.
+pub fn push_f64(out: &mut String, v: f64) {
+    if v.is_finite() {
+        out.push_str(ryu::Buffer::new().format_finite(v));
+    } else if v.is_nan() {
+        out.push_str("NaN");
+    } else if v > 0.0 {
+        out.push_str("inf");
     } else {
-        format!("{v:e}")
+        out.push_str("-inf");
     }
+}
+
+/// [`push_f64`] into a new string.
+pub fn fmt_f64(v: f64) -> String {
+    let mut s = String::with_capacity(24);
+    push_f64(&mut s, v);
+    s
 }
 
 /// The metrics of one grid point.
@@ -199,14 +218,108 @@ struct Accumulator {
 /// Streams the result files of one run.
 pub struct ResultWriter {
     dir: PathBuf,
+    layout: TelemetryLayout,
+    t_minus_index: usize,
+    t_star_index: usize,
+    signs: Vec<i8>,
+    acc: Accumulator,
+    /// Rows not yet handed over (handing over one by one would wake the thread per row).
+    batch: Vec<Row>,
+    /// Batches to the writer thread; `None` once it was closed.
+    jobs: Option<SyncSender<Job>>,
+    thread: Option<JoinHandle<Result<(), ResultsError>>>,
+}
+
+enum Row {
+    /// One metrics row: t, E_ŷ, E_y, observer error, disturbance error, max ‖u‖.
+    Metrics([f64; 6]),
+    /// Every agent's telemetry at a recording point.
+    Trajectory { t: f64, telemetry: Vec<f64> },
+}
+
+/// Work for the writer thread.
+enum Job {
+    Rows(Vec<Row>),
+    Flush,
+}
+
+/// Rows per batch, and batches queued before `push` waits for the writer thread.
+const BATCH: usize = 256;
+const QUEUE: usize = 64;
+
+/// The writer thread's side: the open CSV files.
+struct CsvFiles {
+    dir: PathBuf,
     metrics: BufWriter<File>,
     trajectory: BufWriter<File>,
     layout: TelemetryLayout,
     signs: Vec<i8>,
-    t_minus_index: usize,
-    t_star_index: usize,
-    acc: Accumulator,
     line: String,
+}
+
+impl CsvFiles {
+    fn run(mut self, jobs: Receiver<Job>) -> Result<(), ResultsError> {
+        for job in jobs {
+            match job {
+                Job::Rows(rows) => {
+                    for row in rows {
+                        match row {
+                            Row::Metrics(values) => self.metrics_row(&values)?,
+                            Row::Trajectory { t, telemetry } => {
+                                self.trajectory_rows(t, &telemetry)?
+                            }
+                        }
+                    }
+                }
+                Job::Flush => self.flush()?,
+            }
+        }
+        self.flush()
+    }
+
+    fn metrics_row(&mut self, values: &[f64; 6]) -> Result<(), ResultsError> {
+        let line = &mut self.line;
+        line.clear();
+        for (i, &v) in values.iter().enumerate() {
+            if i > 0 {
+                line.push(',');
+            }
+            push_f64(line, v);
+        }
+        line.push('\n');
+        self.metrics
+            .write_all(line.as_bytes())
+            .map_err(io_err(&self.dir.join("metrics.csv")))
+    }
+
+    fn trajectory_rows(&mut self, t: f64, telemetry: &[f64]) -> Result<(), ResultsError> {
+        use std::fmt::Write as _;
+        let len = self.layout.len();
+        let line = &mut self.line;
+        line.clear();
+        for (i, &s) in self.signs.iter().enumerate() {
+            let rec = &telemetry[i * len..(i + 1) * len];
+            push_f64(line, t);
+            let _ = write!(line, ",{},{}", i + 1, if s > 0 { 1 } else { 2 });
+            for &v in rec {
+                line.push(',');
+                push_f64(line, v);
+            }
+            line.push('\n');
+        }
+        self.trajectory
+            .write_all(line.as_bytes())
+            .map_err(io_err(&self.dir.join("trajectory.csv")))
+    }
+
+    fn flush(&mut self) -> Result<(), ResultsError> {
+        self.metrics
+            .flush()
+            .map_err(io_err(&self.dir.join("metrics.csv")))?;
+        self.trajectory
+            .flush()
+            .map_err(io_err(&self.dir.join("trajectory.csv")))
+    }
 }
 
 impl ResultWriter {
@@ -230,17 +343,84 @@ impl ResultWriter {
         let path = dir.join("trajectory.csv");
         let mut trajectory = BufWriter::new(File::create(&path).map_err(io_err(&path))?);
         writeln!(trajectory, "{}", trajectory_header(n, m)).map_err(io_err(&path))?;
-        Ok(Self {
+        let signs = scenario.graph.signs().to_vec();
+        let files = CsvFiles {
             dir: dir.to_path_buf(),
             metrics,
             trajectory,
             layout,
-            signs: scenario.graph.signs().to_vec(),
+            signs: signs.clone(),
+            line: String::with_capacity(4096),
+        };
+        let (jobs, queue) = sync_channel(QUEUE);
+        let thread = std::thread::Builder::new()
+            .name("ptbc-results".into())
+            .spawn(move || files.run(queue))
+            .map_err(io_err(dir))?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            layout,
             t_minus_index: clock.t_minus_index(),
             t_star_index: clock.t_star_index(),
+            signs,
             acc: Accumulator::default(),
-            line: String::with_capacity(512),
+            batch: Vec::with_capacity(BATCH),
+            jobs: Some(jobs),
+            thread: Some(thread),
         })
+    }
+
+    /// Hands a job to the writer thread; if it has stopped, its error.
+    fn send(&mut self, job: Job) -> Result<(), ResultsError> {
+        let sent = match &self.jobs {
+            Some(jobs) => jobs.send(job).is_ok(),
+            None => false,
+        };
+        if sent {
+            Ok(())
+        } else {
+            // The thread only stops early on an I/O error; report that one.
+            self.close()?;
+            Err(ResultsError::Writer {
+                path: self.dir.clone(),
+                what: "has stopped",
+            })
+        }
+    }
+
+    fn queue(&mut self, row: Row) -> Result<(), ResultsError> {
+        self.batch.push(row);
+        if self.batch.len() >= BATCH {
+            self.send_batch()?;
+        }
+        Ok(())
+    }
+
+    fn send_batch(&mut self) -> Result<(), ResultsError> {
+        if self.batch.is_empty() {
+            return Ok(());
+        }
+        let rows = std::mem::replace(&mut self.batch, Vec::with_capacity(BATCH));
+        self.send(Job::Rows(rows))
+    }
+
+    /// Closes the queue and waits until everything queued is on disk.
+    fn close(&mut self) -> Result<(), ResultsError> {
+        if self.jobs.is_some() && !self.batch.is_empty() {
+            let rows = std::mem::take(&mut self.batch);
+            if let Some(jobs) = &self.jobs {
+                // A stopped thread reports its error on join below.
+                let _ = jobs.send(Job::Rows(rows));
+            }
+        }
+        self.jobs = None;
+        match self.thread.take() {
+            Some(t) => t.join().map_err(|_| ResultsError::Writer {
+                path: self.dir.clone(),
+                what: "panicked",
+            })?,
+            None => Ok(()),
+        }
     }
 
     pub fn dir(&self) -> &Path {
@@ -256,39 +436,19 @@ impl ResultWriter {
     ) -> Result<MetricsRow, ResultsError> {
         let row = metrics_row(entry.t, self.layout, &self.signs, telemetry);
         let k = entry.index as usize;
-        use std::fmt::Write as _;
-        self.line.clear();
-        let _ = write!(
-            self.line,
-            "{},{},{},{},{},{}",
-            fmt_f64(row.t),
-            fmt_f64(row.e_yhat),
-            fmt_f64(row.e_y),
-            fmt_f64(row.observer_error),
-            fmt_f64(row.disturbance_error),
-            fmt_f64(row.control_max)
-        );
-        let path = self.dir.join("metrics.csv");
-        writeln!(self.metrics, "{}", self.line).map_err(io_err(&path))?;
+        self.queue(Row::Metrics([
+            row.t,
+            row.e_yhat,
+            row.e_y,
+            row.observer_error,
+            row.disturbance_error,
+            row.control_max,
+        ]))?;
         if recorded {
-            let len = self.layout.len();
-            let path = self.dir.join("trajectory.csv");
-            for (i, &s) in self.signs.iter().enumerate() {
-                let rec = &telemetry[i * len..(i + 1) * len];
-                self.line.clear();
-                let _ = write!(
-                    self.line,
-                    "{},{},{}",
-                    fmt_f64(entry.t),
-                    i + 1,
-                    if s > 0 { 1 } else { 2 }
-                );
-                for v in rec {
-                    self.line.push(',');
-                    self.line.push_str(&fmt_f64(*v));
-                }
-                writeln!(self.trajectory, "{}", self.line).map_err(io_err(&path))?;
-            }
+            self.queue(Row::Trajectory {
+                t: entry.t,
+                telemetry: telemetry.to_vec(),
+            })?;
         }
         self.accumulate(k, &row);
         Ok(row)
@@ -331,10 +491,11 @@ impl ResultWriter {
         }
     }
 
+    /// Asks the writer thread to put everything so far on disk (it does so after the rows
+    /// queued before; this call does not wait).
     pub fn flush(&mut self) -> Result<(), ResultsError> {
-        let d = self.dir.clone();
-        self.metrics.flush().map_err(io_err(&d))?;
-        self.trajectory.flush().map_err(io_err(&d))
+        self.send_batch()?;
+        self.send(Job::Flush)
     }
 
     /// Flushes the streams and writes summary.json.
@@ -348,7 +509,7 @@ impl ResultWriter {
         wall_time_s: f64,
         execution: Execution,
     ) -> Result<Summary, ResultsError> {
-        self.flush()?;
+        self.close()?;
         let a = &self.acc;
         let conds = conditions(scenario);
         let complete = status == Status::Completed;
@@ -404,6 +565,16 @@ impl ResultWriter {
         });
         std::fs::write(&path, text + "\n").map_err(io_err(&path))?;
         Ok(summary)
+    }
+}
+
+impl Drop for ResultWriter {
+    /// A writer dropped without `finish` (a run failing on the way) still puts every row it
+    /// was given on disk.
+    fn drop(&mut self) {
+        if let Err(e) = self.close() {
+            tracing::warn!("{e}");
+        }
     }
 }
 

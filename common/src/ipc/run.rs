@@ -139,6 +139,8 @@ pub enum RunError {
 /// machine or user can change limits or paths under us, and iceoryx2 does not print its "No config
 /// file was loaded" warning (it only does so when the global config is looked up).
 pub fn run_config(run: RunId) -> Result<Config, RunError> {
+    // Every iceoryx2 call of ptbc gets its config here, so this is where its logging is set.
+    init_iceoryx2_logging();
     let prefix = run.prefix();
     let mut cfg = Config::default();
     cfg.global.prefix = FileName::new(prefix.as_bytes()).map_err(|_| RunError::Prefix {
@@ -204,6 +206,12 @@ pub fn init_iceoryx2_logging() {
                     .and_then(|v| level_from_rust_log(&v))
             })
             .unwrap_or(LogLevel::Warn);
+        // ptbc passes its own config to every iceoryx2 call, but iceoryx2 falls back to its
+        // global config when it cleans up a dead node that never wrote its details, and
+        // loading that one warns "No config file was loaded" (there is none, by design). Load
+        // it here, quietly, so the warning cannot appear in the middle of a run's output.
+        set_log_level(LogLevel::Error);
+        let _ = Config::global_config();
         set_log_level(level);
     });
 }
