@@ -156,7 +156,7 @@ class Problem:
         }
 
 
-def solve(p, times, rtol, atol):
+def solve(p, times, rtol, atol, method="DOP853"):
     z0 = np.concatenate([p.x0, p.xh0, p.d0, p.dh0], axis=1).ravel()
     T, t0 = p.T, p.t0
     out = {}
@@ -166,7 +166,7 @@ def solve(p, times, rtol, atol):
         # Without the singular gain "T−" is simply t0 + T.
         as_float = [t0 + T if t == "T-" else t for t in times]
         ts = sorted(set(as_float))
-        sol = solve_ivp(f, (t0, max(ts)), z0, method="DOP853", rtol=rtol, atol=atol, t_eval=ts)
+        sol = solve_ivp(f, (t0, max(ts)), z0, method=method, rtol=rtol, atol=atol, t_eval=ts)
         if not sol.success:
             raise SystemExit(f"reference.py: integration failed: {sol.message}")
         at = {t: p.metrics(z, 1.0) for t, z in zip(sol.t, sol.y.T)}
@@ -187,7 +187,7 @@ def solve(p, times, rtol, atol):
     pre = [t for t in times if t != "T-" and t < t0 + T]
     taus = sorted(math.log(T / (T + t0 - t)) for t in pre if t > t0)
     taus.append(p.tau_max)
-    sol = solve_ivp(f_tau, (0.0, p.tau_max), z0, method="DOP853", rtol=rtol, atol=atol,
+    sol = solve_ivp(f_tau, (0.0, p.tau_max), z0, method=method, rtol=rtol, atol=atol,
                     t_eval=taus, dense_output=False)
     if not sol.success:
         raise SystemExit(f"reference.py: pre-T integration failed: {sol.message}")
@@ -200,7 +200,7 @@ def solve(p, times, rtol, atol):
     if post:
         def f_post(t, z):
             return p.rhs_t(z, p.k1, p.g0 * p.k1)
-        sol = solve_ivp(f_post, (t0 + T, max(post)), zT, method="DOP853", rtol=rtol, atol=atol,
+        sol = solve_ivp(f_post, (t0 + T, max(post)), zT, method=method, rtol=rtol, atol=atol,
                         t_eval=post)
         if not sol.success:
             raise SystemExit(f"reference.py: post-T integration failed: {sol.message}")
@@ -223,12 +223,15 @@ def main():
     ap.add_argument("--times", nargs="+", default=["1", "2", "2.9", "2.99", "2.999", "T-", "3.5", "5", "10"])
     ap.add_argument("--rtol", type=float, default=1e-12)
     ap.add_argument("--atol", type=float, default=1e-14)
+    ap.add_argument("--method", default="DOP853",
+                    help="scipy solve_ivp method (DOP853, LSODA, Radau, ...); the accuracy "
+                         "tests use DOP853, LSODA is for timing comparisons")
     a = ap.parse_args()
     with open(f"{a.results}/scenario.toml", "rb") as fh:
         scenario = tomllib.load(fh)
     p = Problem(scenario)
     times = [t if t == "T-" else float(t) for t in a.times]
-    json.dump(solve(p, times, a.rtol, a.atol), sys.stdout, indent=1)
+    json.dump(solve(p, times, a.rtol, a.atol, a.method), sys.stdout, indent=1)
     print()
 
 

@@ -32,6 +32,7 @@ pub enum StopReason {
 }
 
 /// All agents of a scenario, stepped together.
+#[derive(Debug, Clone)]
 pub struct Network {
     agents: Vec<AgentStepper>,
     /// For agent i, the agent indices of its neighbours in configuration order.

@@ -5,18 +5,44 @@
 use crate::cli::BadInput;
 use anyhow::{Context, Result, anyhow};
 use ptbc_common::scenario::{EdgeSpec, NetworkSection, PAPER_EXAMPLE, ScenarioFile};
-use ptbc_common::simulate::{Network, run_grid, simulate};
+use ptbc_common::simulate::{run_grid, simulate};
 use ptbc_common::{Clock, Scenario, StepKind};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode, Stdio};
 use std::time::{Duration, Instant};
 
+/// Network sizes: a comma-separated list, or `none`.
+#[derive(Debug, Clone)]
+pub struct Sizes(pub Vec<usize>);
+
+fn parse_sizes(s: &str) -> Result<Sizes, String> {
+    let s = s.trim();
+    if s.is_empty() || s == "none" {
+        return Ok(Sizes(Vec::new()));
+    }
+    s.split(',')
+        .map(|p| match p.trim().parse::<usize>() {
+            Ok(n) if n >= 2 => Ok(n),
+            Ok(n) => Err(format!("{n}: a network needs at least 2 agents")),
+            Err(_) => Err(format!("{p:?} is not a number of agents")),
+        })
+        .collect::<Result<_, _>>()
+        .map(Sizes)
+}
+
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
-    /// Network sizes for the multi-process runs (comma separated); empty to skip them.
-    #[arg(long, default_value = "10,50,100", value_delimiter = ',')]
-    pub agents: Vec<usize>,
+    /// Network sizes for the multi-process runs (comma separated), or `none` to skip them.
+    #[arg(long, default_value = "10,50,100", value_parser = parse_sizes)]
+    pub agents: Sizes,
+    /// Busy-loop threads to run beside each network run (the contended-machine case).
+    #[arg(long, default_value_t = 0)]
+    pub hogs: usize,
+    /// Also measure idle CPU: stop agent 1 for 2 s in the middle of a run and measure the CPU
+    /// the other processes use while they wait.
+    #[arg(long)]
+    pub idle: bool,
     /// Repetitions of each measurement (the median is reported).
     #[arg(long, default_value_t = 3)]
     pub repeat: usize,
@@ -59,10 +85,98 @@ struct NetFigure {
 }
 
 #[derive(Debug, Serialize)]
+struct IdleFigure {
+    agents: usize,
+    wait: String,
+    /// CPU cores the coordinator and the other agents used while agent 1 was stopped.
+    cores_used_while_waiting: f64,
+    stopped_s: f64,
+}
+
+#[derive(Debug, Serialize)]
 struct Report {
     machine: String,
+    hogs: usize,
     micro: Micro,
     network: Vec<NetFigure>,
+    idle: Vec<IdleFigure>,
+}
+
+/// Busy loops on threads of this process, for as long as the value lives.
+struct Hogs {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl Hogs {
+    fn start(k: usize) -> Self {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let threads = (0..k)
+            .map(|_| {
+                let stop = stop.clone();
+                std::thread::spawn(move || {
+                    let mut x = 0u64;
+                    while !stop.load(Ordering::Relaxed) {
+                        x = std::hint::black_box(x.wrapping_add(1));
+                    }
+                })
+            })
+            .collect();
+        Self { stop, threads }
+    }
+}
+
+impl Drop for Hogs {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+/// utime + stime of a process, in seconds.
+fn process_cpu_s(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let mut f = stat.rsplit_once(')')?.1.split_whitespace();
+    let utime: f64 = f.nth(11)?.parse().ok()?;
+    let stime: f64 = f.next()?.parse().ok()?;
+    // SAFETY: sysconf has no preconditions.
+    let tick = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+    Some((utime + stime) / tick)
+}
+
+/// Pids of the processes of run `run` (coordinator and agents), with the agent number (0 for
+/// the coordinator), found by their command lines.
+fn run_processes(run: &str) -> Vec<(u32, usize)> {
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    let mut out = Vec::new();
+    for e in dir.flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) else {
+            continue;
+        };
+        let args: Vec<&[u8]> = cmd.split(|&b| b == 0).collect();
+        let has = |k: &str, v: &str| {
+            args.windows(2)
+                .any(|w| w[0] == k.as_bytes() && w[1] == v.as_bytes())
+        };
+        if !has("--run-id", run) {
+            continue;
+        }
+        let agent = args
+            .windows(2)
+            .find(|w| w[0] == b"--agent")
+            .and_then(|w| std::str::from_utf8(w[1]).ok()?.parse().ok())
+            .unwrap_or(0);
+        out.push((pid, agent));
+    }
+    out
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -101,23 +215,9 @@ fn micro(repeat: usize, out: &Path) -> Result<Micro> {
     }
     let expression_eval_ns = t.elapsed().as_nanos() as f64 / calls as f64;
 
-    // One agent's stage evaluation (derivative, telemetry on stage 0, stage update).
-    let mut net = Network::new(&scenario)?;
-    let entry = *clock
-        .entries()
-        .iter()
-        .find(|e| e.kind == StepKind::Step && e.t > 1.0)
-        .ok_or_else(|| anyhow!("no step after t = 1"))?;
-    // Re-running the same entry keeps the state bounded (it only moves by one tiny step each
-    // time) while timing exactly what the agent processes do per stage.
-    let points = 20_000;
-    let t = Instant::now();
-    for _ in 0..points {
-        net.advance(&entry)?;
-    }
-    let agent_stages = points as f64 * 4.0 * scenario.n_agents() as f64;
-    let agent_stage_ns = t.elapsed().as_nanos() as f64 / agent_stages;
-
+    // The in-process reference without files; one agent stage (derivative, telemetry on
+    // stage 0, stage update) is its time over all agent stages. Stepping one state over and
+    // over instead drifts into subnormal numbers and measures three times slower.
     let reference_grid_s = median(
         (0..repeat.max(1))
             .map(|_| {
@@ -127,6 +227,15 @@ fn micro(repeat: usize, out: &Path) -> Result<Micro> {
             })
             .collect(),
     );
+    let stages: usize = clock
+        .entries()
+        .iter()
+        .map(|e| match e.kind {
+            StepKind::Step => scenario.solver.scheme.stages(),
+            _ => 1,
+        })
+        .sum();
+    let agent_stage_ns = reference_grid_s * 1e9 / (stages * scenario.n_agents()) as f64;
     let dir = out.join("simulate");
     let mut times = Vec::new();
     for _ in 0..repeat.max(1) {
@@ -190,25 +299,98 @@ fn children_cpu_s() -> f64 {
     tv(u.ru_utime) + tv(u.ru_stime)
 }
 
-fn network(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<NetFigure> {
+/// `ptbc run` for N agents: the paper example for N = 10, else the degree-3 graph to `t_end`.
+fn run_command(n: usize, wait: &str, t_end: f64, out: &Path, dir: &Path) -> Result<Command> {
     let exe = std::env::current_exe()?;
-    let scenario_path = out.join(format!("degree3-{n}.toml"));
     let mut cmd = Command::new(&exe);
     cmd.arg("run");
     if n != 10 {
+        let scenario_path = out.join(format!("degree3-{n}.toml"));
         let file = degree3_scenario(n, t_end)?;
         std::fs::write(&scenario_path, toml::to_string(&file)?)?;
         cmd.arg(&scenario_path);
     }
-    let dir = out.join(format!("run-{n}-{wait}"));
     cmd.arg("--out")
-        .arg(&dir)
+        .arg(dir)
         .arg("--quiet")
         .arg("--no-plots")
         .arg("--wait")
         .arg(wait)
         .stdin(Stdio::null())
         .stdout(Stdio::null());
+    Ok(cmd)
+}
+
+/// Stops agent 1 for [`IDLE_STOP`] once the run is going and measures the CPU the others use
+/// meanwhile: after the spin budget everyone should block.
+fn idle(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<IdleFigure> {
+    const IDLE_STOP: Duration = Duration::from_secs(2);
+    // Blocking takes at most the spin budget, but the first wait after the stop may still be
+    // in its polling phase: measure after a short settling time.
+    const SETTLE: Duration = Duration::from_millis(300);
+    let dir = out.join(format!("idle-{n}-{wait}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut child = run_command(n, wait, t_end.max(3.0), out, &dir)?
+        .spawn()
+        .context("running ptbc run")?;
+    let result = (|| -> Result<IdleFigure> {
+        let deadline = Instant::now() + Duration::from_secs(120);
+        // Running once metrics rows come in.
+        let run = loop {
+            if Instant::now() > deadline {
+                return Err(anyhow!("N = {n}: the run did not get going within 120 s"));
+            }
+            let rows =
+                std::fs::read_to_string(dir.join("metrics.csv")).map_or(0, |t| t.lines().count());
+            let id = std::fs::read_to_string(dir.join("run.json"))
+                .ok()
+                .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+                .and_then(|v| v["run_id"].as_str().map(str::to_owned));
+            if rows > 50
+                && let Some(id) = id
+            {
+                break id;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let procs = run_processes(&run);
+        let victim = procs
+            .iter()
+            .find(|p| p.1 == 1)
+            .map(|p| p.0)
+            .ok_or_else(|| anyhow!("agent 1 of run {run} not found"))?;
+        let others: Vec<u32> = procs.iter().filter(|p| p.1 != 1).map(|p| p.0).collect();
+        // SAFETY: signalling a child process of ours by pid.
+        unsafe { libc::kill(victim as i32, libc::SIGSTOP) };
+        std::thread::sleep(SETTLE);
+        let cpu = |pids: &[u32]| pids.iter().filter_map(|&p| process_cpu_s(p)).sum::<f64>();
+        let before = cpu(&others);
+        let t = Instant::now();
+        std::thread::sleep(IDLE_STOP - SETTLE);
+        let used = cpu(&others) - before;
+        let stopped_s = t.elapsed().as_secs_f64();
+        // SAFETY: as above.
+        unsafe { libc::kill(victim as i32, libc::SIGCONT) };
+        Ok(IdleFigure {
+            agents: n,
+            wait: wait.to_string(),
+            cores_used_while_waiting: used / stopped_s,
+            stopped_s,
+        })
+    })();
+    let status = child.wait().context("waiting for ptbc run")?;
+    let figure = result?;
+    if !status.success() {
+        return Err(anyhow!(
+            "ptbc run for N = {n} (idle measurement) failed ({status})"
+        ));
+    }
+    Ok(figure)
+}
+
+fn network(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<NetFigure> {
+    let dir = out.join(format!("run-{n}-{wait}"));
+    let mut cmd = run_command(n, wait, t_end, out, &dir)?;
     let cpu0 = children_cpu_s();
     let t = Instant::now();
     let status = cmd.status().context("running ptbc run")?;
@@ -261,7 +443,12 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
         );
     }
     let mut figures = Vec::new();
-    for &n in &args.agents {
+    let mut idles = Vec::new();
+    let hogs = (args.hogs > 0).then(|| Hogs::start(args.hogs));
+    if args.hogs > 0 && !args.json {
+        println!("with {} busy-loop threads beside every run", args.hogs);
+    }
+    for &n in &args.agents.0 {
         for wait in &args.wait {
             let runs: Vec<NetFigure> = (0..args.repeat)
                 .map(|_| network(n, wait, args.t_end, &args.out))
@@ -286,10 +473,27 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
             std::thread::sleep(Duration::from_millis(100));
         }
     }
+    if args.idle {
+        for &n in &args.agents.0 {
+            for wait in &args.wait {
+                let f = idle(n, wait, args.t_end, &args.out)?;
+                if !args.json {
+                    println!(
+                        "idle: N = {:>4} {:>10}: agent 1 stopped for {:.1} s, the others used {:.3} cores",
+                        f.agents, f.wait, f.stopped_s, f.cores_used_while_waiting
+                    );
+                }
+                idles.push(f);
+            }
+        }
+    }
+    drop(hogs);
     let report = Report {
         machine: machine(),
+        hogs: args.hogs,
         micro,
         network: figures,
+        idle: idles,
     };
     let json = serde_json::to_string_pretty(&report)?;
     std::fs::write(args.out.join("bench.json"), &json)?;

@@ -88,8 +88,8 @@ const TURN: Duration = Duration::from_micros(50);
 ///   ends with fewer than a quarter answered while polling, polling is switched off for
 ///   [`SpinAdapt::OFF_WAITS`] waits, doubling with every failed retry (measured with two busy
 ///   loops beside N = 10: fixed pauses left spin-block at 40 % of `block`, doubling at 85–90 %).
-///   The first two windows give no verdict: page faults and cold caches at the start of a run
-///   look like contention.
+///   In the first two windows only a quarter counts: page faults and cold caches at the start
+///   of a run look like contention.
 #[derive(Debug, Clone)]
 pub struct SpinAdapt {
     /// A yield longer than this counts as disturbed.
@@ -101,6 +101,8 @@ pub struct SpinAdapt {
     backoff: u32,
     /// Polled waits so far.
     polled: u64,
+    /// The last wait ended in a timeout.
+    timed_out: bool,
     /// Average time until the data came, over waits that had to wait (exponential, 1/16);
     /// `None` until the first budget is asked for.
     typical: Option<Duration>,
@@ -135,6 +137,7 @@ impl SpinAdapt {
             off_for: 0,
             backoff: 0,
             polled: 0,
+            timed_out: false,
             typical: None,
             cap: Duration::ZERO,
             spin_hits: 0,
@@ -157,6 +160,11 @@ impl SpinAdapt {
 
     /// The poll budget of the next wait.
     pub fn budget(&mut self, configured: Duration) -> Duration {
+        // A wait that goes on after a timed-out slice (a stopped peer, a long pause) has
+        // polled already: polling again every slice would cost CPU for nothing.
+        if self.timed_out {
+            return Duration::ZERO;
+        }
         if self.off_for > 0 {
             self.off_for -= 1;
             return Duration::ZERO;
@@ -200,7 +208,12 @@ impl SpinAdapt {
         self.disturbed += u32::from(disturbed);
         self.disturbed_waits += u64::from(disturbed);
         // Contention shows within a few waits; each polled wait under it costs milliseconds.
-        let contended = self.disturbed * 8 >= Self::WINDOW && self.polled > Self::WARM_UP;
+        // During the warm-up, page faults look like contention: only a clear majority counts.
+        let contended = if self.polled > Self::WARM_UP {
+            self.disturbed * 8 >= Self::WINDOW
+        } else {
+            self.disturbed * 4 >= Self::WINDOW
+        };
         self.polled += 1;
         if contended || self.window >= Self::WINDOW {
             let warm = self.polled > Self::WARM_UP;
@@ -260,6 +273,7 @@ impl WaitStrategy {
         let deadline = start + timeout;
 
         if let Some(v) = ready().map_err(WaitError::Condition)? {
+            adapt.timed_out = false;
             return Ok(v);
         }
 
@@ -280,6 +294,7 @@ impl WaitStrategy {
                 last = now;
                 if let Some(v) = ready().map_err(WaitError::Condition)? {
                     adapt.record(true, true, now - start, disturbed);
+                    adapt.timed_out = false;
                     return Ok(v);
                 }
                 // After a long yield the cores are contended: blocking lets the peers run.
@@ -290,6 +305,7 @@ impl WaitStrategy {
         }
         let result = Self::block_until(listener, start, deadline, sleep_flag, &mut ready);
         adapt.record(polled, false, start.elapsed(), disturbed);
+        adapt.timed_out = matches!(result, Err(WaitError::Timeout { .. }));
         result
     }
 
@@ -374,12 +390,18 @@ mod tests {
     #[test]
     fn contention_switches_polling_off_with_growing_pauses_after_warm_up() {
         let mut a = SpinAdapt::for_processes(11);
-        // Warm-up: disturbed waits give no verdict.
-        for _ in 0..SpinAdapt::WARM_UP {
+        // Warm-up: a few disturbed waits per window give no verdict, a quarter does.
+        for k in 0..SpinAdapt::WARM_UP {
             assert!(!a.budget(SPIN).is_zero());
-            a.record(true, true, 50 * US, true);
+            a.record(true, true, 50 * US, k % 8 == 0);
         }
         assert_eq!(a.fallbacks, 0);
+        let mut b = SpinAdapt::for_processes(11);
+        for _ in 0..SpinAdapt::WINDOW / 4 {
+            b.budget(SPIN);
+            b.record(true, true, 50 * US, true);
+        }
+        assert_eq!(b.fallbacks, 1, "clear contention counts in the warm-up too");
         let mut pauses = Vec::new();
         for _ in 0..3 {
             // Four disturbed waits in a row are enough.
@@ -422,6 +444,16 @@ mod tests {
             a.record(true, false, 5 * SPIN, false);
         }
         assert_eq!(a.fallbacks, 1);
+    }
+
+    #[test]
+    fn a_wait_continued_after_a_timeout_does_not_poll_again() {
+        let mut a = SpinAdapt::for_processes(3);
+        assert!(!a.budget(SPIN).is_zero());
+        a.timed_out = true;
+        assert!(a.budget(SPIN).is_zero());
+        a.timed_out = false;
+        assert!(!a.budget(SPIN).is_zero());
     }
 
     #[test]
