@@ -89,7 +89,7 @@ fn main() -> ExitCode {
             return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
         }
     };
-    init_logging();
+    runtime::init_logging("warn");
     signals::install();
     match run(&args) {
         Ok(Outcome::Finished) => ExitCode::SUCCESS,
@@ -106,16 +106,6 @@ fn main() -> ExitCode {
             })
         }
     }
-}
-
-fn init_logging() {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("warn"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .try_init();
 }
 
 fn run(args: &Args) -> Result<Outcome, AgentError> {

@@ -225,6 +225,8 @@ pub struct ResultWriter {
     acc: Accumulator,
     /// Rows not yet handed over (handing over one by one would wake the thread per row).
     batch: Vec<Row>,
+    /// Telemetry values in `batch`.
+    batch_values: usize,
     /// Batches to the writer thread; `None` once it was closed.
     jobs: Option<SyncSender<Job>>,
     thread: Option<JoinHandle<Result<(), ResultsError>>>,
@@ -243,8 +245,10 @@ enum Job {
     Flush,
 }
 
-/// Rows per batch, and batches queued before `push` waits for the writer thread.
+/// A batch goes to the writer thread at this many rows or telemetry values, whichever comes
+/// first; `QUEUE` batches may wait (at most ~16 MB of telemetry for any N).
 const BATCH: usize = 256;
+const BATCH_VALUES: usize = 32 * 1024;
 const QUEUE: usize = 64;
 
 /// The writer thread's side: the open CSV files.
@@ -365,6 +369,7 @@ impl ResultWriter {
             signs,
             acc: Accumulator::default(),
             batch: Vec::with_capacity(BATCH),
+            batch_values: 0,
             jobs: Some(jobs),
             thread: Some(thread),
         })
@@ -389,8 +394,11 @@ impl ResultWriter {
     }
 
     fn queue(&mut self, row: Row) -> Result<(), ResultsError> {
+        if let Row::Trajectory { telemetry, .. } = &row {
+            self.batch_values += telemetry.len();
+        }
         self.batch.push(row);
-        if self.batch.len() >= BATCH {
+        if self.batch.len() >= BATCH || self.batch_values >= BATCH_VALUES {
             self.send_batch()?;
         }
         Ok(())
@@ -401,6 +409,7 @@ impl ResultWriter {
             return Ok(());
         }
         let rows = std::mem::replace(&mut self.batch, Vec::with_capacity(BATCH));
+        self.batch_values = 0;
         self.send(Job::Rows(rows))
     }
 

@@ -88,7 +88,7 @@ fn main() -> ExitCode {
             return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
         }
     };
-    init_logging();
+    runtime::init_logging("warn");
     signals::install();
     let parent = std::os::unix::process::parent_id();
     let code = match run(&args) {
@@ -128,16 +128,6 @@ fn clean_up_without_launcher(run: RunId) {
              ({e}); `ptbc clean` removes them later"
         )),
     }
-}
-
-fn init_logging() {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("warn"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .try_init();
 }
 
 fn say(line: &str) {
@@ -182,6 +172,7 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
 
     let mut session = Session {
         args,
+        node: &node,
         run,
         strategy,
         scenario: &scenario,
@@ -261,7 +252,10 @@ struct Ports {
     telemetry: Vec<TelemetrySubscriber>,
     clock: ClockPublisher,
     listener: WakeListener,
-    agents: Vec<Waker>,
+    /// Wakers of the agents' events, made when first needed: agents seldom wait for the clock
+    /// (it runs a window ahead), and opening N event services up front was a third of the
+    /// coordinator's start-up at N = 100.
+    agents: Vec<Option<Waker>>,
     metrics: MetricsPublisher,
     telemetry_len: usize,
     /// One flag per waiter (agents 0..N−1, this coordinator at N): wake only who is blocking;
@@ -299,9 +293,7 @@ impl Ports {
             telemetry,
             clock,
             listener: WakeListener::for_coordinator(node, topo)?,
-            agents: (0..n)
-                .map(|i| Waker::to_agent(node, topo, i))
-                .collect::<Result<_, _>>()?,
+            agents: (0..n).map(|_| None).collect(),
             metrics: MetricsPublisher::create(node, topo)?,
             telemetry_len,
             board,
@@ -312,6 +304,7 @@ impl Ports {
 
 struct Session<'a> {
     args: &'a Args,
+    node: &'a ipc::Node,
     run: RunId,
     strategy: WaitStrategy,
     scenario: &'a Scenario,
@@ -543,12 +536,23 @@ impl Session<'_> {
             *next += 1;
         }
         if *next > before {
-            for (i, w) in self.ports.agents.iter().enumerate() {
-                // Agents still polling see the entries without a kernel wake-up.
-                if self.ports.board.flag(i).is_none_or(ipc::is_sleeping) {
-                    w.wake()
-                        .map_err(|e| Stop::Failed(format!("waking agents: {e}")))?;
-                }
+            self.wake_sleeping_agents()
+                .map_err(|e| Stop::Failed(format!("waking agents: {e}")))?;
+        }
+        Ok(())
+    }
+
+    /// Wakes the agents that are blocking (agents still polling see new entries by
+    /// themselves, without a kernel wake-up).
+    fn wake_sleeping_agents(&mut self) -> Result<(), ipc::WakeError> {
+        let ports = &mut self.ports;
+        for (i, slot) in ports.agents.iter_mut().enumerate() {
+            if ports.board.flag(i).is_none_or(ipc::is_sleeping) {
+                let waker = match slot {
+                    Some(w) => w,
+                    None => slot.insert(Waker::to_agent(self.node, self.topo, i as u32)?),
+                };
+                waker.wake()?;
             }
         }
         Ok(())
@@ -861,8 +865,8 @@ impl Session<'_> {
             ..Default::default()
         };
         let _ = self.ports.clock.publish(&abort);
-        for w in &self.ports.agents {
-            let _ = w.wake();
+        if let Err(e) = self.wake_sleeping_agents() {
+            tracing::warn!("waking the agents for the abort: {e}");
         }
     }
 }

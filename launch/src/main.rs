@@ -27,7 +27,7 @@ fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
-    init_logging(args.quiet);
+    ptbc_common::runtime::init_logging(if args.quiet { "warn" } else { "info" });
     match cli::dispatch(args) {
         Ok(code) => code,
         Err(e) => {
@@ -35,17 +35,6 @@ fn main() -> ExitCode {
             ExitCode::from(cli::exit_code_for(&e))
         }
     }
-}
-
-fn init_logging(quiet: bool) {
-    use tracing_subscriber::EnvFilter;
-    let default = if quiet { "warn" } else { "info" };
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .try_init();
 }
 
 fn report_error(e: &anyhow::Error) {

@@ -589,15 +589,70 @@ fn check_len(service: &str, expected: usize, got: usize) -> Result<(), StreamErr
     }
 }
 
-/// Agent i's side of `agent/<i>/xhat`.
-pub struct XhatPublisher {
+type SliceFactory<H> = PubSubFactory<ipc::Service, [f64], H>;
+
+/// Writer of one agent's fixed-length slice stream: checks length, numbers the samples, rings
+/// the doorbell.
+struct SliceWriter<H: AgentStamped> {
     service: String,
-    factory: PubSubFactory<ipc::Service, [f64], XhatHeader>,
-    port: Publisher<ipc::Service, [f64], XhatHeader>,
+    port: Publisher<ipc::Service, [f64], H>,
     agent: u32,
     len: usize,
     seq: u64,
     doorbell: Option<Doorbell>,
+}
+
+impl<H: AgentStamped> SliceWriter<H> {
+    fn create(
+        node: &Node,
+        service: String,
+        limits: PubSubLimits,
+        agent: u32,
+        len: usize,
+    ) -> Result<(Self, SliceFactory<H>), StreamError> {
+        let factory = open_slice::<H>(node, &service, limits)?;
+        let port = slice_publisher(&factory, &service, len)?;
+        let writer = Self {
+            service,
+            port,
+            agent,
+            len,
+            seq: 0,
+            doorbell: None,
+        };
+        Ok((writer, factory))
+    }
+
+    fn set_doorbell(&mut self, doorbell: Doorbell) {
+        doorbell.ring(self.seq);
+        self.doorbell = Some(doorbell);
+    }
+
+    /// Sends `values` under the header `header(seq, agent)` makes.
+    fn publish(
+        &mut self,
+        header: impl FnOnce(u64, u32) -> H,
+        values: &[f64],
+    ) -> Result<usize, StreamError> {
+        check_len(&self.service, self.len, values.len())?;
+        let delivered = send_slice(
+            &self.port,
+            &self.service,
+            header(self.seq, self.agent),
+            values,
+        )?;
+        self.seq += 1;
+        if let Some(d) = &self.doorbell {
+            d.ring(self.seq);
+        }
+        Ok(delivered)
+    }
+}
+
+/// Agent i's side of `agent/<i>/xhat`.
+pub struct XhatPublisher {
+    writer: SliceWriter<XhatHeader>,
+    factory: SliceFactory<XhatHeader>,
 }
 
 impl XhatPublisher {
@@ -609,40 +664,27 @@ impl XhatPublisher {
         len: usize,
     ) -> Result<Self, StreamError> {
         let service = service_names::agent_xhat(agent);
-        let factory = open_slice::<XhatHeader>(node, &service, topology.xhat_limits(agent))?;
-        let port = slice_publisher(&factory, &service, len)?;
-        Ok(Self {
-            service,
-            factory,
-            port,
-            agent,
-            len,
-            seq: 0,
-            doorbell: None,
-        })
+        let (writer, factory) =
+            SliceWriter::create(node, service, topology.xhat_limits(agent), agent, len)?;
+        Ok(Self { writer, factory })
     }
 
     /// Counts every estimate on `doorbell` (this agent's [`super::Counter::Stream`]).
     pub fn set_doorbell(&mut self, doorbell: Doorbell) {
-        doorbell.ring(self.seq);
-        self.doorbell = Some(doorbell);
+        self.writer.set_doorbell(doorbell);
     }
 
     /// Publishes the estimate for (step, stage); returns the number of readers reached.
     pub fn publish(&mut self, step: u64, stage: u32, values: &[f64]) -> Result<usize, StreamError> {
-        check_len(&self.service, self.len, values.len())?;
-        let header = XhatHeader {
-            seq: self.seq,
-            step,
-            stage,
-            agent: self.agent,
-        };
-        let delivered = send_slice(&self.port, &self.service, header, values)?;
-        self.seq += 1;
-        if let Some(d) = &self.doorbell {
-            d.ring(self.seq);
-        }
-        Ok(delivered)
+        self.writer.publish(
+            |seq, agent| XhatHeader {
+                seq,
+                step,
+                stage,
+                agent,
+            },
+            values,
+        )
     }
 
     pub fn subscriber_count(&self) -> usize {
@@ -759,14 +801,7 @@ impl XhatSubscriber {
 }
 
 /// Agent i's side of `agent/<i>/telemetry`.
-pub struct TelemetryPublisher {
-    service: String,
-    port: Publisher<ipc::Service, [f64], TelemetryHeader>,
-    agent: u32,
-    len: usize,
-    seq: u64,
-    doorbell: Option<Doorbell>,
-}
+pub struct TelemetryPublisher(SliceWriter<TelemetryHeader>);
 
 impl TelemetryPublisher {
     pub fn create(
@@ -776,22 +811,13 @@ impl TelemetryPublisher {
         len: usize,
     ) -> Result<Self, StreamError> {
         let service = service_names::agent_telemetry(agent);
-        let factory = open_slice::<TelemetryHeader>(node, &service, topology.telemetry_limits())?;
-        let port = slice_publisher(&factory, &service, len)?;
-        Ok(Self {
-            service,
-            port,
-            agent,
-            len,
-            seq: 0,
-            doorbell: None,
-        })
+        SliceWriter::create(node, service, topology.telemetry_limits(), agent, len)
+            .map(|(w, _)| Self(w))
     }
 
     /// Counts every sample on `doorbell` (this agent's [`super::Counter::Telemetry`]).
     pub fn set_doorbell(&mut self, doorbell: Doorbell) {
-        doorbell.ring(self.seq);
-        self.doorbell = Some(doorbell);
+        self.0.set_doorbell(doorbell);
     }
 
     pub fn publish(
@@ -800,19 +826,15 @@ impl TelemetryPublisher {
         status: u32,
         values: &[f64],
     ) -> Result<usize, StreamError> {
-        check_len(&self.service, self.len, values.len())?;
-        let header = TelemetryHeader {
-            seq: self.seq,
-            step,
-            agent: self.agent,
-            status,
-        };
-        let delivered = send_slice(&self.port, &self.service, header, values)?;
-        self.seq += 1;
-        if let Some(d) = &self.doorbell {
-            d.ring(self.seq);
-        }
-        Ok(delivered)
+        self.0.publish(
+            |seq, agent| TelemetryHeader {
+                seq,
+                step,
+                agent,
+                status,
+            },
+            values,
+        )
     }
 }
 

@@ -86,8 +86,12 @@ const TURN: Duration = Duration::from_micros(50);
 ///   blocking (whose wake-ups preempt such processes) is faster. A wait that sees a long
 ///   yield blocks at once; once an eighth of a window of 32 polled waits saw one, or a window
 ///   ends with fewer than a quarter answered while polling, polling is switched off for
-///   [`SpinAdapt::OFF_WAITS`] waits, doubling with every failed retry (measured with two busy
-///   loops beside N = 10: fixed pauses left spin-block at 40 % of `block`, doubling at 85–90 %).
+///   [`SpinAdapt::OFF_WAITS`] waits, doubling with every failed retry up to 512 times that
+///   (measured with two busy loops beside N = 10: fixed pauses left spin-block at 40 % of
+///   `block`, doubling at 85–90 %). The first pause is short because a quiet machine with
+///   many processes also sees the odd burst of long yields (the coordinator's result writer,
+///   page-cache write-back), and every pause puts the whole lock-step into the slow blocking
+///   regime.
 ///   In the first two windows only a quarter counts: page faults and cold caches at the start
 ///   of a run look like contention.
 #[derive(Debug, Clone)]
@@ -150,8 +154,8 @@ impl SpinAdapt {
     const WINDOW: u32 = 32;
     /// Polling pauses for this many waits after a failed window, doubling up to
     /// `OFF_WAITS << MAX_BACKOFF` while probes keep failing.
-    pub const OFF_WAITS: u32 = 512;
-    const MAX_BACKOFF: u32 = 6;
+    pub const OFF_WAITS: u32 = 64;
+    const MAX_BACKOFF: u32 = 9;
     /// Polled waits before the first verdict: the first steps of a run see page faults and
     /// cold caches in every process, which look like contention.
     const WARM_UP: u64 = 2 * Self::WINDOW as u64;
