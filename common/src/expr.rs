@@ -628,6 +628,18 @@ enum Instr {
     Square,
     Call1(Func1),
     Call2(Func2),
+    // Fused forms: a binary operation with a constant operand, a function of a variable. They
+    // compute exactly the same IEEE operations as the unfused code (operand order kept), with
+    // fewer dispatches and stack moves: `0.5*sin(x2)` is two instructions instead of four.
+    /// top ← c op top / top ← top op c.
+    AddConst(f64),
+    MulConst(f64),
+    SubConst(f64),
+    ConstSub(f64),
+    DivConst(f64),
+    ConstDiv(f64),
+    /// push f(x[i]).
+    Call1Var(Func1, u32),
 }
 
 /// A compiled scalar expression: a postfix program for a small value stack.
@@ -672,6 +684,16 @@ impl Program {
                 Instr::Square => stack[sp - 1] *= stack[sp - 1],
                 Instr::Powi(k) => stack[sp - 1] = stack[sp - 1].powi(k),
                 Instr::Call1(f) => stack[sp - 1] = f.apply(stack[sp - 1]),
+                Instr::Call1Var(f, i) => {
+                    stack[sp] = f.apply(x[i as usize]);
+                    sp += 1;
+                }
+                Instr::AddConst(c) => stack[sp - 1] += c,
+                Instr::MulConst(c) => stack[sp - 1] *= c,
+                Instr::SubConst(c) => stack[sp - 1] -= c,
+                Instr::ConstSub(c) => stack[sp - 1] = c - stack[sp - 1],
+                Instr::DivConst(c) => stack[sp - 1] /= c,
+                Instr::ConstDiv(c) => stack[sp - 1] = c / stack[sp - 1],
                 Instr::Add
                 | Instr::Sub
                 | Instr::Mul
@@ -725,6 +747,45 @@ fn emit(a: &Ast, code: &mut Vec<Instr>) -> usize {
             code.push(Instr::Neg);
             d
         }
+        // c + e and e + c, c·e and e·c are the same IEEE operation: one fused form each.
+        Add(x, y) | Mul(x, y) if matches!(**x, Num(_)) || matches!(**y, Num(_)) => {
+            let (c, e) = match (&**x, &**y) {
+                (Num(c), e) => (*c, e),
+                (e, Num(c)) => (*c, e),
+                _ => unreachable!("one operand is a number"),
+            };
+            let d = emit(e, code);
+            code.push(if matches!(a, Add(..)) {
+                Instr::AddConst(c)
+            } else {
+                Instr::MulConst(c)
+            });
+            d
+        }
+        Sub(x, y) | Div(x, y) if matches!(**y, Num(_)) => {
+            let Num(c) = **y else {
+                unreachable!("the right operand is a number")
+            };
+            let d = emit(x, code);
+            code.push(if matches!(a, Sub(..)) {
+                Instr::SubConst(c)
+            } else {
+                Instr::DivConst(c)
+            });
+            d
+        }
+        Sub(x, y) | Div(x, y) if matches!(**x, Num(_)) => {
+            let Num(c) = **x else {
+                unreachable!("the left operand is a number")
+            };
+            let d = emit(y, code);
+            code.push(if matches!(a, Sub(..)) {
+                Instr::ConstSub(c)
+            } else {
+                Instr::ConstDiv(c)
+            });
+            d
+        }
         Add(x, y) => binary(x, y, Instr::Add, code),
         Sub(x, y) => binary(x, y, Instr::Sub, code),
         Mul(x, y) => binary(x, y, Instr::Mul, code),
@@ -743,6 +804,10 @@ fn emit(a: &Ast, code: &mut Vec<Instr>) -> usize {
             _ => binary(x, y, Instr::Powf, code),
         },
         Call1(f, x) => {
+            if let Var(i) = **x {
+                code.push(Instr::Call1Var(*f, i as u32));
+                return 1;
+            }
             let d = emit(x, code);
             code.push(Instr::Call1(*f));
             d
@@ -1014,7 +1079,48 @@ mod tests {
     #[test]
     fn constants_fold() {
         let f = dynamics(&["2*PI*0 + 3*(1+1)*x1"]).unwrap();
-        assert_eq!(f.programs[0].code.len(), 3);
+        // 6·x1: one load and one fused multiply.
+        assert_eq!(f.programs[0].code.len(), 2);
         assert_eq!(f.eval(&[2.0])[0], 12.0);
+    }
+
+    #[test]
+    fn fused_constant_operations_are_the_same_ieee_operations() {
+        let f = dynamics(&[
+            "3 - x1",
+            "x1 - 3",
+            "3 / x1",
+            "x1 / 3",
+            "0.1 + x1",
+            "x1 * 0.7",
+            "0.5*sin(x1)",
+            "2*sin(2*x1) - cos(x1)/3",
+        ])
+        .unwrap();
+        for x in [0.3, -1.7, 12.25, 1e-300, -7.5e12] {
+            let got = f.eval(&[x]);
+            let want = [
+                3.0 - x,
+                x - 3.0,
+                3.0 / x,
+                x / 3.0,
+                0.1 + x,
+                x * 0.7,
+                0.5 * x.sin(),
+                2.0 * (2.0 * x).sin() - x.cos() / 3.0,
+            ];
+            for (k, (g, w)) in got.iter().zip(want).enumerate() {
+                assert_eq!(
+                    g.to_bits(),
+                    w.to_bits(),
+                    "expression {k} at x = {x}: {g} vs {w}"
+                );
+            }
+        }
+        assert_eq!(
+            f.programs[6].code.len(),
+            2,
+            "0.5*sin(x1) is f(x1) and a multiply"
+        );
     }
 }

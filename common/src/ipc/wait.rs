@@ -86,14 +86,13 @@ const TURN: Duration = Duration::from_micros(50);
 ///   blocking (whose wake-ups preempt such processes) is faster. A wait that sees a long
 ///   yield blocks at once; once an eighth of a window of 32 polled waits saw one, or a window
 ///   ends with fewer than a quarter answered while polling, polling is switched off for
-///   [`SpinAdapt::OFF_WAITS`] waits, doubling with every failed retry up to 512 times that
-///   (measured with two busy loops beside N = 10: fixed pauses left spin-block at 40 % of
-///   `block`, doubling at 85–90 %). The first pause is short because a quiet machine with
-///   many processes also sees the odd burst of long yields (the coordinator's result writer,
-///   page-cache write-back), and every pause puts the whole lock-step into the slow blocking
-///   regime.
-///   In the first two windows only a quarter counts: page faults and cold caches at the start
-///   of a run look like contention.
+///   [`SpinAdapt::OFF_WAITS`] waits, doubling with every failed retry up to 512 times that; a
+///   retry fails at its first long yield. (Measured with two busy loops beside N = 10: fixed
+///   pauses left spin-block at 40 % of `block`, doubling at 80–90 %.) The first pause is short
+///   because a quiet machine with many processes also sees the odd burst of long yields (the
+///   coordinator's result writer, page-cache write-back), and every pause puts the whole
+///   lock-step into the slow blocking regime. In the first two windows only a quarter counts:
+///   page faults and cold caches at the start of a run look like contention.
 #[derive(Debug, Clone)]
 pub struct SpinAdapt {
     /// A yield longer than this counts as disturbed.
@@ -213,7 +212,11 @@ impl SpinAdapt {
         self.disturbed_waits += u64::from(disturbed);
         // Contention shows within a few waits; each polled wait under it costs milliseconds.
         // During the warm-up, page faults look like contention: only a clear majority counts.
-        let contended = if self.polled > Self::WARM_UP {
+        // A retry after contention ends at the first long yield: under lasting contention
+        // every polled wait of a retry stalls the lock-step for a slice.
+        let contended = if self.backoff > 0 {
+            self.disturbed > 0
+        } else if self.polled > Self::WARM_UP {
             self.disturbed * 8 >= Self::WINDOW
         } else {
             self.disturbed * 4 >= Self::WINDOW
@@ -407,9 +410,9 @@ mod tests {
         }
         assert_eq!(b.fallbacks, 1, "clear contention counts in the warm-up too");
         let mut pauses = Vec::new();
-        for _ in 0..3 {
-            // Four disturbed waits in a row are enough.
-            for _ in 0..4 {
+        for retry in 0..3 {
+            // Four disturbed waits in a window are enough; in a retry, one.
+            for _ in 0..if retry == 0 { 4 } else { 1 } {
                 assert!(!a.budget(SPIN).is_zero());
                 a.record(true, true, 50 * US, true);
             }
