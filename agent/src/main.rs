@@ -304,6 +304,9 @@ struct Network<'n> {
     control: ControlPublisher,
     /// Grid point being worked on, for the abort report.
     step: u64,
+    /// Which neighbours' estimates of the current stage are in (kept to spare an allocation
+    /// per stage).
+    have: Vec<bool>,
 }
 
 impl<'n> Network<'n> {
@@ -391,6 +394,7 @@ impl<'n> Network<'n> {
             coordinator,
             control,
             step: 0,
+            have: Vec::new(),
         })
     }
 
@@ -489,7 +493,9 @@ impl<'n> Network<'n> {
     /// Reads every neighbour's estimate of (step, stage) into the stepper; false on abort.
     fn gather(&mut self, step: u64, stage: u32) -> Result<bool, AgentError> {
         let n = self.stepper.layout().n;
-        let mut have = vec![false; self.neighbours.len()];
+        let have = &mut self.have;
+        have.clear();
+        have.resize(self.neighbours.len(), false);
         let subs = &mut self.neighbours;
         let buf = self.stepper.neighbour_xhat_mut();
         let clock = &mut self.clock;
