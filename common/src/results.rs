@@ -57,13 +57,6 @@ pub fn push_f64(out: &mut String, v: f64) {
     }
 }
 
-/// [`push_f64`] into a new string.
-pub fn fmt_f64(v: f64) -> String {
-    let mut s = String::with_capacity(24);
-    push_f64(&mut s, v);
-    s
-}
-
 /// The metrics of one grid point.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct MetricsRow {

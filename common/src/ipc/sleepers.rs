@@ -170,16 +170,21 @@ pub enum Counter {
 impl SleepBoard {
     /// Counter `which` of slot `i`.
     pub fn counter(&self, i: usize, which: Counter) -> Option<&AtomicU64> {
-        (i < self.slots).then(|| {
-            // SAFETY: offsets 8 and 16 are inside the 64-byte slot and 8-byte aligned; the
-            // memory is shared only via atomics.
-            unsafe {
-                &*self
-                    .base
-                    .add(i * SLOT_BYTES + 8 * which as usize)
-                    .cast::<AtomicU64>()
-            }
-        })
+        // SAFETY: `i` is checked against the board's size.
+        (i < self.slots).then(|| unsafe { self.counter_unchecked(i, which) })
+    }
+
+    /// # Safety
+    /// `i < self.slots`.
+    unsafe fn counter_unchecked(&self, i: usize, which: Counter) -> &AtomicU64 {
+        // SAFETY: offsets 8 and 16 are inside the 64-byte slot of an in-range `i` and 8-byte
+        // aligned; the memory is shared only via atomics.
+        unsafe {
+            &*self
+                .base
+                .add(i * SLOT_BYTES + 8 * which as usize)
+                .cast::<AtomicU64>()
+        }
     }
 }
 
@@ -209,14 +214,8 @@ impl Doorbell {
     }
 
     fn cell(&self) -> &AtomicU64 {
-        // In range: checked in `new`, and the board's size never changes.
-        let base = self.board.base;
-        // SAFETY: as in `SleepBoard::counter`.
-        unsafe {
-            &*base
-                .add(self.slot * SLOT_BYTES + 8 * self.which as usize)
-                .cast::<AtomicU64>()
-        }
+        // SAFETY: the slot was checked in `new`, and a board's size never changes.
+        unsafe { self.board.counter_unchecked(self.slot, self.which) }
     }
 
     /// Publisher, after each send: `sent` samples are out. Release: a reader that sees the

@@ -33,8 +33,9 @@ pub enum WaitStrategy {
     Block,
     /// Poll the condition with `yield_now` for up to `spin`, then block like [`Self::Block`].
     SpinThenBlock { spin: Duration },
-    /// Poll with `yield_now` for up to [`YIELD_POLL_BUDGET`] per wait, then block. Lowest
-    /// latency, but keeps a core busy while waiting.
+    /// Poll with `yield_now` for up to [`YIELD_POLL_BUDGET`] per wait, then block (also after a
+    /// single yield longer than the long-yield bound, see [`SpinAdapt`]). Lowest latency on a
+    /// quiet machine, but keeps a core busy while waiting and collapses beside CPU hogs.
     Yield,
 }
 

@@ -37,7 +37,14 @@ fn column(header: &[&str], name: &str, file: &str) -> Result<usize> {
         .ok_or_else(|| anyhow!("{file}: no column {name:?} in the header"))
 }
 
-pub fn read_metrics(path: &Path) -> Result<Metrics> {
+/// Reads a numeric CSV file: `setup` gets the header and builds the reader's state, `row` gets
+/// every line that parses as numbers of the header's width and returns whether it could use it.
+/// Returns the state and the number of lines skipped (a line cut short by a crash, say).
+fn scan_csv<C>(
+    path: &Path,
+    setup: impl FnOnce(&[&str]) -> Result<C>,
+    mut row: impl FnMut(&mut C, &[f64]) -> bool,
+) -> Result<(C, usize)> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut lines = text.lines();
@@ -46,16 +53,8 @@ pub fn read_metrics(path: &Path) -> Result<Metrics> {
         .ok_or_else(|| anyhow!("{}: empty file", path.display()))?
         .split(',')
         .collect();
-    let f = "metrics.csv";
-    let idx = [
-        column(&header, "t", f)?,
-        column(&header, "E_yhat", f)?,
-        column(&header, "E_y", f)?,
-        column(&header, "observer_error", f)?,
-        column(&header, "disturbance_error", f)?,
-        column(&header, "control_max", f)?,
-    ];
-    let mut m = Metrics::default();
+    let mut state = setup(&header)?;
+    let mut skipped = 0;
     let mut vals: Vec<f64> = Vec::with_capacity(header.len());
     for line in lines {
         vals.clear();
@@ -66,17 +65,36 @@ pub fn read_metrics(path: &Path) -> Result<Metrics> {
             }
             Err(_) => false,
         });
-        if !ok || vals.len() != header.len() {
-            m.skipped += 1;
-            continue;
+        if !ok || vals.len() != header.len() || !row(&mut state, &vals) {
+            skipped += 1;
         }
+    }
+    Ok((state, skipped))
+}
+
+pub fn read_metrics(path: &Path) -> Result<Metrics> {
+    let f = "metrics.csv";
+    let setup = |header: &[&str]| -> Result<[usize; 6]> {
+        Ok([
+            column(header, "t", f)?,
+            column(header, "E_yhat", f)?,
+            column(header, "E_y", f)?,
+            column(header, "observer_error", f)?,
+            column(header, "disturbance_error", f)?,
+            column(header, "control_max", f)?,
+        ])
+    };
+    let mut m = Metrics::default();
+    let (_, skipped) = scan_csv(path, setup, |idx, vals| {
         m.t.push(vals[idx[0]]);
         m.e_yhat.push(vals[idx[1]]);
         m.e_y.push(vals[idx[2]]);
         m.observer_error.push(vals[idx[3]]);
         m.disturbance_error.push(vals[idx[4]]);
         m.control_max.push(vals[idx[5]]);
-    }
+        true
+    })?;
+    m.skipped = skipped;
     Ok(m)
 }
 
@@ -116,56 +134,51 @@ fn components(header: &[&str], name: &str) -> Vec<usize> {
     out
 }
 
+/// Column indices of trajectory.csv.
+struct TrajectoryColumns {
+    t: usize,
+    agent: usize,
+    group: usize,
+    y: Vec<usize>,
+    yhat: Vec<usize>,
+    u: Vec<usize>,
+    w: Vec<usize>,
+    what: Vec<usize>,
+}
+
 pub fn read_trajectory(path: &Path) -> Result<Trajectory> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines
-        .next()
-        .ok_or_else(|| anyhow!("{}: empty file", path.display()))?
-        .split(',')
-        .collect();
     let f = "trajectory.csv";
-    let (it, ia, ig) = (
-        column(&header, "t", f)?,
-        column(&header, "agent", f)?,
-        column(&header, "group", f)?,
-    );
-    let (iy, iyh, iu, iw, iwh) = (
-        components(&header, "y"),
-        components(&header, "yhat"),
-        components(&header, "u"),
-        components(&header, "w"),
-        components(&header, "what"),
-    );
-    let (m, n) = (iy.len(), iu.len());
-    if m == 0 || n == 0 || iyh.len() != m || iw.len() != n || iwh.len() != n {
-        return Err(anyhow!(
-            "{}: header does not have y_k, yhat_k, u_k, w_k, what_k columns",
-            path.display()
-        ));
-    }
+    let setup = |header: &[&str]| -> Result<TrajectoryColumns> {
+        let c = TrajectoryColumns {
+            t: column(header, "t", f)?,
+            agent: column(header, "agent", f)?,
+            group: column(header, "group", f)?,
+            y: components(header, "y"),
+            yhat: components(header, "yhat"),
+            u: components(header, "u"),
+            w: components(header, "w"),
+            what: components(header, "what"),
+        };
+        let (m, n) = (c.y.len(), c.u.len());
+        if m == 0 || n == 0 || c.yhat.len() != m || c.w.len() != n || c.what.len() != n {
+            return Err(anyhow!(
+                "{}: header does not have y_k, yhat_k, u_k, w_k, what_k columns",
+                path.display()
+            ));
+        }
+        Ok(c)
+    };
     let mut agents: BTreeMap<usize, AgentTrack> = BTreeMap::new();
-    let mut skipped = 0;
-    let mut vals: Vec<f64> = Vec::with_capacity(header.len());
-    for line in lines {
-        vals.clear();
-        let ok = line.split(',').all(|v| match v.parse::<f64>() {
-            Ok(x) => {
-                vals.push(x);
-                true
-            }
-            Err(_) => false,
-        });
-        let id = vals.get(ia).copied().unwrap_or(0.0);
-        if !ok || vals.len() != header.len() || id < 1.0 || id.fract() != 0.0 {
-            skipped += 1;
-            continue;
+    let (c, skipped) = scan_csv(path, setup, |c, vals| {
+        let id = vals[c.agent];
+        if id < 1.0 || id.fract() != 0.0 {
+            return false;
         }
         let id = id as usize;
+        let (m, n) = (c.y.len(), c.u.len());
         let a = agents.entry(id).or_insert_with(|| AgentTrack {
             id,
-            group: if vals[ig] == 2.0 { 2 } else { 1 },
+            group: if vals[c.group] == 2.0 { 2 } else { 1 },
             y: vec![Vec::new(); m],
             yhat: vec![Vec::new(); m],
             u: vec![Vec::new(); n],
@@ -173,22 +186,23 @@ pub fn read_trajectory(path: &Path) -> Result<Trajectory> {
             what: vec![Vec::new(); n],
             ..Default::default()
         });
-        a.t.push(vals[it]);
+        a.t.push(vals[c.t]);
         for (dst, src) in [
-            (&mut a.y, &iy),
-            (&mut a.yhat, &iyh),
-            (&mut a.u, &iu),
-            (&mut a.w, &iw),
-            (&mut a.what, &iwh),
+            (&mut a.y, &c.y),
+            (&mut a.yhat, &c.yhat),
+            (&mut a.u, &c.u),
+            (&mut a.w, &c.w),
+            (&mut a.what, &c.what),
         ] {
             for (d, &i) in dst.iter_mut().zip(src.iter()) {
                 d.push(vals[i]);
             }
         }
-    }
+        true
+    })?;
     Ok(Trajectory {
-        n,
-        m,
+        n: c.u.len(),
+        m: c.y.len(),
         agents: agents.into_values().collect(),
         skipped,
     })
