@@ -9,15 +9,15 @@
 
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
-use ptbc_common::agent::{AgentStepper, StepError};
-use ptbc_common::clock::{ClockEntry, StepKind};
-use ptbc_common::ipc::{
+use ptbc_numerics::agent::{AgentStepper, StepError};
+use ptbc_numerics::clock::{ClockEntry, StepKind};
+use ptbc_runtime::bootstrap::{self, AgentBootstrap, abort_code};
+use ptbc_runtime::ipc::{
     self, ClockSubscriber, ControlKind, ControlPublisher, Counter, Doorbell, HandshakeError,
     PeerState, RunId, SleepBoard, SpinAdapt, TelemetryPublisher, WaitError, WaitStrategy,
     WakeListener, Waker, XhatPublisher, XhatSubscriber,
 };
-use ptbc_common::runtime::{self, AgentBootstrap, abort_code};
-use ptbc_common::signals;
+use ptbc_runtime::signals;
 use std::collections::VecDeque;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -89,7 +89,7 @@ fn main() -> ExitCode {
             return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
         }
     };
-    runtime::init_logging("warn");
+    bootstrap::init_logging("warn");
     signals::install();
     match run(&args) {
         Ok(Outcome::Finished) => ExitCode::SUCCESS,
@@ -98,7 +98,7 @@ fn main() -> ExitCode {
             ExitCode::from(3)
         }
         Err(e) => {
-            runtime::eprint_line(&format!("ptbc-agent {}: error: {e:#}", args.agent));
+            bootstrap::eprint_line(&format!("ptbc-agent {}: error: {e:#}", args.agent));
             ExitCode::from(match e {
                 AgentError::Rejected(_) | AgentError::BadArgs(_) | AgentError::NoSuchRun(_) => 2,
                 AgentError::Interrupted(s) => (128 + s).clamp(0, 255) as u8,
@@ -124,7 +124,8 @@ fn run(args: &Args) -> Result<Outcome, AgentError> {
             args.agent, args.agents, args.agents
         )));
     }
-    let strategy = runtime::wait_strategy(&args.wait, args.spin_us).map_err(AgentError::BadArgs)?;
+    let strategy =
+        bootstrap::wait_strategy(&args.wait, args.spin_us).map_err(AgentError::BadArgs)?;
     if !(args.connect_timeout.is_finite() && args.connect_timeout > 0.0) {
         return Err(AgentError::BadArgs(
             "--connect-timeout must be a positive number of seconds".into(),
@@ -170,7 +171,7 @@ fn join(args: &Args, run: RunId, strategy: WaitStrategy) -> Result<Outcome, Agen
         &node,
         run,
         args.agents,
-        runtime::EXTRA_READERS,
+        bootstrap::EXTRA_READERS,
         id,
         timeout,
         give_up,
@@ -412,7 +413,7 @@ impl<'n> Network<'n> {
         );
         if let Err(e) = &result {
             let code = match e {
-                AgentError::Step(s) => runtime::step_error_code(s),
+                AgentError::Step(s) => bootstrap::step_error_code(s),
                 AgentError::Interrupted(_) => abort_code::INTERRUPTED,
                 AgentError::CoordinatorGone(_) => return result,
                 _ => abort_code::UNSPECIFIED,
@@ -473,7 +474,7 @@ impl<'n> Network<'n> {
         pending: &mut VecDeque<Option<ClockEntry>>,
     ) -> Result<(), AgentError> {
         while let Some(w) = clock.try_next().context("reading the clock")? {
-            let entry = runtime::from_wire(&w)
+            let entry = bootstrap::from_wire(&w)
                 .map_err(|k| anyhow!("the clock sent an entry of unknown kind {k}"))?;
             pending.push_back(entry);
         }
@@ -570,7 +571,7 @@ impl Waiting {
             let flag = self.board.as_ref().and_then(|b| b.flag(self.slot));
             match self.strategy.wait_with(
                 &self.listener,
-                runtime::WAIT_SLICE,
+                bootstrap::WAIT_SLICE,
                 flag,
                 &mut self.adapt,
                 &mut ready,

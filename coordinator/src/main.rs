@@ -12,16 +12,17 @@ mod run_info;
 
 use anyhow::{Context, anyhow};
 use clap::Parser;
-use ptbc_common::clock::Clock;
-use ptbc_common::ipc::{
+use ptbc_numerics::clock::Clock;
+use ptbc_numerics::results::{Execution, ResultWriter, Status};
+use ptbc_numerics::scenario::DisturbanceOverride;
+use ptbc_numerics::{AgentConfig, Scenario};
+use ptbc_runtime::bootstrap::{self, AgentBootstrap};
+use ptbc_runtime::ipc::{
     self, ClockPublisher, ConfigServer, ControlKind, ControlSubscriber, Counter, Doorbell,
     MetricsPublisher, MetricsSample, PeerState, PortCounts, RunId, SleepBoard, SpinAdapt,
     TelemetrySubscriber, Topology, WaitError, WaitStrategy, WakeListener, Waker,
 };
-use ptbc_common::results::{Execution, ResultWriter, Status};
-use ptbc_common::runtime::{self, AgentBootstrap};
-use ptbc_common::scenario::DisturbanceOverride;
-use ptbc_common::{AgentConfig, Scenario, signals};
+use ptbc_runtime::signals;
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -55,10 +56,10 @@ struct Args {
     #[arg(long, default_value_t = 200)]
     spin_us: u64,
     /// Grid points the clock runs ahead of the slowest agent.
-    #[arg(long, default_value_t = runtime::DEFAULT_WINDOW)]
+    #[arg(long, default_value_t = bootstrap::DEFAULT_WINDOW)]
     window: u32,
     /// Seconds without progress before a live agent counts as hung.
-    #[arg(long, default_value_t = runtime::DEFAULT_PROGRESS_TIMEOUT.as_secs_f64())]
+    #[arg(long, default_value_t = bootstrap::DEFAULT_PROGRESS_TIMEOUT.as_secs_f64())]
     progress_timeout: f64,
     /// Seconds for all agents to connect and report ready.
     #[arg(long, default_value_t = 60.0)]
@@ -88,13 +89,13 @@ fn main() -> ExitCode {
             return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
         }
     };
-    runtime::init_logging("warn");
+    bootstrap::init_logging("warn");
     signals::install();
     let parent = std::os::unix::process::parent_id();
     let code = match run(&args) {
         Ok(code) => code,
         Err(e) => {
-            runtime::eprint_line(&format!("ptbc-coordinator: error: {e:#}"));
+            bootstrap::eprint_line(&format!("ptbc-coordinator: error: {e:#}"));
             ExitCode::from(2)
         }
     };
@@ -123,7 +124,7 @@ fn clean_up_without_launcher(run: RunId) {
     }
     match ipc::remove_run_resources(run) {
         Ok(_) => tracing::info!(%run, "the launcher is gone; removed the run's files"),
-        Err(e) => runtime::eprint_line(&format!(
+        Err(e) => bootstrap::eprint_line(&format!(
             "ptbc-coordinator: the launcher is gone and the run's files could not be removed \
              ({e}); `ptbc clean` removes them later"
         )),
@@ -141,9 +142,9 @@ fn say(line: &str) {
 fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let launched = Instant::now();
     let run: RunId = args.run_id.parse().map_err(|e| anyhow!("--run-id: {e}"))?;
-    let strategy = runtime::wait_strategy(&args.wait, args.spin_us).map_err(|e| anyhow!(e))?;
+    let strategy = bootstrap::wait_strategy(&args.wait, args.spin_us).map_err(|e| anyhow!(e))?;
     let scenario =
-        runtime::load_scenario(args.scenario.as_deref(), args.no_disturbance, &args.disturb)?;
+        bootstrap::load_scenario(args.scenario.as_deref(), args.no_disturbance, &args.disturb)?;
     if scenario.n_agents() != args.agents as usize {
         anyhow::bail!(
             "--agents {} does not match the scenario's network.agents = {}",
@@ -153,7 +154,7 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
     }
     let clock = Clock::new(&scenario)?;
     let window = args.window.max(2);
-    let topo = runtime::topology(&scenario, window)?;
+    let topo = bootstrap::topology(&scenario, window)?;
     let need = ipc::estimate_fds(&PortCounts::coordinator(&topo));
     ipc::ensure_fd_limit(need)?;
     let node = ipc::create_node(run, ipc::COORDINATOR_NODE)?;
@@ -193,7 +194,7 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let exchange_rounds: u64 = clock.entries()[..session.done]
         .iter()
         .map(|e| match e.kind {
-            ptbc_common::StepKind::Step => scenario.solver.scheme.stages() as u64,
+            ptbc_numerics::StepKind::Step => scenario.solver.scheme.stages() as u64,
             _ => 1,
         })
         .sum();
@@ -237,7 +238,7 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
         },
     )?;
     if let Some(r) = &reason {
-        runtime::eprint_line(&format!("ptbc-coordinator: {r}"));
+        bootstrap::eprint_line(&format!("ptbc-coordinator: {r}"));
     }
     say(&format!(
         "done {}",
@@ -288,7 +289,7 @@ impl Ports {
         let mut clock = ClockPublisher::create(node, topo)?;
         clock.set_doorbell(bell(n as usize, Counter::Stream)?);
         Ok(Self {
-            server: ConfigServer::create(node, run, n, runtime::EXTRA_READERS, max_reply)?,
+            server: ConfigServer::create(node, run, n, bootstrap::EXTRA_READERS, max_reply)?,
             control: ControlSubscriber::create(node, topo)?,
             telemetry,
             clock,
@@ -467,7 +468,7 @@ impl Session<'_> {
                         return Err(Stop::Failed(format!(
                             "{} {} during start-up",
                             agent_label(msg.msg.agent, n, msg.msg.pid),
-                            runtime::describe_abort_code(msg.msg.code)
+                            bootstrap::describe_abort_code(msg.msg.code)
                         )));
                     }
                     ControlKind::Stop => {
@@ -531,7 +532,7 @@ impl Session<'_> {
         while *next < entries.len() && *next < self.done + window {
             self.ports
                 .clock
-                .publish(&runtime::to_wire(&entries[*next]))
+                .publish(&bootstrap::to_wire(&entries[*next]))
                 .map_err(|e| Stop::Failed(format!("publishing the clock: {e}")))?;
             *next += 1;
         }
@@ -654,7 +655,7 @@ impl Session<'_> {
             let own_flag = ports.board.flag(ports.agents.len());
             let result = self.strategy.wait_with(
                 &ports.listener,
-                runtime::WAIT_SLICE,
+                bootstrap::WAIT_SLICE,
                 own_flag,
                 &mut ports.adapt,
                 || {
@@ -781,7 +782,7 @@ impl Session<'_> {
         Stop::Failed(format!(
             "{} {} at step {} (t = {t}); the run stopped there",
             agent_label(f.agent, self.scenario.n_agents(), f.pid),
-            runtime::describe_abort_code(f.code),
+            bootstrap::describe_abort_code(f.code),
             f.step
         ))
     }

@@ -18,8 +18,8 @@
 //! ```
 
 use anyhow::Context;
-use ptbc_common::ipc::RunId;
-use ptbc_common::{Clock, Scenario};
+use ptbc_numerics::{Clock, Scenario};
+use ptbc_runtime::ipc::RunId;
 use std::path::Path;
 
 pub fn write(dir: &Path, run: RunId, scenario: &Scenario, clock: &Clock) -> anyhow::Result<()> {

@@ -4,9 +4,9 @@
 
 use crate::cli::BadInput;
 use anyhow::{Context, Result, anyhow};
-use ptbc_common::scenario::{EdgeSpec, NetworkSection, PAPER_EXAMPLE, ScenarioFile};
-use ptbc_common::simulate::{run_grid, simulate};
-use ptbc_common::{Clock, Scenario, StepKind};
+use ptbc_numerics::scenario::{EdgeSpec, NetworkSection, PAPER_EXAMPLE, ScenarioFile};
+use ptbc_numerics::simulate::{run_grid, simulate};
+use ptbc_numerics::{Clock, Scenario, StepKind};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode, Stdio};

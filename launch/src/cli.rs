@@ -3,9 +3,9 @@
 use crate::{CliResult, EXIT_BAD_INPUT, EXIT_FAILED, report};
 use anyhow::{Context, Result, anyhow};
 use clap::{Args, Parser, Subcommand};
-use ptbc_common::scenario::{DisturbanceOverride, ScenarioError};
-use ptbc_common::signals;
-use ptbc_common::{Clock, Scenario, Status};
+use ptbc_numerics::scenario::{DisturbanceOverride, ScenarioError};
+use ptbc_numerics::{Clock, Scenario, Status};
+use ptbc_runtime::signals;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -105,10 +105,10 @@ pub struct NetArgs {
     #[arg(long, default_value_t = 200)]
     pub spin_us: u64,
     /// Grid points the clock may run ahead of the slowest agent.
-    #[arg(long, default_value_t = ptbc_common::runtime::DEFAULT_WINDOW)]
+    #[arg(long, default_value_t = ptbc_runtime::bootstrap::DEFAULT_WINDOW)]
     pub window: u32,
     /// Seconds without progress before a live agent counts as hung.
-    #[arg(long, default_value_t = ptbc_common::runtime::DEFAULT_PROGRESS_TIMEOUT.as_secs_f64())]
+    #[arg(long, default_value_t = ptbc_runtime::bootstrap::DEFAULT_PROGRESS_TIMEOUT.as_secs_f64())]
     pub progress_timeout: f64,
 }
 
@@ -135,7 +135,7 @@ pub fn exit_code_for(e: &anyhow::Error) -> u8 {
 }
 
 pub fn load_scenario(args: &ScenarioArgs) -> Result<Scenario> {
-    Ok(ptbc_common::runtime::load_scenario(
+    Ok(ptbc_runtime::bootstrap::load_scenario(
         args.scenario.as_deref(),
         args.no_disturbance,
         &args.disturb,
@@ -174,7 +174,7 @@ pub fn prepare_out_dir(out: Option<&Path>, scenario: &Scenario) -> Result<PathBu
 pub fn dispatch(cli: Cli) -> CliResult {
     match cli.command {
         Command::Example => {
-            print!("{}", ptbc_common::scenario::PAPER_EXAMPLE);
+            print!("{}", ptbc_numerics::scenario::PAPER_EXAMPLE);
             Ok(ExitCode::SUCCESS)
         }
         Command::Check(args) => {
@@ -210,7 +210,7 @@ fn simulate(args: RunArgs, quiet: bool) -> CliResult {
     signals::install();
     let tty = std::io::stderr().is_terminal() && !quiet && !args.json;
     let mut bar = report::Progress::new(tty, clock.len());
-    let result = ptbc_common::simulate::simulate(
+    let result = ptbc_numerics::simulate::simulate(
         &scenario,
         &clock,
         &out,

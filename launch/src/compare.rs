@@ -13,10 +13,11 @@ use crate::plot::render::{Axis, Figure, Line, Panel, Row, Scale, human};
 use crate::{CliResult, EXIT_FAILED, report};
 use anyhow::{Context, Result, anyhow};
 use plotters::prelude::RGBColor;
-use ptbc_common::scenario::{
+use ptbc_numerics::scenario::{
     ProtocolKind, Scenario, ScenarioError, apply_disturbance_overrides, read_file,
 };
-use ptbc_common::{Clock, Status, signals};
+use ptbc_numerics::{Clock, Status};
+use ptbc_runtime::signals;
 use serde_json::{Value, json};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -254,7 +255,7 @@ pub fn compare(args: CompareArgs, quiet: bool) -> CliResult {
         let dir = out.join(kind.as_str());
         tracing::info!(protocol = kind.as_str(), out = %dir.display(), steps = clock.steps(), "simulating");
         let mut bar = report::Progress::new(tty, clock.len());
-        let result = ptbc_common::simulate::simulate(
+        let result = ptbc_numerics::simulate::simulate(
             s,
             clock,
             &dir,

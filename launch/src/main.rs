@@ -27,7 +27,7 @@ fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
-    ptbc_common::runtime::init_logging(if args.quiet { "warn" } else { "info" });
+    ptbc_runtime::bootstrap::init_logging(if args.quiet { "warn" } else { "info" });
     match cli::dispatch(args) {
         Ok(code) => code,
         Err(e) => {

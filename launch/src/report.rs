@@ -1,7 +1,7 @@
 //! What `ptbc` prints for a person: the conditions table, the run summary, a progress line.
 
-use ptbc_common::conditions::conditions;
-use ptbc_common::{Clock, Scenario, Summary};
+use ptbc_numerics::conditions::conditions;
+use ptbc_numerics::{Clock, Scenario, Summary};
 use std::fmt::Write as _;
 use std::io::Write as _;
 use std::path::Path;

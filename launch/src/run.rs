@@ -4,9 +4,9 @@
 use crate::cli::{BadInput, NetArgs, prepare_out_dir};
 use crate::report;
 use anyhow::{Context, Result, anyhow};
-use ptbc_common::ipc::{self, RunId};
-use ptbc_common::runtime;
-use ptbc_common::{Clock, Summary};
+use ptbc_numerics::{Clock, Summary};
+use ptbc_runtime::bootstrap;
+use ptbc_runtime::ipc::{self, RunId};
 use std::io::IsTerminal;
 use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
@@ -81,18 +81,18 @@ fn stop_with_launcher(cmd: &mut Command) {
 
 async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
     let args = &net.run;
-    let (file, origin) = runtime::read_scenario(
+    let (file, origin) = bootstrap::read_scenario(
         args.scenario.scenario.as_deref(),
         args.scenario.no_disturbance,
         &args.scenario.disturb,
     )?;
     // Limits that depend on N only come before validation, whose spectra cost O(N³): a huge N
     // is refused at once, and nothing is spawned or written for a network that cannot run.
-    runtime::check_network_limits(file.network.agents).map_err(BadInput)?;
-    let scenario = runtime::validate_scenario(file, origin)?;
+    bootstrap::check_network_limits(file.network.agents).map_err(BadInput)?;
+    let scenario = bootstrap::validate_scenario(file, origin)?;
     let clock = Clock::new(&scenario).map_err(|e| BadInput(e.to_string()))?;
-    runtime::wait_strategy(&net.wait, net.spin_us).map_err(BadInput)?;
-    runtime::topology(&scenario, net.window).map_err(|e| BadInput(e.to_string()))?;
+    bootstrap::wait_strategy(&net.wait, net.spin_us).map_err(BadInput)?;
+    bootstrap::topology(&scenario, net.window).map_err(|e| BadInput(e.to_string()))?;
     let out = prepare_out_dir(args.out.as_deref(), &scenario)?;
     let coordinator_exe = sibling("ptbc-coordinator")?;
     let agent_exe = sibling("ptbc-agent")?;

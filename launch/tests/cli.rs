@@ -28,7 +28,7 @@ fn example_prints_the_embedded_default_scenario() {
     assert!(out.status.success());
     assert_eq!(
         String::from_utf8_lossy(&out.stdout),
-        ptbc_common::scenario::PAPER_EXAMPLE
+        ptbc_numerics::scenario::PAPER_EXAMPLE
     );
 }
 

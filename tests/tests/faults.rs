@@ -7,7 +7,7 @@
 //! other runs may be going on on the same machine) and are identified by pid *and* start time,
 //! so a recycled pid is never mistaken for one of ours.
 
-use ptbc_common::ipc::{self, RunId};
+use ptbc_runtime::ipc::{self, RunId};
 use ptbc_tests::*;
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -25,7 +25,7 @@ const DEADLINE: Duration = Duration::from_secs(90);
 
 /// The paper's example with a fixed step `dt` after T (more grid points, same network).
 fn paper_with_dt(dir: &Path, name: &str, dt: f64) -> String {
-    let text = ptbc_common::scenario::PAPER_EXAMPLE
+    let text = ptbc_numerics::scenario::PAPER_EXAMPLE
         .replace("t_end = 10.0", &format!("t_end = 10.0\ndt = {dt}"));
     assert!(
         text.contains("dt = "),
@@ -907,7 +907,7 @@ fn agents_started_by_hand_are_rejected_and_the_run_goes_on_unharmed() {
 
 /// f₁ = x₁² escapes to infinity within a fraction of a second from the paper's initial values.
 fn blow_up_scenario(dir: &Path) -> String {
-    let text = ptbc_common::scenario::PAPER_EXAMPLE.replace(
+    let text = ptbc_numerics::scenario::PAPER_EXAMPLE.replace(
         r#"f = ["0.5*sin(x2)", "0.2*cos(x3)", "2*sin(2*x1)"]"#,
         r#"f = ["x1*x1", "0.2*cos(x3)", "2*sin(2*x1)"]"#,
     );
@@ -1121,7 +1121,7 @@ fn a_million_agents_are_refused_at_once_by_every_command() {
     let dir = tempdir("fault-million");
     // A ring of 10⁶ agents would not fit the 16 MB scenario size limit, so the file gives the
     // count and a few edges: the count is checked before anything else.
-    let text_ = ptbc_common::scenario::PAPER_EXAMPLE
+    let text_ = ptbc_numerics::scenario::PAPER_EXAMPLE
         .replace("agents = 10", "agents = 1000000")
         .replace("groups = [[1, 2, 3, 4], [5, 6, 7, 8, 9, 10]]", "");
     assert!(text_.contains("agents = 1000000"));

@@ -27,7 +27,10 @@ fn paper_text() -> String {
 fn scenarios() -> Vec<(&'static str, String, Vec<&'static str>)> {
     let paper = paper_text();
     let asym = paper.replace(r#"kind = "prescribed""#, r#"kind = "asymptotic""#);
-    assert_ne!(asym, paper, "the paper example no longer names its protocol kind");
+    assert_ne!(
+        asym, paper,
+        "the paper example no longer names its protocol kind"
+    );
     vec![
         ("paper", paper.clone(), vec![]),
         ("asymptotic", asym, vec![]),
@@ -118,5 +121,9 @@ fn result_files_and_figures_match_their_golden_digests() {
     for k in measured.keys().filter(|k| !golden.contains_key(*k)) {
         diffs.push(format!("{k}: new file without a golden digest"));
     }
-    assert!(diffs.is_empty(), "golden digests differ:\n{}", diffs.join("\n"));
+    assert!(
+        diffs.is_empty(),
+        "golden digests differ:\n{}",
+        diffs.join("\n")
+    );
 }

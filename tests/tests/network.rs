@@ -86,7 +86,7 @@ fn write(dir: &Path, name: &str, text: &str) -> String {
 #[test]
 fn asymptotic_baseline_equals_simulate() {
     let dir = tempdir("asym-scenario");
-    let text = ptbc_common::scenario::PAPER_EXAMPLE
+    let text = ptbc_numerics::scenario::PAPER_EXAMPLE
         .replace(r#"kind = "prescribed""#, r#"kind = "asymptotic""#);
     let path = write(&dir, "asym.toml", &text);
     let (_, _, s) = run_and_simulate("asym", &[&path]);

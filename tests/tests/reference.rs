@@ -106,7 +106,7 @@ fn asymptotic_baseline_agrees_with_an_independent_solver() {
     let scenario = dir.join("asym.toml");
     std::fs::write(
         &scenario,
-        ptbc_common::scenario::PAPER_EXAMPLE
+        ptbc_numerics::scenario::PAPER_EXAMPLE
             .replace(r#"kind = "prescribed""#, r#"kind = "asymptotic""#),
     )
     .unwrap();

@@ -236,7 +236,7 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
     let summary: Option<serde_json::Value> = std::fs::read_to_string(dir.join("summary.json"))
         .ok()
         .and_then(|s| serde_json::from_str(&s).ok());
-    let file = ptbc_common::scenario::read_file(Some(&dir.join("scenario.toml")))
+    let file = ptbc_numerics::scenario::read_file(Some(&dir.join("scenario.toml")))
         .ok()
         .map(|(f, _)| f);
     let s_str = |k: &str| {

@@ -2,14 +2,14 @@
 //! with one thing wrong, or a small TOML text) and checks that it is refused with a message that
 //! names the key, and the agent or edge where there is one.
 
-use ptbc_common::clock::ClockError;
-use ptbc_common::expr::ExprError;
-use ptbc_common::graph::GraphError;
-use ptbc_common::scenario::{
+use ptbc_numerics::clock::ClockError;
+use ptbc_numerics::expr::ExprError;
+use ptbc_numerics::graph::GraphError;
+use ptbc_numerics::scenario::{
     DisturbanceAgent, DisturbanceOverride, EdgeSpec, InitialAgent, MAX_AGENTS, MAX_DIMENSION,
     MAX_STEPS_LIMIT, PAPER_EXAMPLE, ScenarioErrorKind, ScenarioFile, apply_disturbance_overrides,
 };
-use ptbc_common::{Clock, Scenario};
+use ptbc_numerics::{Clock, Scenario};
 
 // ---------------------------------------------------------------------------------------------
 // Helpers

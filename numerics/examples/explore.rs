@@ -1,4 +1,4 @@
-use ptbc_common::*;
+use ptbc_numerics::*;
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let scale: f64 = args.get(1).map(|s| s.parse().unwrap()).unwrap_or(1.0);

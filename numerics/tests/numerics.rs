@@ -1,8 +1,8 @@
 //! The mathematics of the paper's example, checked against closed forms, convergence orders and
 //! MODEL.md §8. Everything here runs the same step function the agent processes run.
 
-use ptbc_common::scenario::{PAPER_EXAMPLE, ProtocolKind, ScenarioFile, Scheme};
-use ptbc_common::{Clock, MetricsRow, Scenario, TelemetryLayout, results, simulate};
+use ptbc_numerics::scenario::{PAPER_EXAMPLE, ProtocolKind, ScenarioFile, Scheme};
+use ptbc_numerics::{Clock, MetricsRow, Scenario, TelemetryLayout, results, simulate};
 
 fn paper() -> ScenarioFile {
     toml::from_str(PAPER_EXAMPLE).unwrap()
@@ -211,7 +211,7 @@ fn without_the_cos_term_consensus_holds_after_t() {
 #[test]
 fn conditions_of_the_paper_example() {
     let s = Scenario::from_file(paper()).unwrap();
-    let table = ptbc_common::conditions::conditions(&s);
+    let table = ptbc_numerics::conditions::conditions(&s);
     let get = |id: &str| table.iter().find(|c| c.id == id).unwrap();
     for id in ["1", "2", "3b", "4a", "4b", "4c", "4d", "4e"] {
         assert!(get(id).holds, "condition {id} should hold: {:?}", get(id));
@@ -241,12 +241,12 @@ fn clock_is_computed_from_indices_and_lands_on_checkpoints() {
         assert!(w[1].t > w[0].t, "grid not increasing at {}", w[0].t);
     }
     let tm = c.t_minus_index();
-    assert_eq!(e[tm].kind, ptbc_common::StepKind::Jump);
+    assert_eq!(e[tm].kind, ptbc_numerics::StepKind::Jump);
     assert_eq!(e[tm + 1].t, 3.0);
     assert_eq!(e.last().unwrap().t, 10.0);
     // Before T each step stays inside RK4's stability region for the observer's fastest mode.
     let limit = Scheme::Rk4.real_stability_limit();
-    for x in e.iter().filter(|x| x.kind == ptbc_common::StepKind::Step) {
+    for x in e.iter().filter(|x| x.kind == ptbc_numerics::StepKind::Step) {
         let z = x.h * (c.stiffness_a * x.c.iter().copied().fold(0.0, f64::max) + c.stiffness_b);
         assert!(z < limit, "step at t = {} has |λh| = {z}", x.t);
     }
@@ -286,7 +286,7 @@ fn explicit_initial_conditions_reproduce_the_seeded_run() {
 #[test]
 fn a_late_disturbance_is_estimated_before_t() {
     let mut f = paper();
-    ptbc_common::scenario::apply_disturbance_overrides(
+    ptbc_numerics::scenario::apply_disturbance_overrides(
         &mut f,
         true,
         &["3@1.0=1,2,3,0".parse().unwrap()],

@@ -2,10 +2,10 @@
 //! the bootstrap an agent receives, clock-entry conversion, the abort codes that name a failing
 //! quantity, the wait-strategy names of the command line, and default timeouts.
 
-use crate::agent::{AgentConfig, StepError};
-use crate::clock::{ClockEntry, StepKind};
 use crate::ipc::{self, Topology, WaitStrategy};
-use crate::scenario::{
+use ptbc_numerics::agent::{AgentConfig, StepError};
+use ptbc_numerics::clock::{ClockEntry, StepKind};
+use ptbc_numerics::scenario::{
     DisturbanceOverride, Scenario, ScenarioError, ScenarioFile, apply_disturbance_overrides,
     read_file,
 };
@@ -152,7 +152,7 @@ pub fn check_network_limits(n_agents: usize) -> Result<ipc::FdLimit, String> {
         _ => Err(format!(
             "{n_agents} agents do not fit this machine's limits for a process network: {}{}",
             problems.join("; "),
-            if n_agents <= crate::scenario::MAX_AGENTS {
+            if n_agents <= ptbc_numerics::scenario::MAX_AGENTS {
                 " (`ptbc simulate` runs the same scenario in one process)"
             } else {
                 ""

@@ -4,9 +4,10 @@
 //!
 //! Run with `cargo bench -p ptbc-common --bench step`.
 
-use criterion::{BatchSize, Criterion, black_box, criterion_group, criterion_main};
-use ptbc_common::simulate::Network;
-use ptbc_common::{Clock, ClockEntry, Scenario, StepKind};
+use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
+use ptbc_numerics::simulate::Network;
+use ptbc_numerics::{Clock, ClockEntry, Scenario, StepKind};
+use std::hint::black_box;
 
 /// The paper example's network advanced to its first step after t = 1 (gains and disturbances
 /// in their steady regime), and that step. Every iteration starts from a copy of this state:

@@ -1,0 +1,8 @@
+//! ptbc-runtime: what turns the numerics of `ptbc-numerics` into a process network — the
+//! iceoryx2 layer (services, wire types, handshake, waits, cleanup), the bootstrap an agent
+//! receives, signal handling, and process and limit probing. The agent, coordinator and launcher
+//! binaries build on it; the numerics crate never does.
+
+pub mod bootstrap;
+pub mod ipc;
+pub mod signals;
