@@ -1,14 +1,15 @@
 #!/usr/bin/env python3
-"""Independent reference solution of a ptbc scenario with SciPy, written from MODEL.md alone.
+"""Independent reference solution of a ptbc scenario with SciPy, written from the spec alone
+(docs/model.md).
 
 It shares no code with ptbc: the right-hand side, the gains, the time transformation and the
 metrics are re-implemented here with NumPy, and integrated by SciPy's DOP853 (an 8th-order
 Dormand–Prince method with error control) at tight tolerances. Before T it integrates in
 τ = ln(T / (T + t0 − t)), where (T + t0 − t)·c(t) stays bounded, up to τ_max; then it restarts
-at t0 + T with μ = 1, exactly as MODEL.md §9 prescribes.
+at t0 + T with μ = 1, exactly as docs/model.md §8 prescribes.
 
 Input: a ptbc results directory (its scenario.toml has every initial value written out).
-Output (stdout, JSON): the metrics of MODEL.md §7 at the requested times.
+Output (stdout, JSON): the metrics of docs/model.md §7 at the requested times.
 
     python3 tools/reference.py results/paper-example-1 --times 1 2 2.9 2.99 2.999 T- 3.5 5 10
 """

@@ -1,6 +1,6 @@
 //! One agent's numerics: its configuration (what the coordinator hands an agent process) and the
 //! stage-by-stage integrator of its plant, exosystem, state observer, disturbance observer and
-//! protocol (MODEL.md §2–§4). The same code runs inside `ptbc-agent` and in the in-process
+//! protocol (docs/model.md §2–§4). The same code runs inside `ptbc-agent` and in the in-process
 //! reference, so the two agree bit for bit.
 //!
 //! Per grid point an agent does, for each stage s of the step: publish `stage_xhat()`, receive

@@ -1,4 +1,4 @@
-//! The run's clock (MODEL.md §9): the time grid keyed to the singular gain, and for every grid
+//! The run's clock (docs/model.md §8): the time grid keyed to the singular gain, and for every grid
 //! point the stage times' gains c and g. The coordinator owns it; agents only read entries.
 //!
 //! Steps are uniform in the "stiffness time" S(t) = ∫ Λ dt, where Λ(t) = A·c(t) + B bounds the

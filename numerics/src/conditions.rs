@@ -1,5 +1,5 @@
 //! Spectra of the scenario's matrices and graph, the observer gain g0, the Lipschitz constant ρ
-//! of f, and the table of Theorem 1's sufficient conditions (MODEL.md §5). Sufficient, not
+//! of f, and the table of Theorem 1's sufficient conditions (docs/model.md §5). Sufficient, not
 //! necessary: the table warns, it never stops a run.
 
 use crate::expr::{Dynamics, ExprError};

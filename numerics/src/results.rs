@@ -1,4 +1,4 @@
-//! Result files, identical for every run mode (MODEL.md §7): `metrics.csv` (one row per grid
+//! Result files, identical for every run mode (docs/model.md §7): `metrics.csv` (one row per grid
 //! point), `trajectory.csv` (long format at recording points), `initial_conditions.json`,
 //! `scenario.toml` (the scenario with every initial value explicit) and `summary.json`.
 //!

@@ -1,4 +1,4 @@
-//! Scenario files: the TOML format (every key of MODEL.md §1–§7 and the solver), its validation
+//! Scenario files: the TOML format (every key of docs/model.md §1–§7 and the solver), its validation
 //! into a [`Scenario`] the rest of the system can trust, and the seeded initial-condition draw.
 //!
 //! Validation happens once, before anything runs; every error names the key and, where there is
@@ -1025,7 +1025,7 @@ fn validate(file: ScenarioFile) -> Result<Scenario, ScenarioErrorKind> {
         return Err(invalid(
             "exosystem.K",
             format!(
-                "λmin(KKᵀ) = {:e}: K has rank below n, so the disturbance-observer gain g0 (MODEL.md §3) is undefined; \
+                "λmin(KKᵀ) = {:e}: K has rank below n, so the disturbance-observer gain g0 (docs/model.md §3) is undefined; \
                  disable the disturbance or give K full row rank",
                 spectra.kkt_min
             ),

@@ -1,5 +1,5 @@
 //! The mathematics of the paper's example, checked against closed forms, convergence orders and
-//! MODEL.md §8. Everything here runs the same step function the agent processes run.
+//! docs/model.md §9. Everything here runs the same step function the agent processes run.
 
 use ptbc_numerics::scenario::{PAPER_EXAMPLE, ProtocolKind, ScenarioFile, Scheme};
 use ptbc_numerics::{Clock, MetricsRow, Scenario, TelemetryLayout, results, simulate};
@@ -85,7 +85,7 @@ fn paper_example_reaches_consensus_at_t_minus() {
     for t in [1.0, 2.0, 2.9, 2.99, 2.999, 3.0, 3.5, 5.0, 10.0] {
         r.at(t);
     }
-    // Near T the error shrinks like (T − t) (MODEL.md §8): E(2.999)/E(2.99) ≈ 0.1.
+    // Near T the error shrinks like (T − t) (docs/model.md §9): E(2.999)/E(2.99) ≈ 0.1.
     let ratio = r.at(2.999).e_yhat / r.at(2.99).e_yhat;
     assert!((0.07..0.15).contains(&ratio), "{ratio}");
 }
@@ -193,7 +193,7 @@ fn asymptotic_baseline_is_far_from_consensus_at_t() {
 
 #[test]
 fn consensus_is_not_held_after_t_for_the_paper_nonlinearity() {
-    // MODEL.md §8: with μ back to 1 the even cos term and the unobserved x3 pull E back up.
+    // docs/model.md §9: with μ back to 1 the even cos term and the unobserved x3 pull E back up.
     let r = run(paper());
     let max_after = r.after_t().iter().map(|row| row.e_yhat).fold(0.0, f64::max);
     assert!(max_after > 1e-2, "E_yhat after T stays at {max_after:e}");

@@ -91,7 +91,7 @@ fn asymptotic_baseline_equals_simulate() {
     let path = write(&dir, "asym.toml", &text);
     let (_, _, s) = run_and_simulate("asym", &[&path]);
     assert_eq!(s["protocol"], "asymptotic");
-    // Far from consensus at T without the time-varying gain (MODEL.md §8).
+    // Far from consensus at T without the time-varying gain (docs/model.md §9).
     assert!(e_yhat_t_minus(&s) > 1e-3, "{}", e_yhat_t_minus(&s));
 }
 

@@ -1,5 +1,5 @@
-//! ptbc against an independent solver: tools/reference.py re-implements MODEL.md with NumPy and
-//! integrates it with SciPy's DOP853 at rtol 1e-12 (in τ before T, as MODEL.md §9 says). It
+//! ptbc against an independent solver: tools/reference.py re-implements docs/model.md with NumPy and
+//! integrates it with SciPy's DOP853 at rtol 1e-12 (in τ before T, as docs/model.md §8 says). It
 //! shares no code with ptbc, so agreement checks the equations, the signs, the gains, the clock
 //! and the metrics, not just self-consistency.
 
