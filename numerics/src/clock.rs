@@ -9,8 +9,8 @@
 //! the steps start small and grow as the stiff observer transient decays, so that transient is
 //! resolved accurately and not just stably.
 
-use crate::conditions::Spectra;
 use crate::scenario::{ProtocolKind, Scenario, pre_t_gap};
+use crate::spectra::Spectra;
 use thiserror::Error;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]

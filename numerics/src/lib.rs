@@ -9,8 +9,10 @@ pub mod conditions;
 pub mod expr;
 pub mod graph;
 pub mod results;
+pub mod rng;
 pub mod scenario;
 pub mod simulate;
+pub mod spectra;
 
 pub use agent::{AgentConfig, AgentStepper, StepError, TelemetryLayout};
 pub use clock::{Clock, ClockEntry, StepKind};

@@ -10,8 +10,9 @@
 
 use crate::agent::TelemetryLayout;
 use crate::clock::{Clock, ClockEntry};
-use crate::conditions::{Condition, Spectra, conditions};
+use crate::conditions::{Condition, conditions};
 use crate::scenario::Scenario;
+use crate::spectra::Spectra;
 use serde::{Deserialize, Serialize};
 use std::fs::File;
 use std::io::{BufWriter, Write};

@@ -304,7 +304,7 @@ fn an_empty_file_is_refused() {
 #[test]
 fn binary_garbage_is_refused() {
     // Seeded bytes with a PNG-like header: not UTF-8.
-    let mut rng = ptbc_numerics::scenario::SplitMix64::new(0xBAD);
+    let mut rng = ptbc_numerics::rng::SplitMix64::new(0xBAD);
     let mut bytes = vec![0x89, b'P', b'N', b'G', 0x0D, 0x0A, 0x1A, 0x0A, 0xFF, 0xFE];
     bytes.extend((0..4096).map(|_| (rng.next_u64() >> 56) as u8));
     refuse_generated("garbage.toml", &bytes, "not valid UTF-8 text (byte 0)");
