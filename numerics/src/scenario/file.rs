@@ -1,0 +1,366 @@
+//! The scenario file format: the TOML tables and keys (docs/model.md §1–§7 and the solver), as
+//! serde structures, with their defaults. Nothing here is validated; see the sibling modules.
+
+use serde::{Deserialize, Serialize};
+
+/// A scenario file as written, one field per top-level key or table.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioFile {
+    /// The scenario's name, also the default results directory results/<name>.
+    pub name: String,
+    /// Free text, copied into the result files.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub description: String,
+    /// `[network]`: the signed graph.
+    pub network: NetworkSection,
+    /// `[dynamics]`: f and C.
+    pub dynamics: DynamicsSection,
+    /// `[exosystem]`: Q and K.
+    pub exosystem: ExosystemSection,
+    /// `[protocol]`: the gains and the prescribed time.
+    pub protocol: ProtocolSection,
+    /// `[initial]`: seeded and explicit initial values.
+    #[serde(default)]
+    pub initial: InitialSection,
+    /// `[disturbance]`: which agents are disturbed, from when on.
+    #[serde(default)]
+    pub disturbance: DisturbanceSection,
+    /// `[solver]`: the scheme and the step schedule.
+    #[serde(default)]
+    pub solver: SolverSection,
+}
+
+/// `[network]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct NetworkSection {
+    /// N, the number of agents (numbered 1..=N).
+    pub agents: usize,
+    /// The two groups [V1, V2] of 1-based agent ids; derived from the edge signs when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub groups: Option<Vec<Vec<usize>>>,
+    /// The undirected edges.
+    pub edges: Vec<EdgeSpec>,
+}
+
+/// One undirected edge of `network.edges`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct EdgeSpec {
+    /// The two 1-based agent ids it joins.
+    #[serde(deserialize_with = "exactly_two")]
+    pub between: [usize; 2],
+    /// The weight a_ij > 0; default 1.
+    #[serde(default = "one")]
+    pub weight: f64,
+    /// +1 (cooperative) or -1 (antagonistic); from the groups when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sign: Option<i64>,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+/// A pair from an array of exactly two entries: toml hands a fixed-size array the first two
+/// entries of a longer one and drops the rest without a word (`between = [2, 3, 4]`).
+fn exactly_two<'de, D, T>(d: D) -> Result<[T; 2], D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Deserialize<'de>,
+{
+    let v = Vec::<T>::deserialize(d)?;
+    let len = v.len();
+    <[T; 2]>::try_from(v).map_err(|_| serde::de::Error::invalid_length(len, &"exactly two entries"))
+}
+
+/// `[dynamics]`: ẋ = f(x) + u + ω, y = C·x.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DynamicsSection {
+    /// One expression per state component, in x1…xn.
+    pub f: Vec<String>,
+    /// The m×n output matrix, row by row.
+    #[serde(rename = "C")]
+    pub c: Vec<Vec<f64>>,
+}
+
+/// `[exosystem]`: ḋ = Q·d, ω = K·d.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ExosystemSection {
+    /// The l×l exosystem matrix, row by row.
+    #[serde(rename = "Q")]
+    pub q: Vec<Vec<f64>>,
+    /// The n×l disturbance matrix, row by row.
+    #[serde(rename = "K")]
+    pub k: Vec<Vec<f64>>,
+}
+
+/// Which protocol the agents run.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ProtocolKind {
+    /// Theorem 1: c(t) = k1 + k2·μ̇/μ, singular at t0 + T.
+    #[default]
+    Prescribed,
+    /// The paper's Fig. 3 baseline: c(t) ≡ 1 in u, in the observer and in g.
+    Asymptotic,
+}
+
+impl ProtocolKind {
+    /// The name in scenario files (`prescribed`, `asymptotic`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ProtocolKind::Prescribed => "prescribed",
+            ProtocolKind::Asymptotic => "asymptotic",
+        }
+    }
+}
+
+/// `[protocol]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ProtocolSection {
+    /// Prescribed-time or asymptotic protocol.
+    #[serde(default)]
+    pub kind: ProtocolKind,
+    /// The prescribed time T (key `T`).
+    #[serde(rename = "T")]
+    pub t_prescribed: f64,
+    /// The start time t0.
+    #[serde(default)]
+    pub t0: f64,
+    /// The exponent h of μ(t).
+    pub h: f64,
+    /// The constant part k1 of c(t).
+    pub k1: f64,
+    /// The weight k2 of μ̇/μ in c(t).
+    pub k2: f64,
+    /// The consensus gain α.
+    pub alpha: f64,
+}
+
+/// `[initial]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct InitialSection {
+    /// Seed of the SplitMix64 draw of every value not given explicitly.
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// Range of the drawn x_i(t0) components.
+    #[serde(default = "default_range", deserialize_with = "exactly_two")]
+    pub x_range: [f64; 2],
+    /// Range of the drawn d_i components.
+    #[serde(default = "default_range", deserialize_with = "exactly_two")]
+    pub d_range: [f64; 2],
+    /// Explicit values of single agents.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub agents: Vec<InitialAgent>,
+}
+
+impl Default for InitialSection {
+    fn default() -> Self {
+        Self {
+            seed: default_seed(),
+            x_range: default_range(),
+            d_range: default_range(),
+            agents: Vec::new(),
+        }
+    }
+}
+
+fn default_seed() -> u64 {
+    1
+}
+
+fn default_range() -> [f64; 2] {
+    [-10.0, 10.0]
+}
+
+/// Explicit initial values of one agent (`initial.agents`); what is absent is drawn (x0, d0) or
+/// zero (xhat0, dhat0).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields)]
+pub struct InitialAgent {
+    /// 1-based agent id.
+    pub id: usize,
+    /// x_i(t0), n components.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub x0: Option<Vec<f64>>,
+    /// d_i at the onset, l components.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub d0: Option<Vec<f64>>,
+    /// x̂_i(t0), n components.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub xhat0: Option<Vec<f64>>,
+    /// d̂_i(t0), l components.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dhat0: Option<Vec<f64>>,
+}
+
+/// `[disturbance]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DisturbanceSection {
+    /// σ_i for every agent not listed in `agents`.
+    #[serde(default = "yes")]
+    pub enabled: bool,
+    /// Agents configured one by one.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub agents: Vec<DisturbanceAgent>,
+}
+
+impl Default for DisturbanceSection {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            agents: Vec::new(),
+        }
+    }
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// The disturbance of one agent (`disturbance.agents`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields)]
+pub struct DisturbanceAgent {
+    /// 1-based agent id.
+    pub id: usize,
+    /// σ_i; default true.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma: Option<bool>,
+    /// σ_i switches from 0 to 1 here; default t0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub onset: Option<f64>,
+    /// Exosystem state d_i at the onset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub d0: Option<Vec<f64>>,
+}
+
+/// The integration scheme.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Scheme {
+    /// Classical RK4; neighbour estimates exchanged at every stage (four exchanges per step).
+    #[default]
+    Rk4,
+    /// Forward Euler, one exchange per step. First order.
+    Euler,
+}
+
+impl Scheme {
+    /// The name in scenario files (`rk4`, `euler`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Scheme::Rk4 => "rk4",
+            Scheme::Euler => "euler",
+        }
+    }
+
+    /// Exchanges (stages) per step.
+    pub fn stages(self) -> usize {
+        match self {
+            Scheme::Rk4 => 4,
+            Scheme::Euler => 1,
+        }
+    }
+
+    /// Order of convergence.
+    pub fn order(self) -> u32 {
+        match self {
+            Scheme::Rk4 => 4,
+            Scheme::Euler => 1,
+        }
+    }
+
+    /// Where the scheme's stability region meets the negative real axis.
+    pub fn real_stability_limit(self) -> f64 {
+        match self {
+            Scheme::Rk4 => 2.785_293_563_405_282,
+            Scheme::Euler => 2.0,
+        }
+    }
+}
+
+/// `[solver]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SolverSection {
+    /// The integration scheme.
+    #[serde(default)]
+    pub scheme: Scheme,
+    /// The pre-T stage ends at τ = tau_max, ε = T·e^{−τ_max} before T.
+    #[serde(default = "default_tau_max")]
+    pub tau_max: f64,
+    /// Multiplies every step; 0.5 halves them all (the grid of scale s is every other point of
+    /// the grid of scale s/2).
+    #[serde(default = "one")]
+    pub step_scale: f64,
+    /// |λ·dt| of the stiffest mode as a fraction of the scheme's real-axis stability limit.
+    #[serde(default = "default_stability_fraction")]
+    pub stability_fraction: f64,
+    /// The same fraction at t0 and at each disturbance onset, where the stiff disturbance-observer
+    /// transient starts; steps grow from there as that transient decays.
+    #[serde(default = "default_start_fraction")]
+    pub start_fraction: f64,
+    /// Fixed step in τ = ln(T/(T + t0 − t)) before T instead of the derived schedule.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dtau: Option<f64>,
+    /// Fixed step in t after T (and for the asymptotic protocol) instead of the derived one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dt: Option<f64>,
+    /// End of the run.
+    #[serde(default = "default_t_end")]
+    pub t_end: f64,
+    /// trajectory.csv gets the first grid point at or after each multiple of this.
+    #[serde(default = "default_record_interval")]
+    pub record_interval: f64,
+    /// Times the grid must contain exactly (and records).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub checkpoints: Vec<f64>,
+    /// Budget of steps; a schedule that needs more is refused before the run.
+    #[serde(default = "default_max_steps")]
+    pub max_steps: u64,
+}
+
+impl Default for SolverSection {
+    fn default() -> Self {
+        Self {
+            scheme: Scheme::Rk4,
+            tau_max: default_tau_max(),
+            step_scale: 1.0,
+            stability_fraction: default_stability_fraction(),
+            start_fraction: default_start_fraction(),
+            dtau: None,
+            dt: None,
+            t_end: default_t_end(),
+            record_interval: default_record_interval(),
+            checkpoints: Vec::new(),
+            max_steps: default_max_steps(),
+        }
+    }
+}
+
+fn default_tau_max() -> f64 {
+    25.0
+}
+fn default_stability_fraction() -> f64 {
+    0.4
+}
+fn default_start_fraction() -> f64 {
+    0.02
+}
+fn default_t_end() -> f64 {
+    10.0
+}
+fn default_record_interval() -> f64 {
+    0.01
+}
+fn default_max_steps() -> u64 {
+    20_000_000
+}

@@ -1,0 +1,72 @@
+//! Scenario files: the TOML format (every key of docs/model.md §1–§7 and the solver), its validation
+//! into a [`Scenario`] the rest of the system can trust, and the seeded initial-condition draw.
+//!
+//! Validation happens once, before anything runs; every error names the key and, where there is
+//! one, the agent (1-based) or edge. The submodules are private; everything public is re-exported
+//! here, so `ptbc_numerics::scenario::X` is the one path of every item.
+//!
+//! - `file`: the serde structures of the format and their defaults;
+//! - `read`: reading files and text, and the loading entry points of [`Scenario`];
+//! - `validate`: the order of validation, and the spectra check at its end;
+//! - `network`, `plant`, `protocol`, `solver`, `initial`, `disturbance`: one section each;
+//! - `checks`, `limits`, `error`: what the sections share;
+//! - `model`: the validated types;
+//! - `overrides`: `--disturb` and `--no-disturbance`.
+
+mod checks;
+mod disturbance;
+mod error;
+mod file;
+mod initial;
+mod limits;
+mod model;
+mod network;
+mod overrides;
+mod plant;
+mod protocol;
+mod read;
+mod solver;
+mod validate;
+
+pub use error::{ScenarioError, ScenarioErrorKind};
+pub use file::{
+    DisturbanceAgent, DisturbanceSection, DynamicsSection, EdgeSpec, ExosystemSection,
+    InitialAgent, InitialSection, NetworkSection, ProtocolKind, ProtocolSection, ScenarioFile,
+    Scheme, SolverSection,
+};
+pub use limits::{
+    MAX_AGENTS, MAX_DIMENSION, MAX_MAGNITUDE, MAX_NAME_LEN, MAX_SCENARIO_BYTES, MAX_STEPS_LIMIT,
+};
+pub use model::{AgentSetup, Protocol, Scenario, Solver, pre_t_gap};
+pub use overrides::{DisturbanceOverride, apply_disturbance_overrides};
+pub use read::{PAPER_EXAMPLE, read_file};
+
+/// The generator of the initial-value draw, at the path it had before it moved to
+/// [`crate::rng`].
+pub use crate::rng::SplitMix64;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_example_loads() {
+        let s = Scenario::paper_example().unwrap();
+        assert_eq!(s.n_agents(), 10);
+        assert_eq!((s.n(), s.m(), s.l()), (3, 2, 4));
+        assert_eq!(s.graph.signs()[..5], [1, 1, 1, 1, -1]);
+        for a in &s.agents {
+            assert!(a.x0.iter().chain(&a.d0).all(|v| (-10.0..10.0).contains(v)));
+            assert_eq!(a.onset, Some(0.0));
+        }
+    }
+
+    #[test]
+    fn resolved_scenario_round_trips_exactly() {
+        let s = Scenario::paper_example().unwrap();
+        let text = s.resolved_toml();
+        let again = Scenario::from_toml_str(&text, "resolved").unwrap();
+        assert_eq!(s.agents, again.agents);
+        assert_eq!(s.resolved, again.resolved);
+    }
+}

@@ -1,0 +1,140 @@
+//! The validated scenario: the types the rest of the system computes with, every value checked.
+
+use super::file::{ProtocolKind, ScenarioFile, Scheme};
+use crate::expr::Dynamics;
+use crate::graph::SignedGraph;
+use crate::spectra::Spectra;
+use nalgebra::DMatrix;
+use serde::{Deserialize, Serialize};
+
+/// Gains and timing of the protocol.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Protocol {
+    /// Prescribed-time or asymptotic.
+    pub kind: ProtocolKind,
+    /// The prescribed time T.
+    pub t_prescribed: f64,
+    /// The start time t0.
+    pub t0: f64,
+    /// The exponent of μ(t), > 2.
+    pub h: f64,
+    /// The constant part of c(t), > 0.
+    pub k1: f64,
+    /// The weight of μ̇/μ in c(t), ≥ 0.
+    pub k2: f64,
+    /// The consensus gain, > 0.
+    pub alpha: f64,
+}
+
+impl Protocol {
+    /// t0 + T, where μ becomes singular.
+    pub fn t_star(&self) -> f64 {
+        self.t0 + self.t_prescribed
+    }
+}
+
+/// Solver settings, validated (see [`super::SolverSection`] for their meaning).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Solver {
+    /// The integration scheme.
+    pub scheme: Scheme,
+    /// The pre-T stage ends at τ = tau_max.
+    pub tau_max: f64,
+    /// Multiplies every step.
+    pub step_scale: f64,
+    /// |λ·dt| of the stiffest mode as a fraction of the stability limit.
+    pub stability_fraction: f64,
+    /// The same fraction at t0 and at each disturbance onset.
+    pub start_fraction: f64,
+    /// Fixed step in τ before T, if given.
+    pub dtau: Option<f64>,
+    /// Fixed step in t after T (and for the asymptotic protocol), if given.
+    pub dt: Option<f64>,
+    /// End of the run.
+    pub t_end: f64,
+    /// Interval of the recorded grid points.
+    pub record_interval: f64,
+    /// Sorted, without duplicates, inside (t0, t_end].
+    pub checkpoints: Vec<f64>,
+    /// Step budget.
+    pub max_steps: u64,
+}
+
+/// ε = T·e^{−τ_max}: the pre-T stage ends at t0 + T − ε.
+pub fn pre_t_gap(protocol: &Protocol, solver: &Solver) -> f64 {
+    protocol.t_prescribed * (-solver.tau_max).exp()
+}
+
+/// One agent's initial values and disturbance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentSetup {
+    /// x_i(t0).
+    pub x0: Vec<f64>,
+    /// x̂_i(t0).
+    pub xhat0: Vec<f64>,
+    /// Exosystem state at the onset.
+    pub d0: Vec<f64>,
+    /// d̂_i(t0).
+    pub dhat0: Vec<f64>,
+    /// `None`: σ_i = 0 for the whole run. `Some(t)`: σ_i = 1 from t on.
+    pub onset: Option<f64>,
+}
+
+/// A scenario that passed validation.
+#[derive(Debug, Clone)]
+pub struct Scenario {
+    /// The scenario's name.
+    pub name: String,
+    /// Its free-text description.
+    pub description: String,
+    /// The signed graph with its grouping.
+    pub graph: SignedGraph,
+    /// f, compiled.
+    pub dynamics: Dynamics,
+    /// m×n output matrix.
+    pub c: DMatrix<f64>,
+    /// l×l exosystem matrix.
+    pub q: DMatrix<f64>,
+    /// n×l disturbance matrix.
+    pub k: DMatrix<f64>,
+    /// Gains and timing.
+    pub protocol: Protocol,
+    /// Every agent's initial values and disturbance, in agent order.
+    pub agents: Vec<AgentSetup>,
+    /// Solver settings.
+    pub solver: Solver,
+    /// Spectra, g0 and ρ.
+    pub spectra: Spectra,
+    /// The file as given, with every drawn initial value made explicit: re-running it reproduces
+    /// the run bit for bit.
+    pub resolved: ScenarioFile,
+}
+
+impl Scenario {
+    /// N, the number of agents.
+    pub fn n_agents(&self) -> usize {
+        self.graph.len()
+    }
+    /// n, the state dimension.
+    pub fn n(&self) -> usize {
+        self.c.ncols()
+    }
+    /// m, the output dimension.
+    pub fn m(&self) -> usize {
+        self.c.nrows()
+    }
+    /// l, the exosystem dimension.
+    pub fn l(&self) -> usize {
+        self.q.nrows()
+    }
+
+    /// Is σ_i = 1 at any time for any agent?
+    pub fn any_disturbance(&self) -> bool {
+        self.agents.iter().any(|a| a.onset.is_some())
+    }
+
+    /// The resolved scenario as TOML (explicit initial values at full precision).
+    pub fn resolved_toml(&self) -> String {
+        toml::to_string(&self.resolved).unwrap_or_else(|e| format!("# not serialisable: {e}\n"))
+    }
+}

@@ -1,0 +1,74 @@
+//! Validation of the agents' model: `[dynamics]` (f and C) and `[exosystem]` (Q and K), with
+//! their dimensions n, m and l.
+
+use super::checks::matrix;
+use super::error::{ScenarioErrorKind, invalid};
+use super::file::{DynamicsSection, ExosystemSection};
+use super::limits::MAX_DIMENSION;
+use crate::expr::Dynamics;
+use nalgebra::DMatrix;
+
+/// f compiled and the m×n output matrix C.
+pub(super) fn validate_dynamics(
+    d: &DynamicsSection,
+) -> Result<(Dynamics, DMatrix<f64>), ScenarioErrorKind> {
+    let fx = &d.f;
+    if fx.is_empty() {
+        return Err(invalid(
+            "dynamics.f",
+            "no components: give one expression per state component",
+        ));
+    }
+    let n = fx.len();
+    if n > MAX_DIMENSION {
+        return Err(invalid(
+            "dynamics.f",
+            format!("{n} components: the state dimension n is limited to {MAX_DIMENSION}"),
+        ));
+    }
+    let dynamics = Dynamics::compile(fx)?;
+    let c = matrix(
+        "dynamics.C",
+        &d.c,
+        None,
+        Some((n, "n, the number of expressions in dynamics.f")),
+    )?;
+    if c.nrows() > MAX_DIMENSION {
+        return Err(invalid(
+            "dynamics.C",
+            format!(
+                "has {} rows: the output dimension m is limited to {MAX_DIMENSION}",
+                c.nrows()
+            ),
+        ));
+    }
+    Ok((dynamics, c))
+}
+
+/// The l×l exosystem matrix Q and the n×l disturbance matrix K.
+pub(super) fn validate_exosystem(
+    e: &ExosystemSection,
+    n: usize,
+) -> Result<(DMatrix<f64>, DMatrix<f64>), ScenarioErrorKind> {
+    let q = matrix("exosystem.Q", &e.q, None, None)?;
+    let l = q.nrows();
+    if l > MAX_DIMENSION {
+        return Err(invalid(
+            "exosystem.Q",
+            format!("has {l} rows: the exosystem dimension l is limited to {MAX_DIMENSION}"),
+        ));
+    }
+    if q.ncols() != l {
+        return Err(invalid(
+            "exosystem.Q",
+            format!("is {l}×{} but must be square", q.ncols()),
+        ));
+    }
+    let k = matrix(
+        "exosystem.K",
+        &e.k,
+        Some((n, "n, the number of expressions in dynamics.f")),
+        Some((l, "l, the size of exosystem.Q")),
+    )?;
+    Ok((q, k))
+}

@@ -1,0 +1,104 @@
+//! Reading a scenario: from a file (size and encoding checked before parsing), from TOML text or
+//! the embedded paper example, into a [`ScenarioFile`] and on through validation.
+
+use super::error::{ScenarioError, ScenarioErrorKind};
+use super::file::ScenarioFile;
+use super::limits::MAX_SCENARIO_BYTES;
+use super::model::Scenario;
+use super::validate::validate;
+use std::io::Read;
+use std::path::Path;
+
+/// The paper's Example 1, the default scenario.
+pub const PAPER_EXAMPLE: &str = include_str!("../../../scenarios/paper-example-1.toml");
+
+const PAPER_ORIGIN: &str = "<default: paper-example-1>";
+
+impl Scenario {
+    /// The embedded paper example, validated.
+    pub fn paper_example() -> Result<Self, ScenarioError> {
+        Self::from_toml_str(PAPER_EXAMPLE, PAPER_ORIGIN)
+    }
+
+    /// Reads and validates the scenario file at `path`.
+    pub fn load(path: &Path) -> Result<Self, ScenarioError> {
+        let (file, origin) = read_file(Some(path))?;
+        Self::from_file(file).map_err(|kind| ScenarioError { origin, kind })
+    }
+
+    /// Parses and validates TOML text; `origin` names it in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ScenarioError> {
+        let wrap = |kind| ScenarioError {
+            origin: origin.to_string(),
+            kind,
+        };
+        let file = parse(text).map_err(wrap)?;
+        Self::from_file(file).map_err(wrap)
+    }
+
+    /// Validates a parsed scenario file.
+    pub fn from_file(file: ScenarioFile) -> Result<Self, ScenarioErrorKind> {
+        validate(file)
+    }
+}
+
+fn parse(text: &str) -> Result<ScenarioFile, ScenarioErrorKind> {
+    toml::from_str(text).map_err(|e| ScenarioErrorKind::Syntax(one_paragraph(&e.to_string())))
+}
+
+/// toml's messages span several lines with a source excerpt; keep the excerpt but on one
+/// paragraph so a terminal user sees one block, and cut excerpt lines of absurd length (a
+/// 100 kB line of brackets) so the message stays readable.
+fn one_paragraph(message: &str) -> String {
+    const MAX_LINE_CHARS: usize = 160;
+    let lines: Vec<String> = message
+        .lines()
+        .map(str::trim_end)
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| match l.char_indices().nth(MAX_LINE_CHARS) {
+            Some((cut, _)) => format!("{}…", &l[..cut]),
+            None => l.to_string(),
+        })
+        .collect();
+    lines.join(" | ")
+}
+
+/// Reads a scenario file without validating it (`None`: the embedded paper example); returns it
+/// with its origin for error messages.
+pub fn read_file(path: Option<&Path>) -> Result<(ScenarioFile, String), ScenarioError> {
+    let (text, origin) = match path {
+        None => (PAPER_EXAMPLE.to_string(), PAPER_ORIGIN.to_string()),
+        Some(p) => {
+            let origin = p.display().to_string();
+            let text = read_text(p).map_err(|kind| ScenarioError {
+                origin: origin.clone(),
+                kind,
+            })?;
+            (text, origin)
+        }
+    };
+    match parse(&text) {
+        Ok(file) => Ok((file, origin)),
+        Err(kind) => Err(ScenarioError { origin, kind }),
+    }
+}
+
+/// The file's text, refused when it is too large or not UTF-8.
+fn read_text(p: &Path) -> Result<String, ScenarioErrorKind> {
+    let meta = std::fs::metadata(p)?;
+    if meta.len() > MAX_SCENARIO_BYTES {
+        return Err(ScenarioErrorKind::TooLarge { size: meta.len() });
+    }
+    // At most one byte past the limit: a device or a pipe (/dev/zero) reports size 0 and would
+    // otherwise be read until memory runs out.
+    let mut bytes = Vec::new();
+    std::fs::File::open(p).and_then(|f| f.take(MAX_SCENARIO_BYTES + 1).read_to_end(&mut bytes))?;
+    if bytes.len() as u64 > MAX_SCENARIO_BYTES {
+        return Err(ScenarioErrorKind::Io(std::io::Error::other(format!(
+            "it holds more than {MAX_SCENARIO_BYTES} bytes, the limit for a scenario file"
+        ))));
+    }
+    String::from_utf8(bytes).map_err(|e| ScenarioErrorKind::NotText {
+        offset: e.utf8_error().valid_up_to(),
+    })
+}

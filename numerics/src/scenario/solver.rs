@@ -1,0 +1,176 @@
+//! Validation of `[solver]`: the step schedule's settings, the run's length and its checkpoints.
+
+use super::checks::check_finite;
+use super::error::{ScenarioErrorKind, invalid};
+use super::file::{ProtocolKind, SolverSection};
+use super::limits::MAX_STEPS_LIMIT;
+use super::model::{Protocol, Solver};
+
+/// The solver settings of `[solver]` for the validated protocol `p`.
+pub(super) fn validate_solver(
+    s: &SolverSection,
+    p: &Protocol,
+) -> Result<Solver, ScenarioErrorKind> {
+    for (name, v) in [
+        ("solver.tau_max", s.tau_max),
+        ("solver.step_scale", s.step_scale),
+        ("solver.stability_fraction", s.stability_fraction),
+        ("solver.start_fraction", s.start_fraction),
+        ("solver.t_end", s.t_end),
+        ("solver.record_interval", s.record_interval),
+    ] {
+        check_finite(name, v)?;
+    }
+    if s.t_end <= p.t0 {
+        return Err(invalid(
+            "solver.t_end",
+            format!(
+                "{} ≤ t0 = {}: the run must end after it starts",
+                s.t_end, p.t0
+            ),
+        ));
+    }
+    check_tau_max(s, p)?;
+    check_steps(s)?;
+    if s.record_interval <= 0.0 {
+        return Err(invalid(
+            "solver.record_interval",
+            format!("{} ≤ 0", s.record_interval),
+        ));
+    }
+    if s.max_steps == 0 {
+        return Err(invalid(
+            "solver.max_steps",
+            "0: the run needs at least one step",
+        ));
+    }
+    if s.max_steps > MAX_STEPS_LIMIT {
+        return Err(invalid(
+            "solver.max_steps",
+            format!(
+                "{} is beyond what ptbc supports ({MAX_STEPS_LIMIT}): the step schedule is held in \
+                 memory, about 100 bytes a grid point",
+                s.max_steps
+            ),
+        ));
+    }
+    Ok(Solver {
+        scheme: s.scheme,
+        tau_max: s.tau_max,
+        step_scale: s.step_scale,
+        stability_fraction: s.stability_fraction,
+        start_fraction: s.start_fraction,
+        dtau: s.dtau,
+        dt: s.dt,
+        t_end: s.t_end,
+        record_interval: s.record_interval,
+        checkpoints: checkpoints(s, p)?,
+        max_steps: s.max_steps,
+    })
+}
+
+/// ε = T·e^{−τ_max} of the file's values (see [`super::pre_t_gap`]).
+fn gap(s: &SolverSection, p: &Protocol) -> f64 {
+    p.t_prescribed * (-s.tau_max).exp()
+}
+
+/// τ_max > 0, and T − ε distinct from T in double precision.
+fn check_tau_max(s: &SolverSection, p: &Protocol) -> Result<(), ScenarioErrorKind> {
+    if s.tau_max <= 0.0 {
+        return Err(invalid("solver.tau_max", format!("{} ≤ 0", s.tau_max)));
+    }
+    let eps = gap(s, p);
+    let t_star = p.t_star();
+    if p.kind == ProtocolKind::Prescribed
+        && !(t_star - eps < t_star && eps > 64.0 * f64::EPSILON * t_star.abs().max(p.t_prescribed))
+    {
+        return Err(invalid(
+            "solver.tau_max",
+            format!(
+                "{}: T − ε = T − {eps:e} is too close to T for double precision; use at most {:.0}",
+                s.tau_max,
+                (p.t_prescribed / (64.0 * f64::EPSILON * t_star.abs().max(p.t_prescribed)))
+                    .ln()
+                    .floor()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The step scale, the stability fractions and fixed steps.
+fn check_steps(s: &SolverSection) -> Result<(), ScenarioErrorKind> {
+    if s.step_scale <= 0.0 {
+        return Err(invalid(
+            "solver.step_scale",
+            format!("{} ≤ 0", s.step_scale),
+        ));
+    }
+    if !(s.stability_fraction > 0.0 && s.stability_fraction <= 1.0) {
+        return Err(invalid(
+            "solver.stability_fraction",
+            format!("{} is outside (0, 1]", s.stability_fraction),
+        ));
+    }
+    if s.step_scale * s.stability_fraction > 1.0 {
+        return Err(invalid(
+            "solver.step_scale",
+            format!(
+                "{} × stability_fraction = {} > 1: the derived steps would put the stiffest mode \
+                 outside the scheme's stability region; use at most {}",
+                s.step_scale,
+                s.step_scale * s.stability_fraction,
+                1.0 / s.stability_fraction
+            ),
+        ));
+    }
+    if !(s.start_fraction > 0.0 && s.start_fraction <= s.stability_fraction) {
+        return Err(invalid(
+            "solver.start_fraction",
+            format!(
+                "{} is outside (0, stability_fraction = {}]",
+                s.start_fraction, s.stability_fraction
+            ),
+        ));
+    }
+    for (name, v) in [("solver.dtau", s.dtau), ("solver.dt", s.dt)] {
+        if let Some(v) = v {
+            check_finite(name, v)?;
+            if v <= 0.0 {
+                return Err(invalid(name, format!("{v} ≤ 0: a step must be positive")));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The checkpoints inside (t0, t_end] and outside the skipped last ε before T, sorted, without
+/// duplicates.
+fn checkpoints(s: &SolverSection, p: &Protocol) -> Result<Vec<f64>, ScenarioErrorKind> {
+    let eps = gap(s, p);
+    let t_star = p.t_star();
+    let mut checkpoints = Vec::with_capacity(s.checkpoints.len());
+    for (k, &t) in s.checkpoints.iter().enumerate() {
+        let field = format!("solver.checkpoints[{k}]");
+        check_finite(&field, t)?;
+        if t <= p.t0 || t > s.t_end {
+            return Err(invalid(
+                field,
+                format!(
+                    "{t} is outside the run (t0, t_end] = ({}, {}]",
+                    p.t0, s.t_end
+                ),
+            ));
+        }
+        if p.kind == ProtocolKind::Prescribed && t > t_star - eps && t < t_star {
+            return Err(invalid(
+                field,
+                format!("{t} falls in the last ε = {eps:e} s before T, which the clock skips"),
+            ));
+        }
+        checkpoints.push(t);
+    }
+    checkpoints.sort_by(f64::total_cmp);
+    checkpoints.dedup();
+    Ok(checkpoints)
+}
