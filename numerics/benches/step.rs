@@ -2,7 +2,7 @@
 //! (the compiled expressions), one RK4 step of one agent (the step function every agent
 //! process runs), and one grid point of the whole in-process network.
 //!
-//! Run with `cargo bench -p ptbc-common --bench step`.
+//! Run with `cargo bench -p ptbc-numerics --bench step`.
 
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
 use ptbc_numerics::simulate::Network;
@@ -17,11 +17,12 @@ fn paper_at_t1() -> (Scenario, Network, ClockEntry) {
     let scenario = Scenario::paper_example().expect("the embedded scenario is valid");
     let clock = Clock::new(&scenario).expect("the embedded scenario has a clock");
     let mut net = Network::new(&scenario).expect("the paper example's agents");
-    for entry in clock.entries() {
+    for point in clock.cursor() {
+        let entry = point.entry;
         if entry.kind == StepKind::Step && entry.t > 1.0 {
-            return (scenario, net, *entry);
+            return (scenario, net, entry);
         }
-        net.advance(entry).expect("the paper example stays finite");
+        net.advance(&entry).expect("the paper example stays finite");
     }
     panic!("the paper example has steps after t = 1");
 }

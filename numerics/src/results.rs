@@ -544,7 +544,7 @@ impl ResultWriter {
             t_reached: a.last_t,
             wall_time_s,
             t_prescribed: scenario.protocol.t_star(),
-            t_minus: clock.entries()[clock.t_minus_index()].t,
+            t_minus: clock.t_minus(),
             e_y0: a.e_y0,
             e_yhat_t_minus: a.e_yhat_t_minus,
             e_y_t_minus: a.e_y_t_minus,

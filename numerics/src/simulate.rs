@@ -104,16 +104,16 @@ impl Network {
     }
 }
 
-/// Runs the whole clock, calling `on_point` with each grid point's telemetry.
+/// Runs the whole clock (walking it with a cursor), calling `on_point` with each grid point's telemetry.
 pub fn run_grid(
     scenario: &Scenario,
     clock: &Clock,
     mut on_point: impl FnMut(&ClockEntry, bool, &[f64]) -> Result<(), StopReason>,
 ) -> Result<(), StopReason> {
     let mut net = Network::new(scenario)?;
-    for (k, entry) in clock.entries().iter().enumerate() {
-        net.advance(entry)?;
-        on_point(entry, clock.is_recorded(k), net.telemetry())?;
+    for point in clock.cursor() {
+        net.advance(&point.entry)?;
+        on_point(&point.entry, point.recorded, net.telemetry())?;
     }
     Ok(())
 }
@@ -139,7 +139,8 @@ pub fn simulate(
     let mut net = Network::new(scenario)?;
     let points = clock.len();
     let mut outcome: Result<(), StopReason> = Ok(());
-    for (k, entry) in clock.entries().iter().enumerate() {
+    for (k, point) in clock.cursor().enumerate() {
+        let entry = &point.entry;
         if k % 256 == 0 {
             if interrupted() {
                 outcome = Err(StopReason::Interrupted);
@@ -155,7 +156,7 @@ pub fn simulate(
             outcome = Err(e.into());
             break;
         }
-        if let Err(e) = writer.push(entry, clock.is_recorded(k), net.telemetry()) {
+        if let Err(e) = writer.push(entry, point.recorded, net.telemetry()) {
             outcome = Err(e.into());
             break;
         }

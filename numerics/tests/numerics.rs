@@ -2,7 +2,7 @@
 //! docs/model.md §9. Everything here runs the same step function the agent processes run.
 
 use ptbc_numerics::scenario::{PAPER_EXAMPLE, ProtocolKind, ScenarioFile, Scheme};
-use ptbc_numerics::{Clock, MetricsRow, Scenario, TelemetryLayout, results, simulate};
+use ptbc_numerics::{Clock, ClockEntry, MetricsRow, Scenario, TelemetryLayout, results, simulate};
 
 fn paper() -> ScenarioFile {
     toml::from_str(PAPER_EXAMPLE).unwrap()
@@ -236,7 +236,7 @@ fn conditions_of_the_paper_example() {
 fn clock_is_computed_from_indices_and_lands_on_checkpoints() {
     let s = Scenario::from_file(paper()).unwrap();
     let c = Clock::new(&s).unwrap();
-    let e = c.entries();
+    let e: Vec<ClockEntry> = c.cursor().map(|p| p.entry).collect();
     for w in e.windows(2) {
         assert!(w[1].t > w[0].t, "grid not increasing at {}", w[0].t);
     }
@@ -257,9 +257,9 @@ fn clock_is_computed_from_indices_and_lands_on_checkpoints() {
     let mut f = paper();
     f.solver.step_scale = 0.5;
     let fine = Clock::new(&Scenario::from_file(f).unwrap()).unwrap();
-    let fine_t: Vec<f64> = fine.entries().iter().map(|x| x.t).collect();
+    let fine_t: Vec<f64> = fine.cursor().map(|p| p.entry.t).collect();
     let mut matched = 0;
-    for x in e {
+    for x in &e {
         if fine_t
             .iter()
             .any(|&t| (t - x.t).abs() <= 1e-12 * (3.0 - x.t).abs().max(1e-300) || t == x.t)

@@ -1,0 +1,309 @@
+//! The plan of a run's clock, made once from the scenario: the stiffness bound, the step budget
+//! check, and the segments with their restarts and inserted points; and the gains and the
+//! recording rule every grid point is finished with.
+
+use super::entry::ClockError;
+use super::grid::{Law, Point, Ramp, Segment};
+use crate::scenario::{ProtocolKind, Scenario, pre_t_gap};
+
+/// The bound Λ(t) = A·c(t) + B of the closed loop's fastest mode.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Stiffness {
+    pub a: f64,
+    pub b: f64,
+}
+
+impl Stiffness {
+    /// A from the disturbance-observer and consensus gains and spectra, B from ρ and ‖Q‖.
+    pub fn of(scenario: &Scenario) -> Self {
+        let spectra = &scenario.spectra;
+        let p = &scenario.protocol;
+        let disturbed = scenario.any_disturbance();
+        let a_do = if disturbed {
+            spectra.g0 * spectra.ktk_max
+        } else {
+            0.0
+        };
+        let a_cons = p.alpha * spectra.laplacian_max + spectra.ctc_max;
+        let a = a_do.max(a_cons);
+        let b = spectra.rho.value + if disturbed { spectra.q_norm } else { 0.0 };
+        Self { a, b }
+    }
+}
+
+impl Ramp {
+    /// The steps in stiffness time the solver settings ask for.
+    pub fn of(scenario: &Scenario) -> Self {
+        let s = &scenario.solver;
+        let limit = s.scheme.real_stability_limit();
+        Self {
+            z0: s.start_fraction * limit * s.step_scale,
+            z_stab: s.stability_fraction * limit * s.step_scale,
+            power: f64::from(s.scheme.order() + 1),
+        }
+    }
+}
+
+/// Refuses a schedule that would need more than `solver.max_steps` steps, from an estimate made
+/// before any point is computed.
+pub(super) fn check_budget(
+    scenario: &Scenario,
+    st: Stiffness,
+    z_stab: f64,
+) -> Result<(), ClockError> {
+    let p = &scenario.protocol;
+    let s = &scenario.solver;
+    let (a, b) = (st.a, st.b);
+    let (t0, t_end, t_star) = (p.t0, s.t_end, p.t_star());
+    let eps = pre_t_gap(p, s);
+    let lambda_max;
+    let estimate = match p.kind {
+        ProtocolKind::Prescribed => {
+            let pre_end = t_end.min(t_star);
+            let tau_end = if t_end >= t_star - eps {
+                s.tau_max
+            } else {
+                (p.t_prescribed / (t_star - pre_end)).ln()
+            };
+            let s_pre = a * (p.k1 * (pre_end - t0) + p.k2 * p.h * tau_end) + b * (pre_end - t0);
+            let s_post = (a * p.k1 + b) * (t_end - t_star).max(0.0);
+            lambda_max = a * (p.k1 + p.k2 * p.h / eps) + b;
+            let pre = match s.dtau {
+                Some(d) => tau_end / (d * s.step_scale),
+                None => s_pre / z_stab,
+            };
+            let post = match s.dt {
+                Some(d) => (t_end - t_star).max(0.0) / (d * s.step_scale),
+                None => s_post / z_stab,
+            };
+            pre + post
+        }
+        ProtocolKind::Asymptotic => {
+            lambda_max = a + b;
+            match s.dt {
+                Some(d) => (t_end - t0) / (d * s.step_scale),
+                None => (a + b) * (t_end - t0) / z_stab,
+            }
+        }
+    };
+    let estimate = estimate + s.checkpoints.len() as f64 + scenario.agents.len() as f64;
+    if !(estimate.is_finite() && estimate <= s.max_steps as f64) {
+        return Err(ClockError::TooManySteps {
+            estimate: if estimate.is_finite() {
+                estimate.ceil() as u64
+            } else {
+                u64::MAX
+            },
+            max: s.max_steps,
+            lambda: lambda_max,
+        });
+    }
+    Ok(())
+}
+
+/// c and g = g0·c from a point's remaining time.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Gains {
+    kind: ProtocolKind,
+    k1: f64,
+    k2: f64,
+    h: f64,
+    pub g0: f64,
+}
+
+impl Gains {
+    /// c at a point with remaining time `r` (`None` after T).
+    pub fn c(&self, r: Option<f64>) -> f64 {
+        match (self.kind, r) {
+            (ProtocolKind::Asymptotic, _) => 1.0,
+            (ProtocolKind::Prescribed, Some(r)) => self.k1 + self.k2 * self.h / r,
+            (ProtocolKind::Prescribed, None) => self.k1,
+        }
+    }
+}
+
+/// Which points go into trajectory.csv besides the first, the last, T− and T: the first point at
+/// or after each multiple of the interval from t0, and every checkpoint and onset.
+#[derive(Debug, Clone)]
+pub(super) struct RecordRule {
+    pub t0: f64,
+    pub interval: f64,
+    /// Checkpoints and onsets after t0.
+    pub marks: Vec<f64>,
+}
+
+/// Everything a cursor needs to walk the grid.
+#[derive(Debug, Clone)]
+pub(super) struct Plan {
+    /// Before T and after it (prescribed), or the whole run (asymptotic).
+    pub segments: Vec<Segment>,
+    pub gains: Gains,
+    pub record: RecordRule,
+    /// For the asymptotic protocol, which has no segment before T: T− and T are the first point
+    /// at or after t0 + T.
+    pub asymptotic_t_star: Option<f64>,
+}
+
+impl Plan {
+    /// The plan of the scenario's run.
+    pub fn new(scenario: &Scenario, st: Stiffness, ramp: Ramp) -> Self {
+        let p = &scenario.protocol;
+        let t0 = p.t0;
+        let mut onsets: Vec<f64> = scenario
+            .agents
+            .iter()
+            .filter_map(|ag| ag.onset)
+            .filter(|&t| t > t0)
+            .collect();
+        onsets.sort_by(f64::total_cmp);
+        onsets.dedup();
+        let (segments, asymptotic_t_star) = match p.kind {
+            ProtocolKind::Prescribed => (prescribed_segments(scenario, st, ramp, &onsets), None),
+            ProtocolKind::Asymptotic => (
+                vec![asymptotic_segment(scenario, st, ramp, &onsets)],
+                Some(p.t_star()),
+            ),
+        };
+        let mut marks = scenario.solver.checkpoints.clone();
+        marks.extend_from_slice(&onsets);
+        Self {
+            segments,
+            gains: Gains {
+                kind: p.kind,
+                k1: p.k1,
+                k2: p.k2,
+                h: p.h,
+                g0: scenario.spectra.g0,
+            },
+            record: RecordRule {
+                t0,
+                interval: scenario.solver.record_interval,
+                marks,
+            },
+            asymptotic_t_star,
+        }
+    }
+}
+
+fn post_t(t: f64) -> Point {
+    Point { t, r: None }
+}
+
+/// Checkpoints and onsets that `keep` selects, as points made by `point`.
+fn inserts(
+    checkpoints: &[f64],
+    onsets: &[f64],
+    keep: impl Fn(f64) -> bool,
+    point: impl Fn(f64) -> Point,
+) -> Vec<Point> {
+    checkpoints
+        .iter()
+        .chain(onsets)
+        .copied()
+        .filter(|&t| keep(t))
+        .map(point)
+        .collect()
+}
+
+/// The segment before T, and the one after it when the run reaches T.
+fn prescribed_segments(
+    scenario: &Scenario,
+    st: Stiffness,
+    ramp: Ramp,
+    onsets: &[f64],
+) -> Vec<Segment> {
+    let p = &scenario.protocol;
+    let s = &scenario.solver;
+    let (t0, t_end, t_star) = (p.t0, s.t_end, p.t_star());
+    let eps = pre_t_gap(p, s);
+    let pre_t = |t: f64| Point {
+        t,
+        r: Some(t_star - t),
+    };
+    let pre_end = if t_end >= t_star - eps {
+        Point {
+            t: t0 + p.t_prescribed * (1.0 - (-s.tau_max).exp()),
+            r: Some(eps),
+        }
+    } else {
+        pre_t(t_end)
+    };
+    let mut starts = vec![(pre_t(t0), true)];
+    starts.extend(
+        onsets
+            .iter()
+            .filter(|&&t| t < pre_end.t)
+            .map(|&t| (pre_t(t), true)),
+    );
+    let mut segments = vec![Segment {
+        law: Law::PreT {
+            a: st.a * p.k1 + st.b,
+            b: st.a * p.k2 * p.h,
+            t_prescribed: p.t_prescribed,
+            origin: pre_t(t0),
+            fixed_dtau: s.dtau.map(|d| d * s.step_scale),
+        },
+        ramp,
+        starts,
+        end: pre_end,
+        inserts: inserts(&s.checkpoints, onsets, |t| t < pre_end.t, pre_t),
+    }];
+    if t_end >= t_star {
+        let law = Law::Linear {
+            rate: st.a * p.k1 + st.b,
+            fixed_dt: s.dt.map(|d| d * s.step_scale),
+        };
+        segments.push(if t_end > t_star {
+            // After the jump the closed loop restarts with a finite gain; an onset exactly at T
+            // restarts the observer transient there.
+            let mut starts = vec![(post_t(t_star), onsets.contains(&t_star))];
+            starts.extend(
+                onsets
+                    .iter()
+                    .filter(|&&t| t > t_star)
+                    .map(|&t| (post_t(t), true)),
+            );
+            Segment {
+                law,
+                ramp,
+                starts,
+                end: post_t(t_end),
+                inserts: inserts(&s.checkpoints, onsets, |t| t > t_star, post_t),
+            }
+        } else {
+            // The run ends at T: the point at T alone.
+            Segment {
+                law,
+                ramp,
+                starts: Vec::new(),
+                end: post_t(t_star),
+                inserts: Vec::new(),
+            }
+        });
+    }
+    segments
+}
+
+/// The asymptotic protocol's one segment; t0 + T is inserted, as the point the results report
+/// as T− and T.
+fn asymptotic_segment(scenario: &Scenario, st: Stiffness, ramp: Ramp, onsets: &[f64]) -> Segment {
+    let p = &scenario.protocol;
+    let s = &scenario.solver;
+    let (t0, t_end, t_star) = (p.t0, s.t_end, p.t_star());
+    let mut inserts = inserts(&s.checkpoints, onsets, |t| t < t_end, post_t);
+    if t_star > t0 && t_star < t_end {
+        inserts.push(post_t(t_star));
+    }
+    let mut starts = vec![(post_t(t0), true)];
+    starts.extend(onsets.iter().map(|&t| (post_t(t), true)));
+    Segment {
+        law: Law::Linear {
+            rate: st.a + st.b,
+            fixed_dt: s.dt.map(|d| d * s.step_scale),
+        },
+        ramp,
+        starts,
+        end: post_t(t_end),
+        inserts,
+    }
+}
