@@ -15,7 +15,7 @@ use clap::Parser;
 use ptbc_numerics::clock::Clock;
 use ptbc_numerics::results::{Execution, ResultWriter, Status};
 use ptbc_numerics::scenario::DisturbanceOverride;
-use ptbc_numerics::{AgentConfig, Scenario};
+use ptbc_numerics::{AgentConfig, Scenario, TelemetryLayout};
 use ptbc_runtime::bootstrap::{self, AgentBootstrap};
 use ptbc_runtime::ipc::{
     self, ClockPublisher, ConfigServer, ControlKind, ControlSubscriber, Counter, Doorbell,
@@ -274,7 +274,7 @@ impl Ports {
         max_reply: usize,
     ) -> anyhow::Result<Self> {
         let n = scenario.n_agents() as u32;
-        let telemetry_len = 2 * scenario.m() + 5 * scenario.n();
+        let telemetry_len = TelemetryLayout::of(scenario).len();
         let board = Arc::new(SleepBoard::create(run, n as usize + 1)?);
         let bell = |slot: usize, which| {
             Doorbell::new(board.clone(), slot, which)
@@ -594,15 +594,10 @@ impl Session<'_> {
         let row = writer
             .push(entry, recorded, telemetry)
             .map_err(anyhow::Error::from)?;
-        let _ = self.ports.metrics.publish(&MetricsSample {
-            step: entry.index,
-            t: row.t,
-            e_yhat: row.e_yhat,
-            e_y: row.e_y,
-            observer_error: row.observer_error,
-            disturbance_error: row.disturbance_error,
-            control_max: row.control_max,
-        });
+        let _ = self
+            .ports
+            .metrics
+            .publish(&MetricsSample::from_row(entry.index, &row));
         self.done += 1;
         if self.last_report.elapsed() >= FLUSH_EVERY || self.done == total {
             self.last_report = Instant::now();
@@ -861,7 +856,7 @@ impl Session<'_> {
 
     /// Tells every agent to stop: an abort entry on the clock, and a wake-up.
     fn abort_agents(&mut self) {
-        let abort = ipc::ClockEntry {
+        let abort = ipc::ClockSample {
             kind: ipc::ClockKind::Abort as u32,
             ..Default::default()
         };

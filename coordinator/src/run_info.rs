@@ -18,7 +18,7 @@
 //! ```
 
 use anyhow::Context;
-use ptbc_numerics::{Clock, Scenario};
+use ptbc_numerics::{Clock, Scenario, TelemetryLayout};
 use ptbc_runtime::ipc::RunId;
 use std::path::Path;
 
@@ -33,8 +33,8 @@ pub fn write(dir: &Path, run: RunId, scenario: &Scenario, clock: &Clock) -> anyh
         "telemetry": {
             "n": n,
             "m": m,
-            "len": 2 * m + 5 * n,
-            "layout": "y(m) yhat(m) x(n) xhat(n) u(n) w(n) what(n)",
+            "len": TelemetryLayout::of(scenario).len(),
+            "layout": TelemetryLayout::DESCRIPTION,
         },
     });
     let path = dir.join("run.json");

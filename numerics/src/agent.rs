@@ -88,6 +88,18 @@ pub struct TelemetryLayout {
 }
 
 impl TelemetryLayout {
+    /// The blocks in order, as run.json describes them to outside readers.
+    pub const DESCRIPTION: &'static str = "y(m) yhat(m) x(n) xhat(n) u(n) w(n) what(n)";
+
+    /// The layout of the scenario's agents.
+    pub fn of(scenario: &Scenario) -> Self {
+        Self {
+            n: scenario.n(),
+            m: scenario.m(),
+        }
+    }
+
+    /// Values in one record.
     pub fn len(&self) -> usize {
         2 * self.m + 5 * self.n
     }
@@ -258,7 +270,7 @@ impl AgentStepper {
             z,
             slopes: vec![0.0; 4 * len],
             neighbour_xhat: vec![0.0; deg * n],
-            telemetry: vec![0.0; 2 * m + 5 * n],
+            telemetry: vec![0.0; TelemetryLayout { n, m }.len()],
             scratch,
         })
     }

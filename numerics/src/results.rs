@@ -334,7 +334,7 @@ impl ResultWriter {
         let _ = std::fs::remove_file(dir.join("summary.json"));
 
         let (n, m) = (scenario.n(), scenario.m());
-        let layout = TelemetryLayout { n, m };
+        let layout = TelemetryLayout::of(scenario);
         let path = dir.join("metrics.csv");
         let mut metrics = BufWriter::new(File::create(&path).map_err(io_err(&path))?);
         writeln!(metrics, "{METRICS_HEADER}").map_err(io_err(&path))?;

@@ -176,8 +176,8 @@ pub fn topology(scenario: &Scenario, window: u32) -> Result<Topology, ipc::Topol
     Ok(Topology::new(neighbours, window)?.with_extra_readers(EXTRA_READERS))
 }
 
-pub fn to_wire(e: &ClockEntry) -> ipc::ClockEntry {
-    ipc::ClockEntry {
+pub fn to_wire(e: &ClockEntry) -> ipc::ClockSample {
+    ipc::ClockSample {
         step: e.index,
         kind: e.kind as u32,
         _reserved: 0,
@@ -189,7 +189,7 @@ pub fn to_wire(e: &ClockEntry) -> ipc::ClockEntry {
 }
 
 /// `None` for an abort entry; `Err` for a kind this build does not know.
-pub fn from_wire(w: &ipc::ClockEntry) -> Result<Option<ClockEntry>, u32> {
+pub fn from_wire(w: &ipc::ClockSample) -> Result<Option<ClockEntry>, u32> {
     if w.kind == ipc::ClockKind::Abort as u32 {
         return Ok(None);
     }

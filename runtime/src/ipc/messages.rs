@@ -6,8 +6,9 @@
 //! by compile-time assertions below; changing a layout is a protocol change.
 
 use iceoryx2::prelude::ZeroCopySend;
+use ptbc_numerics::MetricsRow;
 
-/// Kind of a [`ClockEntry`].
+/// Kind of a [`ClockSample`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u32)]
 pub enum ClockKind {
@@ -35,12 +36,13 @@ impl TryFrom<u32> for ClockKind {
     }
 }
 
-/// One entry of the coordinator's clock (service `clock`). Type name `ptbc::ClockEntry`,
-/// 80 bytes, alignment 8.
+/// One entry of the coordinator's clock (service `clock`), the wire form of
+/// [`ptbc_numerics::ClockEntry`] (see `bootstrap::to_wire`). Type name `ptbc::ClockEntry` (the
+/// name outside readers match, kept from when this type had it), 80 bytes, alignment 8.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("ptbc::ClockEntry")]
-pub struct ClockEntry {
+pub struct ClockSample {
     pub step: u64,
     /// A [`ClockKind`] as `u32`.
     pub kind: u32,
@@ -51,7 +53,7 @@ pub struct ClockEntry {
     pub g: [f64; 3],
 }
 
-impl ClockEntry {
+impl ClockSample {
     /// The decoded kind; `Err(raw)` for a value this build does not know.
     pub fn kind(&self) -> Result<ClockKind, u32> {
         ClockKind::try_from(self.kind)
@@ -92,7 +94,8 @@ pub struct TelemetryHeader {
     pub status: u32,
 }
 
-/// One sample of the coordinator's live metrics (service `metrics`).
+/// One sample of the coordinator's live metrics (service `metrics`): the grid point's
+/// [`MetricsRow`] with its step, made by [`MetricsSample::from_row`].
 /// Type name `ptbc::MetricsSample`, 56 bytes, alignment 8.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
@@ -105,6 +108,30 @@ pub struct MetricsSample {
     pub observer_error: f64,
     pub disturbance_error: f64,
     pub control_max: f64,
+}
+
+impl MetricsSample {
+    /// The sample of grid point `step`. The row is taken apart field by field without `..`, so a
+    /// field added to [`MetricsRow`] does not compile until the wire type has it too.
+    pub fn from_row(step: u64, row: &MetricsRow) -> Self {
+        let MetricsRow {
+            t,
+            e_yhat,
+            e_y,
+            observer_error,
+            disturbance_error,
+            control_max,
+        } = *row;
+        Self {
+            step,
+            t,
+            e_yhat,
+            e_y,
+            observer_error,
+            disturbance_error,
+            control_max,
+        }
+    }
 }
 
 /// Request of the `config` handshake. Type name `ptbc::Hello`, 16 bytes, alignment 8.
@@ -177,7 +204,7 @@ impl ControlMsg {
 
 const _: () = {
     use std::mem::{align_of, size_of};
-    assert!(size_of::<ClockEntry>() == 80 && align_of::<ClockEntry>() == 8);
+    assert!(size_of::<ClockSample>() == 80 && align_of::<ClockSample>() == 8);
     assert!(size_of::<SeqHeader>() == 8 && align_of::<SeqHeader>() == 8);
     assert!(size_of::<XhatHeader>() == 24 && align_of::<XhatHeader>() == 8);
     assert!(size_of::<TelemetryHeader>() == 24 && align_of::<TelemetryHeader>() == 8);

@@ -109,7 +109,7 @@ pub use liveness::{
     DeadNodeCleanup, LivenessError, NodeInfo, PeerState, cleanup_dead_nodes, list_nodes, peer_state,
 };
 pub use messages::{
-    ClockEntry, ClockKind, ConfigReplyHeader, ControlKind, ControlMsg, Hello, MetricsSample,
+    ClockKind, ClockSample, ConfigReplyHeader, ControlKind, ControlMsg, Hello, MetricsSample,
     SeqHeader, TelemetryHeader, XhatHeader,
 };
 pub use run::{

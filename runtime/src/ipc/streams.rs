@@ -24,7 +24,7 @@ use iceoryx2::prelude::{
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
 use super::messages::{
-    ClockEntry, ControlKind, ControlMsg, MetricsSample, SeqHeader, TelemetryHeader, XhatHeader,
+    ClockSample, ControlKind, ControlMsg, MetricsSample, SeqHeader, TelemetryHeader, XhatHeader,
 };
 use super::run::Node;
 use super::sleepers::Doorbell;
@@ -302,7 +302,7 @@ impl<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> FixedSub<T> {
 // clock
 
 /// Coordinator side of `clock`.
-pub struct ClockPublisher(FixedPub<ClockEntry>);
+pub struct ClockPublisher(FixedPub<ClockSample>);
 
 impl ClockPublisher {
     pub fn create(node: &Node, topology: &Topology) -> Result<Self, StreamError> {
@@ -310,7 +310,7 @@ impl ClockPublisher {
     }
 
     /// Publishes one entry; returns the number of agents (and tools) it was delivered to.
-    pub fn publish(&mut self, entry: &ClockEntry) -> Result<usize, StreamError> {
+    pub fn publish(&mut self, entry: &ClockSample) -> Result<usize, StreamError> {
         self.0.publish(*entry)
     }
 
@@ -327,7 +327,7 @@ impl ClockPublisher {
 
 /// Agent side of `clock`.
 pub struct ClockSubscriber {
-    port: FixedSub<ClockEntry>,
+    port: FixedSub<ClockSample>,
     seq: SeqTracker,
     doorbell: Option<Doorbell>,
 }
@@ -347,7 +347,7 @@ impl ClockSubscriber {
     }
 
     /// The next clock entry, if one is pending.
-    pub fn try_next(&mut self) -> Result<Option<ClockEntry>, StreamError> {
+    pub fn try_next(&mut self) -> Result<Option<ClockSample>, StreamError> {
         if let Some(d) = &self.doorbell
             && !d.rung(self.seq.next)
         {

@@ -193,12 +193,12 @@ fn coordinator_thread(
             } else {
                 ClockKind::Step
             };
-            let delivered = clock.publish(&ClockEntry {
+            let delivered = clock.publish(&ClockSample {
                 step: published,
                 kind: kind as u32,
                 t: published as f64 * 0.01,
                 h: 0.01,
-                ..ClockEntry::default()
+                ..ClockSample::default()
             })?;
             if delivered != n as usize {
                 return Err(RingError::Protocol(format!(
@@ -303,18 +303,18 @@ fn gap_is_reported() -> TestResult {
         let mut sub = ClockSubscriber::create(&node, &topo)?;
         let mut publ = ClockPublisher::create(&node, &topo)?;
         for step in 0..3 {
-            publ.publish(&ClockEntry {
+            publ.publish(&ClockSample {
                 step,
-                ..ClockEntry::default()
+                ..ClockSample::default()
             })?;
         }
         for step in 0..3 {
             assert_eq!(sub.try_next()?.map(|e| e.step), Some(step));
         }
         for step in 3..13 {
-            publ.publish(&ClockEntry {
+            publ.publish(&ClockSample {
                 step,
-                ..ClockEntry::default()
+                ..ClockSample::default()
             })?;
         }
         match sub.try_next() {
@@ -507,7 +507,7 @@ fn small_run(run: RunId) -> Result<Node, Box<dyn std::error::Error>> {
     let node = create_node(run, COORDINATOR_NODE)?;
     let mut p = ClockPublisher::create(&node, &topo)?;
     let mut s = ClockSubscriber::create(&node, &topo)?;
-    p.publish(&ClockEntry::default())?;
+    p.publish(&ClockSample::default())?;
     assert!(s.try_next()?.is_some());
     let _l = WakeListener::for_coordinator(&node, &topo)?;
     Ok(node)
@@ -576,7 +576,7 @@ fn runs_are_isolated() -> TestResult {
         let nb = create_node(b, &agent_node_name(0))?;
         let mut pa = ClockPublisher::create(&na, &topo)?;
         let mut sb = ClockSubscriber::create(&nb, &topo)?;
-        assert_eq!(pa.publish(&ClockEntry::default())?, 0);
+        assert_eq!(pa.publish(&ClockSample::default())?, 0);
         assert!(sb.try_next()?.is_none());
         let names = |r| -> Result<Vec<String>, LivenessError> {
             Ok(list_nodes(r)?.into_iter().map(|n| n.name).collect())
