@@ -16,8 +16,11 @@ use thiserror::Error;
 /// A neighbour as agent i sees it: index, a_ij and s_ij.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct NeighbourLink {
+    /// The neighbour j, 0-based.
     pub agent: usize,
+    /// a_ij > 0.
     pub weight: f64,
+    /// s_ij = ±1: cooperative or antagonistic.
     pub sign: f64,
 }
 
@@ -28,9 +31,13 @@ pub struct AgentConfig {
     pub id: usize,
     /// s_i: +1 in V1, −1 in V2.
     pub group_sign: i8,
+    /// State dimension.
     pub n: usize,
+    /// Output dimension.
     pub m: usize,
+    /// Exosystem dimension.
     pub l: usize,
+    /// The expressions of f, compiled by the agent.
     pub f: Vec<String>,
     /// m×n, row-major.
     pub c: Vec<f64>,
@@ -38,9 +45,13 @@ pub struct AgentConfig {
     pub q: Vec<f64>,
     /// n×l, row-major.
     pub k: Vec<f64>,
+    /// The consensus gain α.
     pub alpha: f64,
+    /// The agent's neighbours, in the order their estimates are exchanged.
     pub neighbours: Vec<NeighbourLink>,
+    /// The integration scheme.
     pub scheme: Scheme,
+    /// Initial values and disturbance.
     pub setup: AgentSetup,
 }
 
@@ -52,6 +63,7 @@ fn row_major(m: &nalgebra::DMatrix<f64>) -> Vec<f64> {
 }
 
 impl AgentConfig {
+    /// The configuration of agent `id` (0-based) of a validated scenario.
     pub fn from_scenario(s: &Scenario, id: usize) -> Self {
         Self {
             id,
@@ -83,7 +95,9 @@ impl AgentConfig {
 /// Offsets of one agent's telemetry record: y, ŷ (m each), x, x̂, u, ω, ω̂ (n each).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TelemetryLayout {
+    /// State dimension.
     pub n: usize,
+    /// Output dimension.
     pub m: usize,
 }
 
@@ -103,12 +117,15 @@ impl TelemetryLayout {
     pub fn len(&self) -> usize {
         2 * self.m + 5 * self.n
     }
+    /// Whether a record has no values (never for a valid scenario).
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+    /// y, the output.
     pub fn y<'a>(&self, r: &'a [f64]) -> &'a [f64] {
         &r[..self.m]
     }
+    /// ŷ = C·x̂.
     pub fn yhat<'a>(&self, r: &'a [f64]) -> &'a [f64] {
         &r[self.m..2 * self.m]
     }
@@ -116,54 +133,78 @@ impl TelemetryLayout {
         let o = 2 * self.m + k * self.n;
         &r[o..o + self.n]
     }
+    /// x, the state.
     pub fn x<'a>(&self, r: &'a [f64]) -> &'a [f64] {
         self.block(r, 0)
     }
+    /// x̂, the state estimate.
     pub fn xhat<'a>(&self, r: &'a [f64]) -> &'a [f64] {
         self.block(r, 1)
     }
+    /// u, the control.
     pub fn u<'a>(&self, r: &'a [f64]) -> &'a [f64] {
         self.block(r, 2)
     }
+    /// ω = K·d, the disturbance.
     pub fn w<'a>(&self, r: &'a [f64]) -> &'a [f64] {
         self.block(r, 3)
     }
+    /// ω̂ = K·d̂, its estimate.
     pub fn what<'a>(&self, r: &'a [f64]) -> &'a [f64] {
         self.block(r, 4)
     }
 }
 
+/// Why an agent cannot take a step.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum StepError {
+    /// A quantity overflowed or became NaN.
     #[error(
         "agent {agent}: {quantity}[{component}] became {value} at step {step} (t = {t}); \
          the run cannot continue"
     )]
     NonFinite {
+        /// 0-based agent.
         agent: usize,
+        /// Grid point.
         step: u64,
+        /// Its time.
         t: f64,
+        /// Which quantity (`x`, `xhat`, `u`, …).
         quantity: &'static str,
+        /// Which component of it.
         component: usize,
+        /// The value it took.
         value: f64,
     },
+    /// `evaluate` was called with a stage the entry does not have.
     #[error("agent {agent}: stage {stage} is not a stage of a {kind:?} entry")]
     BadStage {
+        /// 0-based agent.
         agent: usize,
+        /// The stage asked for.
         stage: usize,
+        /// The entry's kind.
         kind: StepKind,
     },
 }
 
+/// Why a configuration cannot make an agent.
 #[derive(Debug, Error)]
 pub enum AgentConfigError {
+    /// An expression of f does not compile (the error, and the 0-based agent).
     #[error("agent {agent}: {0}", agent = .1 + 1)]
     Expr(ExprError, usize),
+    /// A matrix or vector has the wrong number of values.
     #[error("agent {agent}: configuration field {field} has {got} values, expected {want}", agent = .agent + 1)]
     Shape {
+        /// 0-based agent.
         agent: usize,
+        /// The configuration field.
         field: &'static str,
+        /// Values it has.
         got: usize,
+        /// Values it needs.
         want: usize,
     },
 }
@@ -211,6 +252,7 @@ struct Scratch {
 }
 
 impl AgentStepper {
+    /// The agent of a configuration, at its initial values.
     pub fn new(cfg: &AgentConfig) -> Result<Self, AgentConfigError> {
         let (n, m, l) = (cfg.n, cfg.m, cfg.l);
         let shape = |field, got, want| {
@@ -275,10 +317,12 @@ impl AgentStepper {
         })
     }
 
+    /// The agent's index, 0-based.
     pub fn id(&self) -> usize {
         self.id
     }
 
+    /// The layout of its telemetry records.
     pub fn layout(&self) -> TelemetryLayout {
         TelemetryLayout {
             n: self.n,

@@ -7,12 +7,19 @@ use serde::{Deserialize, Serialize};
 /// One row of the conditions table.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Condition {
+    /// The condition's number in docs/model.md §5 (`1`, `3a`, …).
     pub id: String,
+    /// The condition as text.
     pub statement: String,
+    /// Its left-hand side for this scenario.
     pub lhs: f64,
+    /// `>`, `>=` or `<=`.
     pub relation: String,
+    /// Its right-hand side.
     pub rhs: f64,
+    /// Whether it holds.
     pub holds: bool,
+    /// How the sides were found, or what would make it hold.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub note: Option<String>,
 }

@@ -26,22 +26,37 @@ pub const MAX_EXPRESSION_TOKENS: usize = 256;
 /// Why an expression of f was refused.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum ExprError {
+    /// Beyond [`MAX_EXPRESSION_CHARS`] or [`MAX_EXPRESSION_TOKENS`].
     #[error("dynamics.f[{component}] is too long: {what}")]
-    TooLong { component: usize, what: String },
+    TooLong {
+        /// 0-based component of f.
+        component: usize,
+        /// How long it is, and the limit.
+        what: String,
+    },
+    /// Not an expression of the language.
     #[error("dynamics.f[{component}] = \"{text}\" does not parse: {reason}")]
     Parse {
+        /// 0-based component of f.
         component: usize,
+        /// The expression.
         text: String,
+        /// What is wrong, and where.
         reason: String,
     },
+    /// A variable other than x1..xn.
     #[error(
         "dynamics.f[{component}] = \"{text}\" uses the unknown variable `{variable}`; \
          the state has {n} components, so only x1..x{n} are defined"
     )]
     UnknownVariable {
+        /// 0-based component of f.
         component: usize,
+        /// The expression.
         text: String,
+        /// The variable.
         variable: String,
+        /// The state dimension.
         n: usize,
     },
 }
@@ -850,10 +865,12 @@ impl Dynamics {
         })
     }
 
+    /// n, the number of components.
     pub fn dim(&self) -> usize {
         self.programs.len()
     }
 
+    /// The expressions as given.
     pub fn texts(&self) -> &[String] {
         &self.texts
     }
@@ -914,6 +931,7 @@ impl Jacobian {
         }
     }
 
+    /// n: the Jacobian is n×n.
     pub fn dim(&self) -> usize {
         self.n
     }

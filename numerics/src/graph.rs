@@ -7,38 +7,60 @@ use nalgebra::{DMatrix, SymmetricEigen};
 use std::collections::VecDeque;
 use thiserror::Error;
 
+/// An undirected edge between agents i and j (0-based).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Edge {
+    /// One end.
     pub i: usize,
+    /// The other end.
     pub j: usize,
+    /// a_ij > 0.
     pub weight: f64,
 }
 
 /// What can be wrong with a graph description.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum GraphError {
+    /// λ2(L) = 0.
     #[error(
         "network.edges: the graph is not connected (Assumption 2 needs λ2(L) > 0); its components are {}",
         format_components(.components)
     )]
-    Disconnected { components: Vec<Vec<usize>> },
+    Disconnected {
+        /// The connected components, 0-based agents.
+        components: Vec<Vec<usize>>,
+    },
+    /// No bipartition agrees with the edge signs.
     #[error(
         "network.edges: the signed graph is not structurally balanced, so no grouping exists; \
          the cycle {} has an odd number ({negative}) of negative edges. Fix a sign or give network.groups",
         format_cycle(.cycle)
     )]
-    Unbalanced { cycle: Vec<usize>, negative: usize },
+    Unbalanced {
+        /// A cycle with an odd number of negative edges, 0-based agents.
+        cycle: Vec<usize>,
+        /// Its negative edges.
+        negative: usize,
+    },
+    /// An edge's sign contradicts the given groups.
     #[error(
         "network.edges[{edge}] ({}–{}) has sign {sign:+}, but network.groups puts agent {} in V{} and agent {} in V{}, which needs sign {expected:+}",
         .i + 1, .j + 1, .i + 1, group_number(*.s_i), .j + 1, group_number(*.s_j)
     )]
     SignDisagrees {
+        /// Index into `network.edges`.
         edge: usize,
+        /// One end, 0-based.
         i: usize,
+        /// The other end, 0-based.
         j: usize,
+        /// The sign given.
         sign: i8,
+        /// The sign s_i·s_j the groups imply.
         expected: i8,
+        /// s_i.
         s_i: i8,
+        /// s_j.
         s_j: i8,
     },
 }
@@ -83,7 +105,9 @@ fn format_cycle(cycle: &[usize]) -> String {
 /// An adjacency list entry as one agent sees it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Neighbour {
+    /// The neighbour, 0-based.
     pub agent: usize,
+    /// a_ij.
     pub weight: f64,
     /// s_ij = s_i·s_j: +1 cooperative, −1 antagonistic.
     pub sign: f64,
@@ -168,14 +192,17 @@ impl SignedGraph {
         })
     }
 
+    /// N, the number of agents.
     pub fn len(&self) -> usize {
         self.n
     }
 
+    /// Whether the graph has no agents (never, once validated).
     pub fn is_empty(&self) -> bool {
         self.n == 0
     }
 
+    /// The edges, in the order given.
     pub fn edges(&self) -> &[Edge] {
         &self.edges
     }
@@ -185,10 +212,12 @@ impl SignedGraph {
         &self.signs
     }
 
+    /// Agent i's neighbours, in the order the edges give them.
     pub fn neighbours(&self, i: usize) -> &[Neighbour] {
         &self.neighbours[i]
     }
 
+    /// The largest number of neighbours of any agent.
     pub fn max_degree(&self) -> usize {
         self.neighbours.iter().map(Vec::len).max().unwrap_or(0)
     }

@@ -1,7 +1,13 @@
 //! ptbc-numerics: the mathematics of ptbc with no inter-process communication — scenario files
-//! and their validation, the signed graph, the expression compiler, the gain-keyed clock, the
-//! agent step function, the conditions check, the in-process reference simulation and the result
-//! files. Every run mode (one process or a process network) computes with exactly this code.
+//! and their validation, the signed graph, the expression compiler, the spectra and the
+//! conditions check, the gain-keyed clock, the agent step function, the in-process reference
+//! simulation and the result files. Every run mode (one process or a process network) computes
+//! with exactly this code.
+//!
+//! Module dependencies run one way: `rng`, `expr`, `graph` → `spectra` → `scenario` →
+//! `conditions`, `clock` → `agent` → `results` → `simulate`.
+
+#![warn(missing_docs)]
 
 pub mod agent;
 pub mod clock;
@@ -15,6 +21,6 @@ pub mod simulate;
 pub mod spectra;
 
 pub use agent::{AgentConfig, AgentStepper, StepError, TelemetryLayout};
-pub use clock::{Clock, ClockEntry, StepKind};
+pub use clock::{Clock, ClockCursor, ClockEntry, GridPoint, StepKind};
 pub use results::{MetricsRow, ResultWriter, Status, Summary};
 pub use scenario::{Scenario, ScenarioError};

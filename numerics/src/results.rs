@@ -21,18 +21,29 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
 use thiserror::Error;
 
+/// The header line of metrics.csv.
 pub const METRICS_HEADER: &str = "t,E_yhat,E_y,observer_error,disturbance_error,control_max";
 
+/// Why the result files could not be written.
 #[derive(Debug, Error)]
 pub enum ResultsError {
+    /// A file of the results directory could not be created or written.
     #[error("results directory {path}: {source}")]
     Io {
+        /// The file.
         path: PathBuf,
+        /// The error.
         #[source]
         source: std::io::Error,
     },
+    /// The writer thread could not be started or ended early.
     #[error("results directory {path}: the writer thread {what}")]
-    Writer { path: PathBuf, what: &'static str },
+    Writer {
+        /// The results directory.
+        path: PathBuf,
+        /// What happened to the thread.
+        what: &'static str,
+    },
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ResultsError + '_ {
@@ -61,11 +72,17 @@ pub fn push_f64(out: &mut String, v: f64) {
 /// The metrics of one grid point.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct MetricsRow {
+    /// Time of the grid point.
     pub t: f64,
+    /// E_ŷ = Σ_j ‖ŷ_1 − s_1j·ŷ_j‖ (agent 1 the reference).
     pub e_yhat: f64,
+    /// E_y, the same of the outputs.
     pub e_y: f64,
+    /// max_i ‖y_i − ŷ_i‖.
     pub observer_error: f64,
+    /// max_i ‖ω_i − ω̂_i‖.
     pub disturbance_error: f64,
+    /// max_i ‖u_i‖.
     pub control_max: f64,
 }
 
@@ -120,22 +137,29 @@ pub fn metrics_row(t: f64, layout: TelemetryLayout, signs: &[i8], telemetry: &[f
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Status {
+    /// Every grid point was computed.
     Completed,
+    /// The run stopped on an error; `reason` says which.
     Failed,
+    /// A signal stopped the run.
     Interrupted,
 }
 
 /// How the run was executed, for the summary.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Execution {
+    /// `simulate` (one process) or `run` (the process network).
     pub mode: String,
     /// PIDs of the agent processes, in agent order (empty in-process).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub agent_pids: Vec<u32>,
+    /// PID of the coordinator process.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub coordinator_pid: Option<u32>,
+    /// The run id, the prefix of the run's iceoryx2 files.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub run_id: Option<String>,
+    /// How waiters waited (`--wait`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub wait_strategy: Option<String>,
     /// Seconds from the coordinator's start to every agent connected and ready.
@@ -157,36 +181,66 @@ pub struct Execution {
 /// summary.json.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Summary {
+    /// How the run ended.
     pub status: Status,
+    /// Why it stopped early.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
+    /// The scenario's name.
     pub scenario: String,
+    /// N.
     pub agents: usize,
+    /// `prescribed` or `asymptotic`.
     pub protocol: String,
+    /// `rk4` or `euler`.
     pub scheme: String,
+    /// Its order.
     pub scheme_order: u32,
+    /// Integration steps of the grid.
     pub steps: usize,
+    /// Points of the grid.
     pub grid_points: usize,
+    /// Points the run computed.
     pub grid_points_done: usize,
+    /// Time of the last point computed.
     pub t_reached: Option<f64>,
+    /// Seconds the run took.
     pub wall_time_s: f64,
+    /// t0 + T.
     pub t_prescribed: f64,
+    /// Time of T−, the last point before t0 + T (asymptotic: the first at or after it).
     pub t_minus: f64,
+    /// E_y(t0).
     pub e_y0: Option<f64>,
+    /// E_ŷ at T−.
     pub e_yhat_t_minus: Option<f64>,
+    /// E_y at T−.
     pub e_y_t_minus: Option<f64>,
+    /// Largest E_ŷ from t0 + T on.
     pub e_yhat_max_after_t: Option<f64>,
+    /// Largest E_y from t0 + T on.
     pub e_y_max_after_t: Option<f64>,
+    /// First time with E_y < 1e-3·E_y(t0).
     pub first_below_1e3: Option<f64>,
+    /// First time with E_y < 1e-6·E_y(t0).
     pub first_below_1e6: Option<f64>,
+    /// Time from which E_y stays below 1e-3·E_y(t0) up to t_end (completed runs only).
     pub stays_below_1e3_from: Option<f64>,
+    /// Time from which E_y stays below 1e-6·E_y(t0) up to t_end (completed runs only).
     pub stays_below_1e6_from: Option<f64>,
+    /// Largest `control_max`.
     pub control_max: Option<f64>,
+    /// The last `disturbance_error`.
     pub disturbance_error_final: Option<f64>,
+    /// Theorem 1's sufficient conditions.
     pub conditions: Vec<Condition>,
+    /// Whether every one holds.
     pub conditions_all_hold: bool,
+    /// The scenario's spectra.
     pub spectra: Spectra,
+    /// How the run was executed.
     pub execution: Execution,
+    /// Remarks on the results (no settling time, a failing condition).
     pub notes: Vec<String>,
 }
 
@@ -426,6 +480,7 @@ impl ResultWriter {
         }
     }
 
+    /// The results directory.
     pub fn dir(&self) -> &Path {
         &self.dir
     }
@@ -581,6 +636,7 @@ impl Drop for ResultWriter {
     }
 }
 
+/// The header line of trajectory.csv for state dimension n and output dimension m.
 pub fn trajectory_header(n: usize, m: usize) -> String {
     let mut h = String::from("t,agent,group");
     for (name, len) in [
@@ -621,6 +677,7 @@ struct InitialJson<'a> {
     agents: Vec<InitialAgentJson<'a>>,
 }
 
+/// initial_conditions.json: the seed, the ranges, the generator and every agent's values.
 pub fn initial_conditions_json(s: &Scenario) -> String {
     let doc = InitialJson {
         scenario: &s.name,

@@ -10,10 +10,14 @@ use std::path::Path;
 use std::time::Instant;
 use thiserror::Error;
 
+/// Why a simulation could not start or could not write its results (a failing step is not one:
+/// it ends the run with status `failed`).
 #[derive(Debug, Error)]
 pub enum SimulateError {
+    /// An agent's configuration is unusable.
     #[error(transparent)]
     Config(#[from] AgentConfigError),
+    /// The result files could not be written.
     #[error(transparent)]
     Results(#[from] ResultsError),
 }
@@ -21,12 +25,16 @@ pub enum SimulateError {
 /// Why the grid loop stopped early.
 #[derive(Debug, Error)]
 pub enum StopReason {
+    /// An agent's configuration is unusable.
     #[error(transparent)]
     Config(#[from] AgentConfigError),
+    /// An agent's step failed.
     #[error(transparent)]
     Step(#[from] StepError),
+    /// The result files could not be written.
     #[error(transparent)]
     Results(#[from] ResultsError),
+    /// A signal asked to stop.
     #[error("interrupted")]
     Interrupted,
 }
@@ -42,6 +50,7 @@ pub struct Network {
 }
 
 impl Network {
+    /// Every agent of the scenario at its initial values.
     pub fn new(scenario: &Scenario) -> Result<Self, AgentConfigError> {
         let mut agents = Vec::with_capacity(scenario.n_agents());
         let mut neighbour_ids = Vec::with_capacity(scenario.n_agents());
@@ -59,6 +68,7 @@ impl Network {
         })
     }
 
+    /// The agents, in agent order.
     pub fn agents(&self) -> &[AgentStepper] {
         &self.agents
     }
@@ -121,8 +131,11 @@ pub fn run_grid(
 /// Progress of a simulation, for a progress bar.
 #[derive(Debug, Clone, Copy)]
 pub struct Progress {
+    /// Grid points done.
     pub point: usize,
+    /// Grid points in all.
     pub points: usize,
+    /// Time reached.
     pub t: f64,
 }
 

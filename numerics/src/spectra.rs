@@ -19,23 +19,34 @@ fn sym_extremes(m: &DMatrix<f64>) -> (f64, f64) {
 /// ρ = sup ‖∂f/∂x‖₂, over the box the initial states span.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RhoEstimate {
+    /// ρ.
     pub value: f64,
     /// True when the Jacobian is constant, so one evaluation is the supremum.
     pub exact: bool,
+    /// How it was found.
     pub method: String,
+    /// Lower corner of the box.
     pub box_lo: Vec<f64>,
+    /// Upper corner of the box.
     pub box_hi: Vec<f64>,
 }
 
 /// Everything the gains, the step bound and the conditions need.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Spectra {
+    /// λ2(L), the algebraic connectivity.
     pub laplacian_2: f64,
+    /// λmax(L).
     pub laplacian_max: f64,
+    /// λmin(CCᵀ).
     pub cct_min: f64,
+    /// λmax(CCᵀ).
     pub cct_max: f64,
+    /// λmax(CᵀC).
     pub ctc_max: f64,
+    /// λmin(KKᵀ), 0 when it is at round-off level.
     pub kkt_min: f64,
+    /// λmax(KᵀK).
     pub ktk_max: f64,
     /// ‖Q‖₂.
     pub q_norm: f64,
@@ -43,10 +54,12 @@ pub struct Spectra {
     pub g0: f64,
     /// λmax(KᵀK·Q + QᵀKᵀK − KᵀK): condition 2 holds when ≤ 0.
     pub observer_lmi_max: f64,
+    /// The Lipschitz constant of f over the initial states' box.
     pub rho: RhoEstimate,
 }
 
 impl Spectra {
+    /// The spectra of a validated graph and model, with ρ over the box [box_lo, box_hi].
     pub fn new(
         graph: &SignedGraph,
         dynamics: &Dynamics,

@@ -314,5 +314,5 @@ pub fn init_logging(default: &str) {
         .with_writer(std::io::stderr)
         .with_target(false)
         .try_init();
-    crate::ipc::init_iceoryx2_logging();
+    ipc::init_iceoryx2_logging();
 }

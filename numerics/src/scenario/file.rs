@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ScenarioFile {
-    /// The scenario's name, also the default results directory results/<name>.
+    /// The scenario's name, also the default results directory `results/<name>`.
     pub name: String,
     /// Free text, copied into the result files.
     #[serde(default, skip_serializing_if = "String::is_empty")]
