@@ -2,7 +2,7 @@
 //! expression and step-function cost, the in-process reference, and the multi-process network
 //! for several N (exchange rounds/s, steps/s, start-up, CPU use).
 
-use crate::cli::BadInput;
+use crate::error::BadInput;
 use anyhow::{Context, Result, anyhow};
 use ptbc_numerics::scenario::{EdgeSpec, NetworkSection, PAPER_EXAMPLE, ScenarioFile};
 use ptbc_numerics::simulate::{run_grid, simulate};

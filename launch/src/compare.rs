@@ -6,11 +6,12 @@
 //! (DIR/compare.json). Every number is a value of a metrics.csv row, read back exactly: the
 //! checkpoints t = 1 and t = 2 are added to the scenario's grid when it lacks them.
 
-use crate::cli::{BadInput, ScenarioArgs, prepare_out_dir};
+use crate::args::{RunArgs, prepare_out_dir};
+use crate::error::{BadInput, CliResult, EXIT_FAILED};
 use crate::plot::data::{self, Metrics, RunInfo, Trajectory};
 use crate::plot::figures;
 use crate::plot::render::{Axis, Figure, Line, Panel, Row, Scale, human};
-use crate::{CliResult, EXIT_FAILED, report};
+use crate::report;
 use anyhow::{Context, Result, anyhow};
 use plotters::prelude::RGBColor;
 use ptbc_numerics::scenario::{
@@ -22,21 +23,6 @@ use serde_json::{Value, json};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-
-#[derive(Debug, clap::Args)]
-pub struct CompareArgs {
-    #[command(flatten)]
-    pub scenario: ScenarioArgs,
-    /// Results directory. Default: results/<scenario name>-compare.
-    #[arg(long, short)]
-    pub out: Option<PathBuf>,
-    /// Print compare.json on stdout instead of the table.
-    #[arg(long)]
-    pub json: bool,
-    /// Do not draw DIR/prescribed/plots and DIR/asymptotic/plots (compare.png/.svg are drawn).
-    #[arg(long)]
-    pub no_plots: bool,
-}
 
 /// Times at which the table reads E_yhat (added to the grid when missing).
 const CHECKPOINTS: [f64; 2] = [1.0, 2.0];
@@ -212,7 +198,7 @@ fn status_str(s: Status) -> &'static str {
     }
 }
 
-pub fn compare(args: CompareArgs, quiet: bool) -> CliResult {
+pub fn compare(args: RunArgs, quiet: bool) -> CliResult {
     let (mut file, origin) = read_file(args.scenario.scenario.as_deref())?;
     apply_disturbance_overrides(
         &mut file,

@@ -2,27 +2,29 @@
 //! reference (`simulate`), checks Theorem 1's conditions (`check`), prints the default scenario
 //! (`example`), and launches the multi-process network (`run`).
 
+mod args;
 mod bench;
+mod check;
 mod cli;
 mod compare;
+mod error;
 mod plot;
 mod report;
 mod run;
+mod simulate;
 
-use anyhow::Result;
 use clap::Parser;
 use std::process::ExitCode;
-
-/// Exit codes: 0 success, 1 the run failed, 2 bad input (scenario or command line),
-/// 128 + signal when interrupted.
-pub const EXIT_FAILED: u8 = 1;
-pub const EXIT_BAD_INPUT: u8 = 2;
 
 fn main() -> ExitCode {
     let args = match cli::Cli::try_parse() {
         Ok(a) => a,
         Err(e) => {
-            let code = if e.use_stderr() { EXIT_BAD_INPUT } else { 0 };
+            let code = if e.use_stderr() {
+                error::EXIT_BAD_INPUT
+            } else {
+                0
+            };
             let _ = e.print();
             return ExitCode::from(code);
         }
@@ -32,7 +34,7 @@ fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) => {
             report_error(&e);
-            ExitCode::from(cli::exit_code_for(&e))
+            ExitCode::from(error::exit_code_for(&e))
         }
     }
 }
@@ -47,5 +49,3 @@ fn report_error(e: &anyhow::Error) {
     }
     eprintln!("{msg}");
 }
-
-pub type CliResult = Result<ExitCode>;

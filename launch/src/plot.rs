@@ -159,9 +159,9 @@ pub struct PlotArgs {
 }
 
 /// `ptbc plot DIR`.
-pub fn plot_command(args: PlotArgs, quiet: bool) -> crate::CliResult {
+pub fn plot_command(args: PlotArgs, quiet: bool) -> crate::error::CliResult {
     if !args.dir.join("metrics.csv").is_file() && !args.dir.join("trajectory.csv").is_file() {
-        return Err(crate::cli::BadInput(format!(
+        return Err(crate::error::BadInput(format!(
             "{}: no metrics.csv or trajectory.csv (not a results directory)",
             args.dir.display()
         ))
@@ -177,7 +177,7 @@ pub fn plot_command(args: PlotArgs, quiet: bool) -> crate::CliResult {
         }
     }
     Ok(if r.files.is_empty() {
-        std::process::ExitCode::from(crate::EXIT_FAILED)
+        std::process::ExitCode::from(crate::error::EXIT_FAILED)
     } else {
         std::process::ExitCode::SUCCESS
     })

@@ -1,7 +1,8 @@
 //! `ptbc run`: starts the coordinator and one process per agent, supervises them, forwards
 //! Ctrl-C / SIGTERM, and makes sure no process and no iceoryx2 resource of the run outlives it.
 
-use crate::cli::{BadInput, NetArgs, prepare_out_dir};
+use crate::args::{NetArgs, prepare_out_dir};
+use crate::error::BadInput;
 use crate::report;
 use anyhow::{Context, Result, anyhow};
 use ptbc_numerics::{Clock, Summary};

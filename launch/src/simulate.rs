@@ -1,0 +1,58 @@
+//! `ptbc simulate`: every agent in this process, the reference the distributed run must equal
+//! bit for bit.
+
+use crate::args::{RunArgs, load_scenario, prepare_out_dir};
+use crate::error::{BadInput, CliResult, EXIT_FAILED};
+use crate::report;
+use anyhow::{Context, anyhow};
+use ptbc_numerics::{Clock, Status};
+use ptbc_runtime::signals;
+use std::io::IsTerminal;
+use std::process::ExitCode;
+
+pub fn simulate(args: RunArgs, quiet: bool) -> CliResult {
+    let scenario = load_scenario(&args.scenario)?;
+    let clock = Clock::new(&scenario).map_err(|e| BadInput(e.to_string()))?;
+    let out = prepare_out_dir(args.out.as_deref(), &scenario)?;
+    tracing::info!(
+        scenario = %scenario.name,
+        agents = scenario.n_agents(),
+        steps = clock.steps(),
+        out = %out.display(),
+        "simulating in one process"
+    );
+    signals::install();
+    let tty = std::io::stderr().is_terminal() && !quiet && !args.json;
+    let mut bar = report::Progress::new(tty, clock.len());
+    let result = ptbc_numerics::simulate::simulate(
+        &scenario,
+        &clock,
+        &out,
+        |p| bar.update(p.point, p.t),
+        || signals::received().is_some(),
+    );
+    bar.finish();
+    if !args.no_plots {
+        crate::plot::after_run(&out);
+    }
+    let summary = result.with_context(|| format!("simulation of {}", scenario.name))?;
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&summary).map_err(|e| anyhow!(e))?
+        );
+    } else if !quiet {
+        print!("{}", report::summary_text(&summary, &out));
+    }
+    Ok(match summary.status {
+        Status::Completed => ExitCode::SUCCESS,
+        Status::Interrupted => ExitCode::from(signals::exit_code()),
+        Status::Failed => {
+            eprintln!(
+                "error: {}",
+                summary.reason.as_deref().unwrap_or("the simulation failed")
+            );
+            ExitCode::from(EXIT_FAILED)
+        }
+    })
+}
