@@ -10,8 +10,7 @@ use crate::args::{RunArgs, prepare_out_dir};
 use crate::error::{BadInput, CliResult, EXIT_FAILED};
 use crate::plot::data::{self, Metrics, RunInfo, Trajectory};
 use crate::plot::figures;
-use crate::plot::render::{Axis, Figure, Line, Panel, Row, Scale, human};
-use crate::report;
+use crate::plot::render::{Axis, Figure, Panel, Row, Scale, human, subscript};
 use anyhow::{Context, Result, anyhow};
 use plotters::prelude::RGBColor;
 use ptbc_numerics::scenario::{
@@ -240,18 +239,7 @@ pub fn compare(args: RunArgs, quiet: bool) -> CliResult {
     for (kind, s, clock) in &scenarios {
         let dir = out.join(kind.as_str());
         tracing::info!(protocol = kind.as_str(), out = %dir.display(), steps = clock.steps(), "simulating");
-        let mut bar = report::Progress::new(tty, clock.len());
-        let result = ptbc_numerics::simulate::simulate(
-            s,
-            clock,
-            &dir,
-            |p| bar.update(p.point, p.t),
-            || signals::received().is_some(),
-        );
-        bar.finish();
-        if !args.no_plots {
-            crate::plot::after_run(&dir);
-        }
+        let result = crate::simulate::run_in_process(s, clock, &dir, tty, !args.no_plots);
         let summary = result.with_context(|| format!("{} run of {name}", kind.as_str()))?;
         statuses.push(summary.status);
         if summary.status != Status::Completed {
@@ -333,7 +321,7 @@ fn figure(p: &Loaded, a: &Loaded, rp: &Row1, ra: &Row1) -> Figure {
             .1
             .max(figures::time_range(&a.0, Some(&a.1), a.2.as_ref()).1),
     );
-    let mut lines = vec![
+    let lines = vec![
         figures::log_line(
             &a.1.t,
             &a.1.e_y,
@@ -363,8 +351,6 @@ fn figure(p: &Loaded, a: &Loaded, rp: &Row1, ra: &Row1) -> Figure {
             1.6,
         ),
     ];
-    let y = figures::log_range(&lines);
-    lines.push(figures::t_marker(info, y));
     let mut notes = vec![format!(
         "E at T−: prescribed {}, asymptotic {}{}",
         rp.e_yhat_t_minus.map_or("–".into(), |v| human(v, 2)),
@@ -379,81 +365,22 @@ fn figure(p: &Loaded, a: &Loaded, rp: &Row1, ra: &Row1) -> Figure {
         rp.first_below[0].map_or("never".into(), |v| human(v, 3)),
         ra.first_below[0].map_or("never".into(), |v| human(v, 3)),
     ));
+    let e = figures::time_panel(
+        info,
+        trange,
+        (Scale::Log, "E(t) [output units], log"),
+        lines,
+        notes,
+    );
     let mut rows = vec![Row {
         height: 360,
-        panels: vec![Panel {
-            caption: None,
-            x: figures::t_axis(trange),
-            y: Axis {
-                scale: Scale::Log,
-                range: y,
-                desc: "E(t) [output units], log".into(),
-            },
-            lines,
-            legend: true,
-            notes,
-        }],
+        panels: vec![e],
     }];
     if let (Some(tp), Some(ta)) = (&p.2, &a.2) {
         for k in 0..tp.m.min(ta.m) {
-            let mut pair: Vec<Panel> = [tp, ta]
-                .iter()
-                .map(|tr| {
-                    let mut lines = Vec::new();
-                    let counts =
-                        [1u8, 2].map(|g| tr.agents.iter().filter(|x| x.group == g).count());
-                    let mut rank = [0usize; 2];
-                    let mut labelled = [false; 2];
-                    for ag in &tr.agents {
-                        let g = usize::from(ag.group.clamp(1, 2)) - 1;
-                        let (segs, _) = figures::lin_segs(&ag.t, &ag.yhat[k]);
-                        lines.push(Line {
-                            label: (!labelled[g]).then(|| figures::group_label(tr, ag.group)),
-                            color: figures::agent_color(ag.group, rank[g], counts[g]),
-                            width: 1.2,
-                            dashed: false,
-                            segs,
-                        });
-                        labelled[g] = true;
-                        rank[g] += 1;
-                    }
-                    lines
-                })
-                .zip(["prescribed-time protocol", "asymptotic protocol (c ≡ 1)"])
-                .map(|(lines, cap)| Panel {
-                    caption: Some(format!(
-                        "{cap}: ŷᵢ{}",
-                        crate::plot::render::subscript(k + 1)
-                    )),
-                    x: figures::t_axis(trange),
-                    y: Axis {
-                        scale: Scale::Linear,
-                        range: (0.0, 0.0),
-                        desc: format!(
-                            "ŷᵢ{}(t) [output units]",
-                            crate::plot::render::subscript(k + 1)
-                        ),
-                    },
-                    lines,
-                    legend: k == 0,
-                    notes: vec![],
-                })
-                .collect();
-            // One y range for both sides, so the two protocols compare at a glance.
-            let all: Vec<Line> = pair.iter().flat_map(|p| p.lines.clone()).collect();
-            let yr = figures::linear_range(&all);
-            for (i, panel) in pair.iter_mut().enumerate() {
-                panel.y.range = yr;
-                let mut mk = figures::t_marker(if i == 0 { info } else { &a.0 }, yr);
-                if k != 0 || i != 0 {
-                    mk.label = None;
-                }
-                panel.lines.push(mk);
-                panel.legend = k == 0 && i == 0;
-            }
             rows.push(Row {
                 height: 300,
-                panels: pair,
+                panels: yhat_pair([(&p.0, tp), (&a.0, ta)], k, trange),
             });
         }
     }
@@ -467,4 +394,38 @@ fn figure(p: &Loaded, a: &Loaded, rp: &Row1, ra: &Row1) -> Figure {
         width: figures::WIDTH,
         rows,
     }
+}
+
+/// Component k of ŷ of both protocols side by side, on one y range so that they compare at a
+/// glance; the legend on the first pair only.
+fn yhat_pair(runs: [(&RunInfo, &Trajectory); 2], k: usize, trange: (f64, f64)) -> Vec<Panel> {
+    let lines = runs.map(|(_, tr)| figures::yhat_lines(tr, k, 1.2));
+    let yr = figures::linear_range(&lines.concat());
+    let captions = ["prescribed-time protocol", "asymptotic protocol (c ≡ 1)"];
+    let sub = subscript(k + 1);
+    lines
+        .into_iter()
+        .zip(runs)
+        .zip(captions)
+        .enumerate()
+        .map(|(i, ((mut lines, (info, _)), cap))| {
+            let mut mk = figures::t_marker(info, yr);
+            if k != 0 || i != 0 {
+                mk.label = None;
+            }
+            lines.push(mk);
+            Panel {
+                caption: Some(format!("{cap}: ŷᵢ{sub}")),
+                x: figures::t_axis(trange),
+                y: Axis {
+                    scale: Scale::Linear,
+                    range: yr,
+                    desc: format!("ŷᵢ{sub}(t) [output units]"),
+                },
+                lines,
+                legend: k == 0 && i == 0,
+                notes: vec![],
+            }
+        })
+        .collect()
 }

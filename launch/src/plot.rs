@@ -22,6 +22,7 @@ pub mod render;
 mod text;
 
 use anyhow::{Context, Result, anyhow};
+use figures::PerAgent;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -88,14 +89,18 @@ pub fn plot_dir(dir: &Path) -> Result<PlotReport> {
         start.elapsed().as_secs_f64() * 1e3
     );
     for stem in FIGURES {
-        let fig = match (stem, tr, m) {
-            ("consensus_error", _, Some(m)) => Some(figures::consensus_error(&info, m, tr, trange)),
-            ("yhat", Some(t), _) => Some(figures::yhat(&info, t, trange)),
-            ("observer_error", Some(t), _) => Some(figures::observer_error(&info, t, m, trange)),
-            ("disturbance_error", Some(t), _) => {
-                Some(figures::disturbance_error(&info, t, m, trange))
+        let per_agent = match stem {
+            "yhat" => Some(PerAgent::Yhat),
+            "observer_error" => Some(PerAgent::ObserverError),
+            "disturbance_error" => Some(PerAgent::DisturbanceError),
+            "control" => Some(PerAgent::Control),
+            _ => None,
+        };
+        let fig = match (stem, tr, m, per_agent) {
+            ("consensus_error", _, Some(m), _) => {
+                Some(figures::consensus_error(&info, m, tr, trange))
             }
-            ("control", Some(t), _) => Some(figures::control(&info, t, m, trange)),
+            (_, Some(t), _, Some(p)) => Some(figures::per_agent(p, &info, t, m, trange)),
             _ => None,
         };
         match fig {

@@ -5,9 +5,11 @@ use crate::args::{RunArgs, load_scenario, prepare_out_dir};
 use crate::error::{BadInput, CliResult, EXIT_FAILED};
 use crate::report;
 use anyhow::{Context, anyhow};
-use ptbc_numerics::{Clock, Status};
+use ptbc_numerics::simulate::SimulateError;
+use ptbc_numerics::{Clock, Scenario, Status, Summary};
 use ptbc_runtime::signals;
 use std::io::IsTerminal;
+use std::path::Path;
 use std::process::ExitCode;
 
 pub fn simulate(args: RunArgs, quiet: bool) -> CliResult {
@@ -23,18 +25,7 @@ pub fn simulate(args: RunArgs, quiet: bool) -> CliResult {
     );
     signals::install();
     let tty = std::io::stderr().is_terminal() && !quiet && !args.json;
-    let mut bar = report::Progress::new(tty, clock.len());
-    let result = ptbc_numerics::simulate::simulate(
-        &scenario,
-        &clock,
-        &out,
-        |p| bar.update(p.point, p.t),
-        || signals::received().is_some(),
-    );
-    bar.finish();
-    if !args.no_plots {
-        crate::plot::after_run(&out);
-    }
+    let result = run_in_process(&scenario, &clock, &out, tty, !args.no_plots);
     let summary = result.with_context(|| format!("simulation of {}", scenario.name))?;
     if args.json {
         println!(
@@ -55,4 +46,28 @@ pub fn simulate(args: RunArgs, quiet: bool) -> CliResult {
             ExitCode::from(EXIT_FAILED)
         }
     })
+}
+
+/// Simulates `scenario` into `dir` (a progress bar on a terminal, stopping at SIGINT/SIGTERM),
+/// then draws its figures when `plots` is set, whatever the outcome: they show what was written.
+pub fn run_in_process(
+    scenario: &Scenario,
+    clock: &Clock,
+    dir: &Path,
+    tty: bool,
+    plots: bool,
+) -> Result<Summary, SimulateError> {
+    let mut bar = report::Progress::new(tty, clock.len());
+    let result = ptbc_numerics::simulate::simulate(
+        scenario,
+        clock,
+        dir,
+        |p| bar.update(p.point, p.t),
+        || signals::received().is_some(),
+    );
+    bar.finish();
+    if plots {
+        crate::plot::after_run(dir);
+    }
+    result
 }

@@ -172,8 +172,8 @@ pub fn t_marker(info: &RunInfo, y: (f64, f64)) -> Line {
     }
 }
 
-pub fn lin_segs(t: &[f64], v: &[f64]) -> (Vec<Pts>, usize) {
-    segments(t, v, Some)
+fn lin_segs(t: &[f64], v: &[f64]) -> Vec<Pts> {
+    segments(t, v, Some).0
 }
 
 /// Zeros cannot go on a log axis: the legend says how many were left out.
@@ -192,8 +192,9 @@ fn dropped_note(label: &str, dropped: usize, nonfinite: usize) -> String {
     s
 }
 
-pub fn log_line(t: &[f64], v: &[f64], label: &str, color: RGBColor, width: f64) -> Line {
-    let (segs, dropped) = segments(t, v, log10_pos);
+/// `v` over `x` on a log y axis (zeros and non-finite values left out, and counted in the label).
+pub fn log_line(x: &[f64], v: &[f64], label: &str, color: RGBColor, width: f64) -> Line {
+    let (segs, dropped) = segments(x, v, log10_pos);
     let nonfinite = v.iter().filter(|x| !x.is_finite()).count();
     Line {
         label: Some(dropped_note(label, dropped, nonfinite)),
@@ -201,6 +202,17 @@ pub fn log_line(t: &[f64], v: &[f64], label: &str, color: RGBColor, width: f64) 
         width,
         dashed: false,
         segs,
+    }
+}
+
+/// `v` over `t` on a linear y axis.
+fn lin_line(t: &[f64], v: &[f64], label: &str, color: RGBColor, width: f64) -> Line {
+    Line {
+        label: Some(label.to_string()),
+        color,
+        width,
+        dashed: false,
+        segs: lin_segs(t, v),
     }
 }
 
@@ -212,43 +224,214 @@ pub fn t_axis(range: (f64, f64)) -> Axis {
     }
 }
 
-/// One panel per component k of `series(agent, k)`.
-#[allow(clippy::too_many_arguments)]
+/// A panel of `lines` over t with its legend: the y range fitted to the lines, T marked.
+pub fn time_panel(
+    info: &RunInfo,
+    trange: (f64, f64),
+    (scale, desc): (Scale, &str),
+    mut lines: Vec<Line>,
+    notes: Vec<String>,
+) -> Panel {
+    let range = if scale == Scale::Log {
+        log_range(&lines)
+    } else {
+        linear_range(&lines)
+    };
+    lines.push(t_marker(info, range));
+    Panel {
+        caption: None,
+        x: t_axis(trange),
+        y: Axis {
+            scale,
+            range,
+            desc: desc.into(),
+        },
+        lines,
+        legend: true,
+        notes,
+    }
+}
+
+/// One line per agent with the points `segs(agent)`, coloured by group and by rank in it;
+/// with `labelled`, the first line of each group carries the group's legend entry.
+pub fn agent_lines(
+    traj: &Trajectory,
+    width: f64,
+    labelled: bool,
+    mut segs: impl FnMut(&AgentTrack) -> Vec<Pts>,
+) -> Vec<Line> {
+    let counts = [1u8, 2].map(|g| traj.agents.iter().filter(|a| a.group == g).count());
+    let mut rank = [0usize; 2];
+    let mut seen = [false; 2];
+    traj.agents
+        .iter()
+        .map(|a| {
+            let g = usize::from(a.group.clamp(1, 2)) - 1;
+            let label = (labelled && !seen[g]).then(|| group_label(traj, a.group));
+            seen[g] = true;
+            let color = agent_color(a.group, rank[g], counts[g]);
+            rank[g] += 1;
+            Line {
+                label,
+                color,
+                width,
+                dashed: false,
+                segs: segs(a),
+            }
+        })
+        .collect()
+}
+
+/// Component k of ŷᵢ of every agent, unclipped (the panels of `ptbc compare`).
+pub fn yhat_lines(traj: &Trajectory, k: usize, width: f64) -> Vec<Line> {
+    agent_lines(traj, width, k == 0, |a| lin_segs(&a.t, &a.yhat[k]))
+}
+
+/// The figures of per-agent panels: one panel per component of a quantity of trajectory.csv,
+/// then, when metrics.csv was read, one panel of its max-norm column over the whole run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PerAgent {
+    /// Fig. 2 / Fig. 3: ŷ_i per component.
+    Yhat,
+    /// Fig. 4a: y_i − ŷ_i per component, and max_i ‖y_i − ŷ_i‖ on a log axis.
+    ObserverError,
+    /// Fig. 4b: ω_i − ω̂_i per component, and max_i ‖ω_i − ω̂_i‖ on a log axis.
+    DisturbanceError,
+    /// Fig. 5: u_i per component, and max_i ‖u_i‖ at every grid point.
+    Control,
+}
+
+impl PerAgent {
+    fn what(self) -> &'static str {
+        match self {
+            Self::Yhat => "observer outputs ŷᵢ(t) = C x̂ᵢ(t)",
+            Self::ObserverError => "observer output errors yᵢ − ŷᵢ",
+            Self::DisturbanceError => "disturbance estimate errors ωᵢ − ω̂ᵢ",
+            Self::Control => "control inputs uᵢ(t)",
+        }
+    }
+
+    fn paper(self, prescribed: bool) -> &'static str {
+        match self {
+            Self::Yhat if prescribed => "Fig. 2",
+            Self::Yhat => "Fig. 3",
+            Self::ObserverError => "Fig. 4a",
+            Self::DisturbanceError => "Fig. 4b",
+            Self::Control => "Fig. 5",
+        }
+    }
+
+    /// Components of the outputs (m) rather than of the state (n).
+    fn of_outputs(self) -> bool {
+        matches!(self, Self::Yhat | Self::ObserverError)
+    }
+
+    fn unit(self) -> &'static str {
+        if self.of_outputs() {
+            "[output units]"
+        } else {
+            "[x units/s]"
+        }
+    }
+
+    fn value(self, a: &AgentTrack, k: usize) -> Vec<f64> {
+        match self {
+            Self::Yhat => a.yhat[k].clone(),
+            Self::ObserverError => minus(&a.y[k], &a.yhat[k]),
+            Self::DisturbanceError => minus(&a.w[k], &a.what[k]),
+            Self::Control => a.u[k].clone(),
+        }
+    }
+
+    /// The y axis of component k.
+    fn desc(self, k: usize) -> String {
+        let c = comp(k);
+        let what = match self {
+            Self::Yhat => format!("ŷ{c}(t)"),
+            Self::ObserverError => format!("y{c} − ŷ{c}"),
+            Self::DisturbanceError => format!("ω{c} − ω̂{c}"),
+            Self::Control => format!("u{c}(t)"),
+        };
+        format!("{what} {}", self.unit())
+    }
+
+    /// The metrics.csv column under the per-agent panels, its axis and its name.
+    fn metric(self, m: &Metrics) -> Option<(&[f64], Scale, &'static str)> {
+        match self {
+            Self::Yhat => None,
+            Self::ObserverError => Some((&m.observer_error, Scale::Log, "maxᵢ ‖yᵢ − ŷᵢ‖")),
+            Self::DisturbanceError => Some((&m.disturbance_error, Scale::Log, "maxᵢ ‖ωᵢ − ω̂ᵢ‖")),
+            Self::Control => Some((&m.control_max, Scale::Linear, "maxᵢ ‖uᵢ‖")),
+        }
+    }
+}
+
+/// The figure `fig` of the run `info`.
+pub fn per_agent(
+    fig: PerAgent,
+    info: &RunInfo,
+    traj: &Trajectory,
+    m: Option<&Metrics>,
+    trange: (f64, f64),
+) -> Figure {
+    let (title, subtitle) = header(info, fig.what(), fig.paper(info.prescribed()), Some(traj));
+    let count = if fig.of_outputs() { traj.m } else { traj.n };
+    // The observer error typically dies out in a fraction of a second: zoom the per-agent
+    // panels onto it when it does (the log panel keeps the whole run).
+    let (window, note) = match fig {
+        PerAgent::DisturbanceError => zoom(traj, fig, count, trange, "|ωᵢ − ω̂ᵢ|"),
+        _ => (trange, None),
+    };
+    let mut panels = agent_panels(info, traj, window, fig, count, note.as_deref());
+    if let Some(m) = m
+        && let Some((column, scale, name)) = fig.metric(m)
+    {
+        let desc = format!("{name} {}", fig.unit());
+        let (line, axis) = if scale == Scale::Log {
+            (log_line(&m.t, column, name, BLACK, 1.4), ", log axis")
+        } else {
+            let label = format!("{name} at every grid point");
+            (lin_line(&m.t, column, &label, BLACK, 1.4), "")
+        };
+        panels.push(time_panel(
+            info,
+            trange,
+            (scale, &desc),
+            vec![line],
+            vec![format!("metrics.csv: all {} grid points{axis}", m.len())],
+        ));
+    }
+    Figure {
+        title,
+        subtitle,
+        width: WIDTH,
+        rows: panels
+            .into_iter()
+            .map(|p| Row {
+                height: ROW,
+                panels: vec![p],
+            })
+            .collect(),
+    }
+}
+
+/// One panel per component k < `count` of `fig` over `trange`; `zoom_note` under the first.
 fn agent_panels(
     info: &RunInfo,
     traj: &Trajectory,
     trange: (f64, f64),
+    fig: PerAgent,
     count: usize,
-    series: &dyn Fn(&AgentTrack, usize) -> Vec<f64>,
-    y_desc: &dyn Fn(usize) -> String,
     zoom_note: Option<&str>,
 ) -> Vec<Panel> {
-    let groups: Vec<(u8, usize)> = [1u8, 2]
-        .iter()
-        .map(|&g| (g, traj.agents.iter().filter(|a| a.group == g).count()))
-        .collect();
     (0..count)
         .map(|k| {
-            let mut lines = Vec::new();
-            let mut rank = [0usize; 3];
-            let mut labelled = [false; 3];
             let mut nonfinite = 0;
-            for a in &traj.agents {
-                let g = usize::from(a.group.min(2));
-                let v = series(a, k);
+            let mut lines = agent_lines(traj, 1.25, k == 0, |a| {
+                let v = fig.value(a, k);
                 nonfinite += v.iter().filter(|x| !x.is_finite()).count();
-                let segs = clip_x(lin_segs(&a.t, &v).0, trange.0, trange.1);
-                let label = (!labelled[g] && k == 0).then(|| group_label(traj, a.group));
-                labelled[g] = true;
-                lines.push(Line {
-                    label,
-                    color: agent_color(a.group, rank[g], groups[g - 1].1),
-                    width: 1.25,
-                    dashed: false,
-                    segs,
-                });
-                rank[g] += 1;
-            }
+                clip_x(lin_segs(&a.t, &v), trange.0, trange.1)
+            });
             // Draw V1 over V2 in the order of the legend.
             let y = linear_range(&lines);
             if info.t_star >= trange.0 && info.t_star <= trange.1 {
@@ -273,7 +456,7 @@ fn agent_panels(
                 y: Axis {
                     scale: Scale::Linear,
                     range: y,
-                    desc: y_desc(k),
+                    desc: fig.desc(k),
                 },
                 lines,
                 legend: k == 0,
@@ -283,8 +466,39 @@ fn agent_panels(
         .collect()
 }
 
+/// The window of the per-agent panels when `fig`'s quantity (named `what`) dies out early in
+/// the run, with the note that says so; the whole run otherwise.
+fn zoom(
+    traj: &Trajectory,
+    fig: PerAgent,
+    count: usize,
+    trange: (f64, f64),
+    what: &str,
+) -> ((f64, f64), Option<String>) {
+    match active_until(traj, &|a, k| fig.value(a, k), count) {
+        Some(ta) if ta < trange.0 + 0.2 * (trange.1 - trange.0) => {
+            // At least 30 recording intervals, so the window is not two or three samples wide.
+            let rec = recording_interval(traj).unwrap_or(0.0);
+            let span = (1.5 * (ta - trange.0)).max(30.0 * rec).max(1e-9);
+            let hi = (trange.0 + super::render::nice_ceil(span)).min(trange.1);
+            (
+                (trange.0, hi),
+                Some(format!(
+                    "zoomed to t ≤ {} s: afterwards {what} < 10⁻³ of its peak (whole run: log panel, every grid point)",
+                    t_text(hi)
+                )),
+            )
+        }
+        _ => (trange, None),
+    }
+}
+
 fn comp(k: usize) -> String {
     format!("ᵢ{}", subscript(k + 1))
+}
+
+fn minus(a: &[f64], b: &[f64]) -> Vec<f64> {
+    a.iter().zip(b).map(|(x, y)| x - y).collect()
 }
 
 fn header(
@@ -318,110 +532,6 @@ fn header(
         ),
     }
     (title, sub)
-}
-
-fn stack(panels: Vec<Panel>) -> Vec<Row> {
-    panels
-        .into_iter()
-        .map(|p| Row {
-            height: ROW,
-            panels: vec![p],
-        })
-        .collect()
-}
-
-/// Fig. 2 / Fig. 3: ŷ_i per component.
-pub fn yhat(info: &RunInfo, traj: &Trajectory, trange: (f64, f64)) -> Figure {
-    let paper = if info.prescribed() {
-        "Fig. 2"
-    } else {
-        "Fig. 3"
-    };
-    let (title, subtitle) = header(info, "observer outputs ŷᵢ(t) = C x̂ᵢ(t)", paper, Some(traj));
-    let panels = agent_panels(
-        info,
-        traj,
-        trange,
-        traj.m,
-        &|a, k| a.yhat[k].clone(),
-        &|k| format!("ŷ{}(t) [output units]", comp(k)),
-        None,
-    );
-    Figure {
-        title,
-        subtitle,
-        width: WIDTH,
-        rows: stack(panels),
-    }
-}
-
-/// A log panel of one metrics.csv column at every grid point.
-fn metric_log_panel(
-    info: &RunInfo,
-    m: &Metrics,
-    v: &[f64],
-    label: &str,
-    desc: &str,
-    trange: (f64, f64),
-) -> Panel {
-    let mut lines = vec![log_line(&m.t, v, label, BLACK, 1.4)];
-    let y = log_range(&lines);
-    lines.push(t_marker(info, y));
-    Panel {
-        caption: None,
-        x: t_axis(trange),
-        y: Axis {
-            scale: Scale::Log,
-            range: y,
-            desc: desc.into(),
-        },
-        lines,
-        legend: true,
-        notes: vec![format!(
-            "metrics.csv: all {} grid points, log axis",
-            m.len()
-        )],
-    }
-}
-
-/// Fig. 4a: y_i − ŷ_i per component, and max_i ‖y_i − ŷ_i‖ on a log axis.
-pub fn observer_error(
-    info: &RunInfo,
-    traj: &Trajectory,
-    m: Option<&Metrics>,
-    trange: (f64, f64),
-) -> Figure {
-    let (title, subtitle) = header(
-        info,
-        "observer output errors yᵢ − ŷᵢ",
-        "Fig. 4a",
-        Some(traj),
-    );
-    let mut panels = agent_panels(
-        info,
-        traj,
-        trange,
-        traj.m,
-        &|a, k| a.y[k].iter().zip(&a.yhat[k]).map(|(y, h)| y - h).collect(),
-        &|k| format!("y{0} − ŷ{0} [output units]", comp(k)),
-        None,
-    );
-    if let Some(m) = m {
-        panels.push(metric_log_panel(
-            info,
-            m,
-            &m.observer_error,
-            "maxᵢ ‖yᵢ − ŷᵢ‖",
-            "maxᵢ ‖yᵢ − ŷᵢ‖ [output units]",
-            trange,
-        ));
-    }
-    Figure {
-        title,
-        subtitle,
-        width: WIDTH,
-        rows: stack(panels),
-    }
 }
 
 /// Median spacing of the recording points.
@@ -472,116 +582,6 @@ fn active_until(
     last
 }
 
-/// Fig. 4b: ω_i − ω̂_i per component, and max_i ‖ω_i − ω̂_i‖ on a log axis.
-pub fn disturbance_error(
-    info: &RunInfo,
-    traj: &Trajectory,
-    m: Option<&Metrics>,
-    trange: (f64, f64),
-) -> Figure {
-    let (title, subtitle) = header(
-        info,
-        "disturbance estimate errors ωᵢ − ω̂ᵢ",
-        "Fig. 4b",
-        Some(traj),
-    );
-    let err = |a: &AgentTrack, k: usize| -> Vec<f64> {
-        a.w[k].iter().zip(&a.what[k]).map(|(w, h)| w - h).collect()
-    };
-    // The observer error typically dies out in a fraction of a second: zoom the per-agent
-    // panels onto it when it does (the log panel keeps the whole run).
-    let (zr, note) = match active_until(traj, &err, traj.n) {
-        Some(ta) if ta < trange.0 + 0.2 * (trange.1 - trange.0) => {
-            // At least 30 recording intervals, so the window is not two or three samples wide.
-            let rec = recording_interval(traj).unwrap_or(0.0);
-            let span = (1.5 * (ta - trange.0)).max(30.0 * rec).max(1e-9);
-            let hi = (trange.0 + super::render::nice_ceil(span)).min(trange.1);
-            (
-                (trange.0, hi),
-                Some(format!(
-                    "zoomed to t ≤ {} s: afterwards |ωᵢ − ω̂ᵢ| < 10⁻³ of its peak (whole run: log panel, every grid point)",
-                    t_text(hi)
-                )),
-            )
-        }
-        _ => (trange, None),
-    };
-    let mut panels = agent_panels(
-        info,
-        traj,
-        zr,
-        traj.n,
-        &err,
-        &|k| format!("ω{0} − ω̂{0} [x units/s]", comp(k)),
-        note.as_deref(),
-    );
-    if let Some(m) = m {
-        panels.push(metric_log_panel(
-            info,
-            m,
-            &m.disturbance_error,
-            "maxᵢ ‖ωᵢ − ω̂ᵢ‖",
-            "maxᵢ ‖ωᵢ − ω̂ᵢ‖ [x units/s]",
-            trange,
-        ));
-    }
-    Figure {
-        title,
-        subtitle,
-        width: WIDTH,
-        rows: stack(panels),
-    }
-}
-
-/// Fig. 5: u_i per component, and max_i ‖u_i‖ at every grid point.
-pub fn control(
-    info: &RunInfo,
-    traj: &Trajectory,
-    m: Option<&Metrics>,
-    trange: (f64, f64),
-) -> Figure {
-    let (title, subtitle) = header(info, "control inputs uᵢ(t)", "Fig. 5", Some(traj));
-    let mut panels = agent_panels(
-        info,
-        traj,
-        trange,
-        traj.n,
-        &|a, k| a.u[k].clone(),
-        &|k| format!("u{}(t) [x units/s]", comp(k)),
-        None,
-    );
-    if let Some(m) = m {
-        let (segs, _) = lin_segs(&m.t, &m.control_max);
-        let mut lines = vec![Line {
-            label: Some("maxᵢ ‖uᵢ‖ at every grid point".into()),
-            color: BLACK,
-            width: 1.4,
-            dashed: false,
-            segs,
-        }];
-        let y = linear_range(&lines);
-        lines.push(t_marker(info, y));
-        panels.push(Panel {
-            caption: None,
-            x: t_axis(trange),
-            y: Axis {
-                scale: Scale::Linear,
-                range: y,
-                desc: "maxᵢ ‖uᵢ‖ [x units/s]".into(),
-            },
-            lines,
-            legend: true,
-            notes: vec![format!("metrics.csv: all {} grid points", m.len())],
-        });
-    }
-    Figure {
-        title,
-        subtitle,
-        width: WIDTH,
-        rows: stack(panels),
-    }
-}
-
 /// Value of `v` at the grid point t == `at` exactly.
 pub fn at_time(m: &Metrics, v: &[f64], at: f64) -> Option<f64> {
     m.t.iter().position(|&t| t == at).map(|i| v[i])
@@ -602,39 +602,54 @@ pub fn consensus_error(
     );
     let name_yhat = "E(t) on ŷ (the paper's E)";
     let name_y = "E_y(t) on the true outputs y";
-    // Linear.
-    let lin = |v: &[f64], label: &str, color| Line {
-        label: Some(label.to_string()),
-        color,
-        width: 1.5,
-        dashed: false,
-        segs: lin_segs(&m.t, v).0,
-    };
-    let mut lines = vec![lin(&m.e_y, name_y, E_Y), lin(&m.e_yhat, name_yhat, E_YHAT)];
-    let y = linear_range(&lines);
-    lines.push(t_marker(info, y));
-    let mut rows = vec![Row {
-        height: ROW,
-        panels: vec![Panel {
-            caption: None,
-            x: t_axis(trange),
-            y: Axis {
-                scale: Scale::Linear,
-                range: y,
-                desc: "E(t) [output units]".into(),
-            },
-            lines,
-            legend: true,
-            notes: vec![],
-        }],
-    }];
-    // Log.
-    let mut lines = vec![
+    let lin = vec![
+        lin_line(&m.t, &m.e_y, name_y, E_Y, 1.5),
+        lin_line(&m.t, &m.e_yhat, name_yhat, E_YHAT, 1.5),
+    ];
+    let log = vec![
         log_line(&m.t, &m.e_y, name_y, E_Y, 1.5),
         log_line(&m.t, &m.e_yhat, name_yhat, E_YHAT, 1.5),
     ];
-    let y = log_range(&lines);
-    lines.push(t_marker(info, y));
+    let mut rows = vec![
+        Row {
+            height: ROW,
+            panels: vec![time_panel(
+                info,
+                trange,
+                (Scale::Linear, "E(t) [output units]"),
+                lin,
+                vec![],
+            )],
+        },
+        Row {
+            height: ROW + 30,
+            panels: vec![time_panel(
+                info,
+                trange,
+                (Scale::Log, "E(t) [output units], log"),
+                log,
+                consensus_notes(info, m),
+            )],
+        },
+    ];
+    if info.prescribed()
+        && let Some(panel) = time_to_go_panel(info, m)
+    {
+        rows.push(Row {
+            height: ROW + 20,
+            panels: vec![panel],
+        });
+    }
+    Figure {
+        title,
+        subtitle,
+        width: WIDTH,
+        rows,
+    }
+}
+
+/// E and E_y at T− and their maxima after T, under the log panel of Fig. 4c.
+fn consensus_notes(info: &RunInfo, m: &Metrics) -> Vec<String> {
     let mut notes = vec![format!(
         "metrics.csv: all {} grid points; each pixel column draws its min and max",
         m.len()
@@ -666,108 +681,80 @@ pub fn consensus_error(
             human(mx(&m.e_y), 2)
         ));
     }
-    rows.push(Row {
-        height: ROW + 30,
-        panels: vec![Panel {
-            caption: None,
-            x: t_axis(trange),
-            y: Axis {
-                scale: Scale::Log,
-                range: y,
-                desc: "E(t) [output units], log".into(),
-            },
-            lines,
-            legend: true,
-            notes,
-        }],
-    });
-    // Before T against the time to go.
-    if info.prescribed() {
-        let pre: Vec<usize> = (0..m.len())
-            .filter(|&i| m.t[i] < info.t_star && m.t[i] >= info.t0)
-            .collect();
-        if pre.len() >= 2 {
-            let x: Vec<f64> = pre
-                .iter()
-                .map(|&i| -(info.t_star - m.t[i]).log10())
-                .collect();
-            let pick = |v: &[f64]| pre.iter().map(|&i| v[i]).collect::<Vec<f64>>();
-            let mk = |v: &[f64], label: &str, color| {
-                let (segs, dropped) = segments(&x, v, log10_pos);
-                let nonfinite = v.iter().filter(|a| !a.is_finite()).count();
-                Line {
-                    label: Some(dropped_note(label, dropped, nonfinite)),
-                    color,
-                    width: 1.5,
-                    dashed: false,
-                    segs,
-                }
-            };
-            let (ey, eyh) = (pick(&m.e_y), pick(&m.e_yhat));
-            let mut lines = vec![mk(&ey, "E_y", E_Y), mk(&eyh, "E (on ŷ)", E_YHAT)];
-            let yr = log_range(&lines);
-            let xr = {
-                let lo = x.iter().copied().fold(f64::INFINITY, f64::min);
-                let hi = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-                (lo - 0.1, hi.ceil().max(hi + 0.1))
-            };
-            // Reference slope 1 through the last point before T.
-            if let Some(&(x_last, y_last)) = lines[1].segs.last().and_then(|s| s.last()) {
-                let mut pts = Vec::new();
-                for xv in [xr.0, x_last] {
-                    let yv = y_last + (x_last - xv);
-                    pts.push((xv, yv));
-                }
-                // Clip to the panel.
-                let pts: Vec<(f64, f64)> = pts
-                    .into_iter()
-                    .map(|(xv, yv)| {
-                        if yv > yr.1 {
-                            (x_last - (yr.1 - y_last), yr.1)
-                        } else {
-                            (xv, yv)
-                        }
-                    })
-                    .collect();
-                lines.push(Line {
-                    label: Some("slope 1: ∝ (T − t)".into()),
-                    color: GREY,
-                    width: 1.2,
-                    dashed: true,
-                    segs: vec![pts],
-                });
-            }
-            rows.push(Row {
-                height: ROW + 20,
-                panels: vec![Panel {
-                    caption: None,
-                    x: Axis {
-                        scale: Scale::NegLog,
-                        range: xr,
-                        desc: format!(
-                            "time to go T − t [s] (log, t → T⁻ to the right; last point T − t = {})",
-                            human(info.t_star - m.t[*pre.last().unwrap_or(&0)], 2)
-                        ),
-                    },
-                    y: Axis {
-                        scale: Scale::Log,
-                        range: yr,
-                        desc: "E(t) [output units], log".into(),
-                    },
-                    lines,
-                    legend: true,
-                    notes: vec![format!(
-                        "before T only ({} grid points); E ∝ (T − t) near T",
-                        pre.len()
-                    )],
-                }],
-            });
+    notes
+}
+
+/// E and E_y before T against the time to go T − t, log–log, with a slope-1 reference; `None`
+/// with fewer than two grid points before T.
+fn time_to_go_panel(info: &RunInfo, m: &Metrics) -> Option<Panel> {
+    let pre: Vec<usize> = (0..m.len())
+        .filter(|&i| m.t[i] < info.t_star && m.t[i] >= info.t0)
+        .collect();
+    if pre.len() < 2 {
+        return None;
+    }
+    let x: Vec<f64> = pre
+        .iter()
+        .map(|&i| -(info.t_star - m.t[i]).log10())
+        .collect();
+    let pick = |v: &[f64]| pre.iter().map(|&i| v[i]).collect::<Vec<f64>>();
+    let (ey, eyh) = (pick(&m.e_y), pick(&m.e_yhat));
+    let mut lines = vec![
+        log_line(&x, &ey, "E_y", E_Y, 1.5),
+        log_line(&x, &eyh, "E (on ŷ)", E_YHAT, 1.5),
+    ];
+    let yr = log_range(&lines);
+    let xr = {
+        let lo = x.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        (lo - 0.1, hi.ceil().max(hi + 0.1))
+    };
+    // Reference slope 1 through the last point before T.
+    if let Some(&(x_last, y_last)) = lines[1].segs.last().and_then(|s| s.last()) {
+        let mut pts = Vec::new();
+        for xv in [xr.0, x_last] {
+            let yv = y_last + (x_last - xv);
+            pts.push((xv, yv));
         }
+        // Clip to the panel.
+        let pts: Vec<(f64, f64)> = pts
+            .into_iter()
+            .map(|(xv, yv)| {
+                if yv > yr.1 {
+                    (x_last - (yr.1 - y_last), yr.1)
+                } else {
+                    (xv, yv)
+                }
+            })
+            .collect();
+        lines.push(Line {
+            label: Some("slope 1: ∝ (T − t)".into()),
+            color: GREY,
+            width: 1.2,
+            dashed: true,
+            segs: vec![pts],
+        });
     }
-    Figure {
-        title,
-        subtitle,
-        width: WIDTH,
-        rows,
-    }
+    Some(Panel {
+        caption: None,
+        x: Axis {
+            scale: Scale::NegLog,
+            range: xr,
+            desc: format!(
+                "time to go T − t [s] (log, t → T⁻ to the right; last point T − t = {})",
+                human(info.t_star - m.t[*pre.last().unwrap_or(&0)], 2)
+            ),
+        },
+        y: Axis {
+            scale: Scale::Log,
+            range: yr,
+            desc: "E(t) [output units], log".into(),
+        },
+        lines,
+        legend: true,
+        notes: vec![format!(
+            "before T only ({} grid points); E ∝ (T − t) near T",
+            pre.len()
+        )],
+    })
 }
