@@ -7,6 +7,7 @@ use anyhow::{Context, Result, anyhow};
 use ptbc_numerics::scenario::{EdgeSpec, NetworkSection, PAPER_EXAMPLE, ScenarioFile};
 use ptbc_numerics::simulate::{run_grid, simulate};
 use ptbc_numerics::{Clock, Scenario, StepKind};
+use rustix::process::{Pid, Signal, kill_process};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode, Stdio};
@@ -291,12 +292,11 @@ fn degree3_scenario(n: usize, t_end: f64) -> Result<ScenarioFile> {
     Ok(file)
 }
 
+/// CPU seconds of the waited-for children of this process (nix: rustix has no getrusage).
 fn children_cpu_s() -> f64 {
-    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
-    // SAFETY: getrusage fills the struct we own.
-    unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut u) };
-    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    tv(u.ru_utime) + tv(u.ru_stime)
+    use nix::sys::resource::{UsageWho, getrusage};
+    let tv = |t: nix::sys::time::TimeVal| t.tv_sec() as f64 + t.tv_usec() as f64 * 1e-6;
+    getrusage(UsageWho::RUSAGE_CHILDREN).map_or(0.0, |u| tv(u.user_time()) + tv(u.system_time()))
 }
 
 /// `ptbc run` for N agents: the paper example for N = 10, else the degree-3 graph to `t_end`.
@@ -360,8 +360,8 @@ fn idle(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<IdleFigure> {
             .map(|p| p.0)
             .ok_or_else(|| anyhow!("agent 1 of run {run} not found"))?;
         let others: Vec<u32> = procs.iter().filter(|p| p.1 != 1).map(|p| p.0).collect();
-        // SAFETY: signalling a child process of ours by pid.
-        unsafe { libc::kill(victim as i32, libc::SIGSTOP) };
+        let victim = Pid::from_raw(victim as i32).ok_or_else(|| anyhow!("agent 1 has pid 0"))?;
+        let _ = kill_process(victim, Signal::STOP);
         std::thread::sleep(SETTLE);
         let cpu = |pids: &[u32]| pids.iter().filter_map(|&p| process_cpu_s(p)).sum::<f64>();
         let before = cpu(&others);
@@ -369,8 +369,7 @@ fn idle(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<IdleFigure> {
         std::thread::sleep(IDLE_STOP - SETTLE);
         let used = cpu(&others) - before;
         let stopped_s = t.elapsed().as_secs_f64();
-        // SAFETY: as above.
-        unsafe { libc::kill(victim as i32, libc::SIGCONT) };
+        let _ = kill_process(victim, Signal::CONT);
         Ok(IdleFigure {
             agents: n,
             wait: wait.to_string(),

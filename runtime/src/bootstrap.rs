@@ -106,17 +106,13 @@ pub fn check_network_limits(n_agents: usize) -> Result<ipc::FdLimit, String> {
         }
     };
     let procs = n_agents as u64 + 2;
-    let mut nproc = libc::rlimit {
-        rlim_cur: 0,
-        rlim_max: 0,
-    };
-    // SAFETY: getrlimit writes into the struct we own.
-    let ok = unsafe { libc::getrlimit(libc::RLIMIT_NPROC, &mut nproc) } == 0;
-    if ok && nproc.rlim_cur != libc::RLIM_INFINITY && procs > nproc.rlim_cur {
+    let nproc = rustix::process::getrlimit(rustix::process::Resource::Nproc);
+    if let Some(limit) = nproc.current
+        && procs > limit
+    {
         problems.push(format!(
-            "processes (RLIMIT_NPROC): the run needs {procs} processes but the limit is {}; \
-             raise it with `ulimit -u {procs}` (hard limit: /etc/security/limits.conf `nproc`)",
-            nproc.rlim_cur
+            "processes (RLIMIT_NPROC): the run needs {procs} processes but the limit is {limit}; \
+             raise it with `ulimit -u {procs}` (hard limit: /etc/security/limits.conf `nproc`)"
         ));
     }
     for (key, file) in [

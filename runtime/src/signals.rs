@@ -10,6 +10,10 @@ extern "C" fn on_signal(sig: libc::c_int) {
     RECEIVED.store(sig, Ordering::SeqCst);
 }
 
+/// Installs the handler with plain `libc::sigaction`: the flags must be empty. Without
+/// `SA_RESTART` a blocking wait (iceoryx2's event wait, a sleep) returns `EINTR` at the
+/// signal, so the loop sees the flag at once. `signal-hook` (and tokio through it) always
+/// installs with `SA_RESTART`, and rustix has no `sigaction`.
 pub fn install() {
     for sig in [libc::SIGINT, libc::SIGTERM] {
         // SAFETY: the handler only stores to an atomic; sigaction is given a zeroed, valid struct.

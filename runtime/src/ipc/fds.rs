@@ -5,6 +5,7 @@
 //! a service or port. So processes check their budget before they open their ports.
 
 use super::topology::Topology;
+use rustix::process::{Resource, Rlimit, getrlimit, setrlimit};
 
 /// Ports (and their connections) a process will hold.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -118,8 +119,9 @@ pub fn estimate_fds(c: &PortCounts) -> u64 {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FdLimit {
     pub needed: u64,
-    /// Soft limit now in force.
+    /// Soft limit now in force, [`UNLIMITED`] for none.
     pub soft: u64,
+    /// Hard limit, [`UNLIMITED`] for none.
     pub hard: u64,
     /// Whether this call raised the soft limit.
     pub raised: bool,
@@ -128,8 +130,6 @@ pub struct FdLimit {
 /// The descriptor budget cannot be met.
 #[derive(Debug, thiserror::Error)]
 pub enum FdLimitError {
-    #[error("reading RLIMIT_NOFILE failed: {0}")]
-    Get(#[source] std::io::Error),
     #[error(
         "this process needs about {needed} file descriptors but the hard limit RLIMIT_NOFILE is {hard}; \
          raise it (as root: `ulimit -Hn {needed}` in the launching shell, or `nofile` in \
@@ -147,18 +147,14 @@ pub enum FdLimitError {
     },
 }
 
+/// A limit of [`FdLimit`] that is not limited (`RLIM_INFINITY`).
+pub const UNLIMITED: u64 = u64::MAX;
+
 /// Makes sure the soft `RLIMIT_NOFILE` is at least `needed`, raising it up to the hard limit.
 pub fn ensure_fd_limit(needed: u64) -> Result<FdLimit, FdLimitError> {
-    let mut lim = libc::rlimit {
-        rlim_cur: 0,
-        rlim_max: 0,
-    };
-    // SAFETY: `lim` is a valid, writable rlimit.
-    if unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) } != 0 {
-        return Err(FdLimitError::Get(std::io::Error::last_os_error()));
-    }
-    let (soft, hard) = (lim.rlim_cur, lim.rlim_max);
-    let infinite = hard == libc::RLIM_INFINITY;
+    let lim = getrlimit(Resource::Nofile);
+    let soft = lim.current.unwrap_or(UNLIMITED);
+    let hard = lim.maximum.unwrap_or(UNLIMITED);
     if soft >= needed && soft != 0 {
         return Ok(FdLimit {
             needed,
@@ -167,21 +163,18 @@ pub fn ensure_fd_limit(needed: u64) -> Result<FdLimit, FdLimitError> {
             raised: false,
         });
     }
-    if !infinite && hard < needed {
+    if lim.maximum.is_some_and(|h| h < needed) {
         return Err(FdLimitError::HardLimitTooLow { needed, soft, hard });
     }
-    let new = libc::rlimit {
-        rlim_cur: needed,
-        rlim_max: hard,
+    let new = Rlimit {
+        current: Some(needed),
+        maximum: lim.maximum,
     };
-    // SAFETY: `new` is a valid rlimit that keeps the hard limit unchanged.
-    if unsafe { libc::setrlimit(libc::RLIMIT_NOFILE, &new) } != 0 {
-        return Err(FdLimitError::Set {
-            needed,
-            soft,
-            source: std::io::Error::last_os_error(),
-        });
-    }
+    setrlimit(Resource::Nofile, new).map_err(|e| FdLimitError::Set {
+        needed,
+        soft,
+        source: e.into(),
+    })?;
     Ok(FdLimit {
         needed,
         soft: needed,

@@ -100,7 +100,9 @@ pub use cleanup::{
     CleanupError, CleanupReport, clean_stale, list_run_files, list_runs, list_stale_runs,
     remove_run_resources,
 };
-pub use fds::{FdLimit, FdLimitError, PortCounts, ensure_fd_limit, estimate_fds, open_fd_count};
+pub use fds::{
+    FdLimit, FdLimitError, PortCounts, UNLIMITED, ensure_fd_limit, estimate_fds, open_fd_count,
+};
 pub use handshake::{
     Admitted, ConfigLease, ConfigServer, GIVE_UP_CHECK, HandshakeError, ReadyAgent, RejectReason,
     encoded_len, request_config, request_config_checked, request_config_with, wait_all_ready,

@@ -270,6 +270,11 @@ const IOX2_CAPTURED_SIGNALS: [libc::c_int; 12] = [
 /// termination request before it fails with `NoAttachments`), and restore the dispositions that
 /// were in force before. The singleton is never re-initialised, so later iceoryx2 calls leave
 /// the dispositions alone and whatever the binary installs afterwards stays in force.
+///
+/// The dispositions are saved and restored with raw `libc::sigaction`: whatever handler is in
+/// force (the binary's, tokio's, the default) must come back exactly, flags and mask included,
+/// and no safe wrapper can hand back an arbitrary disposition (rustix has no `sigaction`;
+/// signal-hook only registers its own handlers).
 fn pin_signal_dispositions() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {

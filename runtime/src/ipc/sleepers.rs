@@ -21,7 +21,9 @@
 //! offset 0 `u32` sleep flag, offset 8 `u64` [`Counter::Stream`], offset 16 `u64`
 //! [`Counter::Telemetry`].
 
-use std::ffi::CString;
+use rustix::fs::{self, Mode};
+use rustix::io::Errno;
+use rustix::{mm, shm};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering, fence};
 
@@ -74,75 +76,63 @@ impl SleepBoard {
         let name = Self::shm_name(run);
         let os = |what: &'static str| {
             let name = name.clone();
-            move || SleepBoardError::Os {
+            move |e: Errno| SleepBoardError::Os {
                 name,
                 what,
-                source: std::io::Error::last_os_error(),
+                source: e.into(),
             }
         };
-        let cname = CString::new(name.clone()).map_err(|_| SleepBoardError::Os {
-            name: name.clone(),
-            what: "naming",
-            source: std::io::Error::from(std::io::ErrorKind::InvalidInput),
-        })?;
+        // A board this call created and could not finish is removed again.
+        let undo = |e: SleepBoardError| {
+            if create {
+                let _ = shm::unlink(name.as_str());
+            }
+            e
+        };
         let len = slots * SLOT_BYTES;
         let flags = if create {
-            libc::O_RDWR | libc::O_CREAT | libc::O_EXCL
+            shm::OFlags::RDWR | shm::OFlags::CREATE | shm::OFlags::EXCL
         } else {
-            libc::O_RDWR
+            shm::OFlags::RDWR
         };
-        // SAFETY: plain POSIX calls on a descriptor this function owns and closes.
-        unsafe {
-            let fd = libc::shm_open(cname.as_ptr(), flags, 0o600);
-            if fd < 0 {
-                return Err(os("shm_open")());
+        let fd =
+            shm::open(name.as_str(), flags, Mode::RUSR | Mode::WUSR).map_err(os("shm_open"))?;
+        if create {
+            fs::ftruncate(&fd, len as u64)
+                .map_err(os("ftruncate"))
+                .map_err(undo)?;
+        } else {
+            let size = fs::fstat(&fd).map_err(os("fstat"))?.st_size as u64;
+            if size != len as u64 {
+                return Err(SleepBoardError::Size {
+                    name: name.clone(),
+                    got: size,
+                    want: len as u64,
+                });
             }
-            let close_with = |e: SleepBoardError| {
-                libc::close(fd);
-                if create {
-                    libc::shm_unlink(cname.as_ptr());
-                }
-                e
-            };
-            if create {
-                if libc::ftruncate(fd, len as libc::off_t) != 0 {
-                    return Err(close_with(os("ftruncate")()));
-                }
-            } else {
-                let mut st: libc::stat = std::mem::zeroed();
-                if libc::fstat(fd, &mut st) != 0 {
-                    return Err(close_with(os("fstat")()));
-                }
-                if st.st_size as u64 != len as u64 {
-                    return Err(close_with(SleepBoardError::Size {
-                        name: name.clone(),
-                        got: st.st_size as u64,
-                        want: len as u64,
-                    }));
-                }
-            }
-            let base = libc::mmap(
+        }
+        // SAFETY: a new shared mapping of `len` bytes of the segment (which holds exactly
+        // that many) at an address the kernel picks; nothing else refers to that range.
+        let base = unsafe {
+            mm::mmap(
                 std::ptr::null_mut(),
                 len,
-                libc::PROT_READ | libc::PROT_WRITE,
-                libc::MAP_SHARED,
-                fd,
+                mm::ProtFlags::READ | mm::ProtFlags::WRITE,
+                mm::MapFlags::SHARED,
+                &fd,
                 0,
-            );
-            libc::close(fd);
-            if base == libc::MAP_FAILED {
-                if create {
-                    libc::shm_unlink(cname.as_ptr());
-                }
-                return Err(os("mmap")());
-            }
-            Ok(Self {
-                name,
-                base: base.cast(),
-                slots,
-                owner: create,
-            })
+            )
         }
+        .map_err(os("mmap"))
+        .map_err(undo)?;
+        // The mapping stays valid after the descriptor is closed (dropped here).
+        drop(fd);
+        Ok(Self {
+            name,
+            base: base.cast(),
+            slots,
+            owner: create,
+        })
     }
 
     pub fn slots(&self) -> usize {
@@ -234,14 +224,11 @@ impl Doorbell {
 
 impl Drop for SleepBoard {
     fn drop(&mut self) {
-        // SAFETY: unmapping our own mapping; the creator also removes the name.
-        unsafe {
-            libc::munmap(self.base.cast(), self.slots * SLOT_BYTES);
-            if self.owner
-                && let Ok(c) = CString::new(self.name.clone())
-            {
-                libc::shm_unlink(c.as_ptr());
-            }
+        // SAFETY: unmapping our own mapping, which nothing uses any more (atomics borrowed
+        // from it cannot outlive `self`).
+        let _ = unsafe { mm::munmap(self.base.cast(), self.slots * SLOT_BYTES) };
+        if self.owner {
+            let _ = shm::unlink(self.name.as_str());
         }
     }
 }

@@ -629,7 +629,7 @@ fn fd_limit() -> TestResult {
     assert!(need > 300);
     let lim = ensure_fd_limit(need)?;
     assert!(lim.soft >= need);
-    if lim.hard != libc::RLIM_INFINITY {
+    if lim.hard != UNLIMITED {
         let e = ensure_fd_limit(lim.hard + 1).err().map(|e| e.to_string());
         assert!(e.is_some_and(|m| m.contains("ulimit -n") && m.contains("RLIMIT_NOFILE")));
     }
