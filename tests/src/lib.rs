@@ -1,9 +1,12 @@
 //! Helpers for the end-to-end tests: locating the built binaries, running them with a deadline,
-//! reading result files, and checking that a run left nothing behind.
+//! reading result files, and checking that a run left nothing behind; [`net`] holds a
+//! `ptbc run` under test and its processes.
+
+pub mod net;
 
 use ptbc_numerics::scenario::SplitMix64;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Child, Command, Output, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
@@ -28,13 +31,31 @@ pub fn ptbc(args: &[&str], timeout: Duration) -> Output {
     run_with_deadline(Command::new(bin("ptbc")).args(args), timeout)
 }
 
-pub fn run_with_deadline(cmd: &mut Command, timeout: Duration) -> Output {
-    let mut child = cmd
-        .stdin(Stdio::null())
+/// [`ptbc`], and asserts that it succeeded (showing its output if not).
+pub fn ptbc_ok(args: &[&str], timeout: Duration) -> Output {
+    let out = ptbc(args, timeout);
+    assert!(
+        out.status.success(),
+        "ptbc {} failed ({:?}):\nstdout: {}\nstderr: {}",
+        args.join(" "),
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// Spawns `cmd` with no standard input and its output piped.
+pub fn spawn_piped(cmd: &mut Command) -> Child {
+    cmd.stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .expect("spawn");
+        .unwrap_or_else(|e| panic!("spawn {cmd:?}: {e}"))
+}
+
+pub fn run_with_deadline(cmd: &mut Command, timeout: Duration) -> Output {
+    let mut child = spawn_piped(cmd);
     let start = Instant::now();
     loop {
         if child.try_wait().expect("try_wait").is_some() {

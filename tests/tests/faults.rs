@@ -1,23 +1,17 @@
 //! Faults (issue 4, parts 1–8 and 11): every way a run can break ends cleanly, says why, keeps
 //! what it gathered and leaves nothing behind. Real processes, real signals.
 //!
-//! Every test owns its processes through [`Net`], whose `Drop` kills whatever of its run is
-//! still there and removes the run's iceoryx2 files, so a failing test does not leak into the
-//! next one. Processes are found as children of the test's own `ptbc run` (never by name alone:
-//! other runs may be going on on the same machine) and are identified by pid *and* start time,
-//! so a recycled pid is never mistaken for one of ours.
+//! Every test owns its processes through [`Net`] (see `ptbc_tests::net`), whose `Drop` kills
+//! whatever of its run is still there and removes the run's iceoryx2 files, so a failing test
+//! does not leak into the next one.
 
-use ptbc_runtime::ipc::{self, RunId};
+use ptbc_runtime::ipc::RunId;
+use ptbc_tests::net::{DEADLINE, Net, wait_gone};
 use ptbc_tests::*;
-use std::io::Read;
+use rustix::process::Signal;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Output, Stdio};
-use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
+use std::process::{Command, Output};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
-
-/// Deadline for anything that should take seconds; only reached when something hangs.
-const DEADLINE: Duration = Duration::from_secs(90);
 
 // ---------------------------------------------------------------------------------------------
 // Scenarios
@@ -57,427 +51,6 @@ fn now_unix() -> f64 {
         .as_secs_f64()
 }
 
-// ---------------------------------------------------------------------------------------------
-// Processes
-// ---------------------------------------------------------------------------------------------
-
-/// A process, identified by pid and start time (clock ticks after boot).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Proc {
-    pid: i32,
-    start: u64,
-}
-
-/// (state, ppid, start time) from /proc/<pid>/stat.
-fn stat(pid: i32) -> Option<(char, i32, u64)> {
-    let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    // The command name is in parentheses and may contain anything: fields follow the last ')'.
-    let (_, rest) = text.rsplit_once(')')?;
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    Some((
-        f.first()?.chars().next()?,
-        f.get(1)?.parse().ok()?,
-        f.get(19)?.parse().ok()?,
-    ))
-}
-
-fn cmdline(pid: i32) -> Vec<String> {
-    std::fs::read(format!("/proc/{pid}/cmdline"))
-        .map(|b| {
-            b.split(|&c| c == 0)
-                .filter(|s| !s.is_empty())
-                .map(|s| String::from_utf8_lossy(s).into_owned())
-                .collect()
-        })
-        .unwrap_or_default()
-}
-
-impl Proc {
-    fn of(pid: i32) -> Option<Self> {
-        stat(pid).map(|(_, _, start)| Self { pid, start })
-    }
-
-    fn state(&self) -> Option<char> {
-        stat(self.pid)
-            .filter(|&(_, _, start)| start == self.start)
-            .map(|(s, _, _)| s)
-    }
-
-    /// Still executing (a zombie has exited; it only waits to be reaped).
-    fn running(&self) -> bool {
-        self.state().is_some_and(|s| s != 'Z' && s != 'X')
-    }
-
-    fn signal(&self, sig: i32) {
-        if self.state().is_some() {
-            // SAFETY: plain syscall; pid and start time were just checked to be ours.
-            unsafe { libc::kill(self.pid, sig) };
-        }
-    }
-}
-
-fn all_pids() -> Vec<i32> {
-    std::fs::read_dir("/proc")
-        .map(|rd| {
-            rd.flatten()
-                .filter_map(|e| e.file_name().to_str()?.parse().ok())
-                .collect()
-        })
-        .unwrap_or_default()
-}
-
-/// Running children of `ppid` with their command lines.
-fn children(ppid: i32) -> Vec<(Proc, Vec<String>)> {
-    all_pids()
-        .into_iter()
-        .filter_map(|pid| {
-            let (state, parent, start) = stat(pid)?;
-            (parent == ppid && state != 'Z').then(|| (Proc { pid, start }, cmdline(pid)))
-        })
-        .collect()
-}
-
-/// Running processes whose command line names run `run_id`.
-fn processes_of_run(run_id: &str) -> Vec<(Proc, Vec<String>)> {
-    all_pids()
-        .into_iter()
-        .filter_map(|pid| {
-            let args = cmdline(pid);
-            let named = args
-                .windows(2)
-                .any(|w| w[0] == "--run-id" && w[1] == run_id);
-            let p = Proc::of(pid)?;
-            (named && p.running()).then_some((p, args))
-        })
-        .collect()
-}
-
-fn arg_after<'a>(args: &'a [String], flag: &str) -> Option<&'a str> {
-    args.windows(2)
-        .find(|w| w[0] == flag)
-        .map(|w| w[1].as_str())
-}
-
-/// Waits until `cond` holds, polling; panics with `what` after `timeout`.
-fn wait_for(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool) {
-    let start = Instant::now();
-    while !cond() {
-        assert!(
-            start.elapsed() < timeout,
-            "timed out after {timeout:?}: {what}"
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
-
-// ---------------------------------------------------------------------------------------------
-// A `ptbc run` under test
-// ---------------------------------------------------------------------------------------------
-
-/// Output of a child, gathered on a thread so a full pipe never blocks it.
-struct Captured {
-    buf: Arc<Mutex<Vec<u8>>>,
-    thread: Option<JoinHandle<()>>,
-}
-
-impl Captured {
-    fn new(mut r: impl Read + Send + 'static) -> Self {
-        let buf = Arc::new(Mutex::new(Vec::new()));
-        let b = Arc::clone(&buf);
-        let thread = std::thread::spawn(move || {
-            let mut chunk = [0u8; 4096];
-            while let Ok(k) = r.read(&mut chunk) {
-                if k == 0 {
-                    break;
-                }
-                b.lock()
-                    .unwrap_or_else(|e| e.into_inner())
-                    .extend_from_slice(&chunk[..k]);
-            }
-        });
-        Self {
-            buf,
-            thread: Some(thread),
-        }
-    }
-
-    fn text(&self) -> String {
-        String::from_utf8_lossy(&self.buf.lock().unwrap_or_else(|e| e.into_inner())).into_owned()
-    }
-
-    fn finish(&mut self) -> String {
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-        self.text()
-    }
-}
-
-/// How a `ptbc run` ended.
-struct Finished {
-    status: ExitStatus,
-    stderr: String,
-}
-
-impl Finished {
-    fn code(&self) -> Option<i32> {
-        self.status.code()
-    }
-}
-
-/// One `ptbc run` and everything it started.
-struct Net {
-    child: Child,
-    launcher: Proc,
-    out: PathBuf,
-    stdout: Captured,
-    stderr: Captured,
-    run_id: Option<String>,
-    coordinator: Option<Proc>,
-    /// Index = agent number − 1.
-    agents: Vec<Proc>,
-}
-
-impl Net {
-    /// `ptbc run SCENARIO --out OUT --quiet EXTRA...`
-    fn start(scenario: &str, out: &Path, extra: &[&str]) -> Self {
-        let mut cmd = Command::new(bin("ptbc"));
-        cmd.arg("run")
-            .arg(scenario)
-            .arg("--out")
-            .arg(out)
-            .arg("--quiet")
-            .args(extra);
-        Self::spawn(cmd, out)
-    }
-
-    fn spawn(mut cmd: Command, out: &Path) -> Self {
-        let mut child = cmd
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("spawn ptbc run");
-        let pid = child.id() as i32;
-        let launcher = Proc::of(pid).unwrap_or(Proc { pid, start: 0 });
-        let stdout = Captured::new(child.stdout.take().expect("stdout piped"));
-        let stderr = Captured::new(child.stderr.take().expect("stderr piped"));
-        Self {
-            child,
-            launcher,
-            out: out.to_path_buf(),
-            stdout,
-            stderr,
-            run_id: None,
-            coordinator: None,
-            agents: Vec::new(),
-        }
-    }
-
-    /// Waits until the coordinator and all `n` agents are running as children of the launcher.
-    fn discover(&mut self, n: usize) {
-        let pid = self.launcher.pid;
-        let start = Instant::now();
-        let found = loop {
-            if let Ok(Some(status)) = self.child.try_wait() {
-                panic!(
-                    "ptbc run ended ({status}) before all its processes were seen:\n{}",
-                    self.stderr.text()
-                );
-            }
-            let found = children(pid);
-            let agents = found
-                .iter()
-                .filter(|(_, a)| a.first().is_some_and(|p| p.ends_with("ptbc-agent")))
-                .count();
-            let coordinators = found
-                .iter()
-                .filter(|(_, a)| a.first().is_some_and(|p| p.ends_with("ptbc-coordinator")))
-                .count();
-            if agents == n && coordinators == 1 {
-                break found;
-            }
-            assert!(
-                start.elapsed() < DEADLINE,
-                "only {agents} agents and {coordinators} coordinators of {n} appeared: {found:?}"
-            );
-            std::thread::sleep(Duration::from_millis(10));
-        };
-        let mut agents = vec![None; n];
-        for (p, args) in &found {
-            if let Some(id) = arg_after(args, "--run-id") {
-                self.run_id = Some(id.to_owned());
-            }
-            if args[0].ends_with("ptbc-coordinator") {
-                self.coordinator = Some(*p);
-            } else if let Some(k) = arg_after(args, "--agent").and_then(|k| k.parse::<usize>().ok())
-            {
-                agents[k - 1] = Some(*p);
-            }
-        }
-        self.agents = agents
-            .into_iter()
-            .map(|a| a.expect("every agent number seen once"))
-            .collect();
-        assert!(
-            self.run_id.is_some(),
-            "no --run-id on the children: {found:?}"
-        );
-    }
-
-    fn run_id(&self) -> &str {
-        self.run_id.as_deref().expect("discover() first")
-    }
-
-    fn coordinator(&self) -> Proc {
-        self.coordinator.expect("discover() first")
-    }
-
-    fn agent(&self, k: usize) -> Proc {
-        self.agents[k - 1]
-    }
-
-    fn rows(&self) -> usize {
-        std::fs::read(self.out.join("metrics.csv"))
-            .map(|b| b.iter().filter(|&&c| c == b'\n').count().saturating_sub(1))
-            .unwrap_or(0)
-    }
-
-    /// Waits until the coordinator has written at least `rows` metrics rows (the run is going).
-    fn wait_rows(&mut self, rows: usize) {
-        let start = Instant::now();
-        while self.rows() < rows {
-            if let Ok(Some(status)) = self.child.try_wait() {
-                panic!(
-                    "ptbc run ended ({status}) after {} rows, before {rows}:\n{}",
-                    self.rows(),
-                    self.stderr.text()
-                );
-            }
-            assert!(
-                start.elapsed() < DEADLINE,
-                "no {rows} rows after {DEADLINE:?}"
-            );
-            std::thread::sleep(Duration::from_millis(10));
-        }
-    }
-
-    fn is_running(&mut self) -> bool {
-        matches!(self.child.try_wait(), Ok(None))
-    }
-
-    /// Waits for `ptbc run` to end.
-    fn finish(&mut self) -> Finished {
-        let start = Instant::now();
-        let status = loop {
-            if let Some(s) = self.child.try_wait().expect("try_wait") {
-                break s;
-            }
-            assert!(
-                start.elapsed() < DEADLINE,
-                "ptbc run did not end within {DEADLINE:?}:\n{}",
-                self.stderr.text()
-            );
-            std::thread::sleep(Duration::from_millis(10));
-        };
-        // Stdout is drained (a full pipe would block the launcher) but not looked at: the
-        // tests run with --quiet and read the result files.
-        let _ = self.stdout.finish();
-        Finished {
-            status,
-            stderr: self.stderr.finish(),
-        }
-    }
-
-    fn summary(&self) -> serde_json::Value {
-        summary(&self.out)
-    }
-
-    /// For a run too short to watch: take the run id and pids from its summary.
-    fn adopt_summary(&mut self) {
-        let s = self.summary();
-        let exec = &s["execution"];
-        if self.run_id.is_none() {
-            self.run_id = exec["run_id"].as_str().map(str::to_owned);
-        }
-        // The launcher reaped them before it ended, so a process with such a pid now is
-        // someone else's; leftovers of this run are still found by their --run-id.
-        let gone = |pid: i32| Proc {
-            pid,
-            start: u64::MAX,
-        };
-        if self.coordinator.is_none() {
-            self.coordinator = exec["coordinator_pid"].as_i64().map(|p| gone(p as i32));
-        }
-        if self.agents.is_empty() {
-            self.agents = exec["agent_pids"]
-                .as_array()
-                .map(|a| {
-                    a.iter()
-                        .filter_map(|p| p.as_i64())
-                        .map(|p| gone(p as i32))
-                        .collect()
-                })
-                .unwrap_or_default();
-        }
-    }
-
-    /// Part 11: no process of the run is left and no iceoryx2 file of its prefix.
-    fn assert_nothing_left(&mut self) {
-        let id = self.run_id().to_owned();
-        let mut ours: Vec<Proc> = self.agents.clone();
-        ours.extend(self.coordinator);
-        ours.push(self.launcher);
-        // Orphans of a killed launcher are reaped by init, which may take a moment.
-        let settle = Instant::now() + Duration::from_secs(5);
-        while Instant::now() < settle
-            && (ours.iter().any(Proc::running) || !processes_of_run(&id).is_empty())
-        {
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        for p in &ours {
-            assert!(
-                !p.running(),
-                "process {} of run {id} is still running ({:?})",
-                p.pid,
-                cmdline(p.pid)
-            );
-        }
-        let others = processes_of_run(&id);
-        assert!(others.is_empty(), "processes of run {id} left: {others:?}");
-        let left = leftovers(&id);
-        assert!(left.is_empty(), "run {id} left {left:?}");
-    }
-}
-
-impl Drop for Net {
-    fn drop(&mut self) {
-        // Whatever happened in the test: nothing of this run survives it.
-        let mut ours: Vec<Proc> = self.agents.clone();
-        ours.extend(self.coordinator);
-        if let Some(id) = &self.run_id {
-            ours.extend(processes_of_run(id).into_iter().map(|(p, _)| p));
-        }
-        for p in &ours {
-            p.signal(libc::SIGKILL);
-        }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-        let end = Instant::now() + Duration::from_secs(5);
-        while ours.iter().any(Proc::running) && Instant::now() < end {
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        if let Some(run) = self
-            .run_id
-            .as_deref()
-            .and_then(|id| id.parse::<RunId>().ok())
-        {
-            let _ = ipc::cleanup_dead_nodes(run);
-            let _ = ipc::remove_run_resources(run);
-        }
-    }
-}
-
 /// Runs `ptbc ARGS` to its end (with a deadline).
 fn ptbc_out(args: &[&str]) -> Output {
     ptbc(args, DEADLINE)
@@ -489,6 +62,51 @@ fn text(b: &[u8]) -> String {
 
 fn metrics_rows(dir: &Path) -> usize {
     metrics(dir).len()
+}
+
+/// Asserts that `o` exited with 2 (bad input) and that its stderr says every one of `wants`;
+/// returns the stderr.
+fn assert_refused(o: &Output, wants: &[impl AsRef<str>]) -> String {
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    for want in wants {
+        let want = want.as_ref();
+        assert!(err.contains(want), "stderr lacks {want:?}: {err}");
+    }
+    err
+}
+
+/// `ptbc run --wait block EXTRA` of the long scenario in a fresh directory `name`, going: all
+/// ten agents seen and 300 metrics rows written.
+fn long_run(name: &str, extra: &[&str]) -> Net {
+    let dir = tempdir(name);
+    let scenario = long_scenario(&dir);
+    let mut args = vec!["--wait", "block"];
+    args.extend_from_slice(extra);
+    Net::going(&scenario, &dir.join("out"), &args, 10, 300)
+}
+
+/// `ptbc simulate SCENARIO --out DIR/simulate --quiet`: the directory and how it ended.
+fn simulate_in(dir: &Path, scenario: &str) -> (PathBuf, Output) {
+    let sim = dir.join("simulate");
+    let sim_s = sim.to_string_lossy().into_owned();
+    let o = ptbc_out(&["simulate", scenario, "--out", &sim_s, "--quiet"]);
+    (sim, o)
+}
+
+/// [`simulate_in`], which must succeed: the reference a run is compared with.
+fn reference(dir: &Path, scenario: &str) -> PathBuf {
+    let (sim, o) = simulate_in(dir, scenario);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    sim
+}
+
+/// Seconds from `since` (Unix time) to when the coordinator stopped the run, by its summary.
+fn stopped_after(s: &serde_json::Value, since: f64) -> f64 {
+    let detected = s["execution"]["stopped_at_unix_s"]
+        .as_f64()
+        .expect("stopped_at_unix_s");
+    detected - since
 }
 
 /// Common checks of a run that was stopped early: the summary has the status, the reason,
@@ -520,32 +138,21 @@ fn assert_stopped_with(net: &Net, status: &str, reason_has: &[&str]) -> serde_js
 
 #[test]
 fn agent_killed_mid_run_fails_the_run_within_a_second_and_keeps_the_results() {
-    let dir = tempdir("fault-kill-agent");
-    let scenario = long_scenario(&dir);
-    let mut net = Net::start(&scenario, &dir.join("out"), &["--wait", "block"]);
-    net.discover(10);
-    net.wait_rows(300);
+    let mut net = long_run("fault-kill-agent", &[]);
     let victim = net.agent(3);
     let killed_at = now_unix();
-    victim.signal(libc::SIGKILL);
+    victim.signal(Signal::KILL);
     let end = net.finish();
 
-    assert_eq!(end.code(), Some(1), "ptbc run must fail: {}", end.stderr);
+    end.assert_code(Some(1), "ptbc run must fail");
     let s = assert_stopped_with(
         &net,
         "failed",
         &["agent 3", &format!("pid {}", victim.pid), "died", "t = "],
     );
     let reason = s["reason"].as_str().unwrap_or_default();
-    assert!(
-        end.stderr.contains(&format!("ptbc run: error: {reason}")),
-        "ptbc run must print the reason: {}",
-        end.stderr
-    );
-    let detected = s["execution"]["stopped_at_unix_s"]
-        .as_f64()
-        .expect("stopped_at_unix_s");
-    let latency = detected - killed_at;
+    end.assert_stderr_has(&[format!("ptbc run: error: {reason}")]);
+    let latency = stopped_after(&s, killed_at);
     assert!(
         (-0.05..1.0).contains(&latency),
         "the coordinator noticed the dead agent {latency:.3} s after the kill (must be < 1 s)"
@@ -559,24 +166,16 @@ fn agent_killed_mid_run_fails_the_run_within_a_second_and_keeps_the_results() {
 
 #[test]
 fn agent_stopped_mid_run_trips_the_progress_deadline() {
-    let dir = tempdir("fault-stop-agent");
-    let scenario = long_scenario(&dir);
-    let mut net = Net::start(
-        &scenario,
-        &dir.join("out"),
-        &["--wait", "block", "--progress-timeout", "2"],
-    );
-    net.discover(10);
-    net.wait_rows(300);
+    let mut net = long_run("fault-stop-agent", &["--progress-timeout", "2"]);
     let victim = net.agent(5);
     let stopped_at = now_unix();
-    victim.signal(libc::SIGSTOP);
+    victim.signal(Signal::STOP);
     let end = net.finish();
     // Nothing may stay stopped behind us, whatever the outcome.
-    victim.signal(libc::SIGCONT);
-    victim.signal(libc::SIGKILL);
+    victim.signal(Signal::CONT);
+    victim.signal(Signal::KILL);
 
-    assert_eq!(end.code(), Some(1), "ptbc run must fail: {}", end.stderr);
+    end.assert_code(Some(1), "ptbc run must fail");
     let s = assert_stopped_with(
         &net,
         "failed",
@@ -586,15 +185,8 @@ fn agent_stopped_mid_run_trips_the_progress_deadline() {
             "t = ",
         ],
     );
-    assert!(
-        end.stderr.contains("ptbc run: error: no progress"),
-        "{}",
-        end.stderr
-    );
-    let detected = s["execution"]["stopped_at_unix_s"]
-        .as_f64()
-        .expect("stopped_at_unix_s");
-    let after = detected - stopped_at;
+    end.assert_stderr_has(&["ptbc run: error: no progress"]);
+    let after = stopped_after(&s, stopped_at);
     assert!(
         (1.9..30.0).contains(&after),
         "the 2 s progress deadline fired {after:.3} s after SIGSTOP"
@@ -608,17 +200,10 @@ fn agent_stopped_mid_run_trips_the_progress_deadline() {
 
 #[test]
 fn coordinator_killed_mid_run_every_agent_exits_on_its_own_within_two_seconds() {
-    let dir = tempdir("fault-kill-coordinator");
-    let scenario = long_scenario(&dir);
-    let mut net = Net::start(&scenario, &dir.join("out"), &["--wait", "block"]);
-    net.discover(10);
-    net.wait_rows(300);
+    let mut net = long_run("fault-kill-coordinator", &[]);
     let killed = Instant::now();
-    net.coordinator().signal(libc::SIGKILL);
-    let agents = net.agents.clone();
-    wait_for("every agent exits", DEADLINE, || {
-        !agents.iter().any(Proc::running)
-    });
+    net.coordinator().signal(Signal::KILL);
+    wait_gone("every agent exits", net.agents());
     let all_gone = killed.elapsed();
     // The launcher would kill them only after 3 s; before that they went by themselves.
     assert!(
@@ -626,26 +211,16 @@ fn coordinator_killed_mid_run_every_agent_exits_on_its_own_within_two_seconds() 
         "agents took {all_gone:?} to exit after the coordinator was killed (must be < 2 s)"
     );
     let end = net.finish();
-    assert_eq!(end.code(), Some(1), "ptbc run must fail: {}", end.stderr);
-    for want in [
+    end.assert_code(Some(1), "ptbc run must fail");
+    end.assert_stderr_has(&[
         "ptbc run: error: the coordinator died",
         "SIGKILL",
         "all 10 agents stopped on their own",
-    ] {
-        assert!(
-            end.stderr.contains(want),
-            "stderr lacks {want:?}:\n{}",
-            end.stderr
-        );
-    }
-    for k in 1..=10 {
-        assert!(
-            end.stderr
-                .contains(&format!("ptbc-agent {k}: error: the coordinator is gone")),
-            "agent {k} must say why it stopped:\n{}",
-            end.stderr
-        );
-    }
+    ]);
+    let agents_say: Vec<String> = (1..=10)
+        .map(|k| format!("ptbc-agent {k}: error: the coordinator is gone"))
+        .collect();
+    end.assert_stderr_has(&agents_say);
     // What the coordinator gathered up to its death is on disk (flushed as it goes).
     assert!(
         metrics_rows(&net.out) >= 300,
@@ -658,34 +233,20 @@ fn coordinator_killed_mid_run_every_agent_exits_on_its_own_within_two_seconds() 
 
 #[test]
 fn coordinator_stopped_mid_run_is_killed_by_ptbc_run_after_the_progress_deadline() {
-    let dir = tempdir("fault-stop-coordinator");
-    let scenario = long_scenario(&dir);
-    let mut net = Net::start(
-        &scenario,
-        &dir.join("out"),
-        &["--wait", "block", "--progress-timeout", "2"],
-    );
-    net.discover(10);
-    net.wait_rows(300);
+    let mut net = long_run("fault-stop-coordinator", &["--progress-timeout", "2"]);
     let coordinator = net.coordinator();
-    coordinator.signal(libc::SIGSTOP);
+    coordinator.signal(Signal::STOP);
     let end = net.finish();
-    coordinator.signal(libc::SIGKILL);
-    assert_eq!(end.code(), Some(1), "{}", end.stderr);
-    for want in [
+    coordinator.signal(Signal::KILL);
+    end.assert_code(Some(1), "ptbc run must fail");
+    end.assert_stderr_has(&[
         format!(
             "ptbc run: error: the coordinator (pid {}) is stopped (SIGSTOP)",
             coordinator.pid
         ),
         "so ptbc run killed it".to_owned(),
         "all 10 agents stopped on their own".to_owned(),
-    ] {
-        assert!(
-            end.stderr.contains(&want),
-            "stderr lacks {want:?}:\n{}",
-            end.stderr
-        );
-    }
+    ]);
     assert!(metrics_rows(&net.out) >= 300);
     net.assert_nothing_left();
 }
@@ -694,57 +255,39 @@ fn coordinator_stopped_mid_run_is_killed_by_ptbc_run_after_the_progress_deadline
 // 4. SIGINT / SIGTERM to `ptbc run`
 // ---------------------------------------------------------------------------------------------
 
-fn interrupt_with(sig: i32, name: &str) {
-    let dir = tempdir(&format!("fault-{name}"));
-    let scenario = long_scenario(&dir);
-    let mut net = Net::start(&scenario, &dir.join("out"), &["--wait", "block"]);
-    net.discover(10);
-    net.wait_rows(300);
+fn interrupt_with(sig: Signal, name: &str) {
+    let mut net = long_run(&format!("fault-{name}"), &[]);
     net.launcher.signal(sig);
     let end = net.finish();
-    assert_eq!(
-        end.code(),
+    let sig = sig.as_raw();
+    end.assert_code(
         Some(128 + sig),
-        "ptbc run must exit with 128 + {sig} after stopping in order: {:?}\n{}",
-        end.status,
-        end.stderr
+        &format!("ptbc run must exit with 128 + {sig} after stopping in order"),
     );
     assert_stopped_with(&net, "interrupted", &[&format!("signal {sig}")]);
-    assert!(
-        end.stderr.contains("ptbc run: interrupted by signal"),
-        "{}",
-        end.stderr
-    );
+    end.assert_stderr_has(&["ptbc run: interrupted by signal"]);
     net.assert_nothing_left();
 }
 
 #[test]
 fn sigint_to_ptbc_run_stops_everything_and_flushes_with_exit_130() {
-    interrupt_with(libc::SIGINT, "sigint");
+    interrupt_with(Signal::INT, "sigint");
 }
 
 #[test]
 fn sigterm_to_ptbc_run_stops_everything_and_flushes_with_exit_143() {
-    interrupt_with(libc::SIGTERM, "sigterm");
+    interrupt_with(Signal::TERM, "sigterm");
 }
 
 #[test]
 fn sigkill_of_ptbc_run_alone_still_stops_the_run_in_order_and_leaves_nothing() {
-    let dir = tempdir("fault-kill-launcher");
-    let scenario = long_scenario(&dir);
-    let mut net = Net::start(&scenario, &dir.join("out"), &["--wait", "block"]);
-    net.discover(10);
-    net.wait_rows(300);
-    net.launcher.signal(libc::SIGKILL);
+    let mut net = long_run("fault-kill-launcher", &[]);
+    net.launcher.signal(Signal::KILL);
     let end = net.finish();
     assert_eq!(end.status.code(), None, "the launcher was killed");
     // Its children got SIGTERM through their parent-death signal: the coordinator stopped the
     // agents, wrote what it had and, finding itself alone, removed the run's files.
-    let mut ours = net.agents.clone();
-    ours.push(net.coordinator());
-    wait_for("the orphaned run stops", DEADLINE, || {
-        !ours.iter().any(Proc::running)
-    });
+    wait_gone("the orphaned run stops", &net.children());
     assert_stopped_with(&net, "interrupted", &["signal 15"]);
     net.assert_nothing_left();
 }
@@ -773,14 +316,13 @@ fn agent_with_a_wrong_run_id_gives_up_within_its_connect_timeout_and_leaves_noth
         "1",
     ]);
     let took = start.elapsed();
-    let err = text(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
-    for want in [
-        format!("no coordinator of run {run} answered within 1"),
-        "check --run-id".to_owned(),
-    ] {
-        assert!(err.contains(&want), "stderr lacks {want:?}: {err}");
-    }
+    let err = assert_refused(
+        &out,
+        &[
+            format!("no coordinator of run {run} answered within 1"),
+            "check --run-id".to_owned(),
+        ],
+    );
     assert!(!err.contains("panicked"), "{err}");
     assert!(
         took < Duration::from_secs(30),
@@ -795,9 +337,7 @@ fn agents_started_by_hand_are_rejected_and_the_run_goes_on_unharmed() {
     let dir = tempdir("fault-hand-agents");
     let scenario = medium_scenario(&dir);
     let out = dir.join("run");
-    let mut net = Net::start(&scenario, &out, &["--wait", "block"]);
-    net.discover(10);
-    net.wait_rows(100);
+    let mut net = Net::going(&scenario, &out, &["--wait", "block"], 10, 100);
     let run = net.run_id().to_owned();
     let taken = net.agent(3).pid;
     // (arguments, exit code, what the message must say)
@@ -883,18 +423,10 @@ fn agents_started_by_hand_are_rejected_and_the_run_goes_on_unharmed() {
         "the run ended before all hand-started agents were turned away; the test needs a longer scenario"
     );
     let end = net.finish();
-    assert_eq!(
-        end.code(),
-        Some(0),
-        "the run must go on unharmed: {}",
-        end.stderr
-    );
+    end.assert_code(Some(0), "the run must go on unharmed");
     let s = net.summary();
     assert_eq!(s["status"], "completed", "{s}");
-    let sim = dir.join("simulate");
-    let sim_s = sim.to_string_lossy().into_owned();
-    let o = ptbc_out(&["simulate", &scenario, "--out", &sim_s, "--quiet"]);
-    assert!(o.status.success(), "{}", text(&o.stderr));
+    let sim = reference(&dir, &scenario);
     for f in ["metrics.csv", "trajectory.csv", "initial_conditions.json"] {
         assert_same_file(&out, &sim, f);
     }
@@ -920,9 +452,7 @@ fn non_finite_value_stops_run_and_simulate_naming_agent_step_t_and_quantity() {
     let dir = tempdir("fault-non-finite");
     let scenario = blow_up_scenario(&dir);
 
-    let sim = dir.join("simulate");
-    let sim_s = sim.to_string_lossy().into_owned();
-    let o = ptbc_out(&["simulate", &scenario, "--out", &sim_s, "--quiet"]);
+    let (sim, o) = simulate_in(&dir, &scenario);
     let err = text(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(!err.contains("panicked"), "{err}");
@@ -947,18 +477,14 @@ fn non_finite_value_stops_run_and_simulate_naming_agent_step_t_and_quantity() {
     // Over in a moment: the processes are taken from the summary, not watched.
     let end = net.finish();
     net.adopt_summary();
-    assert_eq!(end.code(), Some(1), "{}", end.stderr);
+    end.assert_code(Some(1), "ptbc run must fail");
     let s = assert_stopped_with(
         &net,
         "failed",
         &["agent ", "computed a non-finite x[1]", " at step ", "(t = "],
     );
     let reason = s["reason"].as_str().unwrap_or_default();
-    assert!(
-        end.stderr.contains(&format!("ptbc run: error: {reason}")),
-        "{}",
-        end.stderr
-    );
+    end.assert_stderr_has(&[format!("ptbc run: error: {reason}")]);
     // The same step as the reference: both stop where the state left the finite numbers.
     let sim_step = sim_summary["reason"]
         .as_str()
@@ -985,22 +511,17 @@ fn non_finite_value_stops_run_and_simulate_naming_agent_step_t_and_quantity() {
 fn after_kill_dash_nine_of_a_whole_run_the_next_run_works_and_clean_removes_only_the_dead() {
     let dir = tempdir("fault-stale");
     let long = long_scenario(&dir);
-    let mut dead = Net::start(&long, &dir.join("dead"), &["--wait", "block"]);
-    dead.discover(10);
-    dead.wait_rows(200);
+    let mut dead = Net::going(&long, &dir.join("dead"), &["--wait", "block"], 10, 200);
     let dead_id = dead.run_id().to_owned();
     // kill -9 of every process of the run at once: nobody gets to clean up.
-    let mut all = dead.agents.clone();
-    all.push(dead.coordinator());
+    let mut all = dead.children();
     all.push(dead.launcher);
     for p in &all {
-        p.signal(libc::SIGKILL);
+        p.signal(Signal::KILL);
     }
     let killed = Instant::now();
     let _ = dead.finish();
-    wait_for("the killed run's processes are gone", DEADLINE, || {
-        !all.iter().any(Proc::running)
-    });
+    wait_gone("the killed run's processes are gone", &all);
     assert!(
         !leftovers(&dead_id).is_empty(),
         "kill -9 left nothing behind, so this test shows nothing"
@@ -1009,9 +530,7 @@ fn after_kill_dash_nine_of_a_whole_run_the_next_run_works_and_clean_removes_only
     // The next run starts and succeeds next to the stale files.
     let medium = medium_scenario(&dir);
     let out = dir.join("next");
-    let mut next = Net::start(&medium, &out, &["--wait", "block"]);
-    next.discover(10);
-    next.wait_rows(100);
+    let mut next = Net::going(&medium, &out, &["--wait", "block"], 10, 100);
     let next_id = next.run_id().to_owned();
     // Older than the grace period, so `clean --grace 1` may take the dead run's files.
     while killed.elapsed() < Duration::from_millis(1500) {
@@ -1046,17 +565,9 @@ fn after_kill_dash_nine_of_a_whole_run_the_next_run_works_and_clean_removes_only
     );
 
     let end = next.finish();
-    assert_eq!(
-        end.code(),
-        Some(0),
-        "the next run must succeed: {}",
-        end.stderr
-    );
+    end.assert_code(Some(0), "the next run must succeed");
     assert_eq!(next.summary()["status"], "completed");
-    let sim = dir.join("simulate");
-    let sim_s = sim.to_string_lossy().into_owned();
-    let o = ptbc_out(&["simulate", &medium, "--out", &sim_s, "--quiet"]);
-    assert!(o.status.success(), "{}", text(&o.stderr));
+    let sim = reference(&dir, &medium);
     assert_same_file(&out, &sim, "metrics.csv");
     next.assert_nothing_left();
     dead.assert_nothing_left();
@@ -1082,16 +593,15 @@ fn too_few_file_descriptors_are_refused_before_anything_is_spawned() {
     let out = dir.join("out");
     let out_s = out.to_string_lossy().into_owned();
     let o = ptbc_under_ulimit("ulimit -n 64", &["run", "--out", &out_s]);
-    let err = text(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "{err}");
-    for want in [
-        "10 agents do not fit this machine's limits",
-        "RLIMIT_NOFILE",
-        "ulimit -n",
-        "hard limit",
-    ] {
-        assert!(err.contains(want), "stderr lacks {want:?}: {err}");
-    }
+    let err = assert_refused(
+        &o,
+        &[
+            "10 agents do not fit this machine's limits",
+            "RLIMIT_NOFILE",
+            "ulimit -n",
+            "hard limit",
+        ],
+    );
     assert!(!err.contains("panicked"), "{err}");
     assert!(
         !err.contains("starting the network"),
@@ -1132,16 +642,15 @@ fn a_million_agents_are_refused_at_once_by_every_command() {
     let start = Instant::now();
     let o = ptbc_out(&["run", &scenario, "--out", &out_s]);
     let took = start.elapsed();
-    let err = text(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "{err}");
-    for want in [
-        "1000000 agents do not fit this machine's limits",
-        "at most 4096 agents",
-        "RLIMIT_NOFILE",
-        "ulimit",
-    ] {
-        assert!(err.contains(want), "stderr lacks {want:?}: {err}");
-    }
+    assert_refused(
+        &o,
+        &[
+            "1000000 agents do not fit this machine's limits",
+            "at most 4096 agents",
+            "RLIMIT_NOFILE",
+            "ulimit",
+        ],
+    );
     assert!(!out.exists(), "nothing may be written");
     assert!(took < Duration::from_secs(20), "refusing took {took:?}");
 

@@ -4,7 +4,7 @@
 //! writes its files, and its table, read from metrics.csv exactly, shows the asymptotic
 //! protocol's E at T− at least 1e6 times the prescribed one's.
 
-use ptbc_tests::{ptbc, tempdir};
+use ptbc_tests::{ptbc, ptbc_ok, tempdir};
 use std::path::Path;
 use std::time::Duration;
 
@@ -24,14 +24,15 @@ const RESULT_FILES: [&str; 5] = [
 ];
 const T: Duration = Duration::from_secs(120);
 
-fn ok(out: &std::process::Output, what: &str) {
-    assert!(
-        out.status.success(),
-        "{what} failed ({:?}):\nstdout: {}\nstderr: {}",
-        out.status,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+fn path(p: &Path) -> &str {
+    p.to_str().expect("a UTF-8 temporary path")
+}
+
+/// `ptbc simulate --out DIR -q EXTRA...`, which must succeed.
+fn simulate(dir: &Path, extra: &[&str]) {
+    let mut args = vec!["simulate", "--out", path(dir), "-q"];
+    args.extend_from_slice(extra);
+    ptbc_ok(&args, T);
 }
 
 fn crc32(bytes: &[u8]) -> u32 {
@@ -154,6 +155,17 @@ fn check_svg(path: &Path) -> String {
     text
 }
 
+/// Checks the PNG and the SVG of every figure in DIR/plots; the SVGs' texts.
+fn checked_figures(dir: &Path) -> Vec<(&'static str, String)> {
+    FIGURES
+        .iter()
+        .map(|&f| {
+            check_png(&dir.join("plots").join(format!("{f}.png")));
+            (f, check_svg(&dir.join("plots").join(format!("{f}.svg"))))
+        })
+        .collect()
+}
+
 fn plot_bytes(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut v = Vec::new();
     for f in FIGURES {
@@ -176,10 +188,7 @@ fn assert_same_plots(a: &[(String, Vec<u8>)], b: &[(String, Vec<u8>)], what: &st
 #[test]
 fn paper_example_plots_are_valid_and_redrawn_byte_for_byte() {
     let dir = tempdir("plots-paper");
-    ok(
-        &ptbc(&["simulate", "--out", dir.to_str().unwrap(), "-q"], T),
-        "simulate",
-    );
+    simulate(&dir, &[]);
     for f in FIGURES {
         let png = dir.join("plots").join(format!("{f}.png"));
         let (w, h) = check_png(&png);
@@ -223,7 +232,7 @@ fn paper_example_plots_are_valid_and_redrawn_byte_for_byte() {
     // Redrawn from the result files: same bytes.
     let first = plot_bytes(&dir);
     std::fs::remove_dir_all(dir.join("plots")).unwrap();
-    ok(&ptbc(&["plot", dir.to_str().unwrap()], T), "plot");
+    ptbc_ok(&["plot", path(&dir)], T);
     assert_same_plots(&first, &plot_bytes(&dir), "ptbc plot after simulate");
 
     // From a directory holding only the result files.
@@ -231,8 +240,7 @@ fn paper_example_plots_are_valid_and_redrawn_byte_for_byte() {
     for f in RESULT_FILES {
         std::fs::copy(dir.join(f), copy.join(f)).unwrap();
     }
-    let out = ptbc(&["plot", copy.to_str().unwrap()], T);
-    ok(&out, "plot of a copy");
+    let out = ptbc_ok(&["plot", path(&copy)], T);
     let listed = String::from_utf8_lossy(&out.stdout);
     assert_eq!(listed.lines().count(), 10, "{listed}");
     assert_same_plots(&first, &plot_bytes(&copy), "ptbc plot of a copy");
@@ -243,15 +251,9 @@ fn the_network_run_draws_the_same_figures_as_the_reference() {
     // `ptbc run` equals `ptbc simulate` bit for bit in metrics.csv and trajectory.csv; the
     // figures, drawn from those files, must then be the same bytes too.
     let net = tempdir("plots-net");
-    ok(
-        &ptbc(&["run", "--out", net.to_str().unwrap(), "-q"], T),
-        "run",
-    );
+    ptbc_ok(&["run", "--out", path(&net), "-q"], T);
     let reference = tempdir("plots-ref");
-    ok(
-        &ptbc(&["simulate", "--out", reference.to_str().unwrap(), "-q"], T),
-        "simulate",
-    );
+    simulate(&reference, &[]);
     assert_same_plots(
         &plot_bytes(&reference),
         &plot_bytes(&net),
@@ -262,42 +264,18 @@ fn the_network_run_draws_the_same_figures_as_the_reference() {
 #[test]
 fn no_plots_flag_and_bad_directory() {
     let dir = tempdir("plots-none");
-    ok(
-        &ptbc(
-            &[
-                "simulate",
-                "--out",
-                dir.to_str().unwrap(),
-                "--no-plots",
-                "-q",
-            ],
-            T,
-        ),
-        "simulate --no-plots",
-    );
+    simulate(&dir, &["--no-plots"]);
     assert!(dir.join("metrics.csv").is_file());
     assert!(!dir.join("plots").exists());
     let empty = tempdir("plots-empty");
-    let out = ptbc(&["plot", empty.to_str().unwrap()], T);
+    let out = ptbc(&["plot", path(&empty)], T);
     assert_eq!(out.status.code(), Some(2), "not a results directory");
 }
 
 #[test]
 fn a_torn_run_is_plotted_from_what_exists() {
     let dir = tempdir("plots-torn-src");
-    ok(
-        &ptbc(
-            &[
-                "simulate",
-                "--out",
-                dir.to_str().unwrap(),
-                "--no-plots",
-                "-q",
-            ],
-            T,
-        ),
-        "simulate",
-    );
+    simulate(&dir, &["--no-plots"]);
     // As if the run had been killed at t ≈ 2.9: no summary, a half-written last line.
     let torn = tempdir("plots-torn");
     for f in ["scenario.toml", "initial_conditions.json"] {
@@ -308,10 +286,8 @@ fn a_torn_run_is_plotted_from_what_exists() {
         let cut = text.find("\n2.9").expect("a row near 2.9") + 8;
         std::fs::write(torn.join(f), &text[..cut]).unwrap();
     }
-    ok(&ptbc(&["plot", torn.to_str().unwrap()], T), "plot torn");
-    for f in FIGURES {
-        check_png(&torn.join("plots").join(format!("{f}.png")));
-        let text = check_svg(&torn.join("plots").join(format!("{f}.svg")));
+    ptbc_ok(&["plot", path(&torn)], T);
+    for (f, text) in checked_figures(&torn) {
         assert!(
             text.contains("no summary.json"),
             "{f}: says the run did not finish"
@@ -350,22 +326,8 @@ t_end = 4.0
     )
     .unwrap();
     let out = dir.join("out");
-    ok(
-        &ptbc(
-            &[
-                "simulate",
-                scenario.to_str().unwrap(),
-                "--out",
-                out.to_str().unwrap(),
-                "-q",
-            ],
-            T,
-        ),
-        "simulate small",
-    );
-    for f in FIGURES {
-        check_png(&out.join("plots").join(format!("{f}.png")));
-        let text = check_svg(&out.join("plots").join(format!("{f}.svg")));
+    simulate(&out, &[path(&scenario)]);
+    for (_, text) in checked_figures(&out) {
         assert!(text.contains("small-n2-m1"));
         assert!(text.contains("asymptotic protocol"));
     }
@@ -389,11 +351,7 @@ fn metrics_at(dir: &Path, t: f64) -> [f64; 6] {
 #[test]
 fn compare_writes_its_files_and_the_asymptotic_error_is_far_larger_at_t_minus() {
     let dir = tempdir("compare");
-    let out = ptbc(
-        &["compare", "--out", dir.to_str().unwrap(), "--json", "-q"],
-        T,
-    );
-    ok(&out, "compare");
+    let out = ptbc_ok(&["compare", "--out", path(&dir), "--json", "-q"], T);
     let doc: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON on stdout");
     let file: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("compare.json")).unwrap()).unwrap();
@@ -454,11 +412,7 @@ fn compare_writes_its_files_and_the_asymptotic_error_is_far_larger_at_t_minus() 
     assert!(a["first_below_1e3"].is_null());
 
     // The human table.
-    let out = ptbc(
-        &["compare", "--out", dir.to_str().unwrap(), "--no-plots"],
-        T,
-    );
-    ok(&out, "compare (table)");
+    let out = ptbc_ok(&["compare", "--out", path(&dir), "--no-plots"], T);
     let table = String::from_utf8_lossy(&out.stdout);
     for row in [
         "E_yhat(t = 1)",
@@ -487,19 +441,18 @@ fn compare_adds_the_checkpoints_a_scenario_lacks() {
     assert!(text.contains("checkpoints = [2.9]"));
     std::fs::write(&scenario, text).unwrap();
     let out_dir = dir.join("out");
-    let out = ptbc(
+    let out = ptbc_ok(
         &[
             "compare",
-            scenario.to_str().unwrap(),
+            path(&scenario),
             "--out",
-            out_dir.to_str().unwrap(),
+            path(&out_dir),
             "--json",
             "--no-plots",
             "-q",
         ],
         T,
     );
-    ok(&out, "compare");
     let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(doc["checkpoints_added"], serde_json::json!([1.0, 2.0]));
     for p in ["prescribed", "asymptotic"] {
