@@ -1,6 +1,7 @@
 //! Helpers for the end-to-end tests: locating the built binaries, running them with a deadline,
 //! reading result files, and checking that a run left nothing behind.
 
+pub mod python;
 use ptbc_numerics::scenario::SplitMix64;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};

@@ -2,8 +2,8 @@
 //! ctypes types matching the Rust wire layouts) attaches to a real `ptbc run`, prints E(t) while
 //! the run goes, ends with the final grid point, and leaves nothing behind.
 //!
-//! Needs `python3` with `iceoryx2==0.10.0` (`python3 -m pip install iceoryx2==0.10.0`; `.ci/run`
-//! installs it). Without it the test fails and says so. `PTBC_PYTHON` picks another interpreter.
+//! The interpreter is the tests' Python environment (`target/py-venv`, made from
+//! `tools/requirements.txt` on first use: see `ptbc_tests::python`).
 
 use ptbc_tests::*;
 use std::io::{BufRead, BufReader, Read};
@@ -15,44 +15,29 @@ use std::time::{Duration, Instant};
 const IOX2_VERSION: &str = "0.10.0";
 const TIMEOUT: Duration = Duration::from_secs(240);
 
-fn python() -> String {
-    std::env::var("PTBC_PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
 fn script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/python/live_metrics.py")
 }
 
-/// Fails (never skips) when the interpreter or the package is missing or has another version.
-fn require_iceoryx2() {
-    let install = format!(
-        "install it with `{} -m pip install iceoryx2=={IOX2_VERSION}` (.ci/run does this)",
-        python()
-    );
-    let out = Command::new(python())
+/// The environment's interpreter, after checking that its iceoryx2 is the version the Rust side
+/// uses (tools/requirements.txt pins it; the two must move together).
+fn python() -> PathBuf {
+    let python = python::interpreter();
+    let out = Command::new(&python)
         .args([
             "-c",
-            "import importlib.metadata as m, iceoryx2; print(m.version('iceoryx2'))",
+            "import importlib.metadata as m; print(m.version('iceoryx2'))",
         ])
         .stdin(Stdio::null())
         .output()
-        .unwrap_or_else(|e| {
-            panic!(
-                "cannot start `{}` ({e}): the Python live-telemetry test needs Python 3 with \
-                 the iceoryx2 package; {install}",
-                python()
-            )
-        });
-    assert!(
-        out.status.success(),
-        "the Python package iceoryx2 is missing: {install}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .unwrap_or_else(|e| panic!("cannot start {}: {e}", python.display()));
     let version = String::from_utf8_lossy(&out.stdout).trim().to_owned();
     assert_eq!(
         version, IOX2_VERSION,
-        "Python iceoryx2 {version} is installed, the Rust side uses {IOX2_VERSION}: {install}"
+        "tools/requirements.txt gives iceoryx2 {version:?}, the Rust side uses {IOX2_VERSION}: \
+         pin iceoryx2=={IOX2_VERSION} there"
     );
+    python
 }
 
 /// Kills the child if the test fails before it ended.
@@ -81,7 +66,7 @@ fn number(line: &str, key: &str) -> f64 {
 
 #[test]
 fn python_example_follows_a_live_run() {
-    require_iceoryx2();
+    let python = python();
     let dir = tempdir("python-live");
     let out_dir = dir.join("run");
     let out_s = out_dir.to_string_lossy().to_string();
@@ -89,7 +74,7 @@ fn python_example_follows_a_live_run() {
     // The reader starts first and waits for DIR/run.json, so it attaches as soon as the
     // coordinator's services exist. The run's start-up does not wait for it (metrics is lossy):
     // it may still miss the first samples, and copes with a first sequence number above 0.
-    let mut child = Command::new(python())
+    let mut child = Command::new(python)
         .arg(script())
         .arg(&out_dir)
         .args(["--agent", "3", "--every", "0.05", "--timeout", "120"])

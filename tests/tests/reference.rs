@@ -2,27 +2,20 @@
 //! integrates it with SciPy's DOP853 at rtol 1e-12 (in τ before T, as docs/model.md §8 says). It
 //! shares no code with ptbc, so agreement checks the equations, the signs, the gains, the clock
 //! and the metrics, not just self-consistency.
+//!
+//! NumPy and SciPy come from the tests' Python environment (`target/py-venv`, made from
+//! `tools/requirements.txt` on first use: see `ptbc_tests::python`).
 
 use ptbc_tests::*;
 use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
-fn python_has_scipy() -> bool {
-    Command::new("python3")
-        .args(["-c", "import numpy, scipy"])
-        .status()
-        .is_ok_and(|s| s.success())
-}
-
 fn reference(dir: &Path) -> serde_json::Value {
-    assert!(
-        python_has_scipy(),
-        "this test needs NumPy and SciPy: python3 -m pip install numpy scipy (.ci/run installs them)"
-    );
+    let python = ptbc_tests::python::interpreter();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tools/reference.py");
     let out = run_with_deadline(
-        Command::new("python3").arg(script).arg(dir),
+        Command::new(python).arg(script).arg(dir),
         Duration::from_secs(300),
     );
     assert!(
