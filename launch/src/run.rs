@@ -532,6 +532,20 @@ fn cleanup(run: RunId) -> Result<()> {
             Err(ipc::CleanupError::RunAlive { .. }) if Instant::now() < deadline => {
                 std::thread::sleep(Duration::from_millis(20));
             }
+            Err(ipc::CleanupError::RunAlive { nodes, .. }) => {
+                let left = ipc::list_run_files(run).map_or(0, |f| f.len());
+                let which = if nodes.0.len() == 1 {
+                    "that process has"
+                } else {
+                    "those have"
+                };
+                return Err(anyhow!(
+                    "{nodes} still attached {} s after the run ended, so the run's {left} files \
+                     stay in /dev/shm and /tmp/iceoryx2: `ptbc clean` removes them once {which} \
+                     exited",
+                    READER_GRACE.as_secs()
+                ));
+            }
             r => return r.map(|_| ()).map_err(|e| anyhow!(e)),
         }
     }
@@ -570,10 +584,14 @@ pub fn clean(args: CleanArgs, quiet: bool) -> Result<ExitCode> {
     let mut removed = Vec::new();
     if args.dry_run {
         for &run in &stale {
-            let files = ipc::list_run_files(run).map_err(|e| anyhow!(e))?;
-            println!("run {run}: would remove {} files", files.len());
+            let planned = ipc::list_run_resources(run).map_err(|e| anyhow!(e))?;
+            println!(
+                "run {run}: would remove {} files and {} folders",
+                planned.files.len(),
+                planned.dirs.len()
+            );
             if !quiet {
-                for f in files {
+                for f in planned.files.iter().chain(&planned.dirs) {
                     println!("  {}", f.display());
                 }
             }

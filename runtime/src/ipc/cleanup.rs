@@ -6,6 +6,8 @@
 //! prefix `ptbc_<runid>_`; node folders under `nodes/` are named by node id only and are removed
 //! when they become empty through us. Nothing here ever touches a run that has a live node.
 
+use std::collections::BTreeSet;
+use std::fmt;
 use std::fs;
 use std::io;
 use std::path::{Path, PathBuf};
@@ -13,7 +15,7 @@ use std::time::{Duration, SystemTime};
 
 use iceoryx2::prelude::SemanticString;
 
-use super::liveness::{LivenessError, PeerState, cleanup_dead_nodes, list_nodes};
+use super::liveness::{LivenessError, NodeInfo, PeerState, cleanup_dead_nodes, list_nodes};
 use super::run::{PREFIX_HEAD, RunError, RunId, run_config};
 
 const SHM_DIR: &str = "/dev/shm";
@@ -25,8 +27,8 @@ pub enum CleanupError {
     Run(#[from] RunError),
     #[error(transparent)]
     Liveness(#[from] LivenessError),
-    #[error("run {run} still has live nodes {nodes:?}; refusing to remove its files")]
-    RunAlive { run: RunId, nodes: Vec<String> },
+    #[error("run {run} still has {nodes} alive; refusing to remove its files")]
+    RunAlive { run: RunId, nodes: LiveNodes },
     #[error("{op} {path:?} failed: {source}")]
     Io {
         op: &'static str,
@@ -36,13 +38,51 @@ pub enum CleanupError {
     },
 }
 
-/// What a removal did.
+/// The nodes that keep a run from being removed, for messages: `node NAME (pid P), …`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LiveNodes(pub Vec<NodeInfo>);
+
+impl fmt::Display for LiveNodes {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(if self.0.len() == 1 { "node " } else { "nodes " })?;
+        for (k, n) in self.0.iter().enumerate() {
+            if k > 0 {
+                f.write_str(", ")?;
+            }
+            match n.name.as_str() {
+                "" => write!(f, "<unnamed, id {}>", n.id)?,
+                name => f.write_str(name)?,
+            }
+            match n.pid {
+                Some(pid) => write!(f, " (pid {pid})")?,
+                None => f.write_str(" (pid unknown)")?,
+            }
+            if n.state == PeerState::Inaccessible {
+                f.write_str(" [not inspectable by this user]")?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// What a removal did. Files and folders count once however they went: iceoryx2's dead-node
+/// cleanup removes most of a dead node's files itself, this module the rest.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct CleanupReport {
     /// Dead nodes whose resources iceoryx2 itself cleaned up first.
     pub dead_nodes_cleaned: usize,
+    /// Files of [`list_run_resources`] (taken before the removal) that are gone afterwards.
     pub removed_files: usize,
+    /// Per-node folders of [`list_run_resources`] that are gone afterwards.
     pub removed_dirs: usize,
+}
+
+/// What removing a run takes away: its files and the per-node folders (`nodes/<id>/`) that
+/// hold them.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RunResources {
+    pub files: Vec<PathBuf>,
+    pub dirs: Vec<PathBuf>,
 }
 
 fn iox_root(run: RunId) -> Result<PathBuf, CleanupError> {
@@ -110,45 +150,70 @@ pub fn list_run_files(run: RunId) -> Result<Vec<PathBuf>, CleanupError> {
     files_matching(&iox_root(run)?, &|name| name.starts_with(&prefix))
 }
 
+/// Per-node folders (`nodes/<id>/`) among the parents of `files`; never the shared folders.
+fn node_dirs<'f>(
+    run: RunId,
+    files: impl IntoIterator<Item = &'f PathBuf>,
+) -> Result<BTreeSet<PathBuf>, CleanupError> {
+    let nodes_dir = iox_root(run)?.join("nodes");
+    Ok(files
+        .into_iter()
+        .filter_map(|f| f.parent())
+        .filter(|d| d.parent() == Some(nodes_dir.as_path()))
+        .map(Path::to_owned)
+        .collect())
+}
+
+/// What [`remove_run_resources`] would remove now (what `ptbc clean --dry-run` shows).
+pub fn list_run_resources(run: RunId) -> Result<RunResources, CleanupError> {
+    let files = list_run_files(run)?;
+    let dirs = node_dirs(run, &files)?.into_iter().collect();
+    Ok(RunResources { files, dirs })
+}
+
+fn is_gone(path: &Path) -> bool {
+    matches!(fs::symlink_metadata(path), Err(e) if e.kind() == io::ErrorKind::NotFound)
+}
+
 /// Removes every file of `run`. Refuses while a node of the run is alive (or cannot be
 /// inspected); dead nodes are first cleaned up through iceoryx2 so that shared state of other
 /// participants stays consistent.
 pub fn remove_run_resources(run: RunId) -> Result<CleanupReport, CleanupError> {
-    let live: Vec<String> = list_nodes(run)?
+    let live: Vec<NodeInfo> = list_nodes(run)?
         .into_iter()
         .filter(|n| matches!(n.state, PeerState::Alive | PeerState::Inaccessible))
-        .map(|n| format!("{} (pid {:?})", n.name, n.pid))
         .collect();
     if !live.is_empty() {
-        return Err(CleanupError::RunAlive { run, nodes: live });
+        return Err(CleanupError::RunAlive {
+            run,
+            nodes: LiveNodes(live),
+        });
     }
-    let mut report = CleanupReport {
-        dead_nodes_cleaned: cleanup_dead_nodes(run)?.cleaned,
-        ..CleanupReport::default()
-    };
-    let mut parents: Vec<PathBuf> = Vec::new();
+    // Taken before iceoryx2's dead-node cleanup, which removes most files of a dead node
+    // itself: the report counts those too, so that it agrees with the dry run.
+    let before = list_run_resources(run)?;
+    let dead_nodes_cleaned = cleanup_dead_nodes(run)?.cleaned;
+    let mut files: BTreeSet<PathBuf> = before.files.into_iter().collect();
     for file in list_run_files(run)? {
         match fs::remove_file(&file) {
-            Ok(()) => report.removed_files += 1,
-            // iceoryx2 or a concurrent cleaner got there first.
+            Ok(()) => {}
+            // A concurrent cleaner got there first.
             Err(e) if e.kind() == io::ErrorKind::NotFound => {}
             Err(e) => return Err(io_err("removing", &file)(e)),
         }
-        if let Some(parent) = file.parent() {
-            parents.push(parent.to_owned());
-        }
+        files.insert(file);
     }
-    let root = iox_root(run)?;
-    let nodes_dir = root.join("nodes");
-    parents.sort();
-    parents.dedup();
-    for dir in parents {
-        // Only per-node folders (`nodes/<id>/`) that we just emptied; never the shared folders.
-        if dir.parent() == Some(nodes_dir.as_path()) && fs::remove_dir(&dir).is_ok() {
-            report.removed_dirs += 1;
-        }
+    let mut dirs = node_dirs(run, &files)?;
+    dirs.extend(before.dirs);
+    for dir in &dirs {
+        // Fails, harmlessly, on a folder iceoryx2 removed already or that is not empty.
+        let _ = fs::remove_dir(dir);
     }
-    Ok(report)
+    Ok(CleanupReport {
+        dead_nodes_cleaned,
+        removed_files: files.iter().filter(|f| is_gone(f)).count(),
+        removed_dirs: dirs.iter().filter(|d| is_gone(d)).count(),
+    })
 }
 
 /// Runs that have files under `/dev/shm` or the iceoryx2 root.

@@ -97,8 +97,8 @@ mod wait;
 mod wake;
 
 pub use cleanup::{
-    CleanupError, CleanupReport, clean_stale, list_run_files, list_runs, list_stale_runs,
-    remove_run_resources,
+    CleanupError, CleanupReport, LiveNodes, RunResources, clean_stale, list_run_files,
+    list_run_resources, list_runs, list_stale_runs, remove_run_resources,
 };
 pub use fds::{FdLimit, FdLimitError, PortCounts, ensure_fd_limit, estimate_fds, open_fd_count};
 pub use handshake::{
