@@ -7,9 +7,11 @@
 
 use ptbc_tests::*;
 use std::io::{BufRead, BufReader, Read};
+use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
 use std::sync::mpsc;
+use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 const IOX2_VERSION: &str = "0.10.0";
@@ -40,16 +42,137 @@ fn python() -> PathBuf {
     python
 }
 
-/// Kills the child if the test fails before it ended.
-struct Guard(Child);
+/// live_metrics.py as a child process; its stdout lines are timestamped as they come. Killed
+/// if the test fails before it ended.
+struct Reader {
+    child: Child,
+    lines: mpsc::Receiver<(Instant, String)>,
+    seen: Vec<(Instant, String)>,
+    stdout: Option<JoinHandle<()>>,
+    stderr: Option<JoinHandle<String>>,
+}
 
-impl Drop for Guard {
-    fn drop(&mut self) {
-        if let Ok(None) = self.0.try_wait() {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
+impl Reader {
+    /// Starts the reader on results directory `out_dir` and waits for its first line. It
+    /// waits for DIR/run.json, so it attaches as soon as the coordinator's services exist.
+    fn start(python: &Path, out_dir: &Path) -> Self {
+        let mut child = Command::new(python)
+            .arg(script())
+            .arg(out_dir)
+            .args(["--agent", "3", "--every", "0.05", "--timeout", "120"])
+            .env("PYTHONUNBUFFERED", "1")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn the Python example");
+        let stdout = child.stdout.take().expect("stdout");
+        let mut stderr = child.stderr.take().expect("stderr");
+        let (tx, rx) = mpsc::channel::<(Instant, String)>();
+        let stdout = std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                if tx.send((Instant::now(), line)).is_err() {
+                    break;
+                }
+            }
+        });
+        let stderr = std::thread::spawn(move || {
+            let mut s = String::new();
+            let _ = stderr.read_to_string(&mut s);
+            s
+        });
+        let mut reader = Reader {
+            child,
+            lines: rx,
+            seen: Vec::new(),
+            stdout: Some(stdout),
+            stderr: Some(stderr),
+        };
+        let waiting = reader.wait_for_line("its first line", |_| true);
+        assert!(waiting.starts_with("# waiting"), "{waiting:?}");
+        reader
+    }
+
+    fn pid(&self) -> i32 {
+        i32::try_from(self.child.id()).expect("pid fits i32")
+    }
+
+    /// Waits (60 s at most) for a line that satisfies `want`; keeps every line.
+    fn wait_for_line(&mut self, what: &str, want: impl Fn(&str) -> bool) -> String {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let Ok(line) = self.lines.recv_timeout(left) else {
+                panic!("the Python example printed no {what} within 60 s");
+            };
+            self.seen.push(line.clone());
+            if want(&line.1) {
+                return line.1;
+            }
         }
     }
+
+    /// Waits (60 s at most) for the reader to exit; returns its status, stdout lines and stderr.
+    fn finish(mut self) -> (ExitStatus, Vec<(Instant, String)>, String) {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let status = loop {
+            if let Some(s) = self.child.try_wait().expect("try_wait") {
+                break s;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "the Python example did not exit within 60 s after the run ended"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        if let Some(t) = self.stdout.take() {
+            t.join().expect("stdout reader");
+        }
+        let mut lines = std::mem::take(&mut self.seen);
+        lines.extend(self.lines.try_iter());
+        let stderr = self.stderr.take().map(|t| t.join().expect("stderr reader"));
+        (status, lines, stderr.unwrap_or_default())
+    }
+}
+
+impl Drop for Reader {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// `ptbc run --out OUT --quiet --wait block` in a thread. `--wait block` makes the network
+/// slower (a few seconds), so the stream lasts a while.
+fn start_run(out_dir: &Path) -> JoinHandle<Output> {
+    let out_s = out_dir.to_string_lossy().into_owned();
+    std::thread::spawn(move || {
+        ptbc(
+            &["run", "--out", &out_s, "--quiet", "--wait", "block"],
+            TIMEOUT,
+        )
+    })
+}
+
+fn finish_run(run: JoinHandle<Output>) -> String {
+    let out = run.join().expect("ptbc run thread");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "ptbc run failed: {stderr}");
+    stderr
+}
+
+fn signal(pid: i32, sig: i32) {
+    // SAFETY: kill(2) on our own child, which has not been waited for yet.
+    let rc = unsafe { libc::kill(pid, sig) };
+    assert_eq!(
+        rc,
+        0,
+        "kill({pid}, {sig}): {}",
+        std::io::Error::last_os_error()
+    );
 }
 
 /// `key=value` fields of a line printed by live_metrics.py.
@@ -69,73 +192,13 @@ fn python_example_follows_a_live_run() {
     let python = python();
     let dir = tempdir("python-live");
     let out_dir = dir.join("run");
-    let out_s = out_dir.to_string_lossy().to_string();
 
-    // The reader starts first and waits for DIR/run.json, so it attaches as soon as the
-    // coordinator's services exist. The run's start-up does not wait for it (metrics is lossy):
-    // it may still miss the first samples, and copes with a first sequence number above 0.
-    let mut child = Command::new(python)
-        .arg(script())
-        .arg(&out_dir)
-        .args(["--agent", "3", "--every", "0.05", "--timeout", "120"])
-        .env("PYTHONUNBUFFERED", "1")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn the Python example");
-    let stdout = child.stdout.take().expect("stdout");
-    let mut stderr = child.stderr.take().expect("stderr");
-    let reader = Guard(child);
-    let (tx, rx) = mpsc::channel::<(Instant, String)>();
-    let lines_thread = std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines() {
-            let Ok(line) = line else { break };
-            if tx.send((Instant::now(), line)).is_err() {
-                break;
-            }
-        }
-    });
-    let err_thread = std::thread::spawn(move || {
-        let mut s = String::new();
-        let _ = stderr.read_to_string(&mut s);
-        s
-    });
-
-    let mut lines: Vec<(Instant, String)> = Vec::new();
-    let waiting = rx
-        .recv_timeout(Duration::from_secs(60))
-        .expect("the Python example printed nothing within 60 s");
-    assert!(waiting.1.starts_with("# waiting"), "{waiting:?}");
-    lines.push(waiting);
-
-    // `--wait block` makes the network slower (a few seconds), so the stream lasts a while.
-    let run = ptbc(
-        &["run", "--out", &out_s, "--quiet", "--wait", "block"],
-        TIMEOUT,
-    );
+    // The reader starts first. The run's start-up does not wait for it (metrics is lossy): it
+    // may still miss the first samples, and copes with a first sequence number above 0.
+    let reader = Reader::start(&python, &out_dir);
+    finish_run(start_run(&out_dir));
     let run_ended = Instant::now();
-    assert!(
-        run.status.success(),
-        "ptbc run failed: {}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-
-    let mut reader = reader;
-    let deadline = Instant::now() + Duration::from_secs(60);
-    let status = loop {
-        if let Some(s) = reader.0.try_wait().expect("try_wait") {
-            break s;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the Python example did not exit within 60 s after the run ended"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    lines_thread.join().expect("stdout reader");
-    lines.extend(rx.try_iter());
-    let stderr = err_thread.join().expect("stderr reader");
+    let (status, lines, stderr) = reader.finish();
     let text: Vec<&str> = lines.iter().map(|(_, l)| l.as_str()).collect();
     assert!(
         status.success(),
@@ -210,5 +273,141 @@ fn python_example_follows_a_live_run() {
 
     // Neither the run nor the reader left a node, a segment or a file behind.
     assert_nothing_left(&s);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Starts a reader and a run, and returns once the reader has received samples while the run
+/// still goes.
+fn reader_attached_to_a_run(python: &Path, out_dir: &Path) -> (Reader, JoinHandle<Output>) {
+    let mut reader = Reader::start(python, out_dir);
+    let run = start_run(out_dir);
+    reader.wait_for_line("sample", |l| l.starts_with("seq="));
+    assert!(
+        !run.is_finished(),
+        "the run ended before the reader could be stopped, so this test shows nothing"
+    );
+    (reader, run)
+}
+
+fn run_id(out_dir: &Path) -> String {
+    summary(out_dir)["execution"]["run_id"]
+        .as_str()
+        .expect("run id in summary.json")
+        .to_owned()
+}
+
+/// `ptbc clean ARGS --grace GRACE`, stdout.
+fn clean(args: &[&str]) -> String {
+    let mut all = vec!["clean", "--grace", CLEAN_GRACE];
+    all.extend_from_slice(args);
+    let out = ptbc(&all, Duration::from_secs(60));
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "ptbc {all:?}: {}\n{stdout}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
+/// Files are this old before `ptbc clean` takes them: other tests' runs that are just starting
+/// (files before their first node) are younger.
+const CLEAN_GRACE: &str = "3";
+
+/// (files, folders) from `ptbc clean`'s line `run ID: VERB N files and M folders …`.
+fn clean_counts(stdout: &str, run: &str, verb: &str) -> Option<(usize, usize)> {
+    let head = format!("run {run}: {verb} ");
+    let rest = stdout.lines().find_map(|l| l.strip_prefix(head.as_str()))?;
+    let words: Vec<&str> = rest.split_whitespace().collect();
+    match words.as_slice() {
+        [files, "files", "and", dirs, "folders", ..] => {
+            Some((files.parse().ok()?, dirs.parse().ok()?))
+        }
+        _ => panic!("unexpected `ptbc clean` line for run {run}: {rest:?}"),
+    }
+}
+
+#[test]
+fn reader_killed_mid_run_leaves_nothing_behind() {
+    let python = python();
+    let dir = tempdir("python-killed");
+    let out_dir = dir.join("run");
+    let (reader, run) = reader_attached_to_a_run(&python, &out_dir);
+    // SIGKILL: the reader's node, ports and connections stay registered as a dead node.
+    signal(reader.pid(), libc::SIGKILL);
+    let (status, _, _) = reader.finish();
+    assert_eq!(status.signal(), Some(libc::SIGKILL), "{status}");
+
+    let stderr = finish_run(run);
+    assert!(!stderr.contains("still attached"), "{stderr}");
+    let s = summary(&out_dir);
+    assert_eq!(s["status"], "completed", "{s}");
+    // The run's own cleanup took the dead node's files with the rest.
+    assert_nothing_left(&s);
+    let id = run_id(&out_dir);
+    let dry = clean(&["--dry-run"]);
+    assert_eq!(clean_counts(&dry, &id, "would remove"), None, "{dry}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn reader_attached_past_the_run_is_named_and_ptbc_clean_removes_what_it_counts() {
+    let python = python();
+    let dir = tempdir("python-stopped");
+    let out_dir = dir.join("run");
+    let (reader, run) = reader_attached_to_a_run(&python, &out_dir);
+    // Stopped, the reader keeps its node alive past the run's end: the run may not remove the
+    // files then, and says so.
+    let pid = reader.pid();
+    signal(pid, libc::SIGSTOP);
+    let stderr = finish_run(run);
+    let ended = Instant::now();
+    let id = run_id(&out_dir);
+    let left = leftovers(&id);
+    let warnings: Vec<&str> = stderr
+        .lines()
+        .filter(|l| l.contains("still attached"))
+        .collect();
+    assert_eq!(warnings.len(), 1, "one warning line expected:\n{stderr}");
+    let warning = warnings[0];
+    for part in [
+        format!("run {id}"),
+        format!("node py-live-metrics-{pid} (pid {pid})"),
+        format!("the run's {} files", left.len()),
+        "`ptbc clean` removes them".to_owned(),
+    ] {
+        assert!(warning.contains(&part), "no {part:?} in {warning:?}");
+    }
+    assert!(
+        !left.is_empty(),
+        "the run removed the files of a live reader"
+    );
+
+    // Then it dies without cleaning up.
+    signal(pid, libc::SIGKILL);
+    let (status, _, _) = reader.finish();
+    assert_eq!(status.signal(), Some(libc::SIGKILL), "{status}");
+    let grace = Duration::from_secs_f64(CLEAN_GRACE.parse().expect("grace"));
+    std::thread::sleep(
+        (ended + grace + Duration::from_millis(200)).saturating_duration_since(Instant::now()),
+    );
+
+    // The dry run counts what the real one removes, and that is everything of the run.
+    let dry = clean(&["--dry-run"]);
+    let planned = clean_counts(&dry, &id, "would remove")
+        .unwrap_or_else(|| panic!("ptbc clean --dry-run does not list run {id}:\n{dry}"));
+    assert_eq!(
+        planned.0,
+        left.len(),
+        "dry run vs files left {left:?}\n{dry}"
+    );
+    let real = clean(&[]);
+    let removed = clean_counts(&real, &id, "removed")
+        .unwrap_or_else(|| panic!("ptbc clean does not report run {id}:\n{real}"));
+    assert_eq!(
+        removed, planned,
+        "ptbc clean:\n{real}\nptbc clean --dry-run:\n{dry}"
+    );
+    assert_nothing_left(&summary(&out_dir));
     let _ = std::fs::remove_dir_all(&dir);
 }
