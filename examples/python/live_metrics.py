@@ -17,7 +17,8 @@ RUN is the results directory of the run (the coordinator writes DIR/run.json wit
 as soon as its services exist) or the run id itself (16 hex digits; then the total number of
 grid points is unknown and the script ends when the coordinator leaves).
 
-Requires ``pip install iceoryx2==0.10.0``. Exit codes: 0 the final grid point was received
+Requires ``iceoryx2==0.10.0`` (``pip install -r tools/requirements.txt``; the tests' environment
+target/py-venv has it). Exit codes: 0 the final grid point was received
 (given only a run id: the run ended), 1 the run ended before its final grid point (or an
 iceoryx2 error), 2 bad arguments or the run did not appear within --timeout, 130 interrupted.
 """
@@ -37,13 +38,14 @@ try:
 except ImportError:  # pragma: no cover - message for users without the package
     sys.stderr.write(
         "live_metrics.py: the Python package iceoryx2 is missing; install it with\n"
-        "    python3 -m pip install iceoryx2==0.10.0\n"
+        "    python3 -m pip install -r tools/requirements.txt   (iceoryx2==0.10.0)\n"
+        "or run this script with target/py-venv/bin/python (made by `cargo test`)\n"
     )
     sys.exit(2)
 
 
 # --------------------------------------------------------------------------------------------
-# Wire types. They must match common/src/ipc/messages.rs exactly: iceoryx2 compares the type
+# Wire types. They must match runtime/src/ipc/messages.rs exactly: iceoryx2 compares the type
 # name, size and alignment of payload and user header when a port is opened (IncompatibleTypes
 # otherwise). All are repr(C), little-endian, natural alignment; ctypes.Structure lays them out
 # the same way.
