@@ -276,17 +276,39 @@ fn python_example_follows_a_live_run() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Starts a reader and a run, and returns once the reader has received samples while the run
-/// still goes.
-fn reader_attached_to_a_run(python: &Path, out_dir: &Path) -> (Reader, JoinHandle<Output>) {
-    let mut reader = Reader::start(python, out_dir);
-    let run = start_run(out_dir);
+/// A run in a fresh directory `name` (results in DIR/run) with a reader attached: returns once
+/// the reader has received samples while the run still goes.
+struct Attached {
+    dir: PathBuf,
+    out_dir: PathBuf,
+    reader: Reader,
+    run: JoinHandle<Output>,
+}
+
+fn reader_attached_to_a_run(name: &str) -> Attached {
+    let python = python();
+    let dir = tempdir(name);
+    let out_dir = dir.join("run");
+    let mut reader = Reader::start(&python, &out_dir);
+    let run = start_run(&out_dir);
     reader.wait_for_line("sample", |l| l.starts_with("seq="));
     assert!(
         !run.is_finished(),
         "the run ended before the reader could be stopped, so this test shows nothing"
     );
-    (reader, run)
+    Attached {
+        dir,
+        out_dir,
+        reader,
+        run,
+    }
+}
+
+/// SIGKILL: the reader's node, ports and connections stay registered as a dead node.
+fn kill9(reader: Reader) {
+    signal(reader.pid(), libc::SIGKILL);
+    let (status, _, _) = reader.finish();
+    assert_eq!(status.signal(), Some(libc::SIGKILL), "{status}");
 }
 
 fn run_id(out_dir: &Path) -> String {
@@ -329,15 +351,13 @@ fn clean_counts(stdout: &str, run: &str, verb: &str) -> Option<(usize, usize)> {
 
 #[test]
 fn reader_killed_mid_run_leaves_nothing_behind() {
-    let python = python();
-    let dir = tempdir("python-killed");
-    let out_dir = dir.join("run");
-    let (reader, run) = reader_attached_to_a_run(&python, &out_dir);
-    // SIGKILL: the reader's node, ports and connections stay registered as a dead node.
-    signal(reader.pid(), libc::SIGKILL);
-    let (status, _, _) = reader.finish();
-    assert_eq!(status.signal(), Some(libc::SIGKILL), "{status}");
-
+    let Attached {
+        dir,
+        out_dir,
+        reader,
+        run,
+    } = reader_attached_to_a_run("python-killed");
+    kill9(reader);
     let stderr = finish_run(run);
     assert!(!stderr.contains("still attached"), "{stderr}");
     let s = summary(&out_dir);
@@ -352,10 +372,12 @@ fn reader_killed_mid_run_leaves_nothing_behind() {
 
 #[test]
 fn reader_attached_past_the_run_is_named_and_ptbc_clean_removes_what_it_counts() {
-    let python = python();
-    let dir = tempdir("python-stopped");
-    let out_dir = dir.join("run");
-    let (reader, run) = reader_attached_to_a_run(&python, &out_dir);
+    let Attached {
+        dir,
+        out_dir,
+        reader,
+        run,
+    } = reader_attached_to_a_run("python-stopped");
     // Stopped, the reader keeps its node alive past the run's end: the run may not remove the
     // files then, and says so.
     let pid = reader.pid();
@@ -384,9 +406,7 @@ fn reader_attached_past_the_run_is_named_and_ptbc_clean_removes_what_it_counts()
     );
 
     // Then it dies without cleaning up.
-    signal(pid, libc::SIGKILL);
-    let (status, _, _) = reader.finish();
-    assert_eq!(status.signal(), Some(libc::SIGKILL), "{status}");
+    kill9(reader);
     let grace = Duration::from_secs_f64(CLEAN_GRACE.parse().expect("grace"));
     std::thread::sleep(
         (ended + grace + Duration::from_millis(200)).saturating_duration_since(Instant::now()),
