@@ -4,6 +4,7 @@
 
 pub mod net;
 
+pub mod python;
 use ptbc_numerics::scenario::SplitMix64;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
