@@ -6,6 +6,7 @@
 //! `tools/requirements.txt` on first use: see `ptbc_tests::python`).
 
 use ptbc_tests::*;
+use rustix::process::{Pid, Signal, kill_process};
 use std::io::{BufRead, BufReader, Read};
 use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
@@ -164,15 +165,9 @@ fn finish_run(run: JoinHandle<Output>) -> String {
     stderr
 }
 
-fn signal(pid: i32, sig: i32) {
-    // SAFETY: kill(2) on our own child, which has not been waited for yet.
-    let rc = unsafe { libc::kill(pid, sig) };
-    assert_eq!(
-        rc,
-        0,
-        "kill({pid}, {sig}): {}",
-        std::io::Error::last_os_error()
-    );
+fn signal(pid: i32, sig: Signal) {
+    let target = Pid::from_raw(pid).unwrap_or_else(|| panic!("pid {pid} is not a process"));
+    kill_process(target, sig).unwrap_or_else(|e| panic!("kill({pid}, {sig:?}): {e}"));
 }
 
 /// `key=value` fields of a line printed by live_metrics.py.
@@ -306,9 +301,9 @@ fn reader_attached_to_a_run(name: &str) -> Attached {
 
 /// SIGKILL: the reader's node, ports and connections stay registered as a dead node.
 fn kill9(reader: Reader) {
-    signal(reader.pid(), libc::SIGKILL);
+    signal(reader.pid(), Signal::KILL);
     let (status, _, _) = reader.finish();
-    assert_eq!(status.signal(), Some(libc::SIGKILL), "{status}");
+    assert_eq!(status.signal(), Some(Signal::KILL.as_raw()), "{status}");
 }
 
 fn run_id(out_dir: &Path) -> String {
@@ -381,7 +376,7 @@ fn reader_attached_past_the_run_is_named_and_ptbc_clean_removes_what_it_counts()
     // Stopped, the reader keeps its node alive past the run's end: the run may not remove the
     // files then, and says so.
     let pid = reader.pid();
-    signal(pid, libc::SIGSTOP);
+    signal(pid, Signal::STOP);
     let stderr = finish_run(run);
     let ended = Instant::now();
     let id = run_id(&out_dir);
