@@ -17,7 +17,7 @@ use ptbc_runtime::ipc::{
     PeerState, RunId, SleepBoard, SpinAdapt, TelemetryPublisher, WaitError, WaitStrategy,
     WakeListener, Waker, XhatPublisher, XhatSubscriber,
 };
-use ptbc_runtime::signals;
+use ptbc_runtime::{procfs, signals};
 use std::collections::VecDeque;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -221,7 +221,7 @@ fn join(args: &Args, run: RunId, strategy: WaitStrategy) -> Result<Outcome, Agen
     }
     if watch.pid.is_none() {
         watch.pid =
-            proc_stat(boot.coordinator_pid).map(|(_, started)| (boot.coordinator_pid, started));
+            procfs::stat(boot.coordinator_pid).map(|s| (boot.coordinator_pid, s.start_time));
     }
     let outcome = Network::connect(&node, run, boot, strategy, watch)?.run();
     drop(lease);
@@ -239,7 +239,7 @@ struct CoordinatorWatch {
 
 impl CoordinatorWatch {
     fn new(run: RunId, pid: Option<u32>) -> Self {
-        let pid = pid.and_then(|p| proc_stat(p).map(|(_, started)| (p, started)));
+        let pid = pid.and_then(|p| procfs::stat(p).map(|s| (p, s.start_time)));
         Self {
             run,
             seen: pid.is_some(),
@@ -250,8 +250,8 @@ impl CoordinatorWatch {
     /// `Err(why)` when the coordinator has died or left.
     fn check(&mut self) -> Result<(), String> {
         if let Some((pid, started)) = self.pid {
-            return match proc_stat(pid) {
-                Some((state, s)) if s == started && state != 'Z' && state != 'X' => Ok(()),
+            return match procfs::stat(pid) {
+                Some(s) if s.start_time == started && !s.has_ended() => Ok(()),
                 _ => Err(format!("its process (pid {pid}) has ended")),
             };
         }
@@ -271,7 +271,7 @@ impl CoordinatorWatch {
             self.pid = alive
                 .pid
                 .and_then(|p| u32::try_from(p).ok())
-                .and_then(|p| proc_stat(p).map(|(_, s)| (p, s)));
+                .and_then(|p| procfs::stat(p).map(|s| (p, s.start_time)));
             return Ok(());
         }
         match mine.first().map(|n| n.state) {
@@ -547,15 +547,6 @@ struct Waiting {
     slot: usize,
     adapt: SpinAdapt,
     coordinator: CoordinatorWatch,
-}
-
-/// (state, start time) of a process from /proc/<pid>/stat.
-fn proc_stat(pid: u32) -> Option<(char, u64)> {
-    let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    let (_, rest) = text.rsplit_once(')')?;
-    let mut f = rest.split_whitespace();
-    let state = f.next()?.chars().next()?;
-    Some((state, f.nth(18)?.parse().ok()?))
 }
 
 impl Waiting {

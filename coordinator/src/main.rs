@@ -22,7 +22,7 @@ use ptbc_runtime::ipc::{
     MetricsPublisher, MetricsSample, PeerState, PortCounts, RunId, SleepBoard, SpinAdapt,
     TelemetrySubscriber, Topology, WaitError, WaitStrategy, WakeListener, Waker,
 };
-use ptbc_runtime::signals;
+use ptbc_runtime::{procfs, signals};
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -382,16 +382,6 @@ fn agent_label(agent: u32, n: usize, pid: u32) -> String {
     } else {
         format!("process {pid} (claiming agent id {agent}, not of this run)")
     }
-}
-
-/// Process state letter from /proc (R, S, D, T stopped, t traced, Z zombie, ...).
-fn process_state(pid: u32) -> Option<char> {
-    if pid == 0 {
-        return None;
-    }
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    // The command name is in parentheses and may contain spaces: the state follows the last ')'.
-    stat.rsplit_once(')')?.1.trim_start().chars().next()
 }
 
 fn stall_timeout_ms(args: &Args) -> u64 {
@@ -832,7 +822,7 @@ impl Session<'_> {
         }
         if quiet > progress_timeout {
             let stopped: Vec<String> = (0..self.pids.len())
-                .filter(|&i| matches!(process_state(self.pids[i]), Some('T' | 't')))
+                .filter(|&i| procfs::stat(self.pids[i]).is_some_and(|s| s.is_stopped()))
                 .map(|i| format!("agent {} (pid {})", i + 1, self.pids[i]))
                 .collect();
             if !stopped.is_empty() {

@@ -138,13 +138,10 @@ impl Drop for Hogs {
 
 /// utime + stime of a process, in seconds.
 fn process_cpu_s(pid: u32) -> Option<f64> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    let mut f = stat.rsplit_once(')')?.1.split_whitespace();
-    let utime: f64 = f.nth(11)?.parse().ok()?;
-    let stime: f64 = f.next()?.parse().ok()?;
+    let stat = ptbc_runtime::procfs::stat(pid)?;
     // SAFETY: sysconf has no preconditions.
     let tick = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
-    Some((utime + stime) / tick)
+    Some((stat.utime + stat.stime) as f64 / tick)
 }
 
 /// Pids of the processes of run `run` (coordinator and agents), with the agent number (0 for

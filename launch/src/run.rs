@@ -5,8 +5,8 @@ use crate::cli::{BadInput, NetArgs, prepare_out_dir};
 use crate::report;
 use anyhow::{Context, Result, anyhow};
 use ptbc_numerics::{Clock, Summary};
-use ptbc_runtime::bootstrap;
 use ptbc_runtime::ipc::{self, RunId};
+use ptbc_runtime::{bootstrap, procfs};
 use std::io::IsTerminal;
 use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
@@ -351,7 +351,7 @@ impl Watchdog {
             return;
         };
         let quiet = self.last_heard.elapsed();
-        if process_state(pid) == Some('T') && quiet > self.progress_timeout {
+        if procfs::state(pid) == Some('T') && quiet > self.progress_timeout {
             self.verdict = Some(format!(
                 "the coordinator (pid {pid}) is stopped (SIGSTOP) and said nothing for {:.1} s",
                 quiet.as_secs_f64()
@@ -416,13 +416,6 @@ impl AgentsEnded {
     }
 }
 
-/// Process state letter from /proc (R, S, D, T, t, Z, ...).
-fn process_state(pid: u32) -> Option<char> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    // The command name is in parentheses and may contain spaces: the state follows the last ')'.
-    stat.rsplit_once(')')?.1.trim_start().chars().next()
-}
-
 /// Agents stop on the coordinator's final or abort entry, or notice its death themselves; a
 /// stopped (SIGSTOP) agent never can, so it is killed at once instead of after the grace.
 async fn wait_for_agents(l: &mut Launched) -> AgentsEnded {
@@ -436,7 +429,7 @@ async fn wait_for_agents(l: &mut Launched) -> AgentsEnded {
     };
     for (i, a) in l.agents.iter_mut().enumerate() {
         if let Some(pid) = a.id()
-            && matches!(process_state(pid), Some('T' | 't'))
+            && procfs::stat(pid).is_some_and(|s| s.is_stopped())
         {
             // SAFETY: plain syscall on our own child.
             unsafe { libc::kill(pid as i32, libc::SIGKILL) };

@@ -5,4 +5,5 @@
 
 pub mod bootstrap;
 pub mod ipc;
+pub mod procfs;
 pub mod signals;

@@ -70,15 +70,8 @@ struct Proc {
 
 /// (state, ppid, start time) from /proc/<pid>/stat.
 fn stat(pid: i32) -> Option<(char, i32, u64)> {
-    let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    // The command name is in parentheses and may contain anything: fields follow the last ')'.
-    let (_, rest) = text.rsplit_once(')')?;
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    Some((
-        f.first()?.chars().next()?,
-        f.get(1)?.parse().ok()?,
-        f.get(19)?.parse().ok()?,
-    ))
+    let s = ptbc_runtime::procfs::stat(u32::try_from(pid).ok()?)?;
+    Some((s.state, s.ppid, s.start_time))
 }
 
 fn cmdline(pid: i32) -> Vec<String> {
