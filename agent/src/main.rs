@@ -17,6 +17,7 @@ use ptbc_runtime::ipc::{
     PeerState, RunId, SleepBoard, SpinAdapt, TelemetryPublisher, WaitError, WaitStrategy,
     WakeListener, Waker, XhatPublisher, XhatSubscriber,
 };
+use ptbc_runtime::wait_args::WaitArgs;
 use ptbc_runtime::{procfs, signals};
 use std::collections::VecDeque;
 use std::process::ExitCode;
@@ -40,12 +41,8 @@ struct Args {
     /// Number of agents in the run.
     #[arg(long)]
     agents: u32,
-    /// How to wait for neighbours and the clock: block, spin-block or yield.
-    #[arg(long, default_value = "spin-block")]
-    wait: String,
-    /// Spin budget of spin-block, in microseconds.
-    #[arg(long, default_value_t = 200)]
-    spin_us: u64,
+    #[command(flatten)]
+    wait: WaitArgs,
     /// How long to wait for the coordinator to answer the config request, in seconds.
     #[arg(long, default_value_t = 30.0)]
     connect_timeout: f64,
@@ -124,8 +121,7 @@ fn run(args: &Args) -> Result<Outcome, AgentError> {
             args.agent, args.agents, args.agents
         )));
     }
-    let strategy =
-        bootstrap::wait_strategy(&args.wait, args.spin_us).map_err(AgentError::BadArgs)?;
+    let strategy = args.wait.strategy();
     if !(args.connect_timeout.is_finite() && args.connect_timeout > 0.0) {
         return Err(AgentError::BadArgs(
             "--connect-timeout must be a positive number of seconds".into(),

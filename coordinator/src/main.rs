@@ -22,6 +22,7 @@ use ptbc_runtime::ipc::{
     MetricsPublisher, MetricsSample, PeerState, PortCounts, RunId, SleepBoard, SpinAdapt,
     TelemetrySubscriber, Topology, WaitError, WaitStrategy, WakeListener, Waker,
 };
+use ptbc_runtime::wait_args::WaitArgs;
 use ptbc_runtime::{procfs, signals};
 use std::io::Write;
 use std::path::PathBuf;
@@ -51,10 +52,8 @@ struct Args {
     no_disturbance: bool,
     #[arg(long)]
     out: PathBuf,
-    #[arg(long, default_value = "spin-block")]
-    wait: String,
-    #[arg(long, default_value_t = 200)]
-    spin_us: u64,
+    #[command(flatten)]
+    wait: WaitArgs,
     /// Grid points the clock runs ahead of the slowest agent.
     #[arg(long, default_value_t = bootstrap::DEFAULT_WINDOW)]
     window: u32,
@@ -142,7 +141,7 @@ fn say(line: &str) {
 fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let launched = Instant::now();
     let run: RunId = args.run_id.parse().map_err(|e| anyhow!("--run-id: {e}"))?;
-    let strategy = bootstrap::wait_strategy(&args.wait, args.spin_us).map_err(|e| anyhow!(e))?;
+    let strategy = args.wait.strategy();
     let scenario =
         bootstrap::load_scenario(args.scenario.as_deref(), args.no_disturbance, &args.disturb)?;
     if scenario.n_agents() != args.agents as usize {

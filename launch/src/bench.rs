@@ -7,6 +7,7 @@ use anyhow::{Context, Result, anyhow};
 use ptbc_numerics::scenario::{EdgeSpec, NetworkSection, PAPER_EXAMPLE, ScenarioFile};
 use ptbc_numerics::simulate::{run_grid, simulate};
 use ptbc_numerics::{Clock, Scenario, StepKind};
+use ptbc_runtime::wait_args::WaitKind;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode, Stdio};
@@ -47,8 +48,8 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 3)]
     pub repeat: usize,
     /// Wait strategies for the network runs (comma separated: block, spin-block, yield).
-    #[arg(long, default_value = "spin-block", value_delimiter = ',')]
-    pub wait: Vec<String>,
+    #[arg(long, value_enum, default_value = "spin-block", value_delimiter = ',')]
+    pub wait: Vec<WaitKind>,
     /// Simulated end time of the network runs for N > 10 (N = 10 runs the paper example to t = 10).
     #[arg(long, default_value_t = 10.0)]
     pub t_end: f64,
@@ -297,7 +298,7 @@ fn children_cpu_s() -> f64 {
 }
 
 /// `ptbc run` for N agents: the paper example for N = 10, else the degree-3 graph to `t_end`.
-fn run_command(n: usize, wait: &str, t_end: f64, out: &Path, dir: &Path) -> Result<Command> {
+fn run_command(n: usize, wait: WaitKind, t_end: f64, out: &Path, dir: &Path) -> Result<Command> {
     let exe = std::env::current_exe()?;
     let mut cmd = Command::new(&exe);
     cmd.arg("run");
@@ -312,7 +313,7 @@ fn run_command(n: usize, wait: &str, t_end: f64, out: &Path, dir: &Path) -> Resu
         .arg("--quiet")
         .arg("--no-plots")
         .arg("--wait")
-        .arg(wait)
+        .arg(wait.name())
         .stdin(Stdio::null())
         .stdout(Stdio::null());
     Ok(cmd)
@@ -320,7 +321,7 @@ fn run_command(n: usize, wait: &str, t_end: f64, out: &Path, dir: &Path) -> Resu
 
 /// Stops agent 1 for [`IDLE_STOP`] once the run is going and measures the CPU the others use
 /// meanwhile: after the spin budget everyone should block.
-fn idle(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<IdleFigure> {
+fn idle(n: usize, wait: WaitKind, t_end: f64, out: &Path) -> Result<IdleFigure> {
     const IDLE_STOP: Duration = Duration::from_secs(2);
     // Blocking takes at most the spin budget, but the first wait after the stop may still be
     // in its polling phase: measure after a short settling time.
@@ -370,7 +371,7 @@ fn idle(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<IdleFigure> {
         unsafe { libc::kill(victim as i32, libc::SIGCONT) };
         Ok(IdleFigure {
             agents: n,
-            wait: wait.to_string(),
+            wait: wait.name().to_string(),
             cores_used_while_waiting: used / stopped_s,
             stopped_s,
         })
@@ -385,7 +386,7 @@ fn idle(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<IdleFigure> {
     Ok(figure)
 }
 
-fn network(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<NetFigure> {
+fn network(n: usize, wait: WaitKind, t_end: f64, out: &Path) -> Result<NetFigure> {
     let dir = out.join(format!("run-{n}-{wait}"));
     let mut cmd = run_command(n, wait, t_end, out, &dir)?;
     let cpu0 = children_cpu_s();
@@ -404,7 +405,7 @@ fn network(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<NetFigure> {
     let steps = s["steps"].as_u64().unwrap_or(0);
     Ok(NetFigure {
         agents: n,
-        wait: wait.to_string(),
+        wait: wait.name().to_string(),
         wall_s,
         startup_s: e["startup_s"].as_f64().unwrap_or(f64::NAN),
         run_phase_s,
@@ -448,7 +449,7 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
     for &n in &args.agents.0 {
         for wait in &args.wait {
             let runs: Vec<NetFigure> = (0..args.repeat)
-                .map(|_| network(n, wait, args.t_end, &args.out))
+                .map(|_| network(n, *wait, args.t_end, &args.out))
                 .collect::<Result<_>>()?;
             let mut runs = runs;
             runs.sort_by(|a, b| a.rounds_per_s.total_cmp(&b.rounds_per_s));
@@ -473,7 +474,7 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
     if args.idle {
         for &n in &args.agents.0 {
             for wait in &args.wait {
-                let f = idle(n, wait, args.t_end, &args.out)?;
+                let f = idle(n, *wait, args.t_end, &args.out)?;
                 if !args.json {
                     println!(
                         "idle: N = {:>4} {:>10}: agent 1 stopped for {:.1} s, the others used {:.3} cores",

@@ -98,12 +98,8 @@ pub struct RunArgs {
 pub struct NetArgs {
     #[command(flatten)]
     pub run: RunArgs,
-    /// How processes wait for data: block, spin-block (poll briefly, then block) or yield.
-    #[arg(long, default_value = "spin-block")]
-    pub wait: String,
-    /// Spin budget of spin-block, in microseconds.
-    #[arg(long, default_value_t = 200)]
-    pub spin_us: u64,
+    #[command(flatten)]
+    pub wait: ptbc_runtime::wait_args::WaitArgs,
     /// Grid points the clock may run ahead of the slowest agent.
     #[arg(long, default_value_t = ptbc_runtime::bootstrap::DEFAULT_WINDOW)]
     pub window: u32,

@@ -46,10 +46,7 @@ struct Launched {
 }
 
 fn common_args(cmd: &mut Command, net: &NetArgs) {
-    cmd.arg("--wait")
-        .arg(&net.wait)
-        .arg("--spin-us")
-        .arg(net.spin_us.to_string());
+    cmd.args(net.wait.to_args());
 }
 
 pub fn run(net: NetArgs, quiet: bool) -> Result<ExitCode> {
@@ -91,7 +88,6 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
     bootstrap::check_network_limits(file.network.agents).map_err(BadInput)?;
     let scenario = bootstrap::validate_scenario(file, origin)?;
     let clock = Clock::new(&scenario).map_err(|e| BadInput(e.to_string()))?;
-    bootstrap::wait_strategy(&net.wait, net.spin_us).map_err(BadInput)?;
     bootstrap::topology(&scenario, net.window).map_err(|e| BadInput(e.to_string()))?;
     let out = prepare_out_dir(args.out.as_deref(), &scenario)?;
     let coordinator_exe = sibling("ptbc-coordinator")?;

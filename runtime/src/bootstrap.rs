@@ -1,8 +1,8 @@
 //! What the coordinator and the agent processes agree on beyond the wire types of [`crate::ipc`]:
 //! the bootstrap an agent receives, clock-entry conversion, the abort codes that name a failing
-//! quantity, the wait-strategy names of the command line, and default timeouts.
+//! quantity, and default timeouts.
 
-use crate::ipc::{self, Topology, WaitStrategy};
+use crate::ipc::{self, Topology};
 use ptbc_numerics::agent::{AgentConfig, StepError};
 use ptbc_numerics::clock::{ClockEntry, StepKind};
 use ptbc_numerics::scenario::{
@@ -287,20 +287,6 @@ pub fn eprint_line(line: &str) {
     buf.push_str(line);
     buf.push('\n');
     let _ = std::io::stderr().lock().write_all(buf.as_bytes());
-}
-
-/// `block`, `spin-block`, `yield` with a spin budget in microseconds.
-pub fn wait_strategy(name: &str, spin_us: u64) -> Result<WaitStrategy, String> {
-    match name {
-        "block" => Ok(WaitStrategy::Block),
-        "spin-block" => Ok(WaitStrategy::SpinThenBlock {
-            spin: Duration::from_micros(spin_us),
-        }),
-        "yield" => Ok(WaitStrategy::Yield),
-        other => Err(format!(
-            "unknown wait strategy `{other}`: use block, spin-block or yield"
-        )),
-    }
 }
 
 /// Logging of every ptbc binary: `tracing` to stderr, `RUST_LOG` if set, else `default` (e.g.

@@ -7,3 +7,4 @@ pub mod bootstrap;
 pub mod ipc;
 pub mod procfs;
 pub mod signals;
+pub mod wait_args;
