@@ -1,0 +1,32 @@
+//! The command line of `ptbc-agent`.
+
+use clap::Parser;
+use ptbc_runtime::wait_args::WaitArgs;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "ptbc-agent",
+    version,
+    about = "One agent process of a ptbc network (started by `ptbc run`; can be started by hand to join a run)",
+    after_help = "Example:\n  ptbc-agent --run-id 0123456789abcdef --agent 3 --agents 10"
+)]
+pub struct Args {
+    /// The run to join (16 hex digits, printed by `ptbc run` and the coordinator).
+    #[arg(long)]
+    pub run_id: String,
+    /// This agent's number, 1-based as in the scenario.
+    #[arg(long)]
+    pub agent: u32,
+    /// Number of agents in the run.
+    #[arg(long)]
+    pub agents: u32,
+    #[command(flatten)]
+    pub wait: WaitArgs,
+    /// How long to wait for the coordinator to answer the config request, in seconds.
+    #[arg(long, default_value_t = 30.0)]
+    pub connect_timeout: f64,
+    /// The coordinator's pid, if known (`ptbc run` passes it): its liveness is then checked in
+    /// /proc during the handshake instead of by listing the run's iceoryx2 nodes.
+    #[arg(long)]
+    pub coordinator_pid: Option<u32>,
+}

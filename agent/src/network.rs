@@ -1,0 +1,246 @@
+//! The agent's side of the run's services: its ports (the clock, its neighbours' estimates,
+//! its own estimate and telemetry, control, the wakers of its readers and of the coordinator),
+//! publishing x̂ and telemetry with the wake-ups they need, and receiving the clock and the
+//! neighbours' x̂.
+
+use crate::error::AgentError;
+use crate::wait::Waiting;
+use anyhow::{Context, anyhow};
+use ptbc_numerics::clock::ClockEntry;
+use ptbc_runtime::bootstrap::{self, AgentBootstrap};
+use ptbc_runtime::ipc::{
+    self, ClockSubscriber, ControlKind, ControlPublisher, Counter, Doorbell, RunId, SleepBoard,
+    TelemetryPublisher, WakeListener, Waker, XhatPublisher, XhatSubscriber,
+};
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+/// Every port agent i holds while running.
+pub struct Network<'n> {
+    _node: &'n ipc::Node,
+    id: u32,
+    /// Components of x̂ (one neighbour's estimate).
+    n: usize,
+    clock: ClockSubscriber,
+    /// Clock entries received but not yet stepped; `None` marks an abort.
+    pending: VecDeque<Option<ClockEntry>>,
+    neighbours: Vec<XhatSubscriber>,
+    xhat: XhatPublisher,
+    /// Wakers of the agents that read this agent's estimate, with their sleep-board slots.
+    readers: Vec<(Waker, usize)>,
+    board: Option<Arc<SleepBoard>>,
+    /// The coordinator's slot on the sleep board (N).
+    coordinator_slot: usize,
+    telemetry: TelemetryPublisher,
+    coordinator: Waker,
+    control: ControlPublisher,
+    /// Which neighbours' estimates of the current stage are in (kept to spare an allocation
+    /// per stage).
+    have: Vec<bool>,
+}
+
+/// What [`Network::connect`] hands the waits.
+pub struct Connected<'n> {
+    pub network: Network<'n>,
+    pub listener: WakeListener,
+    pub board: Option<Arc<SleepBoard>>,
+    /// Slots on the sleep board: N agents and the coordinator.
+    pub slots: usize,
+}
+
+impl<'n> Network<'n> {
+    /// Creates every port (subscribers first: every reader must exist before the first sample
+    /// is sent, since nothing relies on history), then reports ready to the coordinator.
+    pub fn connect(
+        node: &'n ipc::Node,
+        run: RunId,
+        boot: &AgentBootstrap,
+        telemetry_len: usize,
+    ) -> Result<Connected<'n>, AgentError> {
+        let cfg = &boot.config;
+        let topo = &boot.topology;
+        let id = cfg.id as u32;
+        let n = cfg.n;
+        let mut clock = ClockSubscriber::create(node, topo).context("clock subscriber")?;
+        let mut neighbours = cfg
+            .neighbours
+            .iter()
+            .map(|nb| XhatSubscriber::create(node, topo, nb.agent as u32, n))
+            .collect::<Result<Vec<_>, _>>()
+            .context("neighbour estimate subscribers")?;
+        let listener = WakeListener::for_agent(node, topo, id).context("wake listener")?;
+        let mut xhat = XhatPublisher::create(node, topo, id, n).context("estimate publisher")?;
+        let readers = topo
+            .readers_of(id)
+            .into_iter()
+            .map(|j| Waker::to_agent(node, topo, j).map(|w| (w, j as usize)))
+            .collect::<Result<Vec<_>, _>>()
+            .context("neighbour wakers")?;
+        let slots = topo.n_agents() as usize + 1;
+        // Without the board every publish notifies its readers: slower, never wrong.
+        let board = match SleepBoard::open(run, slots) {
+            Ok(b) => Some(Arc::new(b)),
+            Err(e) => {
+                tracing::warn!("no sleep board, notifying on every publish: {e}");
+                None
+            }
+        };
+        let mut telemetry = TelemetryPublisher::create(node, topo, id, telemetry_len)
+            .context("telemetry publisher")?;
+        if let Some(board) = &board {
+            let bell = |slot: usize, which| {
+                Doorbell::new(board.clone(), slot, which)
+                    .ok_or_else(|| anyhow!("sleep board has no slot {slot}"))
+            };
+            xhat.set_doorbell(bell(id as usize, Counter::Stream)?);
+            telemetry.set_doorbell(bell(id as usize, Counter::Telemetry)?);
+            clock.set_doorbell(bell(slots - 1, Counter::Stream)?);
+            for sub in &mut neighbours {
+                sub.set_doorbell(bell(sub.agent() as usize, Counter::Stream)?);
+            }
+        }
+        let coordinator = Waker::to_coordinator(node, topo).context("coordinator waker")?;
+        let mut control = ControlPublisher::create(node, topo, id).context("control publisher")?;
+        control
+            .send(ControlKind::Ready, 0, 0)
+            .context("reporting ready")?;
+        coordinator.wake().context("waking the coordinator")?;
+        tracing::debug!(agent = id + 1, neighbours = cfg.neighbours.len(), "ready");
+        let network = Self {
+            _node: node,
+            id,
+            n,
+            clock,
+            pending: VecDeque::new(),
+            neighbours,
+            xhat,
+            readers,
+            board: board.clone(),
+            coordinator_slot: slots - 1,
+            telemetry,
+            coordinator,
+            control,
+            have: Vec::new(),
+        };
+        Ok(Connected {
+            network,
+            listener,
+            board,
+            slots,
+        })
+    }
+
+    /// Only a reader about to block needs a kernel wake-up (see ipc::SleepBoard).
+    fn needs_wake(&self, slot: usize) -> bool {
+        match self.board.as_ref().and_then(|b| b.flag(slot)) {
+            Some(flag) => ipc::is_sleeping(flag),
+            None => true,
+        }
+    }
+
+    /// Publishes this agent's estimate of (step, stage) and wakes the readers that block.
+    pub fn publish_xhat(&mut self, step: u64, stage: u32, xhat: &[f64]) -> Result<(), AgentError> {
+        self.xhat
+            .publish(step, stage, xhat)
+            .context("publishing the stage estimate")?;
+        for (w, slot) in &self.readers {
+            if self.needs_wake(*slot) {
+                w.wake().context("waking a neighbour")?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Publishes the telemetry of grid point `step` and wakes the coordinator if it blocks.
+    pub fn publish_telemetry(&mut self, step: u64, telemetry: &[f64]) -> Result<(), AgentError> {
+        self.telemetry
+            .publish(step, 0, telemetry)
+            .context("publishing telemetry")?;
+        if self.needs_wake(self.coordinator_slot) {
+            self.coordinator.wake().context("waking the coordinator")?;
+        }
+        Ok(())
+    }
+
+    /// Best effort: tells the coordinator this agent gives up at `step`, and why (`code`).
+    pub fn report_abort(&mut self, step: u64, code: u32) {
+        let _ = self.control.send(ControlKind::Abort, step, code);
+        let _ = self.coordinator.wake();
+    }
+
+    /// Moves newly published clock entries into `pending`; `None` marks an abort.
+    fn drain_clock(
+        clock: &mut ClockSubscriber,
+        pending: &mut VecDeque<Option<ClockEntry>>,
+    ) -> Result<(), AgentError> {
+        while let Some(w) = clock.try_next().context("reading the clock")? {
+            let entry = bootstrap::from_wire(&w)
+                .map_err(|k| anyhow!("the clock sent an entry of unknown kind {k}"))?;
+            pending.push_back(entry);
+        }
+        Ok(())
+    }
+
+    /// The next clock entry; `None` when the coordinator aborts the run.
+    pub fn next_clock_entry(
+        &mut self,
+        waiting: &mut Waiting,
+    ) -> Result<Option<ClockEntry>, AgentError> {
+        let clock = &mut self.clock;
+        let pending = &mut self.pending;
+        waiting.wait(|| {
+            Self::drain_clock(clock, pending)?;
+            Ok(pending.pop_front())
+        })
+    }
+
+    /// Reads every neighbour's estimate of (step, stage) into `buf` (neighbour order, n values
+    /// each); false on abort.
+    pub fn gather(
+        &mut self,
+        waiting: &mut Waiting,
+        step: u64,
+        stage: u32,
+        buf: &mut [f64],
+    ) -> Result<bool, AgentError> {
+        let n = self.n;
+        let have = &mut self.have;
+        have.clear();
+        have.resize(self.neighbours.len(), false);
+        let subs = &mut self.neighbours;
+        let clock = &mut self.clock;
+        let pending = &mut self.pending;
+        let id = self.id;
+        waiting.wait(|| {
+            for (slot, sub) in subs.iter_mut().enumerate() {
+                if have[slot] {
+                    continue;
+                }
+                if let Some(h) = sub
+                    .try_next_into(&mut buf[slot * n..(slot + 1) * n])
+                    .context("reading a neighbour's estimate")?
+                {
+                    if h.step != step || h.stage != stage {
+                        return Err(anyhow!(
+                            "agent {}: expected step {step} stage {stage} from agent {}, got step {} stage {}",
+                            id + 1,
+                            sub.agent() + 1,
+                            h.step,
+                            h.stage
+                        )
+                        .into());
+                    }
+                    have[slot] = true;
+                }
+            }
+            if have.iter().all(|&h| h) {
+                return Ok(Some(true));
+            }
+            Self::drain_clock(clock, pending)?;
+            if pending.iter().any(Option::is_none) {
+                return Ok(Some(false));
+            }
+            Ok(None)
+        })
+    }
+}
