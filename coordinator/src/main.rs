@@ -158,10 +158,10 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
     ipc::ensure_fd_limit(need)?;
     let node = ipc::create_node(run, ipc::COORDINATOR_NODE)?;
     let stall = stall_timeout_ms(args);
-    let mut max_reply = 0;
-    for i in 0..scenario.n_agents() {
-        max_reply = max_reply.max(ipc::encoded_len(&bootstrap(&scenario, &topo, i, stall))?);
-    }
+    let replies = (0..scenario.n_agents())
+        .map(|i| ipc::encode_config(i as u32, &bootstrap(&scenario, &topo, i, stall)))
+        .collect::<Result<Vec<_>, _>>()?;
+    let max_reply = replies.iter().map(Vec::len).max().unwrap_or(0);
     let ports = Ports::create(&node, run, &topo, &scenario, max_reply)
         .context("creating the coordinator's services")?;
     let writer = ResultWriter::create(&args.out, &scenario, &clock)?;
@@ -181,6 +181,7 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
         ports,
         writer: Some(writer),
         pids: vec![0; scenario.n_agents()],
+        replies,
         done: 0,
         last_report: Instant::now(),
     };
@@ -313,6 +314,8 @@ struct Session<'a> {
     ports: Ports,
     writer: Option<ResultWriter>,
     pids: Vec<u32>,
+    /// Each agent's encoded bootstrap, the answer to its hello.
+    replies: Vec<Vec<u8>>,
     /// Grid points written.
     done: usize,
     /// Last progress line to the launcher (and flush of the result files).
@@ -414,16 +417,12 @@ impl Session<'_> {
     /// later hello (the id is taken, out of range, or of another run) with a reason the
     /// hand-started agent prints.
     fn answer_hellos(&mut self) -> Result<Vec<ipc::Admitted>, ipc::HandshakeError> {
-        let scenario = self.scenario;
-        let topo = self.topo;
-        let stall_timeout_ms = stall_timeout_ms(self.args);
+        let replies = &self.replies;
         self.ports.server.poll(|hello| {
-            Ok(bootstrap(
-                scenario,
-                topo,
-                hello.agent as usize,
-                stall_timeout_ms,
-            ))
+            replies
+                .get(hello.agent as usize)
+                .map(Vec::as_slice)
+                .ok_or_else(|| format!("agent id {} is not of this run", hello.agent))
         })
     }
 

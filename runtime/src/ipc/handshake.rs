@@ -1,5 +1,5 @@
-//! Start-up handshake: the `config` request-response service and the wait for all agents'
-//! `Ready` on `control`.
+//! Start-up handshake: the `config` request-response service. (The wait for every agent's
+//! `Ready` on `control` is the coordinator's, which checks liveness and signals meanwhile.)
 //!
 //! An agent sends [`Hello`] on `config`; the coordinator checks run id and agent id and answers
 //! with a `[u8]` slice — the bincode (2.x, standard config, serde) of whatever config value the
@@ -17,12 +17,10 @@ use iceoryx2::prelude::{AllocationStrategy, ServiceName, ipc};
 use serde::Serialize;
 use serde::de::DeserializeOwned;
 
-use super::messages::{ConfigReplyHeader, ControlKind, Hello};
+use super::messages::{ConfigReplyHeader, Hello};
 use super::run::{Node, RunId};
-use super::streams::{ControlSubscriber, StreamError, service_names};
+use super::streams::service_names;
 use super::topology::{LATE_CONFIG_CLIENTS, config_limits};
-use super::wait::{WaitError, WaitStrategy};
-use super::wake::{WakeError, WakeListener};
 
 type BoxedError = Box<dyn std::error::Error + Send + Sync + 'static>;
 
@@ -94,7 +92,7 @@ pub enum HandshakeError {
     },
     #[error(
         "agent {agent}: the encoded config has {len} bytes, more than the {capacity} the config \
-         server was created for (pass the largest config's `encoded_len` to ConfigServer::create)"
+         server was created for (pass the longest `encode_config` to ConfigServer::create)"
     )]
     ReplyTooLarge {
         agent: u32,
@@ -126,16 +124,6 @@ pub enum HandshakeError {
     ConfigServiceFull { agent: u32, late: usize },
     #[error("agent {agent}: gave up waiting for the config: {reason}")]
     GaveUp { agent: u32, reason: String },
-    #[error("agents {missing:?} not ready after {waited:?}")]
-    ReadyTimeout { missing: Vec<u32>, waited: Duration },
-    #[error("agent {agent} (pid {pid}) aborted during start-up with code {code}")]
-    AgentAborted { agent: u32, pid: u32, code: u32 },
-    #[error("stop requested by pid {pid} during start-up")]
-    StopRequested { pid: u32 },
-    #[error(transparent)]
-    Stream(#[from] StreamError),
-    #[error(transparent)]
-    Wake(#[from] WakeError),
 }
 
 fn config_service() -> Result<ServiceName, HandshakeError> {
@@ -178,14 +166,12 @@ fn bincode_config() -> bincode::config::Configuration {
     bincode::config::standard()
 }
 
-/// Bytes of `config` on the wire: the server's reply capacity must cover the largest one.
-pub fn encoded_len<T: Serialize>(config: &T) -> Result<usize, HandshakeError> {
+/// The bytes of agent `agent`'s `config` on the wire, as [`ConfigServer::poll`] sends them:
+/// encode every config once, size the server for the longest ([`ConfigServer::create`]) and
+/// answer with the same bytes.
+pub fn encode_config<T: Serialize>(agent: u32, config: &T) -> Result<Vec<u8>, HandshakeError> {
     bincode::serde::encode_to_vec(config, bincode_config())
-        .map(|b| b.len())
-        .map_err(|source| HandshakeError::Encode {
-            agent: u32::MAX,
-            source,
-        })
+        .map_err(|source| HandshakeError::Encode { agent, source })
 }
 
 /// Room for a rejection's reason (they are one sentence).
@@ -232,9 +218,9 @@ pub struct ConfigServer {
 
 impl ConfigServer {
     /// `extra` reserves client slots for outside tools; agents must pass the same value to
-    /// [`request_config`] (use [`crate::ipc::Topology::extra_readers`]).
+    /// [`request_config_checked`] (use [`crate::ipc::Topology::extra_readers`]).
     ///
-    /// `max_reply_len` is the largest config's [`encoded_len`]. The reply segment is static (one
+    /// `max_reply_len` is the length of the largest [`encode_config`]. The reply segment is static (one
     /// segment of exactly that size): with a growing segment iceoryx2 0.10 keeps bookkeeping
     /// for every possible reallocation, and tearing down a client's connection walks all of it
     /// (tens of ms each at N = 100).
@@ -277,14 +263,13 @@ impl ConfigServer {
 
     /// Answers all pending hellos without blocking; returns the agents admitted by this call.
     ///
-    /// `config_for` is asked for the config of an agent that passed the checks; returning
-    /// `Err(reason)` rejects it with [`RejectReason::Other`]. A second hello from the same
-    /// agent and pid (e.g. after a lost response) is answered again; one from another pid is
-    /// rejected as [`RejectReason::AgentIdTaken`].
-    pub fn poll<T, F>(&mut self, mut config_for: F) -> Result<Vec<Admitted>, HandshakeError>
+    /// `reply_for` is asked for the encoded config ([`encode_config`]) of an agent that passed
+    /// the checks; returning `Err(reason)` rejects it with [`RejectReason::Other`]. A second
+    /// hello from the same agent and pid (e.g. after a lost response) is answered again; one
+    /// from another pid is rejected as [`RejectReason::AgentIdTaken`].
+    pub fn poll<'a, F>(&mut self, mut reply_for: F) -> Result<Vec<Admitted>, HandshakeError>
     where
-        T: Serialize,
-        F: FnMut(&Hello) -> Result<T, String>,
+        F: FnMut(&Hello) -> Result<&'a [u8], String>,
     {
         let mut admitted = Vec::new();
         while let Some(request) = self
@@ -295,23 +280,18 @@ impl ConfigServer {
             let hello = *request.payload();
             let verdict = self
                 .check(&hello)
-                .and_then(|()| config_for(&hello).map_err(|msg| (RejectReason::Other, msg)));
+                .and_then(|()| reply_for(&hello).map_err(|msg| (RejectReason::Other, msg)));
+            let reject: Vec<u8>;
             let (status, bytes) = match verdict {
                 Ok(config) => {
-                    let bytes = bincode::serde::encode_to_vec(&config, bincode_config()).map_err(
-                        |source| HandshakeError::Encode {
-                            agent: hello.agent,
-                            source,
-                        },
-                    )?;
-                    if bytes.len() > self.capacity {
+                    if config.len() > self.capacity {
                         return Err(HandshakeError::ReplyTooLarge {
                             agent: hello.agent,
-                            len: bytes.len(),
+                            len: config.len(),
                             capacity: self.capacity,
                         });
                     }
-                    (0, bytes)
+                    (0, config)
                 }
                 Err((reason, mut msg)) => {
                     tracing::warn!(agent = hello.agent, pid = hello.pid, ?reason, "{msg}");
@@ -322,7 +302,8 @@ impl ConfigServer {
                         }
                         msg.truncate(end);
                     }
-                    (reason as u32, msg.into_bytes())
+                    reject = msg.into_bytes();
+                    (reason as u32, &reject[..])
                 }
             };
             // A failed answer concerns that one caller only (it may have gone away meanwhile);
@@ -333,7 +314,7 @@ impl ConfigServer {
                         status,
                         _reserved: 0,
                     };
-                    response.write_from_slice(&bytes).send().map_err(|e| {
+                    response.write_from_slice(bytes).send().map_err(|e| {
                         tracing::warn!(
                             agent = hello.agent,
                             pid = hello.pid,
@@ -396,22 +377,6 @@ impl ConfigServer {
     }
 }
 
-/// An agent's request for its config; blocks (polling every 200 µs, backing off to 5 ms) until
-/// the answer arrives or `timeout` passes.
-///
-/// While no coordinator server is connected the hello is resent every 10 ms, so agents may be
-/// started before the coordinator has opened `config`.
-pub fn request_config<T: DeserializeOwned>(
-    node: &Node,
-    run: RunId,
-    n_agents: u32,
-    extra: u32,
-    agent: u32,
-    timeout: Duration,
-) -> Result<T, HandshakeError> {
-    request_config_checked(node, run, n_agents, extra, agent, timeout, || None).map(|(c, _)| c)
-}
-
 /// The config client of an admitted agent. Keep it for the life of the process: when a client
 /// goes away, iceoryx2 0.10's server tears down its connection on the next `receive`, which
 /// scans the whole response segment — at N = 100 agents dropping their clients right after
@@ -422,9 +387,13 @@ pub struct ConfigLease {
 
 type ConfigClient = Client<ipc::Service, Hello, (), [u8], ConfigReplyHeader>;
 
-/// [`request_config`] that also asks `give_up` every [`GIVE_UP_CHECK`] whether to stop waiting
-/// (e.g. because the coordinator's node died); `Some(reason)` ends the wait with
-/// [`HandshakeError::GaveUp`].
+/// An agent's request for its config; blocks (polling every 200 µs, backing off to 5 ms) until
+/// the answer arrives or `timeout` passes, and asks `give_up` every [`GIVE_UP_CHECK`] whether
+/// to stop waiting (e.g. because the coordinator's node died); `Some(reason)` ends the wait
+/// with [`HandshakeError::GaveUp`].
+///
+/// While no coordinator server is connected the hello is resent every 10 ms, so agents may be
+/// started before the coordinator has opened `config`.
 pub fn request_config_checked<T: DeserializeOwned>(
     node: &Node,
     run: RunId,
@@ -446,7 +415,7 @@ pub fn request_config_checked<T: DeserializeOwned>(
 /// not free; N agents do it at once).
 pub const GIVE_UP_CHECK: Duration = Duration::from_millis(500);
 
-/// [`request_config`] with a hand-made [`Hello`] (tools, tests).
+/// [`request_config_checked`] with a hand-made [`Hello`] and no give-up check (tools, tests).
 pub fn request_config_with<T: DeserializeOwned>(
     node: &Node,
     n_agents: u32,
@@ -598,71 +567,5 @@ fn request_config_inner<T: DeserializeOwned>(
                 Duration::from_millis(5)
             });
         }
-    }
-}
-
-/// An agent that reported `Ready`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ReadyAgent {
-    pub agent: u32,
-    pub pid: u32,
-}
-
-/// The coordinator's wait until all `n_agents` agents have sent `Ready` on `control`.
-///
-/// Fails at once if an agent sends `Abort` or a tool sends `Stop`; on timeout the error lists
-/// the agents still missing.
-pub fn wait_all_ready(
-    control: &mut ControlSubscriber,
-    listener: &WakeListener,
-    strategy: WaitStrategy,
-    n_agents: u32,
-    timeout: Duration,
-) -> Result<Vec<ReadyAgent>, HandshakeError> {
-    let start = Instant::now();
-    let mut ready: Vec<Option<u32>> = vec![None; n_agents as usize];
-    let result = strategy.wait(listener, timeout, || {
-        while let Some(msg) = control.try_next()? {
-            let Ok(msg) = msg else {
-                tracing::warn!("ignoring control message of unknown kind during start-up");
-                continue;
-            };
-            match msg.kind {
-                ControlKind::Ready => match ready.get_mut(msg.msg.agent as usize) {
-                    Some(slot) => *slot = Some(msg.msg.pid),
-                    None => tracing::warn!(
-                        agent = msg.msg.agent,
-                        "ignoring Ready from an agent id outside the run"
-                    ),
-                },
-                ControlKind::Abort => {
-                    return Err(HandshakeError::AgentAborted {
-                        agent: msg.msg.agent,
-                        pid: msg.msg.pid,
-                        code: msg.msg.code,
-                    });
-                }
-                ControlKind::Stop => {
-                    return Err(HandshakeError::StopRequested { pid: msg.msg.pid });
-                }
-            }
-        }
-        Ok(ready.iter().all(Option::is_some).then_some(()))
-    });
-    match result {
-        Ok(()) => Ok((0u32..)
-            .zip(&ready)
-            .filter_map(|(agent, pid)| pid.map(|pid| ReadyAgent { agent, pid }))
-            .collect()),
-        Err(WaitError::Condition(e)) => Err(e),
-        Err(WaitError::Wake(e)) => Err(HandshakeError::Wake(e)),
-        Err(WaitError::Timeout { .. }) => Err(HandshakeError::ReadyTimeout {
-            missing: (0u32..)
-                .zip(&ready)
-                .filter(|(_, pid)| pid.is_none())
-                .map(|(agent, _)| agent)
-                .collect(),
-            waited: start.elapsed(),
-        }),
     }
 }

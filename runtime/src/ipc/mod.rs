@@ -51,13 +51,15 @@
 //!    only then does `ptbc run` spawn the agents (so their connect timeout covers the
 //!    handshake alone, not the coordinator's set-up).
 //! 2. Agent i creates its node and asks for its configuration on `config`
-//!    ([`request_config`]); the coordinator answers with the bincode of the caller's config
-//!    struct or a rejection ([`ConfigServer::poll`]).
+//!    ([`request_config_checked`]); the coordinator answers with the bincode of the agent's
+//!    config, encoded once per agent ([`encode_config`]), or a rejection
+//!    ([`ConfigServer::poll`]).
 //! 3. Agent i creates all its ports (subscribers first), then publishes `ControlKind::Ready` on
 //!    `control` and notifies `coordinator/wake`.
-//! 4. The coordinator waits until all N agents are ready ([`wait_all_ready`]) and only then
-//!    publishes step 0. Because every subscriber exists before the first sample of any stream
-//!    is sent, no sample needs history (history does not reliably reach late subscribers).
+//! 4. The coordinator waits until all N agents are ready (checking meanwhile that the admitted
+//!    ones are alive) and only then publishes step 0. Because every subscriber exists before
+//!    the first sample of any stream is sent, no sample needs history (history does not
+//!    reliably reach late subscribers).
 //! 5. The run ends with a clock entry of kind `Final` (or `Abort`); an agent that has to give up
 //!    publishes `ControlKind::Abort` on `control`.
 //!
@@ -102,8 +104,8 @@ pub use cleanup::{
 };
 pub use fds::{FdLimit, FdLimitError, PortCounts, ensure_fd_limit, estimate_fds, open_fd_count};
 pub use handshake::{
-    Admitted, ConfigLease, ConfigServer, GIVE_UP_CHECK, HandshakeError, ReadyAgent, RejectReason,
-    encoded_len, request_config, request_config_checked, request_config_with, wait_all_ready,
+    Admitted, ConfigLease, ConfigServer, GIVE_UP_CHECK, HandshakeError, RejectReason,
+    encode_config, request_config_checked, request_config_with,
 };
 pub use liveness::{
     DeadNodeCleanup, LivenessError, NodeInfo, PeerState, cleanup_dead_nodes, list_nodes, peer_state,

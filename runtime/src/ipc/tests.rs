@@ -140,6 +140,32 @@ fn agent_thread(
     }
 }
 
+/// The coordinator's wait for every agent's `Ready` (agent, pid), in agent order.
+fn wait_ready(
+    control: &mut ControlSubscriber,
+    listener: &WakeListener,
+    strategy: WaitStrategy,
+    n: u32,
+) -> Result<Vec<(u32, u32)>, RingError> {
+    let mut ready: Vec<Option<u32>> = vec![None; n as usize];
+    strategy.wait(listener, WAIT, || {
+        while let Some(msg) = control.try_next()? {
+            let Ok(msg) = msg else { continue };
+            match (msg.kind, ready.get_mut(msg.msg.agent as usize)) {
+                (ControlKind::Ready, Some(slot)) => *slot = Some(msg.msg.pid),
+                (kind, _) => {
+                    return Err(RingError::Protocol(format!(
+                        "{kind:?} from agent {} during start-up",
+                        msg.msg.agent
+                    )));
+                }
+            }
+        }
+        Ok(ready.iter().all(Option::is_some).then_some(()))
+    })?;
+    Ok((0u32..).zip(ready.into_iter().flatten()).collect())
+}
+
 struct RingStats {
     rounds_per_s: f64,
     fds_measured: Option<usize>,
@@ -166,7 +192,7 @@ fn coordinator_thread(
         .map(|i| Waker::to_agent(&node, &topo, i))
         .collect::<Result<_, _>>()?;
     let _ = up.send(());
-    wait_all_ready(&mut control, &listener, strategy, n, WAIT)?;
+    wait_ready(&mut control, &listener, strategy, n)?;
     if clock.subscriber_count() < n as usize {
         return Err(RingError::Protocol(
             "clock readers missing after ready".into(),
@@ -391,6 +417,9 @@ fn config_handshake() -> TestResult {
         agent: 1,
         pid,
     });
+    let replies = (0..n)
+        .map(|a| encode_config(a, &make(a)))
+        .collect::<Result<Vec<_>, _>>()?;
     let serve_until = |server: &mut ConfigServer, done: &dyn Fn() -> bool| -> TestResult {
         let end = Instant::now() + WAIT;
         while !done() && Instant::now() < end {
@@ -398,7 +427,10 @@ fn config_handshake() -> TestResult {
                 if h.agent == 2 && h.pid == 7 {
                     Err("agent 2 is switched off".to_owned())
                 } else {
-                    Ok(make(h.agent))
+                    replies
+                        .get(h.agent as usize)
+                        .map(Vec::as_slice)
+                        .ok_or_else(|| format!("no agent {}", h.agent))
                 }
             })?;
             thread::sleep(Duration::from_micros(200));
@@ -647,7 +679,8 @@ fn child_agent_main() -> TestResult {
     };
     let run: RunId = run.parse()?;
     let node = create_node(run, &agent_node_name(0))?;
-    let cfg: AgentConfig = request_config(&node, run, 1, 1, 0, WAIT)?;
+    let (cfg, _lease): (AgentConfig, _) =
+        request_config_checked(&node, run, 1, 1, 0, WAIT, || None)?;
     let topo = cfg.topology;
     let coordinator = Waker::to_coordinator(&node, &topo)?;
     let mut control = ControlPublisher::create(&node, &topo, 0)?;
@@ -679,16 +712,18 @@ fn child_process_agent() -> TestResult {
         .stdout(std::process::Stdio::null())
         .spawn()?;
     let child_pid = child.id();
+    let reply = encode_config(
+        0,
+        &AgentConfig {
+            name: "child".into(),
+            gains: vec![1.0],
+            topology: topo.clone(),
+        },
+    )?;
     let result = (|| -> TestResult {
         let end = Instant::now() + WAIT;
         while server.admitted().is_empty() && Instant::now() < end {
-            server.poll(|_| {
-                Ok(AgentConfig {
-                    name: "child".into(),
-                    gains: vec![1.0],
-                    topology: topo.clone(),
-                })
-            })?;
+            server.poll(|_| Ok(&reply))?;
             thread::sleep(Duration::from_millis(1));
         }
         assert_eq!(
@@ -698,14 +733,8 @@ fn child_process_agent() -> TestResult {
                 pid: child_pid
             }]
         );
-        let ready = wait_all_ready(&mut control, &listener, WaitStrategy::Block, 1, WAIT)?;
-        assert_eq!(
-            ready,
-            vec![ReadyAgent {
-                agent: 0,
-                pid: child_pid
-            }]
-        );
+        let ready = wait_ready(&mut control, &listener, WaitStrategy::Block, 1)?;
+        assert_eq!(ready, vec![(0, child_pid)]);
         assert_eq!(
             peer_state(run, &agent_node_name(0))?,
             Some(PeerState::Alive)
