@@ -502,7 +502,25 @@ impl Scenario {
     }
 
     pub fn from_file(file: ScenarioFile) -> Result<Self, ScenarioErrorKind> {
-        validate(file)
+        validate(file, None)
+    }
+
+    /// The scenario of a resolved file ([`Self::resolved_toml`]) that was validated before,
+    /// with the spectra computed then: everything is checked again except the spectra, whose
+    /// ρ estimation is the costly part. `ptbc run` hands its coordinator the scenario this way,
+    /// so both processes hold the same scenario without computing it twice.
+    pub fn from_resolved_toml(
+        text: &str,
+        origin: &str,
+        spectra: Spectra,
+    ) -> Result<Self, ScenarioError> {
+        let wrap = |kind| ScenarioError {
+            origin: origin.to_string(),
+            kind,
+        };
+        let file: ScenarioFile = toml::from_str(text)
+            .map_err(|e| wrap(ScenarioErrorKind::Syntax(one_paragraph(&e.to_string()))))?;
+        validate(file, Some(spectra)).map_err(wrap)
     }
 
     /// The resolved scenario as TOML (explicit initial values at full precision).
@@ -672,7 +690,8 @@ fn check_name(name: &str) -> Result<(), ScenarioErrorKind> {
     Ok(())
 }
 
-fn validate(file: ScenarioFile) -> Result<Scenario, ScenarioErrorKind> {
+/// `known`: the spectra of this very file, computed by an earlier validation.
+fn validate(file: ScenarioFile, known: Option<Spectra>) -> Result<Scenario, ScenarioErrorKind> {
     check_name(&file.name)?;
     let net = &file.network;
     let n_agents = net.agents;
@@ -1020,7 +1039,10 @@ fn validate(file: ScenarioFile) -> Result<Scenario, ScenarioErrorKind> {
             }
         }
     }
-    let spectra = Spectra::new(&graph, &dynamics, &c, &q, &k, &box_lo, &box_hi)?;
+    let spectra = match known {
+        Some(s) => s,
+        None => Spectra::new(&graph, &dynamics, &c, &q, &k, &box_lo, &box_hi)?,
+    };
     if agents.iter().any(|a| a.onset.is_some()) && !spectra.g0.is_finite() {
         return Err(invalid(
             "exosystem.K",
@@ -1273,6 +1295,19 @@ mod tests {
         let again = Scenario::from_toml_str(&text, "resolved").unwrap();
         assert_eq!(s.agents, again.agents);
         assert_eq!(s.resolved, again.resolved);
+    }
+
+    #[test]
+    fn resolved_scenario_with_its_spectra() {
+        let s = Scenario::paper_example().unwrap();
+        let again = Scenario::from_resolved_toml(&s.resolved_toml(), "resolved", s.spectra.clone())
+            .unwrap();
+        assert_eq!(s.agents, again.agents);
+        assert_eq!(s.resolved, again.resolved);
+        assert_eq!(s.resolved_toml(), again.resolved_toml());
+        assert_eq!(format!("{:?}", s.spectra), format!("{:?}", again.spectra));
+        let e = Scenario::from_resolved_toml("name = 1", "x", s.spectra.clone()).unwrap_err();
+        assert!(e.to_string().contains('x'), "{e}");
     }
 
     #[test]
