@@ -1,10 +1,11 @@
 //! What the coordinator and the agent processes agree on beyond the wire types of [`crate::ipc`]:
-//! the bootstrap an agent receives, clock-entry conversion, the abort codes that name a failing
-//! quantity, and default timeouts.
+//! the bootstrap an agent receives, the resolved scenario `ptbc run` hands its coordinator,
+//! clock-entry conversion, the abort codes that name a failing quantity, and default timeouts.
 
 use crate::ipc::{self, Topology};
 use ptbc_numerics::agent::{AgentConfig, StepError};
 use ptbc_numerics::clock::{ClockEntry, StepKind};
+use ptbc_numerics::conditions::Spectra;
 use ptbc_numerics::scenario::{
     DisturbanceOverride, Scenario, ScenarioError, ScenarioFile, apply_disturbance_overrides,
     read_file,
@@ -38,8 +39,81 @@ pub struct AgentBootstrap {
     pub coordinator_pid: u32,
 }
 
-/// Loads a scenario with the command line's disturbance overrides, exactly as every ptbc
-/// process must, so they all validate the same thing.
+impl AgentBootstrap {
+    /// Agent `agent`'s bootstrap (0-based), made by the coordinator: `coordinator_pid` is the
+    /// calling process.
+    pub fn for_agent(
+        scenario: &Scenario,
+        topology: &Topology,
+        agent: usize,
+        stall_timeout_ms: u64,
+    ) -> Self {
+        Self {
+            config: AgentConfig::from_scenario(scenario, agent),
+            topology: topology.clone(),
+            stall_timeout_ms,
+            coordinator_pid: std::process::id(),
+        }
+    }
+}
+
+/// The scenario as `ptbc run` resolved and validated it (overrides applied, every initial
+/// value written out, spectra computed), handed to its coordinator on stdin: the coordinator
+/// holds exactly the launcher's scenario, however the file changes meanwhile, and does not
+/// estimate the spectra again.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ResolvedScenario {
+    /// [`Scenario::resolved_toml`].
+    pub toml: String,
+    pub spectra: Spectra,
+}
+
+/// A [`ResolvedScenario`] that cannot be read back.
+#[derive(Debug, thiserror::Error)]
+pub enum HandOverError {
+    #[error("encoding the resolved scenario: {0}")]
+    Encode(#[from] bincode::error::EncodeError),
+    #[error("decoding the resolved scenario: {0}")]
+    Decode(#[from] bincode::error::DecodeError),
+    #[error("the resolved scenario has {0} trailing bytes")]
+    Trailing(usize),
+}
+
+impl ResolvedScenario {
+    /// Where the coordinator's messages say the scenario came from.
+    pub const ORIGIN: &str = "<the scenario resolved by ptbc run>";
+
+    pub fn of(scenario: &Scenario) -> Self {
+        Self {
+            toml: scenario.resolved_toml(),
+            spectra: scenario.spectra.clone(),
+        }
+    }
+
+    pub fn encode(&self) -> Result<Vec<u8>, HandOverError> {
+        Ok(bincode::serde::encode_to_vec(
+            self,
+            bincode::config::standard(),
+        )?)
+    }
+
+    pub fn decode(bytes: &[u8]) -> Result<Self, HandOverError> {
+        let (me, used) =
+            bincode::serde::decode_from_slice::<Self, _>(bytes, bincode::config::standard())?;
+        match bytes.len() - used {
+            0 => Ok(me),
+            n => Err(HandOverError::Trailing(n)),
+        }
+    }
+
+    /// The scenario again, without re-drawing or re-estimating anything.
+    pub fn scenario(self) -> Result<Scenario, ScenarioError> {
+        Scenario::from_resolved_toml(&self.toml, Self::ORIGIN, self.spectra)
+    }
+}
+
+/// Loads a scenario with the command line's disturbance overrides: `ptbc run` and
+/// `ptbc simulate` do it once, as does a coordinator started by hand.
 pub fn load_scenario(
     path: Option<&Path>,
     no_disturbance: bool,
@@ -301,4 +375,31 @@ pub fn init_logging(default: &str) {
         .with_target(false)
         .try_init();
     crate::ipc::init_iceoryx2_logging();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resolved_scenario_round_trips() {
+        let s = Scenario::paper_example().unwrap();
+        let bytes = ResolvedScenario::of(&s).encode().unwrap();
+        let again = ResolvedScenario::decode(&bytes)
+            .unwrap()
+            .scenario()
+            .unwrap();
+        assert_eq!(again.resolved_toml(), s.resolved_toml());
+        assert_eq!(again.agents, s.agents);
+        let mut longer = bytes.clone();
+        longer.push(0);
+        assert!(matches!(
+            ResolvedScenario::decode(&longer),
+            Err(HandOverError::Trailing(1))
+        ));
+        assert!(matches!(
+            ResolvedScenario::decode(&bytes[..bytes.len() / 2]),
+            Err(HandOverError::Decode(_))
+        ));
+    }
 }

@@ -1,0 +1,57 @@
+//! The command line of `ptbc-coordinator`.
+
+use clap::Parser;
+use ptbc_numerics::scenario::DisturbanceOverride;
+use ptbc_runtime::bootstrap;
+use ptbc_runtime::wait_args::WaitArgs;
+use std::path::PathBuf;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "ptbc-coordinator",
+    version,
+    about = "Coordinator process of a ptbc network (started by `ptbc run`)",
+    after_help = "Example:\n  ptbc-coordinator --run-id 0123456789abcdef --agents 10 --out results/run"
+)]
+pub struct Args {
+    #[arg(long)]
+    pub run_id: String,
+    /// Number of agents the launcher starts; must match the scenario.
+    #[arg(long)]
+    pub agents: u32,
+    /// Scenario file (TOML). Default: the paper's Example 1.
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    #[arg(long = "disturb", value_name = "AGENT[@ONSET][=d1,d2,...]")]
+    pub disturb: Vec<DisturbanceOverride>,
+    #[arg(long)]
+    pub no_disturbance: bool,
+    /// Read the scenario `ptbc run` resolved and validated from stdin
+    /// (`bootstrap::ResolvedScenario`) instead of loading one.
+    #[arg(
+        long,
+        hide = true,
+        conflicts_with_all = ["scenario", "disturb", "no_disturbance"]
+    )]
+    pub resolved_stdin: bool,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub wait: WaitArgs,
+    /// Grid points the clock runs ahead of the slowest agent.
+    #[arg(long, default_value_t = bootstrap::DEFAULT_WINDOW)]
+    pub window: u32,
+    /// Seconds without progress before a live agent counts as hung.
+    #[arg(long, default_value_t = bootstrap::DEFAULT_PROGRESS_TIMEOUT.as_secs_f64())]
+    pub progress_timeout: f64,
+    /// Seconds for all agents to connect and report ready.
+    #[arg(long, default_value_t = 60.0)]
+    pub startup_timeout: f64,
+}
+
+impl Args {
+    /// Agents give up when nothing moves for this long and the coordinator still looks alive.
+    pub fn stall_timeout_ms(&self) -> u64 {
+        (self.progress_timeout * 5000.0).max(20_000.0) as u64
+    }
+}

@@ -1,0 +1,168 @@
+//! Collection: every agent's telemetry of a grid point, gathered into one row, written to the
+//! result files and published on the live `metrics` stream; progress lines to the launcher.
+//!
+//! A grid point's row is written once every agent has shown that it *finished* that step: by
+//! its telemetry of the next point, or by giving up at a later step. So the rows on disk are
+//! exactly those `ptbc simulate` writes, also when an agent fails in the middle of a step (its
+//! telemetry of that point is already out then). The last point has no next one and is written
+//! as soon as it is complete.
+
+use crate::say;
+use crate::stop::Stop;
+use anyhow::anyhow;
+use ptbc_numerics::Clock;
+use ptbc_numerics::results::ResultWriter;
+use ptbc_runtime::ipc::{self, MetricsPublisher, MetricsSample, StreamError, TelemetrySubscriber};
+use std::time::{Duration, Instant};
+
+/// How often the results on disk are brought up to date, so a coordinator killed mid-run
+/// leaves what it gathered (the progress line to the launcher goes out at the same rate).
+const FLUSH_EVERY: Duration = Duration::from_millis(100);
+
+pub struct Collector {
+    subs: Vec<TelemetrySubscriber>,
+    /// Values of one agent's telemetry.
+    len: usize,
+    writer: Option<ResultWriter>,
+    metrics: MetricsPublisher,
+    /// Grid points written.
+    done: usize,
+    /// Last progress line to the launcher (and flush of the result files).
+    last_report: Instant,
+    /// Telemetry of grid point `collected`, filling up.
+    telemetry: Vec<f64>,
+    /// A complete grid point (index `done`) waiting until every agent has finished it.
+    held: Vec<f64>,
+    holding: bool,
+    /// Which agents' telemetry of `collected` is in.
+    have: Vec<bool>,
+    collected: usize,
+}
+
+impl Collector {
+    pub fn new(
+        subs: Vec<TelemetrySubscriber>,
+        len: usize,
+        writer: ResultWriter,
+        metrics: MetricsPublisher,
+    ) -> Self {
+        let n = subs.len();
+        Self {
+            subs,
+            len,
+            writer: Some(writer),
+            metrics,
+            done: 0,
+            last_report: Instant::now(),
+            telemetry: vec![0.0; n * len],
+            held: vec![0.0; n * len],
+            holding: false,
+            have: vec![false; n],
+            collected: 0,
+        }
+    }
+
+    /// Grid points written.
+    pub fn done(&self) -> usize {
+        self.done
+    }
+
+    /// The grid point being collected.
+    pub fn collected(&self) -> usize {
+        self.collected
+    }
+
+    /// Which agents' telemetry of the point being collected is in.
+    pub fn have(&self) -> &[bool] {
+        &self.have
+    }
+
+    /// A complete point waits for its agents to finish it.
+    pub fn holding(&self) -> bool {
+        self.holding
+    }
+
+    /// The result writer, for the summary.
+    pub fn take_writer(&mut self) -> Option<ResultWriter> {
+        self.writer.take()
+    }
+
+    /// Takes in whatever telemetry of the point being collected has come; true once every
+    /// agent's is in.
+    pub fn receive(&mut self) -> Result<bool, StreamError> {
+        let (len, collecting) = (self.len, self.collected as u64);
+        for (i, sub) in self.subs.iter_mut().enumerate() {
+            if self.have[i] {
+                continue;
+            }
+            if let Some(h) = sub.try_next_into(&mut self.telemetry[i * len..(i + 1) * len])? {
+                if h.step != collecting {
+                    return Err(StreamError::Gap {
+                        service: ipc::service_names::agent_telemetry(i as u32),
+                        expected: collecting,
+                        got: h.step,
+                    });
+                }
+                self.have[i] = true;
+            }
+        }
+        Ok(self.have.iter().all(|&h| h))
+    }
+
+    /// Every agent's telemetry of the point being collected is in: the held point is finished
+    /// (write it), and this one is held, or written if it is the last.
+    pub fn complete(&mut self, clock: &Clock) -> Result<(), Stop> {
+        if self.holding {
+            self.write_held(clock)?;
+        }
+        if self.collected + 1 == clock.len() {
+            let telemetry = std::mem::take(&mut self.telemetry);
+            let written = self.write_row(clock, &telemetry);
+            self.telemetry = telemetry;
+            written?;
+            self.holding = false;
+        } else {
+            std::mem::swap(&mut self.held, &mut self.telemetry);
+            self.holding = true;
+        }
+        self.collected += 1;
+        self.have.fill(false);
+        Ok(())
+    }
+
+    /// Writes the held point (every agent has finished it).
+    pub fn write_held(&mut self, clock: &Clock) -> Result<(), Stop> {
+        let held = std::mem::take(&mut self.held);
+        let written = self.write_row(clock, &held);
+        self.held = held;
+        written?;
+        self.holding = false;
+        Ok(())
+    }
+
+    fn write_row(&mut self, clock: &Clock, telemetry: &[f64]) -> Result<(), Stop> {
+        let total = clock.len();
+        let entry = &clock.entries()[self.done];
+        let recorded = clock.is_recorded(self.done);
+        let writer = self.writer.as_mut().ok_or_else(|| anyhow!("no writer"))?;
+        let row = writer
+            .push(entry, recorded, telemetry)
+            .map_err(anyhow::Error::from)?;
+        let _ = self.metrics.publish(&MetricsSample {
+            step: entry.index,
+            t: row.t,
+            e_yhat: row.e_yhat,
+            e_y: row.e_y,
+            observer_error: row.observer_error,
+            disturbance_error: row.disturbance_error,
+            control_max: row.control_max,
+        });
+        self.done += 1;
+        if self.last_report.elapsed() >= FLUSH_EVERY || self.done == total {
+            self.last_report = Instant::now();
+            writer.flush().map_err(anyhow::Error::from)?;
+            say(&format!("progress {} {total} {}", self.done, row.t));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,153 @@
+//! The run phase: one wait loop that feeds the clock ([`crate::clock_feed`]), collects the
+//! telemetry ([`crate::collection`]), reads the agents' control messages, answers late config
+//! requests, and turns quiet slices over to the peer watch ([`crate::peer_watch`]).
+
+use crate::peer_watch::Failing;
+use crate::session::Session;
+use crate::stop::{Stop, check_signal};
+use ptbc_runtime::bootstrap;
+use ptbc_runtime::ipc::{ControlKind, ControlSubscriber, StreamError, WaitError};
+use std::time::{Duration, Instant};
+
+/// How often late config requests (hand-started agents) are answered during the run.
+const CONFIG_POLL: Duration = Duration::from_millis(20);
+
+/// What one wait of the drive loop brought.
+enum Event {
+    /// Every agent's telemetry of the current grid point is in.
+    Complete,
+    Abort(Failing),
+    StopRequested {
+        pid: u32,
+    },
+}
+
+/// The first control message that matters to the run phase (`Ready` does not).
+fn control_event(control: &mut ControlSubscriber) -> Result<Option<Event>, StreamError> {
+    while let Some(msg) = control.try_next()? {
+        let Ok(msg) = msg else { continue };
+        match msg.kind {
+            ControlKind::Abort => {
+                return Ok(Some(Event::Abort(Failing {
+                    agent: msg.msg.agent,
+                    pid: msg.msg.pid,
+                    code: msg.msg.code,
+                    step: msg.msg.step,
+                })));
+            }
+            ControlKind::Stop => return Ok(Some(Event::StopRequested { pid: msg.msg.pid })),
+            ControlKind::Ready => {}
+        }
+    }
+    Ok(None)
+}
+
+impl Session<'_> {
+    /// The clock and the collection of telemetry, point by point (see [`crate::collection`]
+    /// for when a row is written).
+    pub fn drive(&mut self) -> Result<(), Stop> {
+        let plan = self.plan;
+        let result = self.drive_points();
+        // A stop for any other reason than an agent giving up keeps the complete point too.
+        if result.is_err() && self.collector.holding() && self.watch.failing().is_none() {
+            self.collector.write_held(&plan.clock)?;
+        }
+        result
+    }
+
+    fn drive_points(&mut self) -> Result<(), Stop> {
+        let plan = self.plan;
+        let clock = &plan.clock;
+        let (n, total) = (plan.scenario.n_agents(), clock.len());
+        let mut last_config_poll = Instant::now();
+        let mut config_warned = false;
+        self.watch.progress();
+        self.feed
+            .publish_ahead(clock.entries(), self.collector.done())?;
+        while self.collector.done() < total {
+            check_signal()?;
+            let done = self.collector.done() as u64;
+            let have = self.collector.have();
+            if self.collector.holding()
+                && (0..n).all(|i| have[i] || self.watch.gave_up_after(i, done))
+            {
+                self.collector.write_held(clock)?;
+                continue;
+            }
+            if let Some(f) = self.watch.failing()
+                && done >= f.step
+            {
+                return Err(self.watch.agent_gave_up(&f, clock));
+            }
+            if last_config_poll.elapsed() >= CONFIG_POLL {
+                last_config_poll = Instant::now();
+                // A broken config service must not stop a run that no longer needs it.
+                if let Err(e) = self.admission.answer_hellos()
+                    && !config_warned
+                {
+                    config_warned = true;
+                    tracing::warn!("answering late config requests: {e}");
+                }
+            }
+            match self.wait_event() {
+                Ok(Event::Complete) => self.on_complete()?,
+                Ok(Event::Abort(f)) => self.watch.gave_up(f),
+                Ok(Event::StopRequested { pid }) => {
+                    let entry = &clock.entries()[self.collector.done()];
+                    return Err(Stop::Failed(format!(
+                        "stop requested by process {pid} at step {} (t = {}); the run stopped there",
+                        entry.index, entry.t
+                    )));
+                }
+                Err(WaitError::Condition(e)) => {
+                    return Err(Stop::Failed(format!("telemetry: {e}")));
+                }
+                Err(WaitError::Wake(e)) => return Err(Stop::Failed(format!("wake-up: {e}"))),
+                Err(WaitError::Timeout { .. }) => match self.watch.failing() {
+                    Some(f) => self.watch.drain(&f, clock)?,
+                    None => self.watch.check_peers(
+                        self.collector.have(),
+                        self.collector.collected(),
+                        clock,
+                    )?,
+                },
+            }
+        }
+        Ok(())
+    }
+
+    /// One wait slice for a control message or the rest of the current grid point.
+    fn wait_event(&mut self) -> Result<Event, WaitError<StreamError>> {
+        let (control, collector) = (&mut self.control, &mut self.collector);
+        let own_flag = self.board.flag(self.plan.topo.n_agents() as usize);
+        self.plan.strategy.wait_with(
+            &self.listener,
+            bootstrap::WAIT_SLICE,
+            own_flag,
+            &mut self.adapt,
+            || {
+                if let Some(event) = control_event(control)? {
+                    return Ok(Some(event));
+                }
+                Ok(collector.receive()?.then_some(Event::Complete))
+            },
+        )
+    }
+
+    /// A complete grid point: rows written, and the clock fed once the agents have used half
+    /// its window (unless the run is going down).
+    fn on_complete(&mut self) -> Result<(), Stop> {
+        let clock = &self.plan.clock;
+        self.watch.progress();
+        self.collector.complete(clock)?;
+        let ahead = self
+            .feed
+            .published()
+            .saturating_sub(self.collector.collected());
+        if self.watch.failing().is_none() && ahead <= self.feed.window() / 2 {
+            self.feed
+                .publish_ahead(clock.entries(), self.collector.done())?;
+        }
+        Ok(())
+    }
+}

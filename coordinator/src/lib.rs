@@ -1,0 +1,36 @@
+//! `ptbc-coordinator` as a library. The coordinator takes the scenario (resolved and validated
+//! by `ptbc run`, or loaded when started by hand), creates the run's services, admits the
+//! agent processes and hands each its configuration and its part of the signed graph
+//! ([`admission`]), publishes the clock (grid points, step sizes, c and g at every stage) a
+//! bounded window ahead of the slowest agent ([`clock_feed`]), collects every agent's
+//! telemetry and writes the result files — the same files `ptbc simulate` writes — and the
+//! live `metrics` stream ([`collection`]), and watches its peers' liveness and progress
+//! ([`peer_watch`]). [`session`] runs these from the arguments to the summary.
+//!
+//! Stdout carries a line protocol for `ptbc run`: `ready <run-id>`, then
+//! `progress <done> <total> <t>` lines, then `done <status>`.
+//! Exit codes: 0 completed, 1 failed, 2 bad input, 128 + signal when interrupted.
+
+pub mod admission;
+mod args;
+pub mod clock_feed;
+pub mod collection;
+mod drive;
+pub mod orphan;
+pub mod peer_watch;
+pub mod run_info;
+pub mod session;
+mod stop;
+
+pub use args::Args;
+pub use session::run;
+pub use stop::Stop;
+
+use std::io::Write;
+
+/// One line of the protocol to `ptbc run`, flushed at once.
+pub(crate) fn say(line: &str) {
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{line}");
+    let _ = out.flush();
+}

@@ -1,0 +1,273 @@
+//! One run of the coordinator from its arguments to its summary: the scenario (handed over by
+//! `ptbc run`, or loaded for a coordinator started by hand), the run's services, admission,
+//! the run phase ([`crate::drive`]) and the result files' summary.
+
+use crate::admission::{self, Admission};
+use crate::args::Args;
+use crate::clock_feed::ClockFeed;
+use crate::collection::Collector;
+use crate::peer_watch::PeerWatch;
+use crate::stop::Stop;
+use crate::{run_info, say};
+use anyhow::{Context, anyhow};
+use ptbc_numerics::results::{Execution, ResultWriter, Status};
+use ptbc_numerics::{Clock, Scenario, StepKind};
+use ptbc_runtime::bootstrap::{self, ResolvedScenario};
+use ptbc_runtime::ipc::{
+    self, ClockPublisher, ConfigServer, ControlSubscriber, Counter, Doorbell, MetricsPublisher,
+    PortCounts, RunId, SleepBoard, SpinAdapt, TelemetrySubscriber, Topology, WaitStrategy,
+    WakeListener,
+};
+use std::io::Read;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+/// What a run is: decided before any service exists.
+pub struct Plan {
+    pub run: RunId,
+    pub strategy: WaitStrategy,
+    pub scenario: Scenario,
+    pub clock: Clock,
+    pub topo: Topology,
+}
+
+impl Plan {
+    /// Setup errors (bad input, limits) exit 2.
+    pub fn new(args: &Args) -> anyhow::Result<Self> {
+        let run: RunId = args.run_id.parse().map_err(|e| anyhow!("--run-id: {e}"))?;
+        let strategy = args.wait.strategy();
+        let scenario = load_scenario(args)?;
+        if scenario.n_agents() != args.agents as usize {
+            anyhow::bail!(
+                "--agents {} does not match the scenario's network.agents = {}",
+                args.agents,
+                scenario.n_agents()
+            );
+        }
+        let clock = Clock::new(&scenario)?;
+        let topo = bootstrap::topology(&scenario, args.window.max(2))?;
+        ipc::ensure_fd_limit(ipc::estimate_fds(&PortCounts::coordinator(&topo)))?;
+        Ok(Self {
+            run,
+            strategy,
+            scenario,
+            clock,
+            topo,
+        })
+    }
+}
+
+/// The scenario `ptbc run` resolved (on stdin), or the one the command line names.
+fn load_scenario(args: &Args) -> anyhow::Result<Scenario> {
+    if !args.resolved_stdin {
+        return Ok(bootstrap::load_scenario(
+            args.scenario.as_deref(),
+            args.no_disturbance,
+            &args.disturb,
+        )?);
+    }
+    let mut bytes = Vec::new();
+    std::io::stdin()
+        .lock()
+        .read_to_end(&mut bytes)
+        .context("--resolved-stdin: reading the resolved scenario from stdin")?;
+    let resolved = ResolvedScenario::decode(&bytes)
+        .context("--resolved-stdin: stdin does not hold a scenario resolved by `ptbc run`")?;
+    Ok(resolved.scenario()?)
+}
+
+/// A [`Doorbell`] of the sleep board.
+fn doorbell(board: &Arc<SleepBoard>, slot: usize, which: Counter) -> anyhow::Result<Doorbell> {
+    Doorbell::new(board.clone(), slot, which)
+        .ok_or_else(|| anyhow!("sleep board has no slot {slot}"))
+}
+
+/// The coordinator while the run goes on.
+pub struct Session<'a> {
+    pub(crate) plan: &'a Plan,
+    pub(crate) admission: Admission,
+    pub(crate) control: ControlSubscriber,
+    pub(crate) listener: WakeListener,
+    /// The publication counters that spare empty receives, and one flag per waiter (agents
+    /// 0..N−1, this coordinator at N): wake only who is blocking.
+    pub(crate) board: Arc<SleepBoard>,
+    pub(crate) adapt: SpinAdapt,
+    pub(crate) feed: ClockFeed<'a>,
+    pub(crate) collector: Collector,
+    pub(crate) watch: PeerWatch,
+}
+
+/// The run's services, created in this order before anything is written.
+struct Ports {
+    subs: Vec<TelemetrySubscriber>,
+    clock: ClockPublisher,
+    server: ConfigServer,
+    control: ControlSubscriber,
+    listener: WakeListener,
+    metrics: MetricsPublisher,
+}
+
+impl Ports {
+    fn create(
+        node: &ipc::Node,
+        plan: &Plan,
+        board: &Arc<SleepBoard>,
+        telemetry_len: usize,
+        max_reply: usize,
+    ) -> anyhow::Result<Self> {
+        let topo = &plan.topo;
+        let n = topo.n_agents() as usize;
+        let mut subs = Vec::with_capacity(n);
+        for i in 0..n {
+            let mut sub = TelemetrySubscriber::create(node, topo, i as u32, telemetry_len)?;
+            sub.set_doorbell(doorbell(board, i, Counter::Telemetry)?);
+            subs.push(sub);
+        }
+        let mut clock = ClockPublisher::create(node, topo)?;
+        clock.set_doorbell(doorbell(board, n, Counter::Stream)?);
+        Ok(Self {
+            subs,
+            clock,
+            server: ConfigServer::create(
+                node,
+                plan.run,
+                n as u32,
+                bootstrap::EXTRA_READERS,
+                max_reply,
+            )?,
+            control: ControlSubscriber::create(node, topo)?,
+            listener: WakeListener::for_coordinator(node, topo)?,
+            metrics: MetricsPublisher::create(node, topo)?,
+        })
+    }
+}
+
+impl<'a> Session<'a> {
+    /// Creates the run's services and the result files, then tells the launcher `ready`.
+    pub fn open(plan: &'a Plan, node: &'a ipc::Node, args: &Args) -> anyhow::Result<Self> {
+        let (scenario, topo) = (&plan.scenario, &plan.topo);
+        let n = scenario.n_agents();
+        let replies = admission::encode_bootstraps(scenario, topo, args.stall_timeout_ms())?;
+        let max_reply = replies.iter().map(Vec::len).max().unwrap_or(0);
+        let telemetry_len = 2 * scenario.m() + 5 * scenario.n();
+        let ports = SleepBoard::create(plan.run, n + 1)
+            .map_err(anyhow::Error::from)
+            .map(Arc::new)
+            .and_then(|board| {
+                Ports::create(node, plan, &board, telemetry_len, max_reply).map(|p| (board, p))
+            });
+        let (board, ports) = ports.context("creating the coordinator's services")?;
+        let writer = ResultWriter::create(&args.out, scenario, &plan.clock)?;
+        // Outside readers (examples/python/live_metrics.py) find the run id here while it runs.
+        run_info::write(&args.out, plan.run, scenario, &plan.clock)?;
+        say(&format!("ready {}", plan.run));
+        tracing::info!(run = %plan.run, agents = n, points = plan.clock.len(), "coordinator ready");
+        let progress_timeout = Duration::from_secs_f64(args.progress_timeout.max(0.1));
+        Ok(Self {
+            plan,
+            admission: Admission::new(ports.server, replies),
+            control: ports.control,
+            listener: ports.listener,
+            board: board.clone(),
+            adapt: SpinAdapt::for_processes(n + 1),
+            feed: ClockFeed::new(node, topo, ports.clock, board),
+            collector: Collector::new(ports.subs, telemetry_len, writer, ports.metrics),
+            watch: PeerWatch::new(plan.run, n, progress_timeout),
+        })
+    }
+}
+
+/// Runs the coordinator: setup errors return `Err` (exit 2); everything after the result files
+/// exist ends in a summary with a status.
+pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
+    let launched = Instant::now();
+    let plan = Plan::new(args)?;
+    let node = ipc::create_node(plan.run, ipc::COORDINATOR_NODE)?;
+    let mut session = Session::open(&plan, &node, args)?;
+    let start = Instant::now();
+    let admitted = session.admission.admit(
+        &mut session.control,
+        &mut session.watch,
+        args.startup_timeout,
+    );
+    let startup_s = admitted.is_ok().then(|| launched.elapsed().as_secs_f64());
+    let phase = Instant::now();
+    let outcome = admitted.and_then(|()| session.drive());
+    let timing = Timing {
+        wall_s: start.elapsed().as_secs_f64(),
+        startup_s,
+        run_phase_s: startup_s.map(|_| phase.elapsed().as_secs_f64()),
+    };
+    finish(&mut session, outcome, timing)
+}
+
+struct Timing {
+    wall_s: f64,
+    startup_s: Option<f64>,
+    run_phase_s: Option<f64>,
+}
+
+/// Stops the agents after a failure, writes summary.json, and says `done` to the launcher.
+fn finish(
+    session: &mut Session,
+    outcome: Result<(), Stop>,
+    timing: Timing,
+) -> anyhow::Result<ExitCode> {
+    let plan = session.plan;
+    let (scenario, clock) = (&plan.scenario, &plan.clock);
+    let exchange_rounds: u64 = clock.entries()[..session.collector.done()]
+        .iter()
+        .map(|e| match e.kind {
+            StepKind::Step => scenario.solver.scheme.stages() as u64,
+            _ => 1,
+        })
+        .sum();
+    let (status, reason, code) = match &outcome {
+        Ok(()) => (Status::Completed, None, ExitCode::SUCCESS),
+        Err(Stop::Interrupted(sig)) => (
+            Status::Interrupted,
+            Some(format!("interrupted by signal {sig}")),
+            ExitCode::from((128 + sig).clamp(0, 255) as u8),
+        ),
+        Err(Stop::Failed(why)) => (Status::Failed, Some(why.clone()), ExitCode::from(1)),
+    };
+    let stopped_at_unix_s = outcome.is_err().then(|| {
+        SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64())
+    });
+    if outcome.is_err() {
+        session.feed.abort_agents();
+    }
+    let writer = session
+        .collector
+        .take_writer()
+        .ok_or_else(|| anyhow!("result writer missing"))?;
+    let summary = writer.finish(
+        scenario,
+        clock,
+        status,
+        reason.clone(),
+        timing.wall_s,
+        Execution {
+            mode: "run".into(),
+            agent_pids: session.watch.pids.clone(),
+            coordinator_pid: Some(std::process::id()),
+            run_id: Some(plan.run.to_string()),
+            wait_strategy: Some(format!("{:?}", plan.strategy)),
+            startup_s: timing.startup_s,
+            run_phase_s: timing.run_phase_s,
+            exchange_rounds: Some(exchange_rounds),
+            stopped_at_unix_s,
+        },
+    )?;
+    if let Some(r) = &reason {
+        bootstrap::eprint_line(&format!("ptbc-coordinator: {r}"));
+    }
+    say(&format!(
+        "done {}",
+        serde_json::to_string(&summary.status).unwrap_or_default()
+    ));
+    Ok(code)
+}
