@@ -71,9 +71,9 @@ pub struct ResolvedScenario {
 /// A [`ResolvedScenario`] that cannot be read back.
 #[derive(Debug, thiserror::Error)]
 pub enum HandOverError {
-    #[error("encoding the resolved scenario: {0}")]
+    #[error("encoding the resolved scenario")]
     Encode(#[from] bincode::error::EncodeError),
-    #[error("decoding the resolved scenario: {0}")]
+    #[error("decoding the resolved scenario")]
     Decode(#[from] bincode::error::DecodeError),
     #[error("the resolved scenario has {0} trailing bytes")]
     Trailing(usize),

@@ -1,0 +1,158 @@
+//! The end of a run: the agents' own exits (or their killing), the last kill of the process
+//! group, and the removal of the run's iceoryx2 files.
+
+use super::spawn::Launched;
+use anyhow::{Result, anyhow};
+use ptbc_runtime::ipc::{self, RunId};
+use ptbc_runtime::procfs;
+use std::os::unix::process::ExitStatusExt;
+use std::process::ExitStatus;
+use std::time::{Duration, Instant};
+
+/// How long agents get to exit on their own after the coordinator has ended.
+const AGENT_GRACE: Duration = Duration::from_secs(3);
+
+/// How the agents ended after the coordinator did.
+pub struct AgentsEnded {
+    pub n: usize,
+    /// Agents that exited by themselves, and the latest time one of them was seen gone.
+    pub on_their_own: usize,
+    pub within: Duration,
+    /// Agents the launcher had to kill (stopped, or still running after the grace period).
+    pub killed: Vec<usize>,
+    pub failures: Vec<String>,
+}
+
+impl AgentsEnded {
+    pub fn describe(&self) -> String {
+        if self.killed.is_empty() {
+            format!(
+                "all {} agents stopped on their own within {:.2} s",
+                self.n,
+                self.within.as_secs_f64()
+            )
+        } else {
+            let ids: Vec<String> = self.killed.iter().map(usize::to_string).collect();
+            format!(
+                "{} of {} agents stopped on their own; agent(s) {} did not and were killed",
+                self.on_their_own,
+                self.n,
+                ids.join(", ")
+            )
+        }
+    }
+}
+
+/// Agents stop on the coordinator's final or abort entry, or notice its death themselves; a
+/// stopped (SIGSTOP) agent never can, so it is killed at once instead of after the grace.
+pub async fn wait_for_agents(l: &mut Launched) -> AgentsEnded {
+    let start = Instant::now();
+    let mut ended = AgentsEnded {
+        n: l.agents.len(),
+        on_their_own: 0,
+        within: Duration::ZERO,
+        killed: Vec::new(),
+        failures: Vec::new(),
+    };
+    for (i, a) in l.agents.iter_mut().enumerate() {
+        if let Some(pid) = a.id()
+            && procfs::stat(pid).is_some_and(|s| s.is_stopped())
+        {
+            // SAFETY: plain syscall on our own child.
+            unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+            ended.killed.push(i + 1);
+            ended.failures.push(format!(
+                "agent {} was stopped (SIGSTOP) and was killed",
+                i + 1
+            ));
+        }
+    }
+    let deadline = tokio::time::Instant::now() + AGENT_GRACE;
+    for (i, a) in l.agents.iter_mut().enumerate() {
+        if ended.killed.contains(&(i + 1)) {
+            let _ = a.wait().await;
+            continue;
+        }
+        match tokio::time::timeout_at(deadline, a.wait()).await {
+            Ok(Ok(s)) => {
+                ended.on_their_own += 1;
+                ended.within = start.elapsed();
+                if !s.success() {
+                    ended
+                        .failures
+                        .push(format!("agent {} exited with {}", i + 1, describe(s)));
+                }
+            }
+            Ok(Err(e)) => ended.failures.push(format!("agent {}: {e}", i + 1)),
+            Err(_) => {
+                ended.killed.push(i + 1);
+                ended.failures.push(format!(
+                    "agent {} did not exit within {:?} and was killed",
+                    i + 1,
+                    AGENT_GRACE
+                ));
+            }
+        }
+    }
+    ended
+}
+
+pub fn describe(s: ExitStatus) -> String {
+    let name = |sig: i32| match sig {
+        libc::SIGKILL => " (SIGKILL)",
+        libc::SIGTERM => " (SIGTERM)",
+        libc::SIGINT => " (SIGINT)",
+        libc::SIGSEGV => " (SIGSEGV)",
+        libc::SIGABRT => " (SIGABRT)",
+        libc::SIGBUS => " (SIGBUS)",
+        _ => "",
+    };
+    match (s.code(), s.signal()) {
+        (Some(c), _) => format!("exit code {c}"),
+        (None, Some(sig)) => format!("killed by signal {sig}{}", name(sig)),
+        _ => "unknown status".into(),
+    }
+}
+
+/// First signal: passed on to the coordinator, which stops the run in order. Second: kill all.
+pub fn forward(l: &mut Launched, pgid: i32, sig: i32, seen: &mut Option<i32>) {
+    if seen.is_some() {
+        // SAFETY: plain syscall on a process group we created.
+        unsafe { libc::killpg(pgid, libc::SIGKILL) };
+        return;
+    }
+    *seen = Some(sig);
+    if let Some(pid) = l.coordinator.id() {
+        // SAFETY: plain syscall on our child.
+        unsafe { libc::kill(pid as i32, sig) };
+    }
+}
+
+pub async fn terminate_all(l: &mut Launched, pgid: i32) {
+    if pgid > 0 {
+        // SAFETY: the group holds only processes this launcher started.
+        unsafe { libc::killpg(pgid, libc::SIGKILL) };
+    }
+    let _ = l.coordinator.wait().await;
+    for a in &mut l.agents {
+        let _ = a.wait().await;
+    }
+}
+
+/// How long the end of a run waits for outside readers (examples/python/live_metrics.py,
+/// `iox2`) to leave: while one is attached the run's files cannot be removed, and if it left
+/// after the removal it would leave iceoryx2's management segment of the run behind.
+const READER_GRACE: Duration = Duration::from_secs(2);
+
+pub fn cleanup(run: RunId) -> Result<()> {
+    let _ = ipc::cleanup_dead_nodes(run);
+    let deadline = Instant::now() + READER_GRACE;
+    loop {
+        match ipc::remove_run_resources(run) {
+            Err(ipc::CleanupError::RunAlive { .. }) if Instant::now() < deadline => {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            r => return r.map(|_| ()).map_err(|e| anyhow!(e)),
+        }
+    }
+}

@@ -1,0 +1,174 @@
+//! Starting the run's processes: the coordinator (its own process group, a parent-death
+//! signal, the resolved scenario on its stdin, its stdout piped for the line protocol) and,
+//! once it is ready, one process per agent in the same group.
+
+use super::ending::terminate_all;
+use crate::cli::NetArgs;
+use anyhow::{Context, Result, anyhow};
+use ptbc_runtime::ipc::RunId;
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use tokio::io::AsyncWriteExt;
+use tokio::process::{Child, ChildStdout, Command};
+
+pub fn sibling(name: &str) -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating the ptbc executable")?;
+    let dir = exe
+        .parent()
+        .ok_or_else(|| anyhow!("the ptbc executable has no parent directory"))?;
+    let path = dir.join(name);
+    if !path.is_file() {
+        return Err(anyhow!(
+            "{} not found next to {}: build all binaries with `cargo build --release --workspace`",
+            name,
+            exe.display()
+        ));
+    }
+    Ok(path)
+}
+
+/// The run's processes.
+pub struct Launched {
+    pub coordinator: Child,
+    pub agents: Vec<Child>,
+}
+
+/// Makes a child die with the launcher: if `ptbc run` is killed (even with SIGKILL), the
+/// coordinator gets SIGTERM and stops the run in order instead of running on unsupervised.
+fn stop_with_launcher(cmd: &mut Command) {
+    let launcher = std::process::id() as libc::pid_t;
+    // SAFETY: between fork and exec only async-signal-safe calls (prctl, getppid, raise).
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The launcher may have died between fork and prctl.
+            if libc::getppid() != launcher {
+                libc::raise(libc::SIGTERM);
+            }
+            Ok(())
+        });
+    }
+}
+
+/// The executables of the run's processes, next to `ptbc`.
+pub struct Executables {
+    pub coordinator: PathBuf,
+    pub agent: PathBuf,
+}
+
+impl Executables {
+    pub fn find() -> Result<Self> {
+        Ok(Self {
+            coordinator: sibling("ptbc-coordinator")?,
+            agent: sibling("ptbc-agent")?,
+        })
+    }
+}
+
+/// The coordinator, started.
+pub struct Started {
+    pub launched: Launched,
+    /// Its stdout: the line protocol (`ready`, `progress`, `done`).
+    pub stdout: ChildStdout,
+    /// The run's process group (the coordinator's pid).
+    pub pgid: i32,
+}
+
+/// Starts the coordinator of run `run` with the scenario `resolved`
+/// ([`ptbc_runtime::bootstrap::ResolvedScenario`]) on its stdin.
+pub fn spawn_coordinator(
+    exe: &Path,
+    run: RunId,
+    n: usize,
+    out: &Path,
+    net: &NetArgs,
+    resolved: Vec<u8>,
+) -> Result<Started> {
+    let mut cmd = Command::new(exe);
+    cmd.arg("--run-id")
+        .arg(run.to_string())
+        .arg("--agents")
+        .arg(n.to_string())
+        .arg("--out")
+        .arg(out)
+        .arg("--window")
+        .arg(net.window.to_string())
+        .arg("--progress-timeout")
+        .arg(net.progress_timeout.to_string())
+        .arg("--resolved-stdin")
+        .args(net.wait.to_args());
+    stop_with_launcher(&mut cmd);
+    // Own process group: a terminal's Ctrl-C reaches only the launcher, which stops the run
+    // in order (coordinator first) instead of every process dying at once.
+    cmd.process_group(0)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .kill_on_drop(true);
+    let mut coordinator = cmd
+        .spawn()
+        .with_context(|| format!("starting {}", exe.display()))?;
+    let pgid = coordinator.id().unwrap_or(0) as i32;
+    let stdin = coordinator.stdin.take();
+    let stdout = coordinator.stdout.take();
+    let launched = Launched {
+        coordinator,
+        agents: Vec::with_capacity(n),
+    };
+    let stdout = stdout.ok_or_else(|| anyhow!("coordinator stdout not captured"))?;
+    let mut stdin = stdin.ok_or_else(|| anyhow!("coordinator stdin not captured"))?;
+    // A task of its own: a large scenario fills the pipe, and a coordinator that never reads
+    // it (stopped, dead) must not hold up the supervision. Closing stdin ends the hand-over.
+    tokio::spawn(async move {
+        if let Err(e) = stdin.write_all(&resolved).await {
+            tracing::debug!("handing the scenario to the coordinator: {e}");
+        }
+    });
+    Ok(Started {
+        launched,
+        stdout,
+        pgid,
+    })
+}
+
+/// Starts agents 1..=n in the coordinator's process group; on failure, ends the whole run.
+pub async fn spawn_agents(
+    l: &mut Launched,
+    exe: &Path,
+    run: RunId,
+    n: usize,
+    pgid: i32,
+    net: &NetArgs,
+) -> Result<()> {
+    for i in 0..n {
+        let mut cmd = Command::new(exe);
+        cmd.arg("--run-id")
+            .arg(run.to_string())
+            .arg("--agent")
+            .arg((i + 1).to_string())
+            .arg("--agents")
+            .arg(n.to_string())
+            .arg("--coordinator-pid")
+            .arg(pgid.to_string())
+            .args(net.wait.to_args());
+        // No parent-death signal here: should the launcher die, the coordinator (which gets
+        // one) stops the agents in order; a signal of their own would make them abort first
+        // and the run would read "failed" instead of "interrupted".
+        cmd.process_group(pgid)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .kill_on_drop(true);
+        match cmd.spawn() {
+            Ok(child) => l.agents.push(child),
+            Err(e) => {
+                terminate_all(l, pgid).await;
+                let _ = super::ending::cleanup(run);
+                return Err(anyhow!(e).context(format!("starting agent {}", i + 1)));
+            }
+        }
+    }
+    Ok(())
+}
