@@ -426,22 +426,17 @@ pub fn request_config_with<T: DeserializeOwned>(
     request_config_inner(node, n_agents, extra, hello, timeout, || None).map(|(c, _)| c)
 }
 
-fn request_config_inner<T: DeserializeOwned>(
+/// The agent's config client, on a `config` service sized for `n_agents`.
+fn config_client(
     node: &Node,
     n_agents: u32,
     extra: u32,
-    hello: Hello,
-    timeout: Duration,
-    mut give_up: impl FnMut() -> Option<String>,
-) -> Result<(T, ConfigLease), HandshakeError> {
+    agent: u32,
+) -> Result<ConfigClient, HandshakeError> {
     use iceoryx2::prelude::PortFactory as _;
     use iceoryx2::service::builder::request_response::{
         RequestResponseOpenError as Open, RequestResponseOpenOrCreateError as OpenOrCreate,
     };
-    let agent = hello.agent;
-    let start = Instant::now();
-    let deadline = start + timeout;
-    let mut next_check = start + GIVE_UP_CHECK;
     // The service of a running coordinator is sized for its N: asking for more clients or
     // nodes than it has fails, and a service with more clients than we expect means a bigger
     // run. Either way `--agents` does not match the run.
@@ -486,23 +481,36 @@ fn request_config_inner<T: DeserializeOwned>(
             .ok(),
         });
     }
-    let client: ConfigClient = match factory
+    match factory
         .client_builder()
         .set_request_degradation_handler(|_, _| DegradationAction::DegradeAndFail)
         .set_response_degradation_handler(|_, _| DegradationAction::DegradeAndFail)
         .create()
     {
-        Ok(c) => c,
+        Ok(c) => Ok(c),
         Err(
             iceoryx2::service::port_factory::client::ClientCreateError::ExceedsMaxSupportedClients,
-        ) => {
-            return Err(HandshakeError::ConfigServiceFull {
-                agent,
-                late: LATE_CONFIG_CLIENTS,
-            });
-        }
-        Err(e) => return Err(port_err("client")(e)),
-    };
+        ) => Err(HandshakeError::ConfigServiceFull {
+            agent,
+            late: LATE_CONFIG_CLIENTS,
+        }),
+        Err(e) => Err(port_err("client")(e)),
+    }
+}
+
+fn request_config_inner<T: DeserializeOwned>(
+    node: &Node,
+    n_agents: u32,
+    extra: u32,
+    hello: Hello,
+    timeout: Duration,
+    mut give_up: impl FnMut() -> Option<String>,
+) -> Result<(T, ConfigLease), HandshakeError> {
+    let agent = hello.agent;
+    let start = Instant::now();
+    let deadline = start + timeout;
+    let mut next_check = start + GIVE_UP_CHECK;
+    let client = config_client(node, n_agents, extra, agent)?;
     let mut server_seen = false;
     loop {
         let pending = client
