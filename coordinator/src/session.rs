@@ -100,6 +100,7 @@ pub struct Session<'a> {
 
 /// The run's services, created in this order before anything is written.
 struct Ports {
+    board: Arc<SleepBoard>,
     subs: Vec<TelemetrySubscriber>,
     clock: ClockPublisher,
     server: ConfigServer,
@@ -112,21 +113,22 @@ impl Ports {
     fn create(
         node: &ipc::Node,
         plan: &Plan,
-        board: &Arc<SleepBoard>,
         telemetry_len: usize,
         max_reply: usize,
     ) -> anyhow::Result<Self> {
         let topo = &plan.topo;
         let n = topo.n_agents() as usize;
+        let board = Arc::new(SleepBoard::create(plan.run, n + 1)?);
         let mut subs = Vec::with_capacity(n);
         for i in 0..n {
             let mut sub = TelemetrySubscriber::create(node, topo, i as u32, telemetry_len)?;
-            sub.set_doorbell(doorbell(board, i, Counter::Telemetry)?);
+            sub.set_doorbell(doorbell(&board, i, Counter::Telemetry)?);
             subs.push(sub);
         }
         let mut clock = ClockPublisher::create(node, topo)?;
-        clock.set_doorbell(doorbell(board, n, Counter::Stream)?);
+        clock.set_doorbell(doorbell(&board, n, Counter::Stream)?);
         Ok(Self {
+            board,
             subs,
             clock,
             server: ConfigServer::create(
@@ -151,13 +153,8 @@ impl<'a> Session<'a> {
         let replies = admission::encode_bootstraps(scenario, topo, args.stall_timeout_ms())?;
         let max_reply = replies.iter().map(Vec::len).max().unwrap_or(0);
         let telemetry_len = 2 * scenario.m() + 5 * scenario.n();
-        let ports = SleepBoard::create(plan.run, n + 1)
-            .map_err(anyhow::Error::from)
-            .map(Arc::new)
-            .and_then(|board| {
-                Ports::create(node, plan, &board, telemetry_len, max_reply).map(|p| (board, p))
-            });
-        let (board, ports) = ports.context("creating the coordinator's services")?;
+        let ports = Ports::create(node, plan, telemetry_len, max_reply)
+            .context("creating the coordinator's services")?;
         let writer = ResultWriter::create(&args.out, scenario, &plan.clock)?;
         // Outside readers (examples/python/live_metrics.py) find the run id here while it runs.
         run_info::write(&args.out, plan.run, scenario, &plan.clock)?;
@@ -169,9 +166,9 @@ impl<'a> Session<'a> {
             admission: Admission::new(ports.server, replies),
             control: ports.control,
             listener: ports.listener,
-            board: board.clone(),
+            board: ports.board.clone(),
             adapt: SpinAdapt::for_processes(n + 1),
-            feed: ClockFeed::new(node, topo, ports.clock, board),
+            feed: ClockFeed::new(node, topo, ports.clock, ports.board),
             collector: Collector::new(ports.subs, telemetry_len, writer, ports.metrics),
             watch: PeerWatch::new(plan.run, n, progress_timeout),
         })
