@@ -2,11 +2,13 @@
 //! expression and step-function cost, the in-process reference, and the multi-process network
 //! for several N (exchange rounds/s, steps/s, start-up, CPU use).
 
-use crate::cli::BadInput;
+use crate::error::BadInput;
 use anyhow::{Context, Result, anyhow};
 use ptbc_numerics::scenario::{EdgeSpec, NetworkSection, PAPER_EXAMPLE, ScenarioFile};
 use ptbc_numerics::simulate::{run_grid, simulate};
 use ptbc_numerics::{Clock, Scenario, StepKind};
+use ptbc_runtime::wait_args::WaitKind;
+use rustix::process::{Pid, Signal, kill_process};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode, Stdio};
@@ -47,8 +49,8 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 3)]
     pub repeat: usize,
     /// Wait strategies for the network runs (comma separated: block, spin-block, yield).
-    #[arg(long, default_value = "spin-block", value_delimiter = ',')]
-    pub wait: Vec<String>,
+    #[arg(long, value_enum, default_value = "spin-block", value_delimiter = ',')]
+    pub wait: Vec<WaitKind>,
     /// Simulated end time of the network runs for N > 10 (N = 10 runs the paper example to t = 10).
     #[arg(long, default_value_t = 10.0)]
     pub t_end: f64,
@@ -138,13 +140,10 @@ impl Drop for Hogs {
 
 /// utime + stime of a process, in seconds.
 fn process_cpu_s(pid: u32) -> Option<f64> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    let mut f = stat.rsplit_once(')')?.1.split_whitespace();
-    let utime: f64 = f.nth(11)?.parse().ok()?;
-    let stime: f64 = f.next()?.parse().ok()?;
+    let stat = ptbc_runtime::procfs::stat(pid)?;
     // SAFETY: sysconf has no preconditions.
     let tick = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
-    Some((utime + stime) / tick)
+    Some((stat.utime + stat.stime) as f64 / tick)
 }
 
 /// Pids of the processes of run `run` (coordinator and agents), with the agent number (0 for
@@ -291,16 +290,15 @@ fn degree3_scenario(n: usize, t_end: f64) -> Result<ScenarioFile> {
     Ok(file)
 }
 
+/// CPU seconds of the waited-for children of this process (nix: rustix has no getrusage).
 fn children_cpu_s() -> f64 {
-    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
-    // SAFETY: getrusage fills the struct we own.
-    unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut u) };
-    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    tv(u.ru_utime) + tv(u.ru_stime)
+    use nix::sys::resource::{UsageWho, getrusage};
+    let tv = |t: nix::sys::time::TimeVal| t.tv_sec() as f64 + t.tv_usec() as f64 * 1e-6;
+    getrusage(UsageWho::RUSAGE_CHILDREN).map_or(0.0, |u| tv(u.user_time()) + tv(u.system_time()))
 }
 
 /// `ptbc run` for N agents: the paper example for N = 10, else the degree-3 graph to `t_end`.
-fn run_command(n: usize, wait: &str, t_end: f64, out: &Path, dir: &Path) -> Result<Command> {
+fn run_command(n: usize, wait: WaitKind, t_end: f64, out: &Path, dir: &Path) -> Result<Command> {
     let exe = std::env::current_exe()?;
     let mut cmd = Command::new(&exe);
     cmd.arg("run");
@@ -315,7 +313,7 @@ fn run_command(n: usize, wait: &str, t_end: f64, out: &Path, dir: &Path) -> Resu
         .arg("--quiet")
         .arg("--no-plots")
         .arg("--wait")
-        .arg(wait)
+        .arg(wait.name())
         .stdin(Stdio::null())
         .stdout(Stdio::null());
     Ok(cmd)
@@ -323,7 +321,7 @@ fn run_command(n: usize, wait: &str, t_end: f64, out: &Path, dir: &Path) -> Resu
 
 /// Stops agent 1 for [`IDLE_STOP`] once the run is going and measures the CPU the others use
 /// meanwhile: after the spin budget everyone should block.
-fn idle(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<IdleFigure> {
+fn idle(n: usize, wait: WaitKind, t_end: f64, out: &Path) -> Result<IdleFigure> {
     const IDLE_STOP: Duration = Duration::from_secs(2);
     // Blocking takes at most the spin budget, but the first wait after the stop may still be
     // in its polling phase: measure after a short settling time.
@@ -360,8 +358,8 @@ fn idle(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<IdleFigure> {
             .map(|p| p.0)
             .ok_or_else(|| anyhow!("agent 1 of run {run} not found"))?;
         let others: Vec<u32> = procs.iter().filter(|p| p.1 != 1).map(|p| p.0).collect();
-        // SAFETY: signalling a child process of ours by pid.
-        unsafe { libc::kill(victim as i32, libc::SIGSTOP) };
+        let victim = Pid::from_raw(victim as i32).ok_or_else(|| anyhow!("agent 1 has pid 0"))?;
+        let _ = kill_process(victim, Signal::STOP);
         std::thread::sleep(SETTLE);
         let cpu = |pids: &[u32]| pids.iter().filter_map(|&p| process_cpu_s(p)).sum::<f64>();
         let before = cpu(&others);
@@ -369,11 +367,10 @@ fn idle(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<IdleFigure> {
         std::thread::sleep(IDLE_STOP - SETTLE);
         let used = cpu(&others) - before;
         let stopped_s = t.elapsed().as_secs_f64();
-        // SAFETY: as above.
-        unsafe { libc::kill(victim as i32, libc::SIGCONT) };
+        let _ = kill_process(victim, Signal::CONT);
         Ok(IdleFigure {
             agents: n,
-            wait: wait.to_string(),
+            wait: wait.name().to_string(),
             cores_used_while_waiting: used / stopped_s,
             stopped_s,
         })
@@ -388,7 +385,7 @@ fn idle(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<IdleFigure> {
     Ok(figure)
 }
 
-fn network(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<NetFigure> {
+fn network(n: usize, wait: WaitKind, t_end: f64, out: &Path) -> Result<NetFigure> {
     let dir = out.join(format!("run-{n}-{wait}"));
     let mut cmd = run_command(n, wait, t_end, out, &dir)?;
     let cpu0 = children_cpu_s();
@@ -407,7 +404,7 @@ fn network(n: usize, wait: &str, t_end: f64, out: &Path) -> Result<NetFigure> {
     let steps = s["steps"].as_u64().unwrap_or(0);
     Ok(NetFigure {
         agents: n,
-        wait: wait.to_string(),
+        wait: wait.name().to_string(),
         wall_s,
         startup_s: e["startup_s"].as_f64().unwrap_or(f64::NAN),
         run_phase_s,
@@ -451,7 +448,7 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
     for &n in &args.agents.0 {
         for wait in &args.wait {
             let runs: Vec<NetFigure> = (0..args.repeat)
-                .map(|_| network(n, wait, args.t_end, &args.out))
+                .map(|_| network(n, *wait, args.t_end, &args.out))
                 .collect::<Result<_>>()?;
             let mut runs = runs;
             runs.sort_by(|a, b| a.rounds_per_s.total_cmp(&b.rounds_per_s));
@@ -476,7 +473,7 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
     if args.idle {
         for &n in &args.agents.0 {
             for wait in &args.wait {
-                let f = idle(n, wait, args.t_end, &args.out)?;
+                let f = idle(n, *wait, args.t_end, &args.out)?;
                 if !args.json {
                     println!(
                         "idle: N = {:>4} {:>10}: agent 1 stopped for {:.1} s, the others used {:.3} cores",

@@ -5,4 +5,6 @@
 
 pub mod bootstrap;
 pub mod ipc;
+pub mod procfs;
 pub mod signals;
+pub mod wait_args;

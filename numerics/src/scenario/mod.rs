@@ -69,4 +69,17 @@ mod tests {
         assert_eq!(s.agents, again.agents);
         assert_eq!(s.resolved, again.resolved);
     }
+
+    #[test]
+    fn resolved_scenario_with_its_spectra() {
+        let s = Scenario::paper_example().unwrap();
+        let again = Scenario::from_resolved_toml(&s.resolved_toml(), "resolved", s.spectra.clone())
+            .unwrap();
+        assert_eq!(s.agents, again.agents);
+        assert_eq!(s.resolved, again.resolved);
+        assert_eq!(s.resolved_toml(), again.resolved_toml());
+        assert_eq!(format!("{:?}", s.spectra), format!("{:?}", again.spectra));
+        let e = Scenario::from_resolved_toml("name = 1", "x", s.spectra.clone()).unwrap_err();
+        assert!(e.to_string().contains('x'), "{e}");
+    }
 }

@@ -6,6 +6,7 @@ use super::file::ScenarioFile;
 use super::limits::MAX_SCENARIO_BYTES;
 use super::model::Scenario;
 use super::validate::validate;
+use crate::spectra::Spectra;
 use std::io::Read;
 use std::path::Path;
 
@@ -38,7 +39,24 @@ impl Scenario {
 
     /// Validates a parsed scenario file.
     pub fn from_file(file: ScenarioFile) -> Result<Self, ScenarioErrorKind> {
-        validate(file)
+        validate(file, None)
+    }
+
+    /// The scenario of a resolved file ([`Self::resolved_toml`]) that was validated before,
+    /// with the spectra computed then: everything is checked again except the spectra, whose
+    /// ρ estimation is the costly part. `ptbc run` hands its coordinator the scenario this way,
+    /// so both processes hold the same scenario without computing it twice.
+    pub fn from_resolved_toml(
+        text: &str,
+        origin: &str,
+        spectra: Spectra,
+    ) -> Result<Self, ScenarioError> {
+        let wrap = |kind| ScenarioError {
+            origin: origin.to_string(),
+            kind,
+        };
+        let file = parse(text).map_err(wrap)?;
+        validate(file, Some(spectra)).map_err(wrap)
     }
 }
 

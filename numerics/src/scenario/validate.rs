@@ -16,8 +16,12 @@ use crate::graph::SignedGraph;
 use crate::spectra::Spectra;
 use nalgebra::DMatrix;
 
-/// The scenario of `file`, or the first thing wrong with it.
-pub(super) fn validate(file: ScenarioFile) -> Result<Scenario, ScenarioErrorKind> {
+/// The scenario of `file`, or the first thing wrong with it. `known`: the spectra of this very
+/// file, computed by an earlier validation (their ρ estimation is the costly part).
+pub(super) fn validate(
+    file: ScenarioFile,
+    known: Option<Spectra>,
+) -> Result<Scenario, ScenarioErrorKind> {
     check_name(&file.name)?;
     let graph = validate_network(&file.network)?;
     let (dynamics, c) = validate_dynamics(&file.dynamics)?;
@@ -44,6 +48,7 @@ pub(super) fn validate(file: ScenarioFile) -> Result<Scenario, ScenarioErrorKind
         (&c, &q, &k),
         file.initial.x_range,
         &agents,
+        known,
     )?;
     let resolved = resolve(&file, &agents);
     Ok(Scenario {
@@ -72,6 +77,7 @@ fn spectra(
     (c, q, k): (&DMatrix<f64>, &DMatrix<f64>, &DMatrix<f64>),
     x_range: [f64; 2],
     agents: &[AgentSetup],
+    known: Option<Spectra>,
 ) -> Result<Spectra, ScenarioErrorKind> {
     let n = c.ncols();
     let mut box_lo = vec![x_range[0]; n];
@@ -84,7 +90,10 @@ fn spectra(
             }
         }
     }
-    let spectra = Spectra::new(graph, dynamics, c, q, k, &box_lo, &box_hi)?;
+    let spectra = match known {
+        Some(s) => s,
+        None => Spectra::new(graph, dynamics, c, q, k, &box_lo, &box_hi)?,
+    };
     if agents.iter().any(|a| a.onset.is_some()) && !spectra.g0.is_finite() {
         return Err(invalid(
             "exosystem.K",
