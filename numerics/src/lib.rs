@@ -8,6 +8,7 @@ pub mod clock;
 pub mod conditions;
 pub mod expr;
 pub mod graph;
+pub mod links;
 pub mod results;
 pub mod scenario;
 pub mod simulate;
