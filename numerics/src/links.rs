@@ -32,7 +32,7 @@ pub const fn mix64(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// The hash of docs/model.md §10 for sample `k` on the link from `sender_id` to `receiver_id`
+/// The hash of docs/model.md §10.4 for sample `k` on the link from `sender_id` to `receiver_id`
 /// (1-based ids as in the files): h = mix(seed + γ), then h = mix((h ⊕ v) + γ) for v = i, j, k.
 /// The first value is SplitMix64's first output for `seed`.
 pub const fn loss_hash(seed: u64, receiver_id: u64, sender_id: u64, k: u64) -> u64 {
@@ -704,7 +704,7 @@ impl LinkModel {
         periods + arrivals + switches as f64
     }
 
-    /// Every instant the clock has to land on, sorted, equal values once (docs/model.md §10):
+    /// Every instant the clock has to land on, sorted, equal values once (docs/model.md §10.3):
     /// the sampling instants of every sampled sender, the arrival instants of every sample that
     /// at least one link with a delay > 0 delivers within the run, and the switch instants.
     pub fn instants(&self) -> Vec<f64> {

@@ -40,7 +40,7 @@ fn edge(a: usize, b: usize, forward: (f64, f64), backward: (f64, f64)) -> EdgeLi
 
 #[test]
 fn hash_reference_values() {
-    // The test vectors of docs/model.md §10 (tools/reference.py checks the same ones).
+    // The test vectors of docs/model.md §10.4 (tools/reference.py checks the same ones).
     let cases: [(u64, u64, u64, u64, u64, f64); 6] = [
         (0, 1, 2, 0, 9177511572909541326, 0.4975138992679691),
         (1, 1, 2, 0, 1499397190221386047, 0.08128248455283438),
