@@ -8,6 +8,12 @@ Dormand–Prince method with error control) at tight tolerances. Before T it int
 τ = ln(T / (T + t0 − t)), where (T + t0 − t)·c(t) stays bounded, up to τ_max; then it restarts
 at t0 + T with μ = 1, exactly as docs/model.md §8 prescribes.
 
+With networked links or switching edges (docs/model.md §10–§11: a `[links]` section with a
+sample period or an `active` interval) it integrates piecewise: it lists the sampling, arrival
+and switch instants by the rules of §10.3, restarts DOP853 at every one of them, and holds the
+sampled neighbour values and the edge weights constant in between; loss decisions use the hash
+of §10.4. Heterogeneous agents (`[[dynamics.agents]]`, §11.2) get their own f either way.
+
 Input: a ptbc results directory (its scenario.toml has every initial value written out).
 Output (stdout, JSON): the metrics of docs/model.md §7 at the requested times.
 
@@ -51,6 +57,13 @@ class Problem:
         net = s["network"]
         self.N = net["agents"]
         self.f = compile_f(s["dynamics"]["f"])
+        # Agents with their own f (docs/model.md §11.2), by 0-based index.
+        self.f_own = {}
+        for a in s["dynamics"].get("agents", []):
+            if len(a["f"]) != len(s["dynamics"]["f"]):
+                raise SystemExit(f"reference.py: dynamics.agents id {a['id']}: f needs "
+                                 f"{len(s['dynamics']['f'])} entries")
+            self.f_own[a["id"] - 1] = compile_f(a["f"])
         self.C = np.array(s["dynamics"]["C"], dtype=float)
         self.Q = np.array(s["exosystem"]["Q"], dtype=float)
         self.K = np.array(s["exosystem"]["K"], dtype=float)
@@ -116,35 +129,50 @@ class Problem:
         self.sigma = np.array([1.0 if o is not None else 0.0 for o in self.onset])
         self.t_end = s.get("solver", {}).get("t_end", 10.0)
         self.tau_max = s.get("solver", {}).get("tau_max", 25.0)
+        self.links = Links.of(s, self)
+
+    def F(self, X):
+        """f_i(x_i) for every row; the common f unless the agent has its own."""
+        out = self.f(X)
+        if self.f_own:
+            out = out.copy()
+            for i, fi in self.f_own.items():
+                out[i] = fi(X[i:i + 1])[0]
+        return out
 
     def unpack(self, z):
         N, n, l = self.N, self.n, self.l
         z = z.reshape(N, 2 * n + 2 * l)
         return z[:, :n], z[:, n:2 * n], z[:, 2 * n:2 * n + l], z[:, 2 * n + l:]
 
-    def signals(self, z, c):
+    def signals(self, z, c, net=None):
         x, xh, d, dh = self.unpack(z)
         sig = self.sigma[:, None]
         w = sig * (d @ self.K.T)
         wh = sig * (dh @ self.K.T)
         # Σ_j a_ij (x̂_i − s_ij x̂_j)
-        cons = self.A.sum(axis=1)[:, None] * xh - (self.A * self.Sij) @ xh
+        if net is None:
+            cons = self.A.sum(axis=1)[:, None] * xh - (self.A * self.Sij) @ xh
+        else:
+            # Σ_j a_ij(t) (x̂_i − s_ij v_ij): v_ij = x̂_j from continuous senders, the held value
+            # from sampled ones (constant over the piece, so folded into net.held_term).
+            cons = net.degree[:, None] * xh - net.live @ xh - net.held_term
         u = -self.alpha * c * cons - wh
         y = x @ self.C.T
         yh = xh @ self.C.T
         return x, xh, d, dh, w, wh, u, y, yh
 
-    def rhs_t(self, z, c, g):
-        x, xh, d, dh, w, wh, u, y, yh = self.signals(z, c)
+    def rhs_t(self, z, c, g, net=None):
+        x, xh, d, dh, w, wh, u, y, yh = self.signals(z, c, net)
         sig = self.sigma[:, None]
-        dx = self.f(x) + u + w
-        dxh = u + self.f(xh) + wh + c * ((y - yh) @ self.C)
+        dx = self.F(x) + u + w
+        dxh = u + self.F(xh) + wh + c * ((y - yh) @ self.C)
         dd = sig * (d @ self.Q.T)
         ddh = sig * (dh @ self.Q.T + g * ((w - wh) @ self.K))
         return np.concatenate([dx, dxh, dd, ddh], axis=1).ravel()
 
-    def metrics(self, z, c):
-        x, xh, d, dh, w, wh, u, y, yh = self.signals(z, c)
+    def metrics(self, z, c, net=None):
+        x, xh, d, dh, w, wh, u, y, yh = self.signals(z, c, net)
         s1j = self.s[0] * self.s
         e_yhat = np.linalg.norm(yh[0] - s1j[1:, None] * yh[1:], axis=1).sum()
         e_y = np.linalg.norm(y[0] - s1j[1:, None] * y[1:], axis=1).sum()
@@ -218,6 +246,221 @@ def solve(p, times, rtol, atol, method="DOP853"):
     return result
 
 
+MASK = (1 << 64) - 1
+GAMMA = 0x9E3779B97F4A7C15
+
+
+def mix(z):
+    """SplitMix64's output function (docs/model.md §10.4)."""
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & MASK
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & MASK
+    return z ^ (z >> 31)
+
+
+def loss_u(seed, i, j, k):
+    """The uniform number of the loss decision for sample k on link j → i (1-based ids)."""
+    h = mix((seed + GAMMA) & MASK)
+    for v in (i, j, k):
+        h = mix(((h ^ v) + GAMMA) & MASK)
+    return (h >> 11) * 2.0**-53
+
+
+class Links:
+    """The link settings of docs/model.md §10.1 resolved per directed link, and the instants."""
+
+    @staticmethod
+    def of(s, p):
+        """None when the scenario has no sampled sender and no switching edge."""
+        sec = s.get("links")
+        if sec is None:
+            return None
+        links = Links(s, sec, p)
+        if not any(ts > 0 for ts in links.ts) and not links.active:
+            return None
+        return links
+
+    def __init__(self, s, sec, p):
+        N = p.N
+        self.seed = int(sec.get("seed", s.get("initial", {}).get("seed", 1)))
+        self.ts = [float(sec.get("sample_period", 0.0))] * N
+        for a in sec.get("agents", []):
+            self.ts[a["id"] - 1] = float(a["sample_period"])
+        edges = [(e["between"][0] - 1, e["between"][1] - 1) for e in s["network"]["edges"]]
+        index = {frozenset(e): k for k, e in enumerate(edges)}
+        both, one, self.active = {}, {}, {}
+        for e in sec.get("edges", []):
+            if "between" in e:
+                pair = frozenset(v - 1 for v in e["between"])
+                if pair not in index:
+                    raise SystemExit(f"reference.py: links.edges between {e['between']}: no such edge")
+                both[index[pair]] = e
+                if "active" in e:
+                    self.active[index[pair]] = [(float(a), float(b)) for a, b in e["active"]]
+            else:
+                one[(e["to"] - 1, e["from"] - 1)] = e
+        # (receiver i, sender j) -> (delay, loss); precedence from/to > between > default.
+        self.link = {}
+        for k, (a, b) in enumerate(edges):
+            for i, j in ((b, a), (a, b)):
+                vals = []
+                for key in ("delay", "loss"):
+                    v = float(sec.get(key, 0.0))
+                    if key in both.get(k, {}):
+                        v = float(both[k][key])
+                    if key in one.get((i, j), {}):
+                        v = float(one[(i, j)][key])
+                    vals.append(v)
+                if self.ts[j] == 0 and (vals[0] > 0 or vals[1] > 0):
+                    raise SystemExit(f"reference.py: link {j + 1} -> {i + 1}: delay/loss need a sample period")
+                self.link[(i, j)] = tuple(vals)
+        self.edges = edges
+        self.t0, self.t_end = p.t0, p.t_end
+        self.skip = None
+        if p.kind == "prescribed":
+            t_minus = p.t0 + p.T * (1.0 - math.exp(-p.tau_max))
+            if p.t_end >= t_minus:
+                self.skip = (t_minus, p.t0 + p.T)
+
+    def eff(self, t):
+        """An instant inside the skipped interval (T−, t0 + T) takes effect at t0 + T."""
+        if self.skip is not None and self.skip[0] < t < self.skip[1]:
+            return self.skip[1]
+        return t
+
+    def events(self):
+        """{instant: [("sample", j, k) ..., ("arrive", i, j, k) ...]} within [t0, t_end]."""
+        ev = {}
+        for j, ts in enumerate(self.ts):
+            if ts <= 0:
+                continue
+            k = 0
+            while True:
+                t = self.eff(self.t0 + k * ts)
+                if t > self.t_end:
+                    break
+                ev.setdefault(t, []).append(("sample", j, k))
+                k += 1
+        for (i, j), (d, loss) in self.link.items():
+            ts = self.ts[j]
+            if ts <= 0:
+                continue
+            k = 0
+            while True:
+                a = self.eff((self.t0 + k * ts) + d)
+                if a > self.t_end:
+                    break
+                if not loss_u(self.seed, i + 1, j + 1, k) < loss:
+                    ev.setdefault(a, []).append(("arrive", i, j, k))
+                k += 1
+        for intervals in self.active.values():
+            for bound in (x for iv in intervals for x in iv):
+                t = self.eff(bound)
+                if self.t0 <= t <= self.t_end:
+                    ev.setdefault(t, [])
+        return ev
+
+    def weights(self, A, t):
+        """a_ij(t): the weight while one of the edge's intervals [a, b) contains t."""
+        W = A.copy()
+        for k, intervals in self.active.items():
+            if not any(self.eff(a) <= t < self.eff(b) for a, b in intervals):
+                a, b = self.edges[k]
+                W[a, b] = W[b, a] = 0.0
+        return W
+
+
+class Piece:
+    """What is constant between two instants: weights and held values."""
+
+    def __init__(self, p, W, held):
+        sampled = np.array([ts > 0 for ts in p.links.ts])
+        WS = W * p.Sij
+        self.degree = W.sum(axis=1)
+        self.live = np.where(sampled[None, :], 0.0, WS)
+        # Σ_{j sampled} a_ij s_ij x̄_ij
+        self.held_term = np.einsum("ij,ijk->ik", np.where(sampled[None, :], WS, 0.0), held)
+
+
+def solve_links(p, times, rtol, atol, method="DOP853"):
+    """Piecewise integration between the instants of docs/model.md §10.3."""
+    L = p.links
+    T, t0 = p.T, p.t0
+    t_star = t0 + T
+    prescribed = p.kind != "asymptotic"
+    ev = L.events()
+    outputs = {}
+    for t in times:
+        if t == "T-":
+            outputs["T-"] = L.skip[0] if (prescribed and L.skip) else t_star
+        else:
+            outputs[repr(t)] = t
+    grid = set(ev) | {t0} | set(outputs.values())
+    if L.skip:
+        grid |= set(L.skip)
+    grid = sorted(t for t in grid if t0 <= t <= p.t_end)
+
+    def c_at(t):
+        if not prescribed:
+            return 1.0
+        if t >= t_star:
+            return p.k1
+        r = p.T * math.exp(-p.tau_max) if (L.skip and t == L.skip[0]) else t_star - t
+        return p.k1 + p.k2 * p.h / r
+
+    z = np.concatenate([p.x0, p.xh0, p.d0, p.dh0], axis=1).ravel()
+    held = np.broadcast_to(p.xh0[None, :, :], (p.N, p.N, p.n)).copy()  # held[i, j] = x̄_ij
+    taken = {}
+    at = {}
+    for step, t in enumerate(grid):
+        acts = ev.get(t, [])
+        xh = p.unpack(z)[1]
+        for a in acts:
+            if a[0] == "sample":
+                taken[(a[1], a[2])] = xh[a[1]].copy()
+        for a in sorted((a for a in acts if a[0] == "arrive"), key=lambda a: a[3]):
+            _, i, j, k = a
+            held[i, j] = taken[(j, k)]
+        net = Piece(p, L.weights(p.A, t), held)
+        at[t] = p.metrics(z, c_at(t), net)
+        if step + 1 == len(grid):
+            break
+        tb = grid[step + 1]
+        if L.skip and t == L.skip[0]:
+            continue  # T− to t0 + T: the state is carried over (§8)
+        z = integrate_piece(p, net, z, t, tb, prescribed, rtol, atol, method)
+    return {key: at[t] for key, t in outputs.items()}
+
+
+def integrate_piece(p, net, z, ta, tb, prescribed, rtol, atol, method):
+    T, t_star = p.T, p.t0 + p.T
+    if prescribed and tb <= t_star:
+        # In τ = ln(T/r), r = t0 + T − t (docs/model.md §8); T− is τ_max exactly.
+        def tau(t):
+            if p.links.skip and t == p.links.skip[0]:
+                return p.tau_max
+            return math.log(T / (t_star - t))
+
+        def f(tau_, z_):
+            r = T * math.exp(-tau_)
+            c = p.k1 + p.k2 * p.h / r
+            return r * p.rhs_t(z_, c, p.g0 * c, net)
+
+        a, b = tau(ta), tau(tb)
+    else:
+        c = p.k1 if prescribed else 1.0
+
+        def f(t_, z_):
+            return p.rhs_t(z_, c, p.g0 * c, net)
+
+        a, b = ta, tb
+    if not b > a:
+        return z  # instants one ulp apart in t can be equal in τ
+    sol = solve_ivp(f, (a, b), z, method=method, rtol=rtol, atol=atol)
+    if not sol.success:
+        raise SystemExit(f"reference.py: integration failed on [{ta}, {tb}]: {sol.message}")
+    return sol.y[:, -1]
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("results", help="a ptbc results directory (reads its scenario.toml)")
@@ -232,7 +475,8 @@ def main():
         scenario = tomllib.load(fh)
     p = Problem(scenario)
     times = [t if t == "T-" else float(t) for t in a.times]
-    json.dump(solve(p, times, a.rtol, a.atol, a.method), sys.stdout, indent=1)
+    run = solve if p.links is None else solve_links
+    json.dump(run(p, times, a.rtol, a.atol, a.method), sys.stdout, indent=1)
     print()
 
 
