@@ -165,7 +165,7 @@ fn last_at_or_before(f: impl Fn(u64) -> f64, guess: f64, t: f64) -> Option<u64> 
     // A NaN or negative estimate saturates to 0; the estimate is within a step or two.
     let mut k = guess.floor().max(0.0) as u64;
     if f(k) <= t {
-        while f(k + 1) <= t {
+        while k < u64::MAX && f(k + 1) <= t {
             k += 1;
         }
         Some(k)
@@ -345,6 +345,8 @@ pub enum LinkError {
         slots: usize,
         n: usize,
     },
+    #[error("link {sender} → {receiver}: the sender is continuous and sends no samples")]
+    Continuous { sender: usize, receiver: usize },
     #[error("link {sender} → {receiver}: sample {got} came before sample {want}")]
     OutOfOrder {
         sender: usize,
@@ -391,7 +393,8 @@ pub struct Direction {
     pub loss: f64,
 }
 
-/// The link settings of one undirected edge of the graph.
+/// The link settings of one undirected edge of the graph. [`LinkModel::new`] takes them in the
+/// order of `[network].edges`, which then numbers edges in epochs and links in counts.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EdgeLinks {
     /// 0-based agents.
@@ -502,8 +505,9 @@ impl DirectedLink {
         (0..timing.samples_by(self.sample_period, t)).filter(move |&k| self.dropped(seed, k))
     }
 
-    /// Checks delay and loss against the sender's sampling.
-    fn check(&self) -> Result<(), LinkError> {
+    /// Checks the sender's period, and delay and loss against it.
+    fn check(&self, timing: &LinkTiming) -> Result<(), LinkError> {
+        check_period(timing, self.sender, self.sample_period)?;
         let (sender, receiver) = (self.sender + 1, self.receiver + 1);
         if !(self.delay.is_finite() && self.delay >= 0.0) {
             return Err(LinkError::BadDelay {
@@ -533,6 +537,25 @@ impl DirectedLink {
         }
         Ok(())
     }
+}
+
+/// A sample period is 0 (continuous) or at least [`LinkTiming::min_sample_period`].
+fn check_period(timing: &LinkTiming, agent: usize, value: f64) -> Result<(), LinkError> {
+    if !(value.is_finite() && value >= 0.0) {
+        return Err(LinkError::BadPeriod {
+            agent: agent + 1,
+            value,
+        });
+    }
+    let min = timing.min_sample_period();
+    if value > 0.0 && value < min {
+        return Err(LinkError::PeriodTooSmall {
+            agent: agent + 1,
+            value,
+            min,
+        });
+    }
+    Ok(())
 }
 
 /// A time span over which the set of active edges is constant.
@@ -567,21 +590,8 @@ impl LinkModel {
         if !(t0.is_finite() && t_end.is_finite() && t_end >= t0) {
             return Err(LinkError::Timing { t0, t_end });
         }
-        let min = timing.min_sample_period();
         for (k, &value) in sample_periods.iter().enumerate() {
-            if !(value.is_finite() && value >= 0.0) {
-                return Err(LinkError::BadPeriod {
-                    agent: k + 1,
-                    value,
-                });
-            }
-            if value > 0.0 && value < min {
-                return Err(LinkError::PeriodTooSmall {
-                    agent: k + 1,
-                    value,
-                    min,
-                });
-            }
+            check_period(&timing, k, value)?;
         }
         let n = sample_periods.len();
         let mut links = Vec::with_capacity(2 * edges.len());
@@ -613,7 +623,7 @@ impl LinkModel {
                     loss: dir.loss,
                     active: edge.active.clone(),
                 };
-                link.check()?;
+                link.check(&timing)?;
                 links.push(link);
             }
         }
@@ -635,6 +645,11 @@ impl LinkModel {
 
     pub fn sample_period(&self, agent: usize) -> f64 {
         self.sample_periods[agent]
+    }
+
+    /// Ts of every agent, 0 for continuous senders.
+    pub fn sample_periods(&self) -> &[f64] {
+        &self.sample_periods
     }
 
     /// Every directed link, two per edge in edge order.
@@ -755,19 +770,30 @@ impl LinkModel {
         groups
     }
 
+    /// The switch instants in [t0, t_end], sorted, equal values once (for figures and records).
+    pub fn switch_instants(&self) -> Vec<f64> {
+        let mut out: Vec<f64> = self
+            .links
+            .iter()
+            .step_by(2)
+            .filter_map(|l| l.active.as_ref())
+            .flat_map(|a| a.switch_instants(&self.timing))
+            .collect();
+        out.sort_by(f64::total_cmp);
+        out.dedup();
+        out
+    }
+
     /// The topology epochs covering [t0, t_end]; one epoch when no edge switches.
     pub fn epochs(&self) -> Vec<Epoch> {
         let timing = &self.timing;
         let edges: Vec<&DirectedLink> = self.links.iter().step_by(2).collect();
-        let mut starts: Vec<f64> = edges
-            .iter()
-            .filter_map(|l| l.active.as_ref())
-            .flat_map(|a| a.switch_instants(timing))
-            .filter(|&t| t > timing.t0 && t < timing.t_end)
-            .collect();
-        starts.sort_by(f64::total_cmp);
-        starts.dedup();
-        starts.insert(0, timing.t0);
+        let mut starts = vec![timing.t0];
+        starts.extend(
+            self.switch_instants()
+                .into_iter()
+                .filter(|&t| t > timing.t0 && t < timing.t_end),
+        );
         let mut epochs: Vec<Epoch> = Vec::with_capacity(starts.len());
         for (k, &start) in starts.iter().enumerate() {
             let end = starts.get(k + 1).copied().unwrap_or(timing.t_end);
@@ -859,7 +885,7 @@ impl HeldLinks {
                     receiver: receiver + 1,
                 });
             }
-            link.check()?;
+            link.check(&timing)?;
             let bound = link.in_flight_bound();
             slots.push(Slot {
                 held: initial[s * n..(s + 1) * n].to_vec(),
@@ -928,6 +954,9 @@ impl HeldLinks {
         let (seed, n) = (self.seed, self.n);
         let s = &mut self.slots[slot];
         let (sender, receiver) = (s.link.sender + 1, s.link.receiver + 1);
+        if !s.link.is_sampled() {
+            return Err(LinkError::Continuous { sender, receiver });
+        }
         if k != s.counts.received {
             return Err(LinkError::OutOfOrder {
                 sender,
@@ -960,7 +989,7 @@ impl HeldLinks {
     /// Fails if a sample that arrives by t was not pushed, or one arrived between the previous
     /// grid time and t (the clock missed an instant).
     pub fn advance_to(&mut self, t: f64) -> Result<(), LinkError> {
-        if t < self.t {
+        if t.is_nan() || t < self.t {
             return Err(LinkError::TimeWentBack {
                 receiver: self.receiver + 1,
                 from: self.t,

@@ -458,6 +458,7 @@ fn epochs_cover_the_run_and_change_at_every_switch() {
     }
     // The end at 10 = t_end starts no epoch of its own; switch instants are grid instants.
     assert_eq!(m.instants(), [0.0, 1.0, 1.5, 10.0]);
+    assert_eq!(m.switch_instants(), [0.0, 1.0, 1.5, 10.0]);
     let plain = model(
         tm,
         1,
@@ -777,6 +778,12 @@ fn held_links_refuse_bad_pushes() {
     assert_eq!(held.held(0).unwrap(), [1.0, 2.0]);
     let e = held.advance_to(-1.0).unwrap_err();
     assert!(matches!(e, LinkError::TimeWentBack { .. }), "{e}");
+    let e = held.advance_to(f64::NAN).unwrap_err();
+    assert!(matches!(e, LinkError::TimeWentBack { .. }), "{e}");
+    let continuous = sampled(0, 1, 0.0, 0.0, 0.0);
+    let mut one = HeldLinks::new(tm, 1, 1, vec![continuous], &[0.0], 1).unwrap();
+    let e = one.push(0, 0, &[1.0]).unwrap_err();
+    assert!(matches!(e, LinkError::Continuous { .. }), "{e}");
     let e = HeldLinks::new(tm, 1, 1, vec![l.clone()], &[0.0], 2).unwrap_err();
     assert!(matches!(e, LinkError::InitialShape { .. }), "{e}");
     let e = HeldLinks::new(tm, 1, 0, vec![l], &[0.0, 0.0], 2).unwrap_err();
