@@ -10,12 +10,14 @@ skipped interval before T, switching edges and heterogeneous agents.
 import importlib.util
 import math
 import pathlib
+import sys
 import tomllib
 import unittest
 
 import numpy as np
 from scipy.linalg import expm
 
+sys.dont_write_bytecode = True  # no __pycache__ in the repository
 HERE = pathlib.Path(__file__).resolve().parent
 spec = importlib.util.spec_from_file_location("reference", HERE / "reference.py")
 ref = importlib.util.module_from_spec(spec)
