@@ -297,6 +297,8 @@ class Links:
                 if "active" in e:
                     self.active[index[pair]] = [(float(a), float(b)) for a, b in e["active"]]
             else:
+                if frozenset((e["from"] - 1, e["to"] - 1)) not in index:
+                    raise SystemExit(f"reference.py: links.edges from {e['from']} to {e['to']}: no such edge")
                 one[(e["to"] - 1, e["from"] - 1)] = e
         # (receiver i, sender j) -> (delay, loss); precedence from/to > between > default.
         self.link = {}
