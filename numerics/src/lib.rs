@@ -14,6 +14,7 @@ pub mod clock;
 pub mod conditions;
 pub mod expr;
 pub mod graph;
+pub mod links;
 pub mod results;
 pub mod rng;
 pub mod scenario;
