@@ -1,21 +1,15 @@
 //! `ptbc-agent`: parses the command line, runs one agent ([`ptbc_agent::run`]) and reports how
 //! it ended (exit codes: see the library).
 
-use clap::Parser;
 use ptbc_agent::{Args, Outcome, exit_code, run};
-use ptbc_runtime::{bootstrap, signals};
+use ptbc_runtime::bootstrap;
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
-    let args = match Args::try_parse() {
+    let args: Args = match bootstrap::start_process() {
         Ok(a) => a,
-        Err(e) => {
-            let _ = e.print();
-            return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
-        }
+        Err(code) => return code,
     };
-    bootstrap::init_logging("warn");
-    signals::install();
     let result = run(&args);
     match &result {
         Ok(Outcome::Finished) => {}

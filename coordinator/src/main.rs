@@ -1,22 +1,16 @@
 //! `ptbc-coordinator`: parses the command line, runs the coordinator
 //! ([`ptbc_coordinator::run`]) and reports (exit codes: see the library).
 
-use clap::Parser;
 use ptbc_coordinator::{Args, orphan, run};
+use ptbc_runtime::bootstrap;
 use ptbc_runtime::ipc::RunId;
-use ptbc_runtime::{bootstrap, signals};
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
-    let args = match Args::try_parse() {
+    let args: Args = match bootstrap::start_process() {
         Ok(a) => a,
-        Err(e) => {
-            let _ = e.print();
-            return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
-        }
+        Err(code) => return code,
     };
-    bootstrap::init_logging("warn");
-    signals::install();
     let parent = std::os::unix::process::parent_id();
     let code = match run(&args) {
         Ok(code) => code,

@@ -86,6 +86,33 @@ pub struct MetricsRow {
     pub control_max: f64,
 }
 
+impl MetricsRow {
+    /// How many values a row holds (the columns of [`METRICS_HEADER`]).
+    pub const LEN: usize = 6;
+
+    /// The row's values in the order of [`METRICS_HEADER`]. The row is taken apart without
+    /// `..`, so a field added here does not compile until this order (and the live wire sample
+    /// built from it) has it too.
+    pub fn values(&self) -> [f64; Self::LEN] {
+        let Self {
+            t,
+            e_yhat,
+            e_y,
+            observer_error,
+            disturbance_error,
+            control_max,
+        } = *self;
+        [
+            t,
+            e_yhat,
+            e_y,
+            observer_error,
+            disturbance_error,
+            control_max,
+        ]
+    }
+}
+
 fn norm(a: &[f64]) -> f64 {
     a.iter().map(|v| v * v).sum::<f64>().sqrt()
 }

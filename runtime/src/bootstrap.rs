@@ -373,6 +373,19 @@ pub fn init_logging(default: &str) {
     ipc::init_iceoryx2_logging();
 }
 
+/// The start of the agent and coordinator binaries: their command line parsed (on a bad one,
+/// clap's message and exit code 2; `--help` exits 0), then logging ([`init_logging`] at `warn`)
+/// and the signal flag ([`crate::signals::install`]). `Err` is the exit code to return at once.
+pub fn start_process<A: clap::Parser>() -> Result<A, std::process::ExitCode> {
+    let args = A::try_parse().map_err(|e| {
+        let _ = e.print();
+        std::process::ExitCode::from(if e.use_stderr() { 2 } else { 0 })
+    })?;
+    init_logging("warn");
+    crate::signals::install();
+    Ok(args)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

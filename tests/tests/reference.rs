@@ -126,15 +126,9 @@ fn asymptotic_baseline_agrees_with_an_independent_solver() {
 /// of a linear network, its limits, the skipped interval, switching edges and per-agent f.
 #[test]
 fn the_reference_passes_its_own_tests() {
-    assert!(
-        python_has_scipy(),
-        "this test needs NumPy and SciPy: python3 -m pip install numpy scipy (.ci/run installs them)"
-    );
+    let python = python::interpreter();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tools/test_reference.py");
-    let out = run_with_deadline(
-        Command::new("python3").arg(script),
-        Duration::from_secs(300),
-    );
+    let out = run_with_deadline(Command::new(python).arg(script), Duration::from_secs(300));
     assert!(
         out.status.success(),
         "tools/test_reference.py failed:\n{}",

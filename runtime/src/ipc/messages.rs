@@ -94,42 +94,26 @@ pub struct TelemetryHeader {
     pub status: u32,
 }
 
-/// One sample of the coordinator's live metrics (service `metrics`): the grid point's
-/// [`MetricsRow`] with its step, made by [`MetricsSample::from_row`].
-/// Type name `ptbc::MetricsSample`, 56 bytes, alignment 8.
+/// One sample of the coordinator's live metrics (service `metrics`): the grid point's step and
+/// its [`MetricsRow`] values in the order of `metrics.csv` (t, E_yhat, E_y, observer_error,
+/// disturbance_error, control_max), made by [`MetricsSample::from_row`].
+/// Type name `ptbc::MetricsSample`, 56 bytes, alignment 8 (`step u64` then six `f64`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("ptbc::MetricsSample")]
 pub struct MetricsSample {
+    /// Grid index of the point.
     pub step: u64,
-    pub t: f64,
-    pub e_yhat: f64,
-    pub e_y: f64,
-    pub observer_error: f64,
-    pub disturbance_error: f64,
-    pub control_max: f64,
+    /// [`MetricsRow::values`] of the point.
+    pub values: [f64; MetricsRow::LEN],
 }
 
 impl MetricsSample {
-    /// The sample of grid point `step`. The row is taken apart field by field without `..`, so a
-    /// field added to [`MetricsRow`] does not compile until the wire type has it too.
+    /// The sample of grid point `step`.
     pub fn from_row(step: u64, row: &MetricsRow) -> Self {
-        let MetricsRow {
-            t,
-            e_yhat,
-            e_y,
-            observer_error,
-            disturbance_error,
-            control_max,
-        } = *row;
         Self {
             step,
-            t,
-            e_yhat,
-            e_y,
-            observer_error,
-            disturbance_error,
-            control_max,
+            values: row.values(),
         }
     }
 }
