@@ -1,9 +1,9 @@
-//! The clock feed: publishing the precomputed grid (times, step sizes, c and g) a bounded
-//! window ahead of the slowest agent, waking the agents that block, and the abort entry that
+//! The clock feed: publishing the grid (times, step sizes, c and g), walked point by point into
+//! the [`ClockWindow`], a bounded window ahead of the slowest agent, waking the agents that block, and the abort entry that
 //! stops them.
 
+use crate::clock_window::ClockWindow;
 use crate::stop::Stop;
-use ptbc_numerics::ClockEntry;
 use ptbc_runtime::bootstrap;
 use ptbc_runtime::ipc::{self, ClockPublisher, Node, SleepBoard, Topology, WakeError, Waker};
 use std::sync::Arc;
@@ -18,8 +18,6 @@ pub struct ClockFeed<'a> {
     agents: Vec<Option<Waker>>,
     /// Who blocks (agents 0..N−1): wake only them.
     board: Arc<SleepBoard>,
-    /// Entries published so far.
-    next: usize,
 }
 
 impl<'a> ClockFeed<'a> {
@@ -35,30 +33,25 @@ impl<'a> ClockFeed<'a> {
             publisher,
             agents: (0..topo.n_agents()).map(|_| None).collect(),
             board,
-            next: 0,
         }
-    }
-
-    /// Entries published so far.
-    pub fn published(&self) -> usize {
-        self.next
     }
 
     pub fn window(&self) -> usize {
         self.topo.clock_window() as usize
     }
 
-    /// Publishes the entries up to a window past grid point `done`, and wakes the agents.
-    pub fn publish_ahead(&mut self, entries: &[ClockEntry], done: usize) -> Result<(), Stop> {
+    /// Publishes the points up to a window past the last one written, and wakes the agents.
+    pub fn publish_ahead(&mut self, points: &mut ClockWindow) -> Result<(), Stop> {
         let window = self.window();
-        let before = self.next;
-        while self.next < entries.len() && self.next < done + window {
+        let before = points.next();
+        while points.next() < points.total() && points.next() < points.done() + window {
+            let Some(p) = points.take() else { break };
             self.publisher
-                .publish(&bootstrap::to_wire(&entries[self.next]))
+                .publish(&bootstrap::to_wire(&p.entry))
                 .map_err(|e| Stop::Failed(format!("publishing the clock: {e}")))?;
-            self.next += 1;
+            points.push(p);
         }
-        if self.next > before {
+        if points.next() > before {
             self.wake_sleeping_agents()
                 .map_err(|e| Stop::Failed(format!("waking agents: {e}")))?;
         }

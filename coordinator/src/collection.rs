@@ -7,10 +7,10 @@
 //! telemetry of that point is already out then). The last point has no next one and is written
 //! as soon as it is complete.
 
+use crate::clock_window::ClockWindow;
 use crate::say;
 use crate::stop::Stop;
 use anyhow::anyhow;
-use ptbc_numerics::Clock;
 use ptbc_numerics::results::ResultWriter;
 use ptbc_runtime::ipc::{self, MetricsPublisher, MetricsSample, StreamError, TelemetrySubscriber};
 use std::time::{Duration, Instant};
@@ -25,8 +25,6 @@ pub struct Collector {
     len: usize,
     writer: Option<ResultWriter>,
     metrics: MetricsPublisher,
-    /// Grid points written.
-    done: usize,
     /// Last progress line to the launcher (and flush of the result files).
     last_report: Instant,
     /// Telemetry of grid point `collected`, filling up.
@@ -52,7 +50,6 @@ impl Collector {
             len,
             writer: Some(writer),
             metrics,
-            done: 0,
             last_report: Instant::now(),
             telemetry: vec![0.0; n * len],
             held: vec![0.0; n * len],
@@ -60,11 +57,6 @@ impl Collector {
             have: vec![false; n],
             collected: 0,
         }
-    }
-
-    /// Grid points written.
-    pub fn done(&self) -> usize {
-        self.done
     }
 
     /// The grid point being collected.
@@ -111,13 +103,13 @@ impl Collector {
 
     /// Every agent's telemetry of the point being collected is in: the held point is finished
     /// (write it), and this one is held, or written if it is the last.
-    pub fn complete(&mut self, clock: &Clock) -> Result<(), Stop> {
+    pub fn complete(&mut self, points: &mut ClockWindow) -> Result<(), Stop> {
         if self.holding {
-            self.write_held(clock)?;
+            self.write_held(points)?;
         }
-        if self.collected + 1 == clock.len() {
+        if self.collected + 1 == points.total() {
             let telemetry = std::mem::take(&mut self.telemetry);
-            let written = self.write_row(clock, &telemetry);
+            let written = self.write_row(points, &telemetry);
             self.telemetry = telemetry;
             written?;
             self.holding = false;
@@ -131,31 +123,34 @@ impl Collector {
     }
 
     /// Writes the held point (every agent has finished it).
-    pub fn write_held(&mut self, clock: &Clock) -> Result<(), Stop> {
+    pub fn write_held(&mut self, points: &mut ClockWindow) -> Result<(), Stop> {
         let held = std::mem::take(&mut self.held);
-        let written = self.write_row(clock, &held);
+        let written = self.write_row(points, &held);
         self.held = held;
         written?;
         self.holding = false;
         Ok(())
     }
 
-    fn write_row(&mut self, clock: &Clock, telemetry: &[f64]) -> Result<(), Stop> {
-        let total = clock.len();
-        let entry = &clock.entries()[self.done];
-        let recorded = clock.is_recorded(self.done);
+    /// Writes the row of the window's front point, and only then lets the point go.
+    fn write_row(&mut self, points: &mut ClockWindow, telemetry: &[f64]) -> Result<(), Stop> {
+        let total = points.total();
+        let p = *points
+            .front()
+            .ok_or_else(|| anyhow!("grid point {} was never published", points.done()))?;
         let writer = self.writer.as_mut().ok_or_else(|| anyhow!("no writer"))?;
         let row = writer
-            .push(entry, recorded, telemetry)
+            .push(&p.entry, p.recorded, telemetry)
             .map_err(anyhow::Error::from)?;
+        points.pop_written();
         let _ = self
             .metrics
-            .publish(&MetricsSample::from_row(entry.index, &row));
-        self.done += 1;
-        if self.last_report.elapsed() >= FLUSH_EVERY || self.done == total {
+            .publish(&MetricsSample::from_row(p.entry.index, &row));
+        let done = points.done();
+        if self.last_report.elapsed() >= FLUSH_EVERY || done == total {
             self.last_report = Instant::now();
             writer.flush().map_err(anyhow::Error::from)?;
-            say(&format!("progress {} {total} {}", self.done, row.t));
+            say(&format!("progress {done} {total} {}", row.t));
         }
         Ok(())
     }

@@ -46,38 +46,34 @@ impl Session<'_> {
     /// The clock and the collection of telemetry, point by point (see [`crate::collection`]
     /// for when a row is written).
     pub fn drive(&mut self) -> Result<(), Stop> {
-        let plan = self.plan;
         let result = self.drive_points();
         // A stop for any other reason than an agent giving up keeps the complete point too.
         if result.is_err() && self.collector.holding() && self.watch.failing().is_none() {
-            self.collector.write_held(&plan.clock)?;
+            self.collector.write_held(&mut self.points)?;
         }
         result
     }
 
     fn drive_points(&mut self) -> Result<(), Stop> {
-        let plan = self.plan;
-        let clock = &plan.clock;
-        let (n, total) = (plan.scenario.n_agents(), clock.len());
+        let (n, total) = (self.plan.scenario.n_agents(), self.points.total());
         let mut last_config_poll = Instant::now();
         let mut config_warned = false;
         self.watch.progress();
-        self.feed
-            .publish_ahead(clock.entries(), self.collector.done())?;
-        while self.collector.done() < total {
+        self.feed.publish_ahead(&mut self.points)?;
+        while self.points.done() < total {
             check_signal()?;
-            let done = self.collector.done() as u64;
+            let done = self.points.done() as u64;
             let have = self.collector.have();
             if self.collector.holding()
                 && (0..n).all(|i| have[i] || self.watch.gave_up_after(i, done))
             {
-                self.collector.write_held(clock)?;
+                self.collector.write_held(&mut self.points)?;
                 continue;
             }
             if let Some(f) = self.watch.failing()
                 && done >= f.step
             {
-                return Err(self.watch.agent_gave_up(&f, clock));
+                return Err(self.watch.agent_gave_up(&f, &self.points));
             }
             if last_config_poll.elapsed() >= CONFIG_POLL {
                 last_config_poll = Instant::now();
@@ -93,10 +89,12 @@ impl Session<'_> {
                 Ok(Event::Complete) => self.on_complete()?,
                 Ok(Event::Abort(f)) => self.watch.gave_up(f),
                 Ok(Event::StopRequested { pid }) => {
-                    let entry = &clock.entries()[self.collector.done()];
+                    let at = match self.points.entry(self.points.done()) {
+                        Some(e) => format!("at step {} (t = {})", e.index, e.t),
+                        None => "before the first grid point".to_string(),
+                    };
                     return Err(Stop::Failed(format!(
-                        "stop requested by process {pid} at step {} (t = {}); the run stopped there",
-                        entry.index, entry.t
+                        "stop requested by process {pid} {at}; the run stopped there"
                     )));
                 }
                 Err(WaitError::Condition(e)) => {
@@ -104,11 +102,11 @@ impl Session<'_> {
                 }
                 Err(WaitError::Wake(e)) => return Err(Stop::Failed(format!("wake-up: {e}"))),
                 Err(WaitError::Timeout { .. }) => match self.watch.failing() {
-                    Some(f) => self.watch.drain(&f, clock)?,
+                    Some(f) => self.watch.drain(&f, &self.points)?,
                     None => self.watch.check_peers(
                         self.collector.have(),
                         self.collector.collected(),
-                        clock,
+                        &self.points,
                     )?,
                 },
             }
@@ -137,16 +135,14 @@ impl Session<'_> {
     /// A complete grid point: rows written, and the clock fed once the agents have used half
     /// its window (unless the run is going down).
     fn on_complete(&mut self) -> Result<(), Stop> {
-        let clock = &self.plan.clock;
         self.watch.progress();
-        self.collector.complete(clock)?;
+        self.collector.complete(&mut self.points)?;
         let ahead = self
-            .feed
-            .published()
+            .points
+            .next()
             .saturating_sub(self.collector.collected());
         if self.watch.failing().is_none() && ahead <= self.feed.window() / 2 {
-            self.feed
-                .publish_ahead(clock.entries(), self.collector.done())?;
+            self.feed.publish_ahead(&mut self.points)?;
         }
         Ok(())
     }

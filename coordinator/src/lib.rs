@@ -2,7 +2,8 @@
 //! by `ptbc run`, or loaded when started by hand), creates the run's services, admits the
 //! agent processes and hands each its configuration and its part of the signed graph
 //! ([`admission`]), publishes the clock (grid points, step sizes, c and g at every stage) a
-//! bounded window ahead of the slowest agent ([`clock_feed`]), collects every agent's
+//! bounded window ahead of the slowest agent ([`clock_feed`]), walking the grid as the run goes
+//! ([`clock_window`]), collects every agent's
 //! telemetry and writes the result files — the same files `ptbc simulate` writes — and the
 //! live `metrics` stream ([`collection`]), and watches its peers' liveness and progress
 //! ([`peer_watch`]). [`session`] runs these from the arguments to the summary.
@@ -14,6 +15,7 @@
 pub mod admission;
 mod args;
 pub mod clock_feed;
+pub mod clock_window;
 pub mod collection;
 mod drive;
 pub mod orphan;

@@ -1,8 +1,8 @@
 //! Peer watch: which agent processes are admitted, alive, stopped or hung, which gave up and
 //! where, and the deadlines (progress timeout, drain grace) that turn silence into a verdict.
 
+use crate::clock_window::ClockWindow;
 use crate::stop::{Stop, agent_label};
-use ptbc_numerics::Clock;
 use ptbc_runtime::bootstrap;
 use ptbc_runtime::ipc::{self, PeerState, RunId};
 use ptbc_runtime::procfs;
@@ -71,10 +71,10 @@ impl PeerWatch {
     }
 
     /// The run's end because `f` gave up.
-    pub fn agent_gave_up(&self, f: &Failing, clock: &Clock) -> Stop {
-        let t = clock
-            .entries()
-            .get(f.step as usize)
+    pub fn agent_gave_up(&self, f: &Failing, points: &ClockWindow) -> Stop {
+        let t = usize::try_from(f.step)
+            .ok()
+            .and_then(|k| points.entry(k))
             .map_or(f64::NAN, |e| e.t);
         Stop::Failed(format!(
             "{} {} at step {} (t = {t}); the run stopped there",
@@ -87,9 +87,9 @@ impl PeerWatch {
     /// After a quiet slice while an agent has given up: the run is going down, and what is
     /// still on its way gets a moment (the agents that gave up have left, so their nodes are
     /// no sign of death). `Err` once that moment is over.
-    pub fn drain(&self, f: &Failing, clock: &Clock) -> Result<(), Stop> {
+    pub fn drain(&self, f: &Failing, points: &ClockWindow) -> Result<(), Stop> {
         if self.last_progress.elapsed() > DRAIN_GRACE {
-            return Err(self.agent_gave_up(f, clock));
+            return Err(self.agent_gave_up(f, points));
         }
         Ok(())
     }
@@ -120,12 +120,18 @@ impl PeerWatch {
     /// reported for the progress timeout counts as hung. Every agent is checked, not only those
     /// missing from the current grid point (`have`): a peer that died after its report stalls
     /// the others.
-    pub fn check_peers(&self, have: &[bool], collecting: usize, clock: &Clock) -> Result<(), Stop> {
+    pub fn check_peers(
+        &self,
+        have: &[bool],
+        collecting: usize,
+        points: &ClockWindow,
+    ) -> Result<(), Stop> {
         let quiet = self.last_progress.elapsed();
-        let entries = clock.entries();
-        let entry = &entries[collecting.min(entries.len() - 1)];
         let nodes = ipc::list_nodes(self.run).map_err(|e| Stop::Failed(format!("{e}")))?;
-        let at = format!("at step {} (t = {})", entry.index, entry.t);
+        let at = match points.entry(collecting) {
+            Some(e) => format!("at step {} (t = {})", e.index, e.t),
+            None => "before the first grid point".to_string(),
+        };
         let noticed = format!(
             "noticed {:.2} s after the last grid point was collected",
             quiet.as_secs_f64()

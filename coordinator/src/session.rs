@@ -5,13 +5,14 @@
 use crate::admission::{self, Admission};
 use crate::args::Args;
 use crate::clock_feed::ClockFeed;
+use crate::clock_window::ClockWindow;
 use crate::collection::Collector;
 use crate::peer_watch::PeerWatch;
 use crate::stop::Stop;
 use crate::{run_info, say};
 use anyhow::{Context, anyhow};
 use ptbc_numerics::results::{Execution, ResultWriter, Status};
-use ptbc_numerics::{Clock, Scenario, StepKind, TelemetryLayout};
+use ptbc_numerics::{Clock, Scenario, TelemetryLayout};
 use ptbc_runtime::bootstrap::{self, ResolvedScenario};
 use ptbc_runtime::ipc::{
     self, ClockPublisher, ConfigServer, ControlSubscriber, Counter, Doorbell, MetricsPublisher,
@@ -94,6 +95,8 @@ pub struct Session<'a> {
     pub(crate) board: Arc<SleepBoard>,
     pub(crate) adapt: SpinAdapt,
     pub(crate) feed: ClockFeed<'a>,
+    /// The grid points published and not yet written, walked from the clock's cursor.
+    pub(crate) points: ClockWindow,
     pub(crate) collector: Collector,
     pub(crate) watch: PeerWatch,
 }
@@ -169,6 +172,11 @@ impl<'a> Session<'a> {
             board: ports.board.clone(),
             adapt: SpinAdapt::for_processes(n + 1),
             feed: ClockFeed::new(node, topo, ports.clock, ports.board),
+            points: ClockWindow::new(
+                &plan.clock,
+                topo.clock_window() as usize,
+                scenario.solver.scheme.stages(),
+            ),
             collector: Collector::new(ports.subs, telemetry_len, writer, ports.metrics),
             watch: PeerWatch::new(plan.run, n, progress_timeout),
         })
@@ -213,13 +221,6 @@ fn finish(
 ) -> anyhow::Result<ExitCode> {
     let plan = session.plan;
     let (scenario, clock) = (&plan.scenario, &plan.clock);
-    let exchange_rounds: u64 = clock.entries()[..session.collector.done()]
-        .iter()
-        .map(|e| match e.kind {
-            StepKind::Step => scenario.solver.scheme.stages() as u64,
-            _ => 1,
-        })
-        .sum();
     let (status, reason, code) = match &outcome {
         Ok(()) => (Status::Completed, None, ExitCode::SUCCESS),
         Err(Stop::Interrupted(sig)) => (
@@ -255,7 +256,7 @@ fn finish(
             wait_strategy: Some(format!("{:?}", plan.strategy)),
             startup_s: timing.startup_s,
             run_phase_s: timing.run_phase_s,
-            exchange_rounds: Some(exchange_rounds),
+            exchange_rounds: Some(session.points.rounds()),
             stopped_at_unix_s,
         },
     )?;

@@ -227,9 +227,8 @@ fn micro(repeat: usize, out: &Path) -> Result<Micro> {
             .collect(),
     );
     let stages: usize = clock
-        .entries()
-        .iter()
-        .map(|e| match e.kind {
+        .cursor()
+        .map(|p| match p.entry.kind {
             StepKind::Step => scenario.solver.scheme.stages(),
             _ => 1,
         })

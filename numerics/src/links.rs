@@ -61,7 +61,9 @@ pub fn dropped(seed: u64, receiver_id: u64, sender_id: u64, k: u64, loss: f64) -
 /// integrating it (docs/model.md §8). Link instants inside it take effect at t0 + T.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Skipped {
+    /// T⁻, the last grid point before the jump.
     pub t_minus: f64,
+    /// t0 + T, where the state lands.
     pub t_star: f64,
 }
 
@@ -78,7 +80,9 @@ impl Skipped {
 /// The run's time frame as the link model needs it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LinkTiming {
+    /// Start of the run.
     pub t0: f64,
+    /// End of the run.
     pub t_end: f64,
     /// `None` for the asymptotic protocol and for runs that end before T⁻.
     pub skipped: Option<Skipped>,
@@ -185,23 +189,43 @@ fn last_at_or_before(f: impl Fn(u64) -> f64, guess: f64, t: f64) -> Option<u64> 
 // ---------------------------------------------------------------------------------------------
 
 #[derive(Debug, Error, Clone, PartialEq)]
+/// Why a list of `active` intervals is not usable.
 pub enum IntervalError {
     #[error(
         "needs at least one [start, end] interval (leave `active` out for an edge that is always there)"
     )]
+    /// No interval.
     Empty,
     #[error("interval {index}: {value} is not a finite time (only an end may be inf)")]
-    NotFinite { index: usize, value: f64 },
+    /// A bound is NaN or infinite (only an end may be inf).
+    NotFinite {
+        /// Position of the interval, from 0.
+        index: usize,
+        /// The value given.
+        value: f64,
+    },
     #[error("interval {index}: [{start}, {end}] does not have start < end")]
-    Reversed { index: usize, start: f64, end: f64 },
+    /// An interval whose start is not below its end.
+    Reversed {
+        /// Position of the interval, from 0.
+        index: usize,
+        /// Its start.
+        start: f64,
+        /// Its end.
+        end: f64,
+    },
     #[error(
         "interval {index} starts at {start}, not after the previous one's end {previous_end}: \
          intervals must be in increasing order and must not overlap or touch (write touching \
          intervals as one)"
     )]
+    /// An interval that starts at or before the previous one's end.
     Overlapping {
+        /// Position of the interval, from 0.
         index: usize,
+        /// Its start.
         start: f64,
+        /// The previous interval's end.
         previous_end: f64,
     },
 }
@@ -246,6 +270,7 @@ impl ActiveIntervals {
         Ok(Self(intervals))
     }
 
+    /// The intervals [a, b), in increasing order.
     pub fn intervals(&self) -> &[[f64; 2]] {
         &self.0
     }
@@ -285,103 +310,211 @@ impl From<ActiveIntervals> for Vec<[f64; 2]> {
 // ---------------------------------------------------------------------------------------------
 
 #[derive(Debug, Error, Clone, PartialEq)]
+/// Why link settings are not usable; agents and edges are named 1-based.
 pub enum LinkError {
     #[error("the run's times are not usable: t0 = {t0}, t_end = {t_end}")]
-    Timing { t0: f64, t_end: f64 },
+    /// The run's t0 or t_end is not finite, or t_end ≤ t0.
+    Timing {
+        /// Start of the run.
+        t0: f64,
+        /// End of the run.
+        t_end: f64,
+    },
     #[error("sample periods are given for {got} agents, the network has {want}")]
-    Periods { got: usize, want: usize },
+    /// The number of sample periods differs from the number of agents.
+    Periods {
+        /// What was given.
+        got: usize,
+        /// What was expected.
+        want: usize,
+    },
     #[error("agent {agent}: sample_period = {value} must be a finite number ≥ 0")]
-    BadPeriod { agent: usize, value: f64 },
+    /// A sample period that is negative or not finite.
+    BadPeriod {
+        /// The agent, 1-based.
+        agent: usize,
+        /// The value given.
+        value: f64,
+    },
     #[error(
         "agent {agent}: sample_period = {value:e} s is below the smallest period {min:e} s \
          (4 × the skipped interval before T, and 1e-12 of the run's time scale)"
     )]
-    PeriodTooSmall { agent: usize, value: f64, min: f64 },
-    #[error("edge {a}–{b}: agent {agent} is not in the network of {n} agents")]
-    AgentOutOfRange {
-        a: usize,
-        b: usize,
+    /// A sample period too small for the run's time scale.
+    PeriodTooSmall {
+        /// The agent, 1-based.
         agent: usize,
+        /// The value given.
+        value: f64,
+        /// The smallest period allowed.
+        min: f64,
+    },
+    #[error("edge {a}–{b}: agent {agent} is not in the network of {n} agents")]
+    /// An edge names an agent outside the network.
+    AgentOutOfRange {
+        /// One end of the edge, 1-based.
+        a: usize,
+        /// The other end, 1-based.
+        b: usize,
+        /// The agent, 1-based.
+        agent: usize,
+        /// Number of agents.
         n: usize,
     },
     #[error("edge {a}–{b}: an edge needs two different agents")]
-    SelfLoop { a: usize, b: usize },
+    /// An edge from an agent to itself.
+    SelfLoop {
+        /// One end of the edge, 1-based.
+        a: usize,
+        /// The other end, 1-based.
+        b: usize,
+    },
     #[error("edge {a}–{b} is given twice")]
-    DuplicateEdge { a: usize, b: usize },
+    /// The same undirected edge twice.
+    DuplicateEdge {
+        /// One end of the edge, 1-based.
+        a: usize,
+        /// The other end, 1-based.
+        b: usize,
+    },
     #[error("link {sender} → {receiver}: delay = {value} must be a finite number ≥ 0")]
+    /// A delay that is negative or not finite.
     BadDelay {
+        /// Sender, 1-based.
         sender: usize,
+        /// Receiver, 1-based.
         receiver: usize,
+        /// The value given.
         value: f64,
     },
     #[error("link {sender} → {receiver}: loss = {value} must be a probability in [0, 1)")]
+    /// A loss probability outside [0, 1).
     BadLoss {
+        /// Sender, 1-based.
         sender: usize,
+        /// Receiver, 1-based.
         receiver: usize,
+        /// The value given.
         value: f64,
     },
     #[error(
         "link {sender} → {receiver}: {what} = {value} needs a sampled sender, but agent {sender} \
          has sample_period = 0 (continuous)"
     )]
+    /// A delay or loss on a link whose sender is continuous.
     NeedsSampling {
+        /// Sender, 1-based.
         sender: usize,
+        /// Receiver, 1-based.
         receiver: usize,
+        /// Which setting (delay or loss).
         what: &'static str,
+        /// The value given.
         value: f64,
     },
     #[error("edge {a}–{b}: active: {source}")]
+    /// The edge's `active` intervals are not usable.
     Active {
+        /// One end of the edge, 1-based.
         a: usize,
+        /// The other end, 1-based.
         b: usize,
+        /// What is wrong with them.
         source: IntervalError,
     },
     #[error("agent {receiver}: agent {sender} is not one of its neighbours")]
-    NotALink { sender: usize, receiver: usize },
-    #[error("agent {receiver}: {got} initial values for {slots} neighbours of dimension {n}")]
-    InitialShape {
+    /// A receiver was given a sender that is not its neighbour.
+    NotALink {
+        /// Sender, 1-based.
+        sender: usize,
+        /// Receiver, 1-based.
         receiver: usize,
+    },
+    #[error("agent {receiver}: {got} initial values for {slots} neighbours of dimension {n}")]
+    /// Initial held values of the wrong length.
+    InitialShape {
+        /// Receiver, 1-based.
+        receiver: usize,
+        /// What was given.
         got: usize,
+        /// Number of neighbours.
         slots: usize,
+        /// Values per neighbour (the state dimension).
         n: usize,
     },
     #[error("link {sender} → {receiver}: the sender is continuous and sends no samples")]
-    Continuous { sender: usize, receiver: usize },
-    #[error("link {sender} → {receiver}: sample {got} came before sample {want}")]
-    OutOfOrder {
+    /// A sample offered on a link whose sender sends none.
+    Continuous {
+        /// Sender, 1-based.
         sender: usize,
+        /// Receiver, 1-based.
         receiver: usize,
+    },
+    #[error("link {sender} → {receiver}: sample {got} came before sample {want}")]
+    /// Samples must come in order on each link.
+    OutOfOrder {
+        /// Sender, 1-based.
+        sender: usize,
+        /// Receiver, 1-based.
+        receiver: usize,
+        /// What was expected.
         want: u64,
+        /// What was given.
         got: u64,
     },
     #[error("link {sender} → {receiver}: sample {k} has {got} values, expected {want}")]
+    /// A sample with the wrong number of values.
     SampleShape {
+        /// Sender, 1-based.
         sender: usize,
+        /// Receiver, 1-based.
         receiver: usize,
+        /// Sample index.
         k: u64,
+        /// What was given.
         got: usize,
+        /// What was expected.
         want: usize,
     },
     #[error("link {sender} → {receiver}: sample {k} arrives by t = {t} but has not been received")]
+    /// A sample due by now has not been received.
     MissingSample {
+        /// Sender, 1-based.
         sender: usize,
+        /// Receiver, 1-based.
         receiver: usize,
+        /// Sample index.
         k: u64,
+        /// Grid time.
         t: f64,
     },
     #[error(
         "link {sender} → {receiver}: sample {k} arrives at {arrival}, which is not a grid point \
          (the next one is {t})"
     )]
+    /// A sample's arrival instant fell between grid points.
     MissedInstant {
+        /// Sender, 1-based.
         sender: usize,
+        /// Receiver, 1-based.
         receiver: usize,
+        /// Sample index.
         k: u64,
+        /// Its arrival instant.
         arrival: f64,
+        /// Grid time.
         t: f64,
     },
     #[error("agent {receiver}: time went back from {from} to {to}")]
-    TimeWentBack { receiver: usize, from: f64, to: f64 },
+    /// Time moved backwards at a receiver.
+    TimeWentBack {
+        /// Receiver, 1-based.
+        receiver: usize,
+        /// The receiver's time before.
+        from: f64,
+        /// The time offered.
+        to: f64,
+    },
 }
 
 /// Delay and loss of one direction of an edge.
@@ -418,8 +551,11 @@ pub struct DirectedLink {
     pub edge: usize,
     /// Ts of the sender; 0 = continuous.
     pub sample_period: f64,
+    /// Seconds, constant (see [`Direction::delay`]).
     pub delay: f64,
+    /// Probability in [0, 1) (see [`Direction::loss`]).
     pub loss: f64,
+    /// `None`: the link is always there.
     pub active: Option<ActiveIntervals>,
 }
 
@@ -437,6 +573,7 @@ pub struct LinkCounts {
 }
 
 impl DirectedLink {
+    /// The sender samples (Ts > 0) instead of sending continuously.
     pub fn is_sampled(&self) -> bool {
         is_sampling(self.sample_period)
     }
@@ -452,10 +589,12 @@ impl DirectedLink {
         )
     }
 
+    /// The grid instant at which sample k reaches the receiver.
     pub fn arrival_instant(&self, timing: &LinkTiming, k: u64) -> f64 {
         timing.arrival_instant(self.sample_period, self.delay, k)
     }
 
+    /// The last sample that has arrived by grid time `t`, if any.
     pub fn latest_arrival(&self, timing: &LinkTiming, t: f64) -> Option<u64> {
         timing.latest_arrival(self.sample_period, self.delay, t)
     }
@@ -561,6 +700,7 @@ fn check_period(timing: &LinkTiming, agent: usize, value: f64) -> Result<(), Lin
 /// A time span over which the set of active edges is constant.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Epoch {
+    /// Start of the epoch.
     pub start: f64,
     /// The next epoch's start, or t_end for the last one.
     pub end: f64,
@@ -635,14 +775,17 @@ impl LinkModel {
         })
     }
 
+    /// The run's time frame.
     pub fn timing(&self) -> &LinkTiming {
         &self.timing
     }
 
+    /// The seed of the loss decisions.
     pub fn seed(&self) -> u64 {
         self.seed
     }
 
+    /// Ts of `agent`, 0 for a continuous sender.
     pub fn sample_period(&self, agent: usize) -> f64 {
         self.sample_periods[agent]
     }
@@ -664,6 +807,7 @@ impl LinkModel {
             .all(|l| !l.is_sampled() && l.active.is_none())
     }
 
+    /// The directed link `sender` → `receiver`, if the graph has it.
     pub fn link(&self, sender: usize, receiver: usize) -> Option<&DirectedLink> {
         self.links
             .iter()
@@ -905,14 +1049,17 @@ impl HeldLinks {
         })
     }
 
+    /// Number of incoming links (slots).
     pub fn len(&self) -> usize {
         self.slots.len()
     }
 
+    /// Whether the receiver has no incoming link.
     pub fn is_empty(&self) -> bool {
         self.slots.is_empty()
     }
 
+    /// The directed link of `slot`.
     pub fn link(&self, slot: usize) -> &DirectedLink {
         &self.slots[slot].link
     }
@@ -1047,6 +1194,7 @@ impl HeldLinks {
         self.slots[slot].pending.len()
     }
 
+    /// Sample counts of `slot` so far.
     pub fn counts(&self, slot: usize) -> HeldCounts {
         self.slots[slot].counts
     }

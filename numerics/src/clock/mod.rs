@@ -12,7 +12,7 @@
 //! A [`Clock`] holds the plan of the grid (`plan`: stiffness bound, segments, restarts, inserted
 //! points) and what one walk over it found (length, steps, T− and T); [`Clock::cursor`] walks the
 //! grid again, point by point (`cursor`, over the segments of `grid`), in memory independent of
-//! its length. [`Clock::entries`] materializes the whole grid for callers that index it.
+//! its length. The grid itself is never stored: every caller walks it with a cursor.
 
 mod cursor;
 mod entry;
@@ -28,14 +28,12 @@ use crate::scenario::Scenario;
 use cursor::Ticks;
 use grid::Ramp;
 use plan::{Plan, Stiffness, check_budget};
-use std::sync::OnceLock;
 
-/// The schedule of a run: its plan and its size, with the grid itself computed on demand.
+/// The schedule of a run: its plan and its size, the grid itself computed as a cursor walks it.
 #[derive(Debug, Clone)]
 pub struct Clock {
     plan: Plan,
     count: Count,
-    materialized: OnceLock<Materialized>,
     /// A of the fastest-mode bound Λ = A·c + B.
     pub stiffness_a: f64,
     /// B of the fastest-mode bound Λ = A·c + B.
@@ -52,13 +50,6 @@ struct Count {
     t_minus_time: f64,
 }
 
-/// The whole grid in memory (80 bytes a point, and a flag).
-#[derive(Debug, Clone)]
-struct Materialized {
-    entries: Vec<ClockEntry>,
-    record: Vec<bool>,
-}
-
 impl Clock {
     /// The clock of a validated scenario: the stiffness bound, a refusal when the schedule would
     /// exceed `solver.max_steps`, the plan of its segments, and one walk over the grid that
@@ -72,7 +63,6 @@ impl Clock {
         Ok(Self {
             plan,
             count,
-            materialized: OnceLock::new(),
             stiffness_a: stiffness.a,
             stiffness_b: stiffness.b,
         })
@@ -81,33 +71,6 @@ impl Clock {
     /// A walk over the grid from its first point, in memory independent of its length.
     pub fn cursor(&self) -> ClockCursor {
         ClockCursor::new(&self.plan, self.count.len)
-    }
-
-    /// Every entry, for callers that index the grid: the first call computes and keeps the whole
-    /// grid (80 bytes a point: 1.6 GB at 20 million points). Walk it with [`Self::cursor`]
-    /// instead where the points are needed in order.
-    pub fn entries(&self) -> &[ClockEntry] {
-        &self.materialize().entries
-    }
-
-    /// Should grid point k go into trajectory.csv? Materializes the grid as [`Self::entries`]
-    /// does; a cursor's [`GridPoint::recorded`] says the same without it.
-    pub fn is_recorded(&self, k: usize) -> bool {
-        self.materialize().record[k]
-    }
-
-    fn materialize(&self) -> &Materialized {
-        self.materialized.get_or_init(|| {
-            let mut m = Materialized {
-                entries: Vec::with_capacity(self.count.len),
-                record: Vec::with_capacity(self.count.len),
-            };
-            for p in self.cursor() {
-                m.entries.push(p.entry);
-                m.record.push(p.recorded);
-            }
-            m
-        })
     }
 
     /// Number of grid points.

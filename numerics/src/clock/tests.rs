@@ -1,4 +1,4 @@
-//! The clock against its pinned digests, and its cursor against the materialized grid.
+//! The clock against its pinned digests, and walks of its cursor against each other.
 
 use super::*;
 use crate::scenario::{
@@ -120,29 +120,28 @@ fn the_cursor_matches_the_pinned_digests() {
 }
 
 #[test]
-fn the_cursor_equals_the_materialized_grid() {
+fn every_walk_sees_the_same_grid() {
     for (name, f) in variants() {
         let c = clock(f);
         let cursor = c.cursor();
         assert_eq!(cursor.len(), c.len(), "{name}");
         let walked: Vec<GridPoint> = cursor.collect();
-        assert_eq!(walked.len(), c.entries().len(), "{name}");
-        for (k, (p, e)) in walked.iter().zip(c.entries()).enumerate() {
-            // Bit for bit: the same floats, not merely equal ones (0.0 and -0.0, NaN).
-            assert_eq!(
-                digest([(p.entry, p.recorded)].into_iter(), 0, 0),
-                digest([(*e, c.is_recorded(k))].into_iter(), 0, 0),
-                "{name}: point {k}"
-            );
-        }
+        assert_eq!(walked.len(), c.len(), "{name}");
         let steps = walked
             .iter()
             .filter(|p| p.entry.kind == StepKind::Step)
             .count();
         assert_eq!(steps, c.steps(), "{name}");
-        assert_eq!(c.entries()[c.t_minus_index()].t, c.t_minus(), "{name}");
-        // A second walk, and a walk after materializing, see the same grid.
-        assert!(c.cursor().eq(walked.iter().copied()), "{name}");
+        assert_eq!(walked[c.t_minus_index()].entry.t, c.t_minus(), "{name}");
+        // A second walk sees the same grid, bit for bit: the same floats, not merely equal
+        // ones (0.0 and -0.0, NaN).
+        for (k, (p, q)) in walked.iter().zip(c.cursor()).enumerate() {
+            assert_eq!(
+                digest([(p.entry, p.recorded)].into_iter(), 0, 0),
+                digest([(q.entry, q.recorded)].into_iter(), 0, 0),
+                "{name}: point {k}"
+            );
+        }
     }
 }
 

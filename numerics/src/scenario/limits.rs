@@ -18,9 +18,9 @@ pub const MAX_MAGNITUDE: f64 = 1e9;
 /// dense, so a larger model would take minutes or exhaust memory before anything runs.
 pub const MAX_DIMENSION: usize = 64;
 
-/// solver.max_steps beyond this is refused: the coordinator holds the whole step schedule in
-/// memory (about 100 bytes a grid point; `ptbc simulate` streams it), so a larger budget would
-/// exhaust it rather than fail cleanly.
+/// solver.max_steps beyond this is refused: the clock is walked as the run goes (no mode holds
+/// the schedule in memory), but a larger budget would mean a run of many hours and a metrics.csv
+/// of about 10 GB (100 bytes a grid point), almost surely a mistake in the scenario.
 pub const MAX_STEPS_LIMIT: u64 = 100_000_000;
 
 /// Longest scenario name, in characters: the name is the default results directory.
