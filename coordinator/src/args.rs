@@ -44,6 +44,10 @@ pub struct Args {
     /// Seconds without progress before a live agent counts as hung.
     #[arg(long, default_value_t = bootstrap::DEFAULT_PROGRESS_TIMEOUT.as_secs_f64())]
     pub progress_timeout: f64,
+    /// Release the lock-step clock no faster than PACE simulated seconds per wall second
+    /// (1 = real time), so a live reader or a person can follow the run; results unchanged.
+    #[arg(long, value_parser = bootstrap::parse_pace)]
+    pub pace: Option<f64>,
     /// Seconds for all agents to connect and report ready.
     #[arg(long, default_value_t = 60.0)]
     pub startup_timeout: f64,

@@ -7,6 +7,30 @@ use crate::stop::Stop;
 use ptbc_runtime::bootstrap;
 use ptbc_runtime::ipc::{self, ClockPublisher, Node, SleepBoard, Topology, WakeError, Waker};
 use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// `--pace`: the clock released no faster than `rate` simulated seconds per wall second, the
+/// wall clock starting at the first point published.
+#[derive(Debug, Clone, Copy)]
+pub struct Pace {
+    rate: f64,
+    start: Option<(Instant, f64)>,
+}
+
+impl Pace {
+    /// `rate` > 0 and finite (checked by the arguments).
+    pub fn new(rate: f64) -> Self {
+        Self { rate, start: None }
+    }
+
+    /// When the point at simulated time `t` may go out: start + (t − t0)/rate.
+    fn due(&mut self, t: f64) -> Instant {
+        let (start, t0) = *self.start.get_or_insert((Instant::now(), t));
+        let wait = Duration::try_from_secs_f64(((t - t0) / self.rate).max(0.0))
+            .unwrap_or(Duration::from_secs(u64::from(u32::MAX)));
+        start.checked_add(wait).unwrap_or(start)
+    }
+}
 
 pub struct ClockFeed<'a> {
     node: &'a Node,
@@ -18,6 +42,9 @@ pub struct ClockFeed<'a> {
     agents: Vec<Option<Waker>>,
     /// Who blocks (agents 0..N−1): wake only them.
     board: Arc<SleepBoard>,
+    pace: Option<Pace>,
+    /// With a pace: when the next point, held back, is due.
+    held_until: Option<Instant>,
 }
 
 impl<'a> ClockFeed<'a> {
@@ -26,6 +53,7 @@ impl<'a> ClockFeed<'a> {
         topo: &'a Topology,
         publisher: ClockPublisher,
         board: Arc<SleepBoard>,
+        pace: Option<Pace>,
     ) -> Self {
         Self {
             node,
@@ -33,6 +61,8 @@ impl<'a> ClockFeed<'a> {
             publisher,
             agents: (0..topo.n_agents()).map(|_| None).collect(),
             board,
+            pace,
+            held_until: None,
         }
     }
 
@@ -40,11 +70,25 @@ impl<'a> ClockFeed<'a> {
         self.topo.clock_window() as usize
     }
 
-    /// Publishes the points up to a window past the last one written, and wakes the agents.
+    /// With a pace, when the point held back is due (the drive loop waits no longer than that).
+    pub fn held_until(&self) -> Option<Instant> {
+        self.held_until
+    }
+
+    /// Publishes the points up to a window past the last one written (with a pace, only those
+    /// due by now), and wakes the agents.
     pub fn publish_ahead(&mut self, points: &mut ClockWindow) -> Result<(), Stop> {
         let window = self.window();
         let before = points.next();
+        self.held_until = None;
         while points.next() < points.total() && points.next() < points.done() + window {
+            if let (Some(pace), Some(p)) = (&mut self.pace, points.peek()) {
+                let due = pace.due(p.entry.t);
+                if Instant::now() < due {
+                    self.held_until = Some(due);
+                    break;
+                }
+            }
             let Some(p) = points.take() else { break };
             self.publisher
                 .publish(&bootstrap::to_wire(&p.entry))

@@ -7,9 +7,10 @@
 
 use ptbc_numerics::{Clock, ClockCursor, ClockEntry, GridPoint, StepKind};
 use std::collections::VecDeque;
+use std::iter::Peekable;
 
 pub struct ClockWindow {
-    cursor: ClockCursor,
+    cursor: Peekable<ClockCursor>,
     ring: VecDeque<GridPoint>,
     /// Grid points written.
     done: usize,
@@ -26,7 +27,7 @@ impl ClockWindow {
     /// The window of a run whose clock feed publishes at most `window` points ahead.
     pub fn new(clock: &Clock, window: usize, stages: usize) -> Self {
         Self {
-            cursor: clock.cursor(),
+            cursor: clock.cursor().peekable(),
             ring: VecDeque::with_capacity(window + 2),
             done: 0,
             total: clock.len(),
@@ -60,6 +61,11 @@ impl ClockWindow {
     /// [`Self::push`] once published.
     pub fn take(&mut self) -> Option<GridPoint> {
         self.cursor.next()
+    }
+
+    /// The next point to publish, left in the cursor.
+    pub fn peek(&mut self) -> Option<&GridPoint> {
+        self.cursor.peek()
     }
 
     /// A point taken and published.

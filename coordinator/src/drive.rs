@@ -58,6 +58,7 @@ impl Session<'_> {
         let (n, total) = (self.plan.scenario.n_agents(), self.points.total());
         let mut last_config_poll = Instant::now();
         let mut config_warned = false;
+        let mut last_peer_check = Instant::now();
         self.watch.progress();
         self.feed.publish_ahead(&mut self.points)?;
         while self.points.done() < total {
@@ -85,6 +86,12 @@ impl Session<'_> {
                     tracing::warn!("answering late config requests: {e}");
                 }
             }
+            if let Some(due) = self.feed.held_until()
+                && Instant::now() >= due
+            {
+                self.watch.progress();
+                self.feed.publish_ahead(&mut self.points)?;
+            }
             match self.wait_event() {
                 Ok(Event::Complete) => self.on_complete()?,
                 Ok(Event::Abort(f)) => self.watch.gave_up(f),
@@ -101,14 +108,24 @@ impl Session<'_> {
                     return Err(Stop::Failed(format!("telemetry: {e}")));
                 }
                 Err(WaitError::Wake(e)) => return Err(Stop::Failed(format!("wake-up: {e}"))),
-                Err(WaitError::Timeout { .. }) => match self.watch.failing() {
-                    Some(f) => self.watch.drain(&f, &self.points)?,
-                    None => self.watch.check_peers(
-                        self.collector.have(),
-                        self.collector.collected(),
-                        &self.points,
-                    )?,
-                },
+                Err(WaitError::Timeout { .. }) => {
+                    // A paced slice ends at the held point's due time; the peers are still
+                    // checked, once a full slice.
+                    if self.feed.held_until().is_some()
+                        && last_peer_check.elapsed() < bootstrap::WAIT_SLICE
+                    {
+                        continue;
+                    }
+                    last_peer_check = Instant::now();
+                    match self.watch.failing() {
+                        Some(f) => self.watch.drain(&f, &self.points)?,
+                        None => self.watch.check_peers(
+                            self.collector.have(),
+                            self.collector.collected(),
+                            &self.points,
+                        )?,
+                    }
+                }
             }
         }
         Ok(())
@@ -118,18 +135,19 @@ impl Session<'_> {
     fn wait_event(&mut self) -> Result<Event, WaitError<StreamError>> {
         let (control, collector) = (&mut self.control, &mut self.collector);
         let own_flag = self.board.flag(self.plan.topo.n_agents() as usize);
-        self.plan.strategy.wait_with(
-            &self.listener,
-            bootstrap::WAIT_SLICE,
-            own_flag,
-            &mut self.adapt,
-            || {
+        // A paced clock holding a point back: wake up when it is due.
+        let slice = self.feed.held_until().map_or(bootstrap::WAIT_SLICE, |due| {
+            due.saturating_duration_since(Instant::now())
+                .min(bootstrap::WAIT_SLICE)
+        });
+        self.plan
+            .strategy
+            .wait_with(&self.listener, slice, own_flag, &mut self.adapt, || {
                 if let Some(event) = control_event(control)? {
                     return Ok(Some(event));
                 }
                 Ok(collector.receive()?.then_some(Event::Complete))
-            },
-        )
+            })
     }
 
     /// A complete grid point: rows written, and the clock fed once the agents have used half

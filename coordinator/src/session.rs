@@ -4,7 +4,7 @@
 
 use crate::admission::{self, Admission};
 use crate::args::Args;
-use crate::clock_feed::ClockFeed;
+use crate::clock_feed::{ClockFeed, Pace};
 use crate::clock_window::ClockWindow;
 use crate::collection::Collector;
 use crate::peer_watch::PeerWatch;
@@ -171,7 +171,13 @@ impl<'a> Session<'a> {
             listener: ports.listener,
             board: ports.board.clone(),
             adapt: SpinAdapt::for_processes(n + 1),
-            feed: ClockFeed::new(node, topo, ports.clock, ports.board),
+            feed: ClockFeed::new(
+                node,
+                topo,
+                ports.clock,
+                ports.board,
+                args.pace.map(Pace::new),
+            ),
             points: ClockWindow::new(
                 &plan.clock,
                 topo.clock_window() as usize,

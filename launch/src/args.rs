@@ -51,6 +51,10 @@ pub struct NetArgs {
     /// Seconds without progress before a live agent counts as hung.
     #[arg(long, default_value_t = ptbc_runtime::bootstrap::DEFAULT_PROGRESS_TIMEOUT.as_secs_f64())]
     pub progress_timeout: f64,
+    /// Release the lock-step clock no faster than PACE simulated seconds per wall second
+    /// (1 = real time), so a live reader or a person can follow the run; results unchanged.
+    #[arg(long, value_parser = ptbc_runtime::bootstrap::parse_pace)]
+    pub pace: Option<f64>,
 }
 
 pub fn load_scenario(args: &ScenarioArgs) -> Result<Scenario> {

@@ -373,6 +373,17 @@ pub fn init_logging(default: &str) {
     ipc::init_iceoryx2_logging();
 }
 
+/// `--pace` of `ptbc run` and the coordinator: a finite number > 0 of simulated seconds per
+/// wall second.
+pub fn parse_pace(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(x) if x.is_finite() && x > 0.0 => Ok(x),
+        _ => Err(format!(
+            "{s}: must be a finite number > 0 (simulated seconds per wall second)"
+        )),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -202,3 +202,35 @@ fn two_runs_at_once_do_not_see_each_other() {
         assert!(e_yhat_t_minus(s) <= 1e-9);
     }
 }
+
+#[test]
+fn a_paced_run_takes_simulated_time_in_wall_time_and_writes_the_same_files() {
+    let dir = tempdir("paced");
+    let example = ptbc_ok(&["example"], TIMEOUT);
+    let text = String::from_utf8(example.stdout).unwrap();
+    assert_eq!(text.matches("t_end = 10.0").count(), 1);
+    let checkpoints = "checkpoints = [1.0, 2.0, 2.9, 2.99, 2.999, 3.5, 5.0]";
+    assert_eq!(text.matches(checkpoints).count(), 1);
+    let short = text
+        .replace("t_end = 10.0", "t_end = 2.0")
+        .replace(checkpoints, "checkpoints = [1.0]");
+    let scen = write(&dir, "short.toml", &short);
+    let free = dir.join("free").to_string_lossy().to_string();
+    let paced = dir.join("paced").to_string_lossy().to_string();
+    ptbc_ok(&["run", &scen, "--out", &free, "--quiet"], TIMEOUT);
+    ptbc_ok(
+        &["run", &scen, "--out", &paced, "--quiet", "--pace", "1"],
+        TIMEOUT,
+    );
+    for f in ["metrics.csv", "trajectory.csv"] {
+        assert_same_file(Path::new(&free), Path::new(&paced), f);
+    }
+    let s = summary(Path::new(&paced));
+    assert_eq!(s["status"], "completed", "{s}");
+    let phase = s["execution"]["run_phase_s"].as_f64().unwrap();
+    assert!(
+        (2.0..=2.5).contains(&phase),
+        "--pace 1 over 2 simulated seconds took {phase} s of run phase"
+    );
+    assert_nothing_left(&s);
+}

@@ -99,6 +99,9 @@ pub fn spawn_coordinator(
         .arg(net.progress_timeout.to_string())
         .arg("--resolved-stdin")
         .args(net.wait.to_args());
+    if let Some(pace) = net.pace {
+        cmd.arg("--pace").arg(pace.to_string());
+    }
     stop_with_launcher(&mut cmd);
     // Own process group: a terminal's Ctrl-C reaches only the launcher, which stops the run
     // in order (coordinator first) instead of every process dying at once.
