@@ -1,12 +1,36 @@
-//! The clock feed: publishing the precomputed grid (times, step sizes, c and g) a bounded
-//! window ahead of the slowest agent, waking the agents that block, and the abort entry that
+//! The clock feed: publishing the grid (times, step sizes, c and g), walked point by point into
+//! the [`ClockWindow`], a bounded window ahead of the slowest agent, waking the agents that block, and the abort entry that
 //! stops them.
 
+use crate::clock_window::ClockWindow;
 use crate::stop::Stop;
-use ptbc_numerics::ClockEntry;
 use ptbc_runtime::bootstrap;
 use ptbc_runtime::ipc::{self, ClockPublisher, Node, SleepBoard, Topology, WakeError, Waker};
 use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// `--pace`: the clock released no faster than `rate` simulated seconds per wall second, the
+/// wall clock starting at the first point published.
+#[derive(Debug, Clone, Copy)]
+pub struct Pace {
+    rate: f64,
+    start: Option<(Instant, f64)>,
+}
+
+impl Pace {
+    /// `rate` > 0 and finite (checked by the arguments).
+    pub fn new(rate: f64) -> Self {
+        Self { rate, start: None }
+    }
+
+    /// When the point at simulated time `t` may go out: start + (t − t0)/rate.
+    fn due(&mut self, t: f64) -> Instant {
+        let (start, t0) = *self.start.get_or_insert((Instant::now(), t));
+        let wait = Duration::try_from_secs_f64(((t - t0) / self.rate).max(0.0))
+            .unwrap_or(Duration::from_secs(u64::from(u32::MAX)));
+        start.checked_add(wait).unwrap_or(start)
+    }
+}
 
 pub struct ClockFeed<'a> {
     node: &'a Node,
@@ -18,8 +42,9 @@ pub struct ClockFeed<'a> {
     agents: Vec<Option<Waker>>,
     /// Who blocks (agents 0..N−1): wake only them.
     board: Arc<SleepBoard>,
-    /// Entries published so far.
-    next: usize,
+    pace: Option<Pace>,
+    /// With a pace: when the next point, held back, is due.
+    held_until: Option<Instant>,
 }
 
 impl<'a> ClockFeed<'a> {
@@ -28,6 +53,7 @@ impl<'a> ClockFeed<'a> {
         topo: &'a Topology,
         publisher: ClockPublisher,
         board: Arc<SleepBoard>,
+        pace: Option<Pace>,
     ) -> Self {
         Self {
             node,
@@ -35,30 +61,41 @@ impl<'a> ClockFeed<'a> {
             publisher,
             agents: (0..topo.n_agents()).map(|_| None).collect(),
             board,
-            next: 0,
+            pace,
+            held_until: None,
         }
-    }
-
-    /// Entries published so far.
-    pub fn published(&self) -> usize {
-        self.next
     }
 
     pub fn window(&self) -> usize {
         self.topo.clock_window() as usize
     }
 
-    /// Publishes the entries up to a window past grid point `done`, and wakes the agents.
-    pub fn publish_ahead(&mut self, entries: &[ClockEntry], done: usize) -> Result<(), Stop> {
+    /// With a pace, when the point held back is due (the drive loop waits no longer than that).
+    pub fn held_until(&self) -> Option<Instant> {
+        self.held_until
+    }
+
+    /// Publishes the points up to a window past the last one written (with a pace, only those
+    /// due by now), and wakes the agents.
+    pub fn publish_ahead(&mut self, points: &mut ClockWindow) -> Result<(), Stop> {
         let window = self.window();
-        let before = self.next;
-        while self.next < entries.len() && self.next < done + window {
+        let before = points.next();
+        self.held_until = None;
+        while points.next() < points.total() && points.next() < points.done() + window {
+            if let (Some(pace), Some(p)) = (&mut self.pace, points.peek()) {
+                let due = pace.due(p.entry.t);
+                if Instant::now() < due {
+                    self.held_until = Some(due);
+                    break;
+                }
+            }
+            let Some(p) = points.take() else { break };
             self.publisher
-                .publish(&bootstrap::to_wire(&entries[self.next]))
+                .publish(&bootstrap::to_wire(&p.entry))
                 .map_err(|e| Stop::Failed(format!("publishing the clock: {e}")))?;
-            self.next += 1;
+            points.push(p);
         }
-        if self.next > before {
+        if points.next() > before {
             self.wake_sleeping_agents()
                 .map_err(|e| Stop::Failed(format!("waking agents: {e}")))?;
         }

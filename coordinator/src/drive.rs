@@ -46,38 +46,35 @@ impl Session<'_> {
     /// The clock and the collection of telemetry, point by point (see [`crate::collection`]
     /// for when a row is written).
     pub fn drive(&mut self) -> Result<(), Stop> {
-        let plan = self.plan;
         let result = self.drive_points();
         // A stop for any other reason than an agent giving up keeps the complete point too.
         if result.is_err() && self.collector.holding() && self.watch.failing().is_none() {
-            self.collector.write_held(&plan.clock)?;
+            self.collector.write_held(&mut self.points)?;
         }
         result
     }
 
     fn drive_points(&mut self) -> Result<(), Stop> {
-        let plan = self.plan;
-        let clock = &plan.clock;
-        let (n, total) = (plan.scenario.n_agents(), clock.len());
+        let (n, total) = (self.plan.scenario.n_agents(), self.points.total());
         let mut last_config_poll = Instant::now();
         let mut config_warned = false;
+        let mut last_peer_check = Instant::now();
         self.watch.progress();
-        self.feed
-            .publish_ahead(clock.entries(), self.collector.done())?;
-        while self.collector.done() < total {
+        self.feed.publish_ahead(&mut self.points)?;
+        while self.points.done() < total {
             check_signal()?;
-            let done = self.collector.done() as u64;
+            let done = self.points.done() as u64;
             let have = self.collector.have();
             if self.collector.holding()
                 && (0..n).all(|i| have[i] || self.watch.gave_up_after(i, done))
             {
-                self.collector.write_held(clock)?;
+                self.collector.write_held(&mut self.points)?;
                 continue;
             }
             if let Some(f) = self.watch.failing()
                 && done >= f.step
             {
-                return Err(self.watch.agent_gave_up(&f, clock));
+                return Err(self.watch.agent_gave_up(&f, &self.points));
             }
             if last_config_poll.elapsed() >= CONFIG_POLL {
                 last_config_poll = Instant::now();
@@ -89,28 +86,46 @@ impl Session<'_> {
                     tracing::warn!("answering late config requests: {e}");
                 }
             }
+            if let Some(due) = self.feed.held_until()
+                && Instant::now() >= due
+            {
+                self.watch.progress();
+                self.feed.publish_ahead(&mut self.points)?;
+            }
             match self.wait_event() {
                 Ok(Event::Complete) => self.on_complete()?,
                 Ok(Event::Abort(f)) => self.watch.gave_up(f),
                 Ok(Event::StopRequested { pid }) => {
-                    let entry = &clock.entries()[self.collector.done()];
+                    let at = match self.points.entry(self.points.done()) {
+                        Some(e) => format!("at step {} (t = {})", e.index, e.t),
+                        None => "before the first grid point".to_string(),
+                    };
                     return Err(Stop::Failed(format!(
-                        "stop requested by process {pid} at step {} (t = {}); the run stopped there",
-                        entry.index, entry.t
+                        "stop requested by process {pid} {at}; the run stopped there"
                     )));
                 }
                 Err(WaitError::Condition(e)) => {
                     return Err(Stop::Failed(format!("telemetry: {e}")));
                 }
                 Err(WaitError::Wake(e)) => return Err(Stop::Failed(format!("wake-up: {e}"))),
-                Err(WaitError::Timeout { .. }) => match self.watch.failing() {
-                    Some(f) => self.watch.drain(&f, clock)?,
-                    None => self.watch.check_peers(
-                        self.collector.have(),
-                        self.collector.collected(),
-                        clock,
-                    )?,
-                },
+                Err(WaitError::Timeout { .. }) => {
+                    // A paced slice ends at the held point's due time; the peers are still
+                    // checked, once a full slice.
+                    if self.feed.held_until().is_some()
+                        && last_peer_check.elapsed() < bootstrap::WAIT_SLICE
+                    {
+                        continue;
+                    }
+                    last_peer_check = Instant::now();
+                    match self.watch.failing() {
+                        Some(f) => self.watch.drain(&f, &self.points)?,
+                        None => self.watch.check_peers(
+                            self.collector.have(),
+                            self.collector.collected(),
+                            &self.points,
+                        )?,
+                    }
+                }
             }
         }
         Ok(())
@@ -120,33 +135,32 @@ impl Session<'_> {
     fn wait_event(&mut self) -> Result<Event, WaitError<StreamError>> {
         let (control, collector) = (&mut self.control, &mut self.collector);
         let own_flag = self.board.flag(self.plan.topo.n_agents() as usize);
-        self.plan.strategy.wait_with(
-            &self.listener,
-            bootstrap::WAIT_SLICE,
-            own_flag,
-            &mut self.adapt,
-            || {
+        // A paced clock holding a point back: wake up when it is due.
+        let slice = self.feed.held_until().map_or(bootstrap::WAIT_SLICE, |due| {
+            due.saturating_duration_since(Instant::now())
+                .min(bootstrap::WAIT_SLICE)
+        });
+        self.plan
+            .strategy
+            .wait_with(&self.listener, slice, own_flag, &mut self.adapt, || {
                 if let Some(event) = control_event(control)? {
                     return Ok(Some(event));
                 }
                 Ok(collector.receive()?.then_some(Event::Complete))
-            },
-        )
+            })
     }
 
     /// A complete grid point: rows written, and the clock fed once the agents have used half
     /// its window (unless the run is going down).
     fn on_complete(&mut self) -> Result<(), Stop> {
-        let clock = &self.plan.clock;
         self.watch.progress();
-        self.collector.complete(clock)?;
+        self.collector.complete(&mut self.points)?;
         let ahead = self
-            .feed
-            .published()
+            .points
+            .next()
             .saturating_sub(self.collector.collected());
         if self.watch.failing().is_none() && ahead <= self.feed.window() / 2 {
-            self.feed
-                .publish_ahead(clock.entries(), self.collector.done())?;
+            self.feed.publish_ahead(&mut self.points)?;
         }
         Ok(())
     }
