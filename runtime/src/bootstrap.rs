@@ -300,14 +300,19 @@ pub fn wait_strategy(name: &str, spin_us: u64) -> Result<WaitStrategy, String> {
 }
 
 /// Logging of every ptbc binary: `tracing` to stderr, `RUST_LOG` if set, else `default` (e.g.
-/// `"warn"`). Also sets iceoryx2's own logger from the same variables (see
-/// [`crate::ipc::init_iceoryx2_logging`]).
+/// `"warn"`), in colour only when stderr is a terminal and `NO_COLOR` is unset or empty
+/// (no-color.org), so a log file or a pipe never holds escape codes. Also sets iceoryx2's own
+/// logger from the same variables (see [`crate::ipc::init_iceoryx2_logging`]).
 pub fn init_logging(default: &str) {
+    use std::io::IsTerminal;
     use tracing_subscriber::EnvFilter;
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default));
+    let colour = std::io::stderr().is_terminal()
+        && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty());
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(colour)
         .with_target(false)
         .try_init();
     crate::ipc::init_iceoryx2_logging();
