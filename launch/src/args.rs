@@ -6,10 +6,10 @@ use crate::error::BadInput;
 use anyhow::Result;
 use clap::Args;
 use ptbc_numerics::Scenario;
-use ptbc_numerics::scenario::DisturbanceOverride;
+use ptbc_numerics::scenario::{DisturbanceOverride, ScenarioError, ScenarioErrorKind};
 use std::path::{Path, PathBuf};
 
-#[derive(Debug, Args)]
+#[derive(Debug, Clone, Args)]
 pub struct ScenarioArgs {
     /// Scenario file (TOML). Default: the paper's Example 1.
     pub scenario: Option<PathBuf>,
@@ -28,7 +28,7 @@ pub struct ScenarioArgs {
 pub struct RunArgs {
     #[command(flatten)]
     pub scenario: ScenarioArgs,
-    /// Results directory. Default: results/<scenario name>.
+    /// Results directory. Default: results/<file stem> (the example: results/paper-example-1).
     #[arg(long, short)]
     pub out: Option<PathBuf>,
     /// Print summary.json on stdout instead of the human summary.
@@ -37,6 +37,9 @@ pub struct RunArgs {
     /// Do not draw DIR/plots/ at the end (`ptbc plot DIR` draws them later).
     #[arg(long)]
     pub no_plots: bool,
+    /// Replace the results in the results directory even when they are of another scenario.
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(Debug, Args)]
@@ -65,15 +68,114 @@ pub fn load_scenario(args: &ScenarioArgs) -> Result<Scenario> {
     )?)
 }
 
-/// Refuses an --out that cannot be written before any work is done, so nothing is half-written.
-pub fn prepare_out_dir(out: Option<&Path>, scenario: &Scenario) -> Result<PathBuf> {
-    let dir = out
-        .map(Path::to_path_buf)
-        .unwrap_or_else(|| PathBuf::from("results").join(&scenario.name));
+/// The error of a scenario whose `disturbance.agents[k]` entry came from `--disturb`, told in the
+/// terms of the command line: the flag and the value as typed (`typed[j]` is the j-th
+/// --disturb), not the entry the override became. Any other error is returned as it is.
+pub fn name_the_flag(e: anyhow::Error, args: &ScenarioArgs, typed: &[String]) -> anyhow::Error {
+    let Some(ScenarioError {
+        kind: ScenarioErrorKind::Invalid { field, message },
+        ..
+    }) = e.downcast_ref::<ScenarioError>()
+    else {
+        return e;
+    };
+    let Some((k, part)) = field
+        .strip_prefix("disturbance.agents[")
+        .and_then(|rest| rest.split_once(']'))
+        .and_then(|(k, part)| Some((k.parse::<usize>().ok()?, part)))
+    else {
+        return e;
+    };
+    // Which agent entry k is: read the file again with the overrides applied, as the command
+    // did (the error carries only the index). An override replaces every entry of its agent,
+    // so the entry is the last --disturb of that agent, if any.
+    let Some(id) = ptbc_runtime::bootstrap::read_scenario(
+        args.scenario.as_deref(),
+        args.no_disturbance,
+        &args.disturb,
+    )
+    .ok()
+    .and_then(|(file, _)| file.disturbance.agents.get(k).map(|a| a.id)) else {
+        return e;
+    };
+    let Some(j) = args.disturb.iter().rposition(|o| o.agent == id) else {
+        return e;
+    };
+    let typed = typed
+        .get(j)
+        .cloned()
+        .unwrap_or_else(|| args.disturb[j].to_string());
+    let what = match part {
+        ".onset" => format!("the onset {message}"),
+        ".d0" => {
+            let values = typed.split_once('=').map_or("", |(_, v)| v);
+            format!("`{values}` {message}")
+        }
+        p => match p.strip_prefix(".d0[").and_then(|i| i.strip_suffix(']')) {
+            Some(i) => {
+                let i = i.parse::<usize>().map_or(0, |i| i + 1);
+                format!("d{i}: {message}")
+            }
+            None => message.clone(),
+        },
+    };
+    BadInput(format!("--disturb {typed}: {what}")).into()
+}
+
+/// What a command writes into its results directory.
+#[derive(Debug, Clone, Copy)]
+pub enum Results<'a> {
+    /// One run's files in DIR itself (`ptbc run`, `ptbc simulate`).
+    Run(&'a Scenario),
+    /// `ptbc compare`: DIR/compare.json and one run of each protocol in DIR/prescribed and
+    /// DIR/asymptotic.
+    Compare {
+        prescribed: &'a Scenario,
+        asymptotic: &'a Scenario,
+    },
+}
+
+/// The files that make a directory hold a run's results.
+const RUN_FILES: [&str; 5] = [
+    "scenario.toml",
+    "summary.json",
+    "metrics.csv",
+    "trajectory.csv",
+    "initial_conditions.json",
+];
+
+/// The results directory of a command, refused (exit 2) before any work is done when it cannot
+/// be written or when it holds results that the new ones must not silently replace:
+///
+/// - without --out: `results/<file stem>` for a scenario file, `results/<name>` for the
+///   embedded example (`-compare` appended for `ptbc compare`);
+/// - a directory that already holds results must hold results of this very scenario: its
+///   scenario.toml (every value resolved, --disturb applied) equal to this run's, and the same
+///   kind of results (one run, or a compare run). Otherwise the new results would replace
+///   results of something else without a word: refused, naming where the scenarios differ,
+///   unless --force.
+pub fn prepare_out_dir(args: &RunArgs, results: Results) -> Result<PathBuf> {
+    let dir = args
+        .out
+        .clone()
+        .unwrap_or_else(|| default_out_dir(args, results));
     if dir.exists() && !dir.is_dir() {
         return Err(BadInput(format!(
             "--out {}: exists and is not a directory",
             dir.display()
+        ))
+        .into());
+    }
+    if !args.force
+        && let Err(why) = replaceable(&dir, results)
+    {
+        let named = if args.out.is_some() {
+            format!("--out {}", dir.display())
+        } else {
+            format!("{} (the default --out)", dir.display())
+        };
+        return Err(BadInput(format!(
+            "{named}: {why}; give another --out, or --force to replace them"
         ))
         .into());
     }
@@ -92,4 +194,105 @@ pub fn prepare_out_dir(out: Option<&Path>, scenario: &Scenario) -> Result<PathBu
     })?;
     let _ = std::fs::remove_file(&probe);
     Ok(dir)
+}
+
+fn default_out_dir(args: &RunArgs, results: Results) -> PathBuf {
+    let scenario = match results {
+        Results::Run(s) | Results::Compare { prescribed: s, .. } => s,
+    };
+    let mut leaf = args
+        .scenario
+        .scenario
+        .as_deref()
+        .and_then(Path::file_stem)
+        .map_or_else(|| scenario.name.clone().into(), ToOwned::to_owned);
+    if matches!(results, Results::Compare { .. }) {
+        leaf.push("-compare");
+    }
+    PathBuf::from("results").join(leaf)
+}
+
+/// Whether `dir` may receive `results`: `Err` says what it holds instead.
+fn replaceable(dir: &Path, results: Results) -> Result<(), String> {
+    let holds_compare = dir.join("compare.json").exists();
+    match results {
+        Results::Run(s) => {
+            if holds_compare {
+                return Err("it holds the results of `ptbc compare`".into());
+            }
+            same_scenario(dir, s).map_err(|why| format!("it holds {why}"))
+        }
+        Results::Compare {
+            prescribed,
+            asymptotic,
+        } => {
+            if RUN_FILES.iter().any(|f| dir.join(f).exists()) {
+                return Err(
+                    "it holds the results of a single run (`ptbc run` or `ptbc simulate`), not of `ptbc compare`"
+                        .into(),
+                );
+            }
+            for (sub, s) in [("prescribed", prescribed), ("asymptotic", asymptotic)] {
+                same_scenario(&dir.join(sub), s).map_err(|why| format!("{sub}/ holds {why}"))?;
+            }
+            Ok(())
+        }
+    }
+}
+
+/// `Ok` when `dir` holds no run's results or those of `s`; else what it holds.
+fn same_scenario(dir: &Path, s: &Scenario) -> Result<(), String> {
+    let held: Vec<&str> = RUN_FILES
+        .into_iter()
+        .filter(|f| dir.join(f).exists())
+        .collect();
+    if held.is_empty() {
+        return Ok(());
+    }
+    let theirs = std::fs::read_to_string(dir.join("scenario.toml"))
+        .ok()
+        .and_then(|t| t.parse::<toml::Table>().ok());
+    let ours = s.resolved_toml().parse::<toml::Table>().ok();
+    match (theirs, ours) {
+        (Some(a), Some(b)) if a == b => Ok(()),
+        (Some(a), Some(b)) => Err(format!(
+            "the results of a different scenario (its scenario.toml differs from this run's at {})",
+            first_difference(&toml::Value::Table(a), &toml::Value::Table(b), "")
+        )),
+        _ => Err(format!(
+            "results ({}) without a readable scenario.toml, of an unknown scenario",
+            held.join(", ")
+        )),
+    }
+}
+
+/// The dotted path of the first place where two TOML values differ (`protocol.k1`,
+/// `initial.agents[3].x0[1]`); `""` is the root.
+fn first_difference(a: &toml::Value, b: &toml::Value, at: &str) -> String {
+    use toml::Value::{Array, Table};
+    match (a, b) {
+        (Table(x), Table(y)) => {
+            let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+            for k in keys {
+                let path = if at.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{at}.{k}")
+                };
+                match (x.get(k), y.get(k)) {
+                    (Some(p), Some(q)) if p == q => {}
+                    (Some(p), Some(q)) => return first_difference(p, q, &path),
+                    _ => return path,
+                }
+            }
+            at.to_string()
+        }
+        (Array(x), Array(y)) if x.len() == y.len() => {
+            x.iter().zip(y).position(|(p, q)| p != q).map_or_else(
+                || at.to_string(),
+                |i| first_difference(&x[i], &y[i], &format!("{at}[{i}]")),
+            )
+        }
+        _ => at.to_string(),
+    }
 }

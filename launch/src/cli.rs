@@ -13,7 +13,8 @@ use std::process::ExitCode;
     after_help = "Examples:\n  ptbc run                         # the paper's Example 1 over 10 agent processes\n  ptbc simulate --out results/ref  # the same, all agents in one process\n  ptbc check my.toml               # spectra and Theorem 1's conditions\n  ptbc example > my.toml           # start a scenario from the paper's example"
 )]
 pub struct Cli {
-    /// Only warnings and errors on stderr (RUST_LOG overrides).
+    /// Only warnings and errors on stderr (RUST_LOG overrides); run, simulate, compare and plot
+    /// print their result in one line (--json: the JSON in full)
     #[arg(long, short, global = true)]
     pub quiet: bool,
     #[command(subcommand)]
@@ -50,20 +51,36 @@ pub enum Command {
     Example,
     /// Redraw DIR/plots/ (PNG and SVG, one per figure of the paper) from the result files alone.
     #[command(
-        after_help = "Examples:\n  ptbc plot results/paper-example-1\n  ptbc simulate --out results/ref --no-plots && ptbc plot results/ref"
+        after_help = "Examples:\n  ptbc plot results/paper-example-1\n  ptbc simulate --out results/ref --no-plots && ptbc plot results/ref\n  ptbc plot results/paper-example-1-compare   # both protocols and compare.png"
     )]
     Plot(crate::plot::PlotArgs),
     /// Run the prescribed and the asymptotic protocol on one scenario and compare them.
     #[command(
         after_help = "Examples:\n  ptbc compare                       # the paper's Example 1 into results/paper-example-1-compare\n  ptbc compare my.toml --out results/cmp\n  ptbc compare --json                # the table as JSON on stdout",
-        mut_arg("out", |a| a.help("Results directory. Default: results/<scenario name>-compare")),
+        mut_arg("out", |a| a.help("Results directory. Default: results/<file stem>-compare (the example: results/paper-example-1-compare)")),
         mut_arg("json", |a| a.help("Print compare.json on stdout instead of the table")),
         mut_arg("no_plots", |a| a.help("Do not draw DIR/prescribed/plots and DIR/asymptotic/plots (compare.png/.svg are drawn)"))
     )]
     Compare(crate::args::RunArgs),
 }
 
-pub fn dispatch(cli: Cli) -> CliResult {
+/// Runs the command; `typed_disturb` holds the --disturb values as typed, for messages.
+pub fn dispatch(cli: Cli, typed_disturb: &[String]) -> CliResult {
+    let scenario_args = match &cli.command {
+        Command::Run(a) => Some(&a.run.scenario),
+        Command::Simulate(a) | Command::Compare(a) => Some(&a.scenario),
+        Command::Check(a) => Some(&a.scenario),
+        _ => None,
+    }
+    .cloned();
+    let result = run_command(cli);
+    match scenario_args {
+        Some(a) => result.map_err(|e| crate::args::name_the_flag(e, &a, typed_disturb)),
+        None => result,
+    }
+}
+
+fn run_command(cli: Cli) -> CliResult {
     match cli.command {
         Command::Example => {
             print!("{}", ptbc_numerics::scenario::PAPER_EXAMPLE);

@@ -6,7 +6,7 @@
 //! (DIR/compare.json). Every number is a value of a metrics.csv row, read back exactly: the
 //! checkpoints t = 1 and t = 2 are added to the scenario's grid when it lacks them.
 
-use crate::args::{RunArgs, prepare_out_dir};
+use crate::args::{Results, RunArgs, prepare_out_dir};
 use crate::error::{BadInput, CliResult, EXIT_FAILED};
 use crate::plot::data::{self, Metrics, RunInfo, Trajectory};
 use crate::plot::figures;
@@ -116,6 +116,25 @@ fn time(v: Option<f64>) -> String {
     v.map_or_else(|| "never".to_string(), |x| format!("{x:.6}"))
 }
 
+/// The table's gist for `-q`: E at T− of both protocols and their ratio.
+fn one_line(name: &str, p: &Row1, a: &Row1, out: &Path) -> String {
+    let ratio = match (p.e_yhat_t_minus, a.e_yhat_t_minus) {
+        (Some(x), Some(y)) if x > 0.0 => format!(" (ratio {})", num(Some(y / x))),
+        _ => String::new(),
+    };
+    let status = if p.status != "completed" || a.status != "completed" {
+        format!(" (prescribed {}, asymptotic {})", p.status, a.status)
+    } else {
+        String::new()
+    };
+    format!(
+        "{name}: E_yhat(T-) prescribed {}, asymptotic {}{ratio}{status}; results in {}\n",
+        num(p.e_yhat_t_minus),
+        num(a.e_yhat_t_minus),
+        out.display()
+    )
+}
+
 fn table(name: &str, t_star: f64, p: &Row1, a: &Row1, out: &Path) -> String {
     use std::fmt::Write as _;
     let mut o = String::new();
@@ -189,14 +208,6 @@ fn table(name: &str, t_star: f64, p: &Row1, a: &Row1, out: &Path) -> String {
     o
 }
 
-fn status_str(s: Status) -> &'static str {
-    match s {
-        Status::Completed => "completed",
-        Status::Failed => "failed",
-        Status::Interrupted => "interrupted",
-    }
-}
-
 pub fn compare(args: RunArgs, quiet: bool) -> CliResult {
     let (mut file, origin) = read_file(args.scenario.scenario.as_deref())?;
     apply_disturbance_overrides(
@@ -228,11 +239,13 @@ pub fn compare(args: RunArgs, quiet: bool) -> CliResult {
         scenarios.push((kind, s, clock));
     }
     let name = scenarios[0].1.name.clone();
-    let out = match &args.out {
-        Some(o) => o.clone(),
-        None => PathBuf::from("results").join(format!("{name}-compare")),
-    };
-    let out = prepare_out_dir(Some(&out), &scenarios[0].1)?;
+    let out = prepare_out_dir(
+        &args,
+        Results::Compare {
+            prescribed: &scenarios[0].1,
+            asymptotic: &scenarios[1].1,
+        },
+    )?;
     signals::install();
     let tty = std::io::stderr().is_terminal() && !quiet && !args.json;
     let mut statuses = Vec::new();
@@ -248,19 +261,12 @@ pub fn compare(args: RunArgs, quiet: bool) -> CliResult {
     }
 
     // The table and the figure from the files the two runs wrote.
-    let read = |kind: ProtocolKind| -> Result<(RunInfo, Metrics, Option<Trajectory>)> {
-        let dir = out.join(kind.as_str());
-        let info = data::read_info(&dir)?;
-        let m = data::read_metrics(&dir.join("metrics.csv"))?;
-        let tr = data::read_trajectory(&dir.join("trajectory.csv")).ok();
-        Ok((info, m, tr))
-    };
-    let pres = read(ProtocolKind::Prescribed)?;
-    let asym = read(ProtocolKind::Asymptotic).ok();
+    let pres = load(&out, ProtocolKind::Prescribed)?;
+    let asym = load(&out, ProtocolKind::Asymptotic).ok();
     let status = |i: usize| {
         statuses
             .get(i)
-            .map_or("not run", |s| status_str(*s))
+            .map_or("not run", |s| crate::report::status_str(*s))
             .to_string()
     };
     let rp = row_of(&pres.1, pres.0.t_minus, t_star, &status(0));
@@ -295,7 +301,9 @@ pub fn compare(args: RunArgs, quiet: bool) -> CliResult {
     }
     if args.json {
         print!("{text}");
-    } else if !quiet {
+    } else if quiet {
+        print!("{}", one_line(&name, &rp, &ra, &out));
+    } else {
         print!("{}", table(&name, t_star, &rp, &ra, &out));
     }
     Ok(match statuses.iter().find(|s| **s != Status::Completed) {
@@ -311,6 +319,29 @@ const ASYMPTOTIC: RGBColor = RGBColor(0, 128, 100);
 const ASYMPTOTIC_Y: RGBColor = RGBColor(110, 200, 175);
 
 type Loaded = (RunInfo, Metrics, Option<Trajectory>);
+
+/// One protocol's run of the compare directory `dir`, as its files hold it.
+fn load(dir: &Path, kind: ProtocolKind) -> Result<Loaded> {
+    let dir = dir.join(kind.as_str());
+    let info = data::read_info(&dir)?;
+    let m = data::read_metrics(&dir.join("metrics.csv"))?;
+    let tr = data::read_trajectory(&dir.join("trajectory.csv")).ok();
+    Ok((info, m, tr))
+}
+
+/// `ptbc plot` of a compare directory: DIR/compare.png and .svg from the files of the two runs,
+/// the same bytes `ptbc compare` drew.
+pub fn redraw(dir: &Path) -> Result<Vec<PathBuf>> {
+    let pres = load(dir, ProtocolKind::Prescribed)?;
+    let asym = load(dir, ProtocolKind::Asymptotic)?;
+    let t_star = pres.0.t_star;
+    let row = |l: &Loaded| {
+        let status = l.0.status.as_deref().unwrap_or("unknown");
+        row_of(&l.1, l.0.t_minus, t_star, status)
+    };
+    let fig = figure(&pres, &asym, &row(&pres), &row(&asym));
+    crate::plot::write_figure(&fig, dir, "compare")
+}
 
 fn figure(p: &Loaded, a: &Loaded, rp: &Row1, ra: &Row1) -> Figure {
     let info = &p.0;

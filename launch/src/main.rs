@@ -13,11 +13,14 @@ mod report;
 mod run;
 mod simulate;
 
-use clap::Parser;
+use clap::{CommandFactory, FromArgMatches};
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
-    let args = match cli::Cli::try_parse() {
+    let parsed = cli::Cli::command()
+        .try_get_matches()
+        .and_then(|m| cli::Cli::from_arg_matches(&m).map(|a| (a, m)));
+    let (args, matches) = match parsed {
         Ok(a) => a,
         Err(e) => {
             let code = if e.use_stderr() {
@@ -29,8 +32,15 @@ fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
+    // The --disturb values as typed ("3@1.0"), which messages quote; parsing keeps only the
+    // numbers ("3@1").
+    let typed_disturb: Vec<String> = matches
+        .subcommand()
+        .and_then(|(_, m)| m.try_get_raw("disturb").ok().flatten())
+        .map(|v| v.map(|s| s.to_string_lossy().into_owned()).collect())
+        .unwrap_or_default();
     ptbc_runtime::bootstrap::init_logging(if args.quiet { "warn" } else { "info" });
-    match cli::dispatch(args) {
+    match cli::dispatch(args, &typed_disturb) {
         Ok(code) => code,
         Err(e) => {
             report_error(&e);

@@ -119,15 +119,17 @@ pub fn plot_dir(dir: &Path) -> Result<PlotReport> {
                 for ext in ["png", "svg"] {
                     let _ = std::fs::remove_file(out.join(format!("{stem}.{ext}")));
                 }
-                let why = if stem == "consensus_error" {
-                    match &metrics {
-                        Err(e) => e.clone(),
-                        Ok(_) => "metrics.csv has no rows".into(),
-                    }
+                let (file, read) = if stem == "consensus_error" {
+                    ("metrics.csv", metrics.as_ref().map(|_| ()))
                 } else {
-                    match &traj {
+                    ("trajectory.csv", traj.as_ref().map(|_| ()))
+                };
+                let why = if !dir.join(file).is_file() {
+                    format!("{} has no {file}", dir.display())
+                } else {
+                    match read {
                         Err(e) => e.clone(),
-                        Ok(_) => "trajectory.csv has no rows".into(),
+                        Ok(()) => format!("{file} has no rows"),
                     }
                 };
                 report.skipped.push(format!("{stem}: {why}"));
@@ -159,31 +161,86 @@ pub fn after_run(dir: &Path) {
 
 #[derive(Debug, clap::Args)]
 pub struct PlotArgs {
-    /// Results directory of `ptbc simulate`, `ptbc run` or one half of `ptbc compare`.
+    /// Results directory of `ptbc simulate` or `ptbc run`, one half of a `ptbc compare`
+    /// directory, or a whole one (both halves and compare.png).
     pub dir: PathBuf,
 }
 
-/// `ptbc plot DIR`.
+/// `ptbc plot DIR`: the figures of a run, or of both runs of a compare directory and their
+/// comparison.
 pub fn plot_command(args: PlotArgs, quiet: bool) -> crate::error::CliResult {
-    if !args.dir.join("metrics.csv").is_file() && !args.dir.join("trajectory.csv").is_file() {
-        return Err(crate::error::BadInput(format!(
-            "{}: no metrics.csv or trajectory.csv (not a results directory)",
-            args.dir.display()
-        ))
-        .into());
+    let dir = &args.dir;
+    let bad = |why: &str| -> crate::error::CliResult {
+        Err(crate::error::BadInput(format!("{}: {why}", dir.display())).into())
+    };
+    if dir.exists() && !dir.is_dir() {
+        return bad("not a directory (give the results directory of a run)");
     }
-    let r = plot_dir(&args.dir)?;
-    for s in &r.skipped {
-        eprintln!("warning: figure not drawn: {s}");
+    let compare = dir.join("compare.json").is_file();
+    let runs: Vec<PathBuf> = if compare {
+        vec![dir.join("prescribed"), dir.join("asymptotic")]
+    } else {
+        vec![dir.clone()]
+    };
+    for run in &runs {
+        if let Some(why) = not_plottable(run) {
+            return Err(crate::error::BadInput(if compare {
+                format!(
+                    "{} holds compare.json of `ptbc compare`, but {why}",
+                    dir.display()
+                )
+            } else {
+                why
+            })
+            .into());
+        }
     }
-    if !quiet {
-        for f in &r.files {
+    let mut files = Vec::new();
+    for run in &runs {
+        let r = plot_dir(run)?;
+        for s in &r.skipped {
+            eprintln!("warning: figure not drawn: {s}");
+        }
+        files.extend(r.files);
+    }
+    if compare {
+        files.extend(crate::compare::redraw(dir)?);
+    }
+    if quiet {
+        let at = if compare {
+            format!(
+                "{}/{{prescribed,asymptotic}}/plots and {}",
+                dir.display(),
+                dir.display()
+            )
+        } else {
+            dir.join("plots").display().to_string()
+        };
+        println!("{} figures (PNG and SVG) in {at}", files.len() / 2);
+    } else {
+        for f in &files {
             println!("{}", f.display());
         }
     }
-    Ok(if r.files.is_empty() {
+    Ok(if files.is_empty() {
         std::process::ExitCode::from(crate::error::EXIT_FAILED)
     } else {
         std::process::ExitCode::SUCCESS
     })
+}
+
+/// Why the figures of the run in `dir` cannot be drawn at all, starting with `dir` (a missing
+/// figure is a warning).
+fn not_plottable(dir: &Path) -> Option<String> {
+    let has = |f: &str| dir.join(f).is_file();
+    let why = if !dir.is_dir() {
+        "no such directory"
+    } else if !has("metrics.csv") && !has("trajectory.csv") {
+        "not a results directory: it has no metrics.csv and no trajectory.csv"
+    } else if !has("scenario.toml") && !has("summary.json") {
+        "no scenario.toml and no summary.json, so the scenario's T is unknown"
+    } else {
+        return None;
+    };
+    Some(format!("{}: {why}", dir.display()))
 }

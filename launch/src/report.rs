@@ -1,7 +1,7 @@
 //! What `ptbc` prints for a person: the conditions table, the run summary, a progress line.
 
 use ptbc_numerics::conditions::conditions;
-use ptbc_numerics::{Clock, Scenario, Summary};
+use ptbc_numerics::{Clock, Scenario, Status, Summary};
 use std::fmt::Write as _;
 use std::io::Write as _;
 use std::path::Path;
@@ -11,8 +11,33 @@ fn opt(v: Option<f64>) -> String {
     v.map_or_else(|| "never".to_string(), |x| format!("{x:.6e}"))
 }
 
-fn opt_t(v: Option<f64>) -> String {
-    v.map_or_else(|| "never (null)".to_string(), |x| format!("{x}"))
+/// When E_y first fell below a threshold and from when on it stayed below, in words (summary.json
+/// holds `null` for "never" and for "does not stay below").
+fn below_text(s: &Summary, first: Option<f64>, stays: Option<f64>) -> String {
+    let end = s
+        .t_reached
+        .map_or_else(|| "the end of the run".to_string(), |t| format!("t = {t}"));
+    match (first, stays) {
+        (None, _) => format!("never below, up to {end}"),
+        (Some(f), Some(from)) => format!("first at t = {f}, below from t = {from} on"),
+        (Some(f), None) if s.status == Status::Completed => {
+            format!("first at t = {f}, but does not stay below up to {end}")
+        }
+        (Some(f), None) => {
+            format!(
+                "first at t = {f}; the run ended at {end}, so whether it stays below is unknown"
+            )
+        }
+    }
+}
+
+/// `completed`, `failed`, `interrupted`: the words of summary.json.
+pub fn status_str(s: Status) -> &'static str {
+    match s {
+        Status::Completed => "completed",
+        Status::Failed => "failed",
+        Status::Interrupted => "interrupted",
+    }
 }
 
 pub fn check_text(s: &Scenario, clock: &Clock) -> String {
@@ -115,7 +140,23 @@ pub fn check_json(s: &Scenario, clock: &Clock) -> String {
     serde_json::to_string_pretty(&v).unwrap_or_default()
 }
 
-pub fn summary_text(s: &Summary, out: &Path) -> String {
+/// What `ptbc run` and `ptbc simulate` print on stdout: the summary, or with `quiet` its one
+/// line (scenario, status, E at T−, results directory).
+pub fn summary_text(s: &Summary, out: &Path, quiet: bool) -> String {
+    if quiet {
+        return format!(
+            "{}: {}{}; E_yhat(T-) = {}, E_y(T-) = {}; results in {}\n",
+            s.scenario,
+            status_str(s.status),
+            s.reason
+                .as_ref()
+                .map(|r| format!(" ({r})"))
+                .unwrap_or_default(),
+            opt(s.e_yhat_t_minus),
+            opt(s.e_y_t_minus),
+            out.display()
+        );
+    }
     let mut o = String::new();
     let _ = writeln!(
         o,
@@ -148,15 +189,13 @@ pub fn summary_text(s: &Summary, out: &Path) -> String {
     );
     let _ = writeln!(
         o,
-        "  E_y < 1e-3·E_y(0)   first at t = {}, stays below from {}",
-        opt_t(s.first_below_1e3),
-        opt_t(s.stays_below_1e3_from)
+        "  E_y < 1e-3·E_y(0)   {}",
+        below_text(s, s.first_below_1e3, s.stays_below_1e3_from)
     );
     let _ = writeln!(
         o,
-        "  E_y < 1e-6·E_y(0)   first at t = {}, stays below from {}",
-        opt_t(s.first_below_1e6),
-        opt_t(s.stays_below_1e6_from)
+        "  E_y < 1e-6·E_y(0)   {}",
+        below_text(s, s.first_below_1e6, s.stays_below_1e6_from)
     );
     let _ = writeln!(o, "  max ‖u‖             = {}", opt(s.control_max));
     let failing: Vec<&str> = s

@@ -1,7 +1,7 @@
 //! `ptbc run`: starts the coordinator and one process per agent, supervises them, forwards
 //! Ctrl-C / SIGTERM, and makes sure no process and no iceoryx2 resource of the run outlives it.
 
-use crate::args::{NetArgs, prepare_out_dir};
+use crate::args::{NetArgs, Results, prepare_out_dir};
 use crate::error::BadInput;
 use crate::report;
 use anyhow::{Context, Result, anyhow};
@@ -94,7 +94,7 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
     let clock = Clock::new(&scenario).map_err(|e| BadInput(e.to_string()))?;
     bootstrap::wait_strategy(&net.wait, net.spin_us).map_err(BadInput)?;
     bootstrap::topology(&scenario, net.window).map_err(|e| BadInput(e.to_string()))?;
-    let out = prepare_out_dir(args.out.as_deref(), &scenario)?;
+    let out = prepare_out_dir(args, Results::Run(&scenario))?;
     let coordinator_exe = sibling("ptbc-coordinator")?;
     let agent_exe = sibling("ptbc-agent")?;
     let run = RunId::random();
@@ -272,8 +272,8 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
     if let Some(s) = &summary {
         if args.json {
             println!("{}", serde_json::to_string_pretty(s).unwrap_or_default());
-        } else if !quiet {
-            print!("{}", report::summary_text(s, &out));
+        } else {
+            print!("{}", report::summary_text(s, &out, quiet));
         }
     }
     if let Some(sig) = launcher_signal {

@@ -1,7 +1,7 @@
 //! `ptbc simulate`: every agent in this process, the reference the distributed run must equal
 //! bit for bit.
 
-use crate::args::{RunArgs, load_scenario, prepare_out_dir};
+use crate::args::{Results, RunArgs, load_scenario, prepare_out_dir};
 use crate::error::{BadInput, CliResult, EXIT_FAILED};
 use crate::report;
 use anyhow::{Context, anyhow};
@@ -15,7 +15,7 @@ use std::process::ExitCode;
 pub fn simulate(args: RunArgs, quiet: bool) -> CliResult {
     let scenario = load_scenario(&args.scenario)?;
     let clock = Clock::new(&scenario).map_err(|e| BadInput(e.to_string()))?;
-    let out = prepare_out_dir(args.out.as_deref(), &scenario)?;
+    let out = prepare_out_dir(&args, Results::Run(&scenario))?;
     tracing::info!(
         scenario = %scenario.name,
         agents = scenario.n_agents(),
@@ -32,8 +32,8 @@ pub fn simulate(args: RunArgs, quiet: bool) -> CliResult {
             "{}",
             serde_json::to_string_pretty(&summary).map_err(|e| anyhow!(e))?
         );
-    } else if !quiet {
-        print!("{}", report::summary_text(&summary, &out));
+    } else {
+        print!("{}", report::summary_text(&summary, &out, quiet));
     }
     Ok(match summary.status {
         Status::Completed => ExitCode::SUCCESS,

@@ -269,6 +269,37 @@ pub struct Condition {
     pub note: Option<String>,
 }
 
+impl Condition {
+    /// `sufficient condition 3a fails (k1 > …: 3.4 > 28.125 is false)`; `None` when it holds.
+    pub fn failure(&self) -> Option<String> {
+        let num = |v: f64| {
+            if v == 0.0 || (1e-3..1e6).contains(&v.abs()) {
+                let s = format!("{v:.4}");
+                s.trim_end_matches('0').trim_end_matches('.').to_string()
+            } else {
+                format!("{v:.3e}")
+            }
+        };
+        (!self.holds).then(|| {
+            format!(
+                "sufficient condition {} fails ({}: {} {} {} is false)",
+                self.id,
+                self.statement,
+                num(self.lhs),
+                self.relation,
+                num(self.rhs)
+            )
+        })
+    }
+
+    /// [`Self::failure`] and what it means for a run, in one sentence (summary.json's notes).
+    pub fn failure_note(&self) -> Option<String> {
+        self.failure().map(|f| {
+            format!("{f}; convergence is not guaranteed by Theorem 1, the run shows what happens")
+        })
+    }
+}
+
 /// Theorem 1's sufficient conditions for a validated scenario.
 pub fn conditions(s: &crate::scenario::Scenario) -> Vec<Condition> {
     let sp = &s.spectra;

@@ -523,12 +523,7 @@ impl ResultWriter {
                 ));
             }
         }
-        if let Some(c) = conds.iter().find(|c| c.id == "3a" && !c.holds) {
-            notes.push(format!(
-                "sufficient condition 3a fails (k1 = {} ≤ {:.4}); convergence is not guaranteed by Theorem 1, the run shows what happens",
-                c.lhs, c.rhs
-            ));
-        }
+        notes.extend(conds.iter().filter_map(|c| c.failure_note()));
         let summary = Summary {
             status,
             reason,

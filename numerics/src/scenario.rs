@@ -497,7 +497,7 @@ impl Scenario {
             kind,
         };
         let file: ScenarioFile = toml::from_str(text)
-            .map_err(|e| wrap(ScenarioErrorKind::Syntax(one_paragraph(&e.to_string()))))?;
+            .map_err(|e| wrap(ScenarioErrorKind::Syntax(excerpt(&e.to_string()))))?;
         Self::from_file(file).map_err(wrap)
     }
 
@@ -511,10 +511,11 @@ impl Scenario {
     }
 }
 
-/// toml's messages span several lines with a source excerpt; keep the excerpt but on one
-/// paragraph so a terminal user sees one block, and cut excerpt lines of absurd length (a
-/// 100 kB line of brackets) so the message stays readable.
-fn one_paragraph(message: &str) -> String {
+/// toml's messages span several lines: the position, the source line and a caret under the
+/// problem, then what is wrong. Keep them as they are (a caret means nothing on one line), but
+/// drop blank lines and cut lines of absurd length (a 100 kB line of brackets) so the message
+/// stays readable.
+fn excerpt(message: &str) -> String {
     const MAX_LINE_CHARS: usize = 160;
     let lines: Vec<String> = message
         .lines()
@@ -525,7 +526,7 @@ fn one_paragraph(message: &str) -> String {
             None => l.to_string(),
         })
         .collect();
-    lines.join(" | ")
+    lines.join("\n")
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1423,7 +1424,7 @@ pub fn read_file(path: Option<&Path>) -> Result<(ScenarioFile, String), Scenario
     };
     let file: ScenarioFile = toml::from_str(&text).map_err(|e| ScenarioError {
         origin: origin.clone(),
-        kind: ScenarioErrorKind::Syntax(one_paragraph(&e.to_string())),
+        kind: ScenarioErrorKind::Syntax(excerpt(&e.to_string())),
     })?;
     Ok((file, origin))
 }

@@ -43,6 +43,29 @@ fn assert_message(message: &str, needles: &[&str]) {
     }
 }
 
+/// toml's own messages (syntax, types, unknown or missing keys) keep its excerpt: the position
+/// on the first line, then the source line with a caret under the problem, then what is wrong.
+fn assert_toml_message(message: &str, needles: &[&str]) {
+    let lines: Vec<&str> = message.lines().collect();
+    assert!(
+        lines[0].starts_with("scenario bad.toml: TOML parse error at line "),
+        "the first line does not give the position: {message}"
+    );
+    assert!(
+        lines.len() >= 4
+            && lines[1..]
+                .iter()
+                .any(|l| l.trim_start().starts_with('|') && l.trim_end().ends_with('^')),
+        "no caret line under the source line: {message}"
+    );
+    for needle in needles {
+        assert!(
+            message.contains(needle),
+            "the message lacks {needle:?}: {message}"
+        );
+    }
+}
+
 fn refused(file: ScenarioFile) -> ScenarioErrorKind {
     match Scenario::from_file(file) {
         Ok(_) => panic!("the scenario was accepted"),
@@ -496,7 +519,7 @@ fn signs_must_be_plus_or_minus_one() {
         "{ between = [1, 5], sign = -1 }",
         "{ between = [1, 5], sign = \"-\" }",
     ));
-    assert_message(&message, &["sign", "invalid type"]);
+    assert_toml_message(&message, &["sign", "invalid type"]);
 }
 
 #[test]
@@ -875,7 +898,7 @@ fn unknown_keys_are_named() {
         ("seed = 2025", "seed = 2025\nagents = []\nx0 = [1.0]", "x0"),
     ] {
         let message = refused_text(&paper_text_with(old, new));
-        assert_message(&message, &[&format!("unknown field `{key}`")]);
+        assert_toml_message(&message, &[&format!("unknown field `{key}`")]);
     }
 }
 
@@ -899,23 +922,32 @@ fn wrong_toml_types_are_refused() {
         ("f = [\"0.5*sin(x2)\",", "f = [0.5,", "invalid type"),
     ] {
         let message = refused_text(&paper_text_with(old, new));
-        assert_message(&message, &["TOML parse error", needle]);
+        assert_toml_message(&message, &["TOML parse error", needle]);
     }
 }
 
 #[test]
-fn syntax_errors_are_one_paragraph_with_the_line() {
+fn syntax_errors_keep_the_source_line_and_the_caret() {
     let message = refused_text(&paper_text_with("k1 = 3.4", "k1 = = 3.4"));
-    assert_message(&message, &["TOML parse error at line", "k1 = = 3.4"]);
+    assert_toml_message(&message, &["TOML parse error at line"]);
+    let lines: Vec<&str> = message.lines().collect();
+    let at = lines
+        .iter()
+        .position(|l| l.ends_with("| k1 = = 3.4"))
+        .unwrap_or_else(|| panic!("no source line: {message}"));
+    // The caret stands under the second `=`.
+    let col = lines[at].find("= =").expect("the source line") + 2;
+    assert_eq!(lines[at + 1].find('^'), Some(col), "{message}");
+    assert_eq!(lines.last(), Some(&"extra `=`, expected nothing"));
     let message = refused_text("");
-    assert_message(&message, &["missing field `name`"]);
+    assert_toml_message(&message, &["missing field `name`"]);
     let huge = format!(
         "name = \"x\"\nv = {}{}\n",
         "[".repeat(100_000),
         "]".repeat(100_000)
     );
     let message = refused_text(&huge);
-    assert_message(&message, &["TOML parse error"]);
+    assert_toml_message(&message, &["TOML parse error"]);
     assert!(message.len() < 2000, "{} bytes", message.len());
 }
 

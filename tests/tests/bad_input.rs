@@ -1,12 +1,13 @@
 //! Bad input to the real `ptbc` binary: every file of tests/scenarios/bad/, generated files (empty,
 //! binary, 100 MB, a device), and bad command lines must end with exit code 2 and one paragraph
-//! on stderr that names the problem — never a panic — and nothing written to --out.
+//! on stderr that names the problem — never a panic — and nothing written to --out. The one
+//! exception to "one line" is toml's own message, which keeps its source line and caret.
 //!
 //! Also a property test of the library: random mutations of the paper example's TOML never make
 //! parsing, validation or the clock panic.
 
 use proptest::prelude::*;
-use ptbc_numerics::scenario::PAPER_EXAMPLE;
+use ptbc_numerics::scenario::{PAPER_EXAMPLE, ScenarioErrorKind};
 use ptbc_numerics::{Clock, Scenario};
 use ptbc_tests::{bin, tempdir};
 use std::io::Read;
@@ -92,7 +93,22 @@ fn bad_input_problems(o: &Outcome, expect: &str) -> Vec<String> {
         }
     }
     let lines: Vec<&str> = o.stderr.lines().filter(|l| !l.trim().is_empty()).collect();
-    if lines.len() != 1 || o.stderr.trim_end().contains('\n') {
+    if lines
+        .first()
+        .is_some_and(|l| l.contains(": TOML parse error at line "))
+    {
+        // toml's own message keeps its excerpt: the source line, a caret under the problem,
+        // what is wrong; nothing else.
+        let caret = lines
+            .iter()
+            .any(|l| l.trim_start().starts_with('|') && l.trim_end().ends_with('^'));
+        if !caret || !(4..=6).contains(&lines.len()) || lines.len() != o.stderr.lines().count() {
+            problems.push(format!(
+                "a TOML parse error of {} lines, expected the position, the source line with a caret under it and the problem",
+                o.stderr.lines().count()
+            ));
+        }
+    } else if lines.len() != 1 || o.stderr.trim_end().contains('\n') {
         problems.push(format!(
             "stderr is {} lines, expected one paragraph on one line",
             o.stderr.trim_end().lines().count()
@@ -414,20 +430,27 @@ fn bad_disturb_values_are_refused_and_nothing_is_written() {
     let dir = tempdir("bad-disturb");
     let out = dir.join("out");
     let out_s = out.to_string_lossy().into_owned();
-    // Values clap parses but the scenario refuses: one line, exit 2.
+    // Values clap parses but the scenario refuses: one line naming the flag and the value as
+    // typed (not the scenario entry it became), exit 2.
     for (disturb, expect) in [
         (
             "99",
-            "disturbance.agents[0].id: agent 99 is out of range: agents are numbered 1..=10",
+            "--disturb 99: agent 99 is out of range: agents are numbered 1..=10",
         ),
-        ("11@1.0", "agent 11 is out of range"),
+        ("11@1.0", "--disturb 11@1.0: agent 11 is out of range"),
         (
             "3=1,2",
-            "disturbance.agents[0].d0: has 2 entries but the exosystem state d has 4 components",
+            "--disturb 3=1,2: `1,2` has 2 entries but the exosystem state d has 4 components",
         ),
-        ("3=1,2,3,4,5", "has 5 entries"),
-        ("3@12", "disturbance.agents[0].onset: 12 is outside the run"),
-        ("3@-1", "outside the run"),
+        (
+            "3=1,2,3,4,5",
+            "--disturb 3=1,2,3,4,5: `1,2,3,4,5` has 5 entries",
+        ),
+        ("3@12", "--disturb 3@12: the onset 12 is outside the run"),
+        (
+            "3@-1.0",
+            "--disturb 3@-1.0: the onset -1 is outside the run",
+        ),
     ] {
         for cmd in ["simulate", "check"] {
             let args: Vec<&str> = if cmd == "simulate" {
@@ -437,6 +460,12 @@ fn bad_disturb_values_are_refused_and_nothing_is_written() {
             };
             let o = ptbc(&args);
             assert_bad_input(&o, expect);
+            assert!(
+                !o.stderr.contains("disturbance.agents"),
+                "{}: {}",
+                o.what,
+                o.stderr
+            );
             assert!(!out.exists(), "{}: {} was created", o.what, out.display());
         }
     }
@@ -727,7 +756,7 @@ fn mutate(text: &str, mutations: &[Mutation]) -> String {
 }
 
 /// Parses, validates and (when valid) builds the clock; `Err` describes a broken promise
-/// (a multi-line or empty error message). Panics propagate to the caller.
+/// (a multi-line or empty error message, or a toml error without its source line and caret). Panics propagate to the caller.
 fn load_and_clock(text: &str) -> Result<(), String> {
     match Scenario::from_toml_str(text, "mutant.toml") {
         Ok(mut s) => {
@@ -743,7 +772,24 @@ fn load_and_clock(text: &str) -> Result<(), String> {
         }
         Err(e) => {
             let m = e.to_string();
-            if !m.starts_with("scenario mutant.toml: ") || m.contains('\n') {
+            if !m.starts_with("scenario mutant.toml: ") {
+                return Err(format!("scenario error without its origin: {m:?}"));
+            }
+            if matches!(e.kind, ScenarioErrorKind::Syntax(_)) {
+                // toml's excerpt: the position, the source line, a caret under it, the problem.
+                let lines: Vec<&str> = m.lines().collect();
+                let caret = lines
+                    .iter()
+                    .any(|l| l.trim_start().starts_with('|') && l.trim_end().ends_with('^'));
+                if !lines[0].contains(": TOML parse error at line ")
+                    || !caret
+                    || lines
+                        .iter()
+                        .any(|l| l.trim().is_empty() || l.chars().count() > 200)
+                {
+                    return Err(format!("TOML error without its excerpt: {m:?}"));
+                }
+            } else if m.contains('\n') {
                 return Err(format!("scenario error not one line: {m:?}"));
             }
             Ok(())
