@@ -440,8 +440,10 @@ fn yhat_pair(runs: [(&RunInfo, &Trajectory); 2], k: usize, trange: (f64, f64)) -
         .zip(captions)
         .enumerate()
         .map(|(i, ((mut lines, (info, _)), cap))| {
+            let labelled = k == 0 && i == 0;
+            lines.extend(figures::onset_markers(info, yr, trange, labelled));
             let mut mk = figures::t_marker(info, yr);
-            if k != 0 || i != 0 {
+            if !labelled {
                 mk.label = None;
             }
             lines.push(mk);

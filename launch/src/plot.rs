@@ -14,6 +14,10 @@
 //! are never clamped or smoothed; zeros (and non-finite values) cannot go on a log axis and are
 //! left out, and the legend says how many. Output is deterministic: `ptbc plot DIR` rewrites
 //! the same bytes.
+//!
+//! Disturbance onsets after t0 (from scenario.toml) are dashed purple lines in every time
+//! panel; the log–log panel states the least-squares slope of log E over the last three decades
+//! of T − t before T, and the consensus figure notes every failing sufficient condition.
 
 pub mod data;
 mod decimate;

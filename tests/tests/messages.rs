@@ -275,13 +275,18 @@ fn a_scenario_that_does_not_stay_below_says_so_in_words() {
         "{}",
         o.stdout
     );
-    // A note for every failing condition, in the summary and summary.json.
+    // A note for every failing condition, in the summary, summary.json and the figure.
     let notes: Vec<String> = summary(&out)["notes"]
         .as_array()
         .expect("notes")
         .iter()
         .map(|n| n.as_str().expect("a string").to_string())
         .collect();
+    let svg = std::fs::read_to_string(out.join("plots/consensus_error.svg"))
+        .expect("the figure")
+        .replace("&gt;", ">")
+        .replace("&lt;", "<")
+        .replace("&amp;", "&");
     for (id, text) in [
         (
             "1",
@@ -308,6 +313,8 @@ fn a_scenario_that_does_not_stay_below_says_so_in_words() {
             "the summary lacks the note of {id}:\n{}",
             o.stdout
         );
+        let drawn = text.replace('ᵀ', "^T");
+        assert!(svg.contains(&drawn), "the figure lacks {drawn:?}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -246,6 +246,66 @@ fn paper_example_plots_are_valid_and_redrawn_byte_for_byte() {
     assert_same_plots(&first, &plot_bytes(&copy), "ptbc plot of a copy");
 }
 
+/// An SVG's text with XML's entities undone.
+fn svg_text(path: &Path) -> String {
+    check_svg(path)
+        .replace("&gt;", ">")
+        .replace("&lt;", "<")
+        .replace("&amp;", "&")
+}
+
+#[test]
+fn the_slope_near_t_is_fitted_and_onsets_are_marked() {
+    let dir = tempdir("plots-onsets");
+    simulate(
+        &dir,
+        &[
+            "--no-disturbance",
+            "--disturb",
+            "3@1.0",
+            "--disturb",
+            "7@2=1,0,0,1",
+        ],
+    );
+    let plots = dir.join("plots");
+    let marked = "disturbance onsets: agent 3 at 1 s; agent 7 at 2 s";
+    for f in [
+        "yhat",
+        "observer_error",
+        "disturbance_error",
+        "consensus_error",
+    ] {
+        let text = svg_text(&plots.join(format!("{f}.svg")));
+        assert!(text.contains(marked), "{f}.svg lacks {marked:?}");
+    }
+    // The slope is the data's, with its range, not an assumed 1.
+    let e = svg_text(&plots.join("consensus_error.svg"));
+    assert!(!e.contains("slope 1"), "the old reference line");
+    assert!(
+        e.contains("slope of log E against log(T − t), least squares over the last 3 decades before T (T − t from 4.17×10⁻¹¹ to 4.16×10⁻⁸ s"),
+        "the fitted range is stated"
+    );
+    let fitted = e
+        .split("E ∝ (T − t)^")
+        .nth(1)
+        .and_then(|r| r.get(..4))
+        .and_then(|v| v.parse::<f64>().ok())
+        .expect("the fitted slope in the legend");
+    // The paper's claim near T, measured: E falls like T − t.
+    assert!((fitted - 1.0).abs() < 0.05, "slope {fitted}");
+    // Without onsets after t0 (the paper example) nothing is marked.
+    let paper = tempdir("plots-no-onsets");
+    simulate(&paper, &["--no-plots"]);
+    ptbc_ok(&["plot", path(&paper)], T);
+    let text = svg_text(&paper.join("plots/yhat.svg"));
+    assert!(
+        !text.contains("disturbance onset"),
+        "an onset at t0 is not marked"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&paper);
+}
+
 #[test]
 fn the_network_run_draws_the_same_figures_as_the_reference() {
     // `ptbc run` equals `ptbc simulate` bit for bit in metrics.csv and trajectory.csv; the

@@ -224,6 +224,10 @@ pub struct RunInfo {
     /// "completed", "failed", "interrupted", or `None` without summary.json.
     pub status: Option<String>,
     pub reason: Option<String>,
+    /// Disturbance onsets after t0 (scenario.toml), in time order, with the agents switched on.
+    pub onsets: Vec<(f64, Vec<usize>)>,
+    /// Every sufficient condition of Theorem 1 that fails, in words (summary.json).
+    pub failing_conditions: Vec<String>,
 }
 
 impl RunInfo {
@@ -252,6 +256,14 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
             .and_then(|s| s.get(k))
             .and_then(serde_json::Value::as_f64)
     };
+    let failing_conditions = summary
+        .as_ref()
+        .and_then(|s| s.get("conditions"))
+        .and_then(|c| {
+            serde_json::from_value::<Vec<ptbc_numerics::conditions::Condition>>(c.clone()).ok()
+        })
+        .map(|c| c.iter().filter_map(|c| c.failure()).collect())
+        .unwrap_or_default();
     let info = match &file {
         Some(f) => RunInfo {
             name: f.name.clone(),
@@ -263,6 +275,8 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
             t_minus: s_f64("t_minus"),
             status: s_str("status"),
             reason: s_str("reason"),
+            onsets: onsets(f),
+            failing_conditions,
         },
         None => {
             let t_star = s_f64("t_prescribed").ok_or_else(|| {
@@ -281,8 +295,32 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
                 t_minus: s_f64("t_minus"),
                 status: s_str("status"),
                 reason: s_str("reason"),
+                onsets: Vec::new(),
+                failing_conditions,
             }
         }
     };
     Ok(info)
+}
+
+/// The instants after t0 at which σ switches on, each with its agents.
+fn onsets(f: &ptbc_numerics::scenario::ScenarioFile) -> Vec<(f64, Vec<usize>)> {
+    let mut at: Vec<(f64, Vec<usize>)> = Vec::new();
+    for a in &f.disturbance.agents {
+        let Some(t) = a
+            .onset
+            .filter(|&t| a.sigma != Some(false) && t > f.protocol.t0)
+        else {
+            continue;
+        };
+        match at.iter_mut().find(|(u, _)| *u == t) {
+            Some((_, ids)) => ids.push(a.id),
+            None => at.push((t, vec![a.id])),
+        }
+    }
+    at.sort_by(|a, b| a.0.total_cmp(&b.0));
+    for (_, ids) in &mut at {
+        ids.sort_unstable();
+    }
+    at
 }

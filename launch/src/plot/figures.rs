@@ -172,6 +172,54 @@ pub fn t_marker(info: &RunInfo, y: (f64, f64)) -> Line {
     }
 }
 
+pub const ONSET: RGBColor = RGBColor(150, 60, 170);
+
+/// Vertical dashed lines at the disturbance onsets inside `trange`, across `y`; with
+/// `labelled`, the first carries a legend entry naming every onset.
+pub fn onset_markers(
+    info: &RunInfo,
+    y: (f64, f64),
+    trange: (f64, f64),
+    labelled: bool,
+) -> Vec<Line> {
+    let inside: Vec<&(f64, Vec<usize>)> = info
+        .onsets
+        .iter()
+        .filter(|(t, _)| *t >= trange.0 && *t <= trange.1)
+        .collect();
+    let label = {
+        let each: Vec<String> = inside
+            .iter()
+            .map(|(t, ids)| {
+                let who = if ids.len() == 1 { "agent" } else { "agents" };
+                format!("{who} {} at {} s", id_ranges(ids), t_text(*t))
+            })
+            .collect();
+        let all = each.join("; ");
+        let what = if each.len() == 1 { "onset" } else { "onsets" };
+        match inside.as_slice() {
+            [first, .., last] if all.chars().count() > 60 => format!(
+                "disturbance onsets: {} instants, t = {} … {} s",
+                inside.len(),
+                t_text(first.0),
+                t_text(last.0)
+            ),
+            _ => format!("disturbance {what}: {all}"),
+        }
+    };
+    inside
+        .iter()
+        .enumerate()
+        .map(|(i, (t, _))| Line {
+            label: (labelled && i == 0).then(|| label.clone()),
+            color: ONSET,
+            width: 1.1,
+            dashed: true,
+            segs: vec![vec![(*t, y.0), (*t, y.1)]],
+        })
+        .collect()
+}
+
 fn lin_segs(t: &[f64], v: &[f64]) -> Vec<Pts> {
     segments(t, v, Some).0
 }
@@ -237,6 +285,7 @@ pub fn time_panel(
     } else {
         linear_range(&lines)
     };
+    lines.extend(onset_markers(info, range, trange, true));
     lines.push(t_marker(info, range));
     Panel {
         caption: None,
@@ -434,6 +483,7 @@ fn agent_panels(
             });
             // Draw V1 over V2 in the order of the legend.
             let y = linear_range(&lines);
+            lines.extend(onset_markers(info, y, trange, k == 0));
             if info.t_star >= trange.0 && info.t_star <= trange.1 {
                 let mut marker = t_marker(info, y);
                 if k != 0 {
@@ -594,12 +644,23 @@ pub fn consensus_error(
     traj: Option<&Trajectory>,
     trange: (f64, f64),
 ) -> Figure {
-    let (title, subtitle) = header(
+    let (title, mut subtitle) = header(
         info,
         "consensus error E(t) = Σⱼ≠₁ ‖ŷ₁ − s₁ⱼ ŷⱼ‖ (and E_y on y)",
         "Fig. 4c",
         traj,
     );
+    // One line per failing condition, what that means once (the embedded font has no
+    // superscript T).
+    let failing = &info.failing_conditions;
+    subtitle.extend(failing.iter().enumerate().map(|(i, f)| {
+        let f = f.replace('ᵀ', "^T");
+        if i + 1 == failing.len() {
+            format!("{f}: convergence is not guaranteed by Theorem 1, the figure shows what the run gives")
+        } else {
+            f
+        }
+    }));
     let name_yhat = "E(t) on ŷ (the paper's E)";
     let name_y = "E_y(t) on the true outputs y";
     let lin = vec![
@@ -684,8 +745,73 @@ fn consensus_notes(info: &RunInfo, m: &Metrics) -> Vec<String> {
     notes
 }
 
-/// E and E_y before T against the time to go T − t, log–log, with a slope-1 reference; `None`
-/// with fewer than two grid points before T.
+/// Decades of T − t, counted back from the last grid point before T, over which the slope of
+/// E is fitted.
+const FIT_DECADES: f64 = 3.0;
+
+/// The least-squares slope of log E against log(T − t) over the last [`FIT_DECADES`] decades
+/// before T: (slope, intercept, smallest and largest T − t used, points used), from (T − t, E)
+/// pairs with E > 0; `None` with fewer than three points or less than one decade.
+fn fit_slope(pts: &[(f64, f64)]) -> Option<(f64, f64, f64, f64, usize)> {
+    let d_min = pts
+        .iter()
+        .map(|p| p.0)
+        .filter(|d| *d > 0.0)
+        .fold(f64::INFINITY, f64::min);
+    let d_max = d_min * 10f64.powf(FIT_DECADES);
+    let used: Vec<(f64, f64)> = pts
+        .iter()
+        .filter(|(d, e)| *d > 0.0 && *d <= d_max && *e > 0.0 && e.is_finite())
+        .map(|(d, e)| (d.log10(), e.log10()))
+        .collect();
+    let n = used.len() as f64;
+    let (lo, hi) = used
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+            (a.min(p.0), b.max(p.0))
+        });
+    if used.len() < 3 || hi - lo < 1.0 {
+        return None;
+    }
+    let (mx, my) = (
+        used.iter().map(|p| p.0).sum::<f64>() / n,
+        used.iter().map(|p| p.1).sum::<f64>() / n,
+    );
+    let sxy: f64 = used.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    let sxx: f64 = used.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
+    let slope = sxy / sxx;
+    Some((
+        slope,
+        my - slope * mx,
+        10f64.powf(lo),
+        10f64.powf(hi),
+        used.len(),
+    ))
+}
+
+/// The straight line `y(x)` for x in `xs`, cut to the part inside `ys` (empty when none is).
+fn clip_line(y: impl Fn(f64) -> f64, xs: (f64, f64), ys: (f64, f64)) -> Pts {
+    let (mut a, mut b) = xs;
+    let slope = (y(b) - y(a)) / (b - a);
+    if slope != 0.0 && slope.is_finite() {
+        // x where the line crosses each y bound, ordered along x.
+        let cross = |bound: f64| a + (bound - y(a)) / slope;
+        let (lo, hi) = (cross(ys.0), cross(ys.1));
+        let (lo, hi) = if lo <= hi { (lo, hi) } else { (hi, lo) };
+        a = a.max(lo);
+        b = b.min(hi);
+    } else if !(ys.0..=ys.1).contains(&y(a)) {
+        return Vec::new();
+    }
+    if a >= b {
+        return Vec::new();
+    }
+    vec![(a, y(a)), (b, y(b))]
+}
+
+/// E and E_y before T against the time to go T − t, log–log, with the least-squares slope of E
+/// over the last decades before T drawn over the range it was fitted on; `None` with fewer
+/// than two grid points before T.
 fn time_to_go_panel(info: &RunInfo, m: &Metrics) -> Option<Panel> {
     let pre: Vec<usize> = (0..m.len())
         .filter(|&i| m.t[i] < info.t_star && m.t[i] >= info.t0)
@@ -709,32 +835,39 @@ fn time_to_go_panel(info: &RunInfo, m: &Metrics) -> Option<Panel> {
         let hi = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         (lo - 0.1, hi.ceil().max(hi + 0.1))
     };
-    // Reference slope 1 through the last point before T.
-    if let Some(&(x_last, y_last)) = lines[1].segs.last().and_then(|s| s.last()) {
-        let mut pts = Vec::new();
-        for xv in [xr.0, x_last] {
-            let yv = y_last + (x_last - xv);
-            pts.push((xv, yv));
+    let to_go: Vec<(f64, f64)> = pre
+        .iter()
+        .map(|&i| (info.t_star - m.t[i], m.e_yhat[i]))
+        .collect();
+    let note = match fit_slope(&to_go) {
+        Some((slope, intercept, d_lo, d_hi, used)) => {
+            // In panel coordinates (x = −log₁₀(T − t), y = log₁₀ E) the fit is
+            // y = intercept − slope·x; drawn from the left edge to the last point, so that
+            // where E leaves the power law shows (under the data, over the fitted range).
+            let y_at = |x: f64| intercept - slope * x;
+            let x_end = -d_lo.log10();
+            lines.push(Line {
+                label: Some(format!(
+                    "least-squares fit over T − t ≤ {} s: E ∝ (T − t)^{slope:.2}",
+                    human(d_hi, 2)
+                )),
+                color: GREY,
+                width: 1.2,
+                dashed: true,
+                segs: vec![clip_line(y_at, (xr.0, x_end), yr)],
+            });
+            format!(
+                "before T only ({} grid points); slope of log E against log(T − t), least squares over the last {FIT_DECADES} decades before T (T − t from {} to {} s, {used} points): {slope:.2}",
+                pre.len(),
+                human(d_lo, 2),
+                human(d_hi, 2)
+            )
         }
-        // Clip to the panel.
-        let pts: Vec<(f64, f64)> = pts
-            .into_iter()
-            .map(|(xv, yv)| {
-                if yv > yr.1 {
-                    (x_last - (yr.1 - y_last), yr.1)
-                } else {
-                    (xv, yv)
-                }
-            })
-            .collect();
-        lines.push(Line {
-            label: Some("slope 1: ∝ (T − t)".into()),
-            color: GREY,
-            width: 1.2,
-            dashed: true,
-            segs: vec![pts],
-        });
-    }
+        None => format!(
+            "before T only ({} grid points); fewer than 3 of them with E > 0 within {FIT_DECADES} decades of T − t before T, spanning at least one: no slope fitted",
+            pre.len()
+        ),
+    };
     Some(Panel {
         caption: None,
         x: Axis {
@@ -752,9 +885,6 @@ fn time_to_go_panel(info: &RunInfo, m: &Metrics) -> Option<Panel> {
         },
         lines,
         legend: true,
-        notes: vec![format!(
-            "before T only ({} grid points); E ∝ (T − t) near T",
-            pre.len()
-        )],
+        notes: vec![note],
     })
 }
