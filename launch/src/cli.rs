@@ -47,7 +47,9 @@ pub enum Command {
     )]
     Clean(crate::run::CleanArgs),
     /// Print the default scenario (the paper's Example 1) as TOML.
-    #[command(after_help = "Example:\n  ptbc example > my-scenario.toml")]
+    #[command(
+        after_help = "Examples:\n  ptbc example > my.toml && ptbc run my.toml    # edit my.toml in between; results in results/my\n  ptbc example | grep -A3 '\\[protocol\\]'       # the gains of the paper's example"
+    )]
     Example,
     /// Redraw DIR/plots/ (PNG and SVG, one per figure of the paper) from the result files alone.
     #[command(

@@ -650,11 +650,10 @@ pub fn consensus_error(
         "Fig. 4c",
         traj,
     );
-    // One line per failing condition, what that means once (the embedded font has no
-    // superscript T).
+    // One line per failing condition, what that means once.
     let failing = &info.failing_conditions;
     subtitle.extend(failing.iter().enumerate().map(|(i, f)| {
-        let f = f.replace('ᵀ', "^T");
+        let f = super::text::drawable(f);
         if i + 1 == failing.len() {
             format!("{f}: convergence is not guaranteed by Theorem 1, the figure shows what the run gives")
         } else {

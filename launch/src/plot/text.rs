@@ -51,6 +51,23 @@ fn layout(text: &str, em: f32) -> (Vec<(GlyphId, f32)>, f32) {
 }
 
 /// Width and height in pixels of `text` at plotters size `size`.
+/// `text` with the characters the embedded font lacks written out (`Cᵀ` → `C^T`, `≼` → `<=`),
+/// for text that comes from elsewhere (the conditions' statements) rather than the figures.
+pub fn drawable(text: &str) -> String {
+    let f = font();
+    let mut out = String::with_capacity(text.len());
+    for c in text.chars() {
+        match c {
+            _ if c.is_whitespace() || f.glyph_id(c).0 != 0 => out.push(c),
+            'ᵀ' => out.push_str("^T"),
+            '≼' => out.push_str("<="),
+            '≽' => out.push_str(">="),
+            _ => out.push('?'),
+        }
+    }
+    out
+}
+
 pub fn text_size(text: &str, size: f64) -> (u32, u32) {
     let em = (size / SIZE_PER_EM) as f32;
     let (_, w) = layout(text, em);
@@ -255,7 +272,7 @@ mod tests {
     #[test]
     fn every_character_the_figures_use_is_in_the_font() {
         let f = font();
-        for c in "t [s] ŷᵢ₁₂₃ yᵢ − ωᵢ̂ uᵢ E(t) ‖·‖ ≈ × 10⁻¹²³⁴⁵⁶⁷⁸⁹⁰ αμνσ V₁V₂ – — …"
+        for c in "t [s] ŷᵢ₁₂₃ yᵢ − ωᵢ̂ uᵢ E(t) ‖·‖ ≈ × 10⁻¹²³⁴⁵⁶⁷⁸⁹⁰ αμνσ V₁V₂ – — … ∝ ≤ ≥ λρ²"
             .chars()
             .filter(|c| !c.is_whitespace())
         {
@@ -266,6 +283,15 @@ mod tests {
                 c as u32
             );
         }
+    }
+
+    #[test]
+    fn the_conditions_are_drawable() {
+        assert_eq!(
+            drawable("KᵀK·Q + QᵀKᵀK ≼ KᵀK, ρ² > 0"),
+            "K^TK·Q + Q^TK^TK <= K^TK, ρ² > 0"
+        );
+        assert_eq!(drawable("\u{10FFFF}"), "?");
     }
 
     #[test]
