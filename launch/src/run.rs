@@ -15,7 +15,7 @@ mod supervise;
 
 pub use clean::{CleanArgs, clean};
 
-use crate::args::{NetArgs, prepare_out_dir};
+use crate::args::{NetArgs, Results, prepare_out_dir};
 use crate::error::BadInput;
 use anyhow::{Context, Result};
 use ptbc_numerics::{Clock, Scenario};
@@ -59,7 +59,7 @@ fn prepare(net: &NetArgs) -> Result<Prepared> {
     let scenario = bootstrap::validate_scenario(file, origin)?;
     let clock = Clock::new(&scenario).map_err(|e| BadInput(e.to_string()))?;
     bootstrap::topology(&scenario, net.window).map_err(|e| BadInput(e.to_string()))?;
-    let out = prepare_out_dir(args.out.as_deref(), &scenario)?;
+    let out = prepare_out_dir(args, Results::Run(&scenario))?;
     let exes = Executables::find()?;
     Ok(Prepared {
         scenario,

@@ -40,8 +40,8 @@ impl Ending<'_> {
         if let Some(s) = &summary {
             if self.json {
                 println!("{}", serde_json::to_string_pretty(s).unwrap_or_default());
-            } else if !self.quiet {
-                print!("{}", report::summary_text(s, self.out));
+            } else {
+                print!("{}", report::summary_text(s, self.out, self.quiet));
             }
         }
         if let Some(sig) = self.launcher_signal {

@@ -61,13 +61,14 @@ impl Scenario {
 }
 
 fn parse(text: &str) -> Result<ScenarioFile, ScenarioErrorKind> {
-    toml::from_str(text).map_err(|e| ScenarioErrorKind::Syntax(one_paragraph(&e.to_string())))
+    toml::from_str(text).map_err(|e| ScenarioErrorKind::Syntax(excerpt(&e.to_string())))
 }
 
-/// toml's messages span several lines with a source excerpt; keep the excerpt but on one
-/// paragraph so a terminal user sees one block, and cut excerpt lines of absurd length (a
-/// 100 kB line of brackets) so the message stays readable.
-fn one_paragraph(message: &str) -> String {
+/// toml's messages span several lines: the position, the source line and a caret under the
+/// problem, then what is wrong. Keep them as they are (a caret means nothing on one line), but
+/// drop blank lines and cut lines of absurd length (a 100 kB line of brackets) so the message
+/// stays readable.
+fn excerpt(message: &str) -> String {
     const MAX_LINE_CHARS: usize = 160;
     let lines: Vec<String> = message
         .lines()
@@ -78,7 +79,7 @@ fn one_paragraph(message: &str) -> String {
             None => l.to_string(),
         })
         .collect();
-    lines.join(" | ")
+    lines.join("\n")
 }
 
 /// Reads a scenario file without validating it (`None`: the embedded paper example); returns it
