@@ -154,7 +154,7 @@ const RUN_FILES: [&str; 5] = [
 ///   kind of results (one run, or a compare run). Otherwise the new results would replace
 ///   results of something else without a word: refused, naming where the scenarios differ,
 ///   unless --force.
-pub fn prepare_out_dir(args: &RunArgs, results: Results) -> Result<PathBuf> {
+pub fn prepare_out_dir(args: &RunArgs, results: Results<'_>) -> Result<PathBuf> {
     let dir = args
         .out
         .clone()
@@ -196,7 +196,7 @@ pub fn prepare_out_dir(args: &RunArgs, results: Results) -> Result<PathBuf> {
     Ok(dir)
 }
 
-fn default_out_dir(args: &RunArgs, results: Results) -> PathBuf {
+fn default_out_dir(args: &RunArgs, results: Results<'_>) -> PathBuf {
     let scenario = match results {
         Results::Run(s) | Results::Compare { prescribed: s, .. } => s,
     };
@@ -213,7 +213,7 @@ fn default_out_dir(args: &RunArgs, results: Results) -> PathBuf {
 }
 
 /// Whether `dir` may receive `results`: `Err` says what it holds instead.
-fn replaceable(dir: &Path, results: Results) -> Result<(), String> {
+fn replaceable(dir: &Path, results: Results<'_>) -> Result<(), String> {
     let holds_compare = dir.join("compare.json").exists();
     match results {
         Results::Run(s) => {
