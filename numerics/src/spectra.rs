@@ -54,8 +54,12 @@ pub struct Spectra {
     pub g0: f64,
     /// λmax(KᵀK·Q + QᵀKᵀK − KᵀK): condition 2 holds when ≤ 0.
     pub observer_lmi_max: f64,
-    /// The Lipschitz constant of f over the initial states' box.
+    /// The Lipschitz constant of f over the initial states' box (the largest of the agents'
+    /// when some have their own f).
     pub rho: RhoEstimate,
+    /// The agent (1-based) whose own f gives ρ; `None` when it is `dynamics.f`'s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rho_agent: Option<usize>,
 }
 
 impl Spectra {
@@ -102,7 +106,24 @@ impl Spectra {
             g0,
             observer_lmi_max,
             rho,
+            rho_agent: None,
         })
+    }
+
+    /// ρ = max(ρ, ρ_i) for agent `agent`'s own f over the same box (docs/model.md §11.2).
+    pub fn raise_rho(
+        &mut self,
+        dynamics: &Dynamics,
+        agent: usize,
+        box_lo: &[f64],
+        box_hi: &[f64],
+    ) -> Result<(), ExprError> {
+        let rho = estimate_rho(dynamics, box_lo, box_hi)?;
+        if rho.value > self.rho.value {
+            self.rho = rho;
+            self.rho_agent = Some(agent);
+        }
+        Ok(())
     }
 }
 

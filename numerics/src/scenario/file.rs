@@ -29,6 +29,9 @@ pub struct ScenarioFile {
     /// `[solver]`: the scheme and the step schedule.
     #[serde(default)]
     pub solver: SolverSection,
+    /// `[links]`: sampled, delayed and lossy links, switching edges (docs/model.md §10–§11).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub links: Option<LinksSection>,
 }
 
 /// `[network]`.
@@ -84,6 +87,92 @@ pub struct DynamicsSection {
     /// The m×n output matrix, row by row.
     #[serde(rename = "C")]
     pub c: Vec<Vec<f64>>,
+    /// Agents with their own f (`[[dynamics.agents]]`, docs/model.md §11.2).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub agents: Vec<DynamicsAgent>,
+}
+
+/// One agent's own f (`dynamics.agents`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DynamicsAgent {
+    /// 1-based agent id.
+    pub id: usize,
+    /// n expressions in x1…xn, used by this agent instead of `dynamics.f`.
+    pub f: Vec<String>,
+}
+
+/// `[links]`: the defaults of every directed link j → i, and the overrides (docs/model.md §10.1).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields)]
+pub struct LinksSection {
+    /// Seconds, of the sender; 0 = continuous.
+    #[serde(default)]
+    pub sample_period: f64,
+    /// Seconds, constant; > 0 needs a sampled sender.
+    #[serde(default)]
+    pub delay: f64,
+    /// Probability in [0, 1); > 0 needs a sampled sender.
+    #[serde(default)]
+    pub loss: f64,
+    /// Seed of the loss decisions; default `initial.seed` (the resolved scenario writes it out).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// Per-sender sample periods.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub agents: Vec<LinkAgent>,
+    /// Per-edge or per-direction overrides.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub edges: Vec<LinkEdge>,
+}
+
+/// `links.agents`: the sample period of one sender.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LinkAgent {
+    /// 1-based agent id.
+    pub id: usize,
+    /// Seconds; 0 = continuous.
+    pub sample_period: f64,
+}
+
+/// `links.edges`: overrides of one edge (`between`, both directions) or of one direction
+/// (`from`/`to`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields)]
+pub struct LinkEdge {
+    /// The edge, both directions.
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "some_exactly_two"
+    )]
+    pub between: Option<[usize; 2]>,
+    /// The sender of one direction.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub from: Option<usize>,
+    /// The receiver of one direction.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub to: Option<usize>,
+    /// Seconds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delay: Option<f64>,
+    /// Probability in [0, 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss: Option<f64>,
+    /// Half-open intervals [a, b) on which the edge exists; only with `between`. Pairs are
+    /// checked by validation (a fixed-size array would drop extra entries without a word).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub active: Option<Vec<Vec<f64>>>,
+}
+
+/// [`exactly_two`] for an optional key.
+fn some_exactly_two<'de, D, T>(d: D) -> Result<Option<[T; 2]>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Deserialize<'de>,
+{
+    exactly_two(d).map(Some)
 }
 
 /// `[exosystem]`: ḋ = Q·d, ω = K·d.

@@ -128,5 +128,8 @@ pub(super) fn resolve(file: &ScenarioFile, agents: &[AgentSetup]) -> ScenarioFil
             d0: None,
         })
         .collect();
+    if let Some(links) = &mut out.links {
+        links.seed.get_or_insert(file.initial.seed);
+    }
     out
 }

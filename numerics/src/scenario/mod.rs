@@ -8,7 +8,8 @@
 //! - `file`: the serde structures of the format and their defaults;
 //! - `read`: reading files and text, and the loading entry points of [`Scenario`];
 //! - `validate`: the order of validation, and the spectra check at its end;
-//! - `network`, `plant`, `protocol`, `solver`, `initial`, `disturbance`: one section each;
+//! - `network`, `plant`, `protocol`, `solver`, `initial`, `disturbance`, `links`: one section
+//!   each (`plant` also the agents' own f);
 //! - `checks`, `limits`, `error`: what the sections share;
 //! - `model`: the validated types;
 //! - `overrides`: `--disturb` and `--no-disturbance`.
@@ -19,6 +20,7 @@ mod error;
 mod file;
 mod initial;
 mod limits;
+mod links;
 mod model;
 mod network;
 mod overrides;
@@ -30,9 +32,9 @@ mod validate;
 
 pub use error::{ScenarioError, ScenarioErrorKind};
 pub use file::{
-    DisturbanceAgent, DisturbanceSection, DynamicsSection, EdgeSpec, ExosystemSection,
-    InitialAgent, InitialSection, NetworkSection, ProtocolKind, ProtocolSection, ScenarioFile,
-    Scheme, SolverSection,
+    DisturbanceAgent, DisturbanceSection, DynamicsAgent, DynamicsSection, EdgeSpec,
+    ExosystemSection, InitialAgent, InitialSection, LinkAgent, LinkEdge, LinksSection,
+    NetworkSection, ProtocolKind, ProtocolSection, ScenarioFile, Scheme, SolverSection,
 };
 pub use limits::{
     MAX_AGENTS, MAX_DIMENSION, MAX_MAGNITUDE, MAX_NAME_LEN, MAX_SCENARIO_BYTES, MAX_STEPS_LIMIT,

@@ -3,6 +3,7 @@
 use super::file::{ProtocolKind, ScenarioFile, Scheme};
 use crate::expr::Dynamics;
 use crate::graph::SignedGraph;
+use crate::links::LinkModel;
 use crate::spectra::Spectra;
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
@@ -91,6 +92,11 @@ pub struct Scenario {
     pub graph: SignedGraph,
     /// f, compiled.
     pub dynamics: Dynamics,
+    /// Per agent, its own f (`dynamics.agents`), or `None` for `dynamics` (docs/model.md §11.2).
+    pub agent_dynamics: Vec<Option<Dynamics>>,
+    /// The links between the agents (docs/model.md §10): continuous and always there unless
+    /// `[links]` says otherwise.
+    pub links: LinkModel,
     /// m×n output matrix.
     pub c: DMatrix<f64>,
     /// l×l exosystem matrix.
@@ -126,6 +132,20 @@ impl Scenario {
     /// l, the exosystem dimension.
     pub fn l(&self) -> usize {
         self.q.nrows()
+    }
+
+    /// The f agent `i` (0-based) runs.
+    pub fn dynamics_of(&self, i: usize) -> &Dynamics {
+        self.agent_dynamics
+            .get(i)
+            .and_then(Option::as_ref)
+            .unwrap_or(&self.dynamics)
+    }
+
+    /// Does the run differ from the continuous protocol of §§1–9 (sampled or switching links,
+    /// or agents with their own f)? Then it reports links.csv and link settings.
+    pub fn has_links(&self) -> bool {
+        !self.links.is_continuous() || self.agent_dynamics.iter().any(Option::is_some)
     }
 
     /// Is σ_i = 1 at any time for any agent?

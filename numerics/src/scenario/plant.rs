@@ -1,7 +1,7 @@
 //! Validation of the agents' model: `[dynamics]` (f and C) and `[exosystem]` (Q and K), with
 //! their dimensions n, m and l.
 
-use super::checks::matrix;
+use super::checks::{agent_index, matrix};
 use super::error::{ScenarioErrorKind, invalid};
 use super::file::{DynamicsSection, ExosystemSection};
 use super::limits::MAX_DIMENSION;
@@ -71,4 +71,43 @@ pub(super) fn validate_exosystem(
         Some((l, "l, the size of exosystem.Q")),
     )?;
     Ok((q, k))
+}
+
+/// The agents' own f (`dynamics.agents`, docs/model.md §11.2), compiled: `None` for an agent
+/// that uses `dynamics.f`.
+pub(super) fn validate_agent_dynamics(
+    d: &DynamicsSection,
+    n_agents: usize,
+) -> Result<Vec<Option<Dynamics>>, ScenarioErrorKind> {
+    let n = d.f.len();
+    let mut out: Vec<Option<Dynamics>> = vec![None; n_agents];
+    let mut seen: Vec<Option<usize>> = vec![None; n_agents];
+    for (k, entry) in d.agents.iter().enumerate() {
+        let field = format!("dynamics.agents[{k}]");
+        let i = agent_index(&format!("{field}.id"), entry.id, n_agents)?;
+        if let Some(first) = seen[i].replace(k) {
+            return Err(invalid(
+                format!("{field}.id"),
+                format!(
+                    "agent {} already has dynamics.agents[{first}]: one f per agent",
+                    i + 1
+                ),
+            ));
+        }
+        if entry.f.len() != n {
+            return Err(invalid(
+                format!("{field}.f"),
+                format!(
+                    "agent {}: {} expressions, but dynamics.f has {n} (one per state component)",
+                    i + 1,
+                    entry.f.len()
+                ),
+            ));
+        }
+        let f = Dynamics::compile(&entry.f).map_err(|e| {
+            invalid(format!("{field}.f"), format!("agent {}: {e}", i + 1))
+        })?;
+        out[i] = Some(f);
+    }
+    Ok(out)
 }

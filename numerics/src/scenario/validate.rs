@@ -7,8 +7,9 @@ use super::error::{ScenarioErrorKind, invalid};
 use super::file::ScenarioFile;
 use super::initial::{Dims, initial_values, resolve};
 use super::model::{AgentSetup, Scenario};
+use super::links::validate_links;
 use super::network::validate_network;
-use super::plant::{validate_dynamics, validate_exosystem};
+use super::plant::{validate_agent_dynamics, validate_dynamics, validate_exosystem};
 use super::protocol::validate_protocol;
 use super::solver::validate_solver;
 use crate::expr::Dynamics;
@@ -25,9 +26,17 @@ pub(super) fn validate(
     check_name(&file.name)?;
     let graph = validate_network(&file.network)?;
     let (dynamics, c) = validate_dynamics(&file.dynamics)?;
+    let agent_dynamics = validate_agent_dynamics(&file.dynamics, file.network.agents)?;
     let (q, k) = validate_exosystem(&file.exosystem, c.ncols())?;
     let protocol = validate_protocol(&file.protocol)?;
     let solver = validate_solver(&file.solver, &protocol)?;
+    let links = validate_links(
+        file.links.as_ref(),
+        &file.network,
+        file.initial.seed,
+        &protocol,
+        &solver,
+    )?;
     let dims = Dims {
         n_agents: file.network.agents,
         n: c.ncols(),
@@ -44,7 +53,7 @@ pub(super) fn validate(
         &solver,
     )?;
     let spectra = spectra(
-        (&graph, &dynamics),
+        (&graph, &dynamics, &agent_dynamics),
         (&c, &q, &k),
         file.initial.x_range,
         &agents,
@@ -57,6 +66,8 @@ pub(super) fn validate(
         description: file.description,
         graph,
         dynamics,
+        agent_dynamics,
+        links,
         c,
         q,
         k,
@@ -71,9 +82,10 @@ pub(super) fn validate(
 ///
 /// ρ is estimated over initial.x_range widened to every agent's x0 and x̂0; the range is used
 /// even when every value is explicit, so a resolved scenario has the same ρ, hence the same
-/// clock, as the seeded one it came from.
+/// clock, as the seeded one it came from. With agents of their own f, ρ = max ρ_i over the same
+/// box (docs/model.md §11.2).
 fn spectra(
-    (graph, dynamics): (&SignedGraph, &Dynamics),
+    (graph, dynamics, agent_dynamics): (&SignedGraph, &Dynamics, &[Option<Dynamics>]),
     (c, q, k): (&DMatrix<f64>, &DMatrix<f64>, &DMatrix<f64>),
     x_range: [f64; 2],
     agents: &[AgentSetup],
@@ -92,7 +104,15 @@ fn spectra(
     }
     let spectra = match known {
         Some(s) => s,
-        None => Spectra::new(graph, dynamics, c, q, k, &box_lo, &box_hi)?,
+        None => {
+            let mut s = Spectra::new(graph, dynamics, c, q, k, &box_lo, &box_hi)?;
+            for (i, f) in agent_dynamics.iter().enumerate() {
+                if let Some(f) = f {
+                    s.raise_rho(f, i + 1, &box_lo, &box_hi)?;
+                }
+            }
+            s
+        }
     };
     if agents.iter().any(|a| a.onset.is_some()) && !spectra.g0.is_finite() {
         return Err(invalid(
