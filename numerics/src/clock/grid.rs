@@ -5,8 +5,10 @@
 //! linear in t, a Newton solve of S(τ) = S_k before T. The segment restarts at every disturbance
 //! onset in it, with small steps that grow as the observer transient decays. The natural points
 //! are then merged with the points the grid must contain (checkpoints, onsets, T), a natural point
-//! nearly on an inserted one yielding to it. Every stage holds at most one point back, so a
-//! segment costs O(its restarts and inserts) memory however many points it has.
+//! nearly on an inserted one yielding to it, and with the link instants (docs/model.md §10.3),
+//! which never merge with anything but a natural point unless equal as doubles. Every stage holds
+//! at most one point back, so a segment costs O(its restarts and inserts) memory however many
+//! points it has.
 
 use std::iter::Peekable;
 
@@ -211,6 +213,21 @@ pub(super) struct Segment {
     pub end: Point,
     /// Points the grid must contain, in any order.
     pub inserts: Vec<Point>,
+    /// Link instants the grid must land on exactly, in any order.
+    pub links: Vec<Point>,
+}
+
+/// Where a point of the merged grid comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Source {
+    /// A point of a stretch; yields to anything inserted nearby.
+    Natural,
+    /// A segment's start, restart or end.
+    Bound,
+    /// A checkpoint, onset or T.
+    Insert,
+    /// A link instant.
+    Link,
 }
 
 /// The natural points of a segment: each start, the points of its stretch, and the end.
@@ -227,13 +244,13 @@ struct Natural {
 }
 
 impl Iterator for Natural {
-    type Item = Point;
+    type Item = (Point, Source);
 
-    fn next(&mut self) -> Option<Point> {
+    fn next(&mut self) -> Option<(Point, Source)> {
         if let Some((st, ramped, k)) = &mut self.open {
             if let Some(p) = self.law.point(st, &self.ramp, *ramped, *k) {
                 *k += 1;
-                return Some(p);
+                return Some((p, Source::Natural));
             }
             self.open = None;
         }
@@ -244,9 +261,9 @@ impl Iterator for Natural {
                 None => (self.end.unwrap_or(from), true),
             };
             self.open = Some((self.law.open(&from, &to, to_is_end), ramped, 1));
-            return Some(from);
+            return Some((from, Source::Bound));
         }
-        self.end.take()
+        self.end.take().map(|p| (p, Source::Bound))
     }
 }
 
@@ -255,11 +272,12 @@ impl Iterator for Natural {
 pub(super) struct SegmentGrid {
     law: Law,
     natural: Peekable<Natural>,
-    /// Sorted by key; the next one is `inserts[next_insert]`.
-    inserts: Vec<Point>,
+    /// Checkpoints, onsets and link instants, sorted by key; the next one is
+    /// `inserts[next_insert]`.
+    inserts: Vec<(Point, Source)>,
     next_insert: usize,
     /// The last point kept, not yet handed out: a later inserted point may still replace it.
-    held: Option<(Point, bool)>,
+    held: Option<(Point, Source)>,
     last_natural_key: Option<f64>,
     /// Time of the first natural point that came out of order, if one did.
     unsorted_at: Option<f64>,
@@ -268,9 +286,19 @@ pub(super) struct SegmentGrid {
 impl SegmentGrid {
     pub fn new(seg: Segment) -> Self {
         let law = seg.law;
-        let mut inserts = seg.inserts;
-        // Stable, as the sort of natural and inserted points together was.
-        inserts.sort_by(|x, y| law.key(x).total_cmp(&law.key(y)));
+        let mut inserts: Vec<(Point, Source)> = seg
+            .inserts
+            .into_iter()
+            .map(|p| (p, Source::Insert))
+            .chain(seg.links.into_iter().map(|p| (p, Source::Link)))
+            .collect();
+        // Stable, as the sort of natural and inserted points together was; link instants one ulp
+        // apart in t may share a key before T (r cannot tell them apart), so they come by t.
+        inserts.sort_by(|x, y| {
+            law.key(&x.0)
+                .total_cmp(&law.key(&y.0))
+                .then(x.0.t.total_cmp(&y.0.t))
+        });
         let natural = Natural {
             law,
             ramp: seg.ramp,
@@ -301,21 +329,21 @@ impl SegmentGrid {
         self.unsorted_at
     }
 
-    /// The next point of the sorted union, and whether it is an inserted one; on equal keys the
-    /// inserted point comes first.
-    fn pull(&mut self) -> Option<(Point, bool)> {
+    /// The next point of the sorted union and where it comes from; on equal keys the inserted
+    /// point comes first.
+    fn pull(&mut self) -> Option<(Point, Source)> {
         let insert = self.inserts.get(self.next_insert);
         let take_insert = match (self.natural.peek(), insert) {
             (None, None) => return None,
             (Some(_), None) => false,
             (None, Some(_)) => true,
-            (Some(n), Some(i)) => self.law.key(i).total_cmp(&self.law.key(n)).is_le(),
+            (Some(n), Some(i)) => self.law.key(&i.0).total_cmp(&self.law.key(&n.0)).is_le(),
         };
         if take_insert {
             self.next_insert += 1;
-            return insert.map(|p| (*p, true));
+            return insert.copied();
         }
-        let p = self.natural.next()?;
+        let (p, source) = self.natural.next()?;
         let key = self.law.key(&p);
         if self
             .last_natural_key
@@ -324,7 +352,32 @@ impl SegmentGrid {
             self.unsorted_at.get_or_insert(p.t);
         }
         self.last_natural_key = Some(key);
-        Some((p, false))
+        Some((p, source))
+    }
+}
+
+/// What happens to `next` when it nearly coincides with the point `last` held before it.
+enum Merge {
+    /// `next` replaces `last`.
+    Replace,
+    /// `next` is dropped.
+    Drop,
+    /// Both stay: two instants the grid must land on.
+    Keep,
+}
+
+/// Near points merge as they always have (a natural point yields to an inserted one, of two
+/// inserted ones the first stays), except that a link instant never yields, and merges only with
+/// a natural point of a stretch or with a point at the same double.
+fn merge(last: Source, next: Source, same_t: bool) -> Merge {
+    let is_insert = |s| s == Source::Insert;
+    match (last, next) {
+        (Source::Link, Source::Natural) => Merge::Drop,
+        (Source::Natural, Source::Link) => Merge::Replace,
+        (Source::Link, _) | (_, Source::Link) if same_t => Merge::Drop,
+        (Source::Link, _) | (_, Source::Link) => Merge::Keep,
+        (l, n) if is_insert(n) && !is_insert(l) => Merge::Replace,
+        _ => Merge::Drop,
     }
 }
 
@@ -334,21 +387,25 @@ impl Iterator for SegmentGrid {
     /// A natural point that nearly coincides with an inserted one (within 1e-9 of the local
     /// step) yields to it.
     fn next(&mut self) -> Option<Point> {
-        while let Some((p, inserted)) = self.pull() {
-            let Some((last, last_inserted)) = &mut self.held else {
-                self.held = Some((p, inserted));
+        while let Some((p, source)) = self.pull() {
+            let Some((last, last_source)) = &mut self.held else {
+                self.held = Some((p, source));
                 continue;
             };
             let gap = (p.t - last.t).abs();
             let scale = p.r.map_or(p.t.abs().max(1.0), |r| r) * 1e-9;
             if gap <= scale.max(1e-300) || p.t == last.t {
-                if inserted && !*last_inserted {
-                    *last = p;
-                    *last_inserted = true;
+                match merge(*last_source, source, p.t == last.t) {
+                    Merge::Replace => {
+                        *last = p;
+                        *last_source = source;
+                    }
+                    Merge::Drop => {}
+                    Merge::Keep => return self.held.replace((p, source)).map(|(p, _)| p),
                 }
                 continue;
             }
-            return self.held.replace((p, inserted)).map(|(p, _)| p);
+            return self.held.replace((p, source)).map(|(p, _)| p);
         }
         self.held.take().map(|(p, _)| p)
     }

@@ -104,8 +104,11 @@ impl Clock {
     }
 }
 
-/// Walks the plan's grid once: its size, its T− and T, and a refusal of any step that is empty,
-/// negative or not finite.
+/// Walks the plan's grid once: its size, its T− and T, and a refusal of any step that is
+/// negative or not finite, or empty between two points at the same time. Before T a step
+/// between two link instants one ulp apart in t can be empty: their remaining times r round to
+/// the same double (docs/model.md §8), so the step integrates nothing, which is exact to r's
+/// resolution.
 fn count(plan: &Plan) -> Result<Count, ClockError> {
     let mut ticks = Ticks::new(plan);
     let mut c = Count {
@@ -115,14 +118,24 @@ fn count(plan: &Plan) -> Result<Count, ClockError> {
         t_star: 0,
         t_minus_time: f64::NAN,
     };
+    let mut empty_from: Option<f64> = None;
     while let Some(tick) = ticks.next() {
         let e = &tick.entry;
+        if empty_from.take().is_some_and(|t| t == e.t) {
+            return Err(ClockError::Degenerate {
+                t: e.t,
+                why: format!("two grid points at t = {}", e.t),
+            });
+        }
         if e.kind == StepKind::Step {
-            if !(e.h > 0.0 && e.h.is_finite()) {
+            if !(e.h >= 0.0 && e.h.is_finite()) {
                 return Err(ClockError::Degenerate {
                     t: e.t,
                     why: format!("step {} has length {:e}", e.index, e.h),
                 });
+            }
+            if e.h == 0.0 {
+                empty_from = Some(e.t);
             }
             c.steps += 1;
         }

@@ -86,7 +86,10 @@ pub(super) fn check_budget(
             }
         }
     };
-    let estimate = estimate + s.checkpoints.len() as f64 + scenario.agents.len() as f64;
+    let estimate = estimate
+        + s.checkpoints.len() as f64
+        + scenario.agents.len() as f64
+        + scenario.links.instant_count_bound();
     if !(estimate.is_finite() && estimate <= s.max_steps as f64) {
         return Err(ClockError::TooManySteps {
             estimate: if estimate.is_finite() {
@@ -157,10 +160,15 @@ impl Plan {
             .collect();
         onsets.sort_by(f64::total_cmp);
         onsets.dedup();
+        // Every instant the link model needs, moved out of (T⁻, t0 + T) already (§10.3).
+        let links = scenario.links.instants();
         let (segments, asymptotic_t_star) = match p.kind {
-            ProtocolKind::Prescribed => (prescribed_segments(scenario, st, ramp, &onsets), None),
+            ProtocolKind::Prescribed => (
+                prescribed_segments(scenario, st, ramp, &onsets, &links),
+                None,
+            ),
             ProtocolKind::Asymptotic => (
-                vec![asymptotic_segment(scenario, st, ramp, &onsets)],
+                vec![asymptotic_segment(scenario, st, ramp, &onsets, &links)],
                 Some(p.t_star()),
             ),
         };
@@ -205,12 +213,24 @@ fn inserts(
         .collect()
 }
 
+/// The link instants strictly inside (from, to), as points made by `point`: the segment's bounds
+/// are points of the grid already.
+fn link_points(links: &[f64], from: f64, to: f64, point: impl Fn(f64) -> Point) -> Vec<Point> {
+    links
+        .iter()
+        .copied()
+        .filter(|&t| t > from && t < to)
+        .map(point)
+        .collect()
+}
+
 /// The segment before T, and the one after it when the run reaches T.
 fn prescribed_segments(
     scenario: &Scenario,
     st: Stiffness,
     ramp: Ramp,
     onsets: &[f64],
+    links: &[f64],
 ) -> Vec<Segment> {
     let p = &scenario.protocol;
     let s = &scenario.solver;
@@ -247,6 +267,7 @@ fn prescribed_segments(
         starts,
         end: pre_end,
         inserts: inserts(&s.checkpoints, onsets, |t| t < pre_end.t, pre_t),
+        links: link_points(links, t0, pre_end.t, pre_t),
     }];
     if t_end >= t_star {
         let law = Law::Linear {
@@ -269,6 +290,7 @@ fn prescribed_segments(
                 starts,
                 end: post_t(t_end),
                 inserts: inserts(&s.checkpoints, onsets, |t| t > t_star, post_t),
+                links: link_points(links, t_star, t_end, post_t),
             }
         } else {
             // The run ends at T: the point at T alone.
@@ -278,6 +300,7 @@ fn prescribed_segments(
                 starts: Vec::new(),
                 end: post_t(t_star),
                 inserts: Vec::new(),
+                links: Vec::new(),
             }
         });
     }
@@ -286,7 +309,13 @@ fn prescribed_segments(
 
 /// The asymptotic protocol's one segment; t0 + T is inserted, as the point the results report
 /// as T− and T.
-fn asymptotic_segment(scenario: &Scenario, st: Stiffness, ramp: Ramp, onsets: &[f64]) -> Segment {
+fn asymptotic_segment(
+    scenario: &Scenario,
+    st: Stiffness,
+    ramp: Ramp,
+    onsets: &[f64],
+    links: &[f64],
+) -> Segment {
     let p = &scenario.protocol;
     let s = &scenario.solver;
     let (t0, t_end, t_star) = (p.t0, s.t_end, p.t_star());
@@ -305,5 +334,6 @@ fn asymptotic_segment(scenario: &Scenario, st: Stiffness, ramp: Ramp, onsets: &[
         starts,
         end: post_t(t_end),
         inserts,
+        links: link_points(links, t0, t_end, post_t),
     }
 }

@@ -160,3 +160,95 @@ fn a_cursor_knows_how_many_points_remain() {
     assert_eq!(cursor.len(), 0);
     assert!(cursor.next().is_none());
 }
+
+/// A scenario file with `[links]` parsed from TOML text appended to the paper example.
+fn with_links(extra: &str) -> Scenario {
+    let text = format!("{PAPER_EXAMPLE}\n{extra}");
+    Scenario::from_toml_str(&text, "links").unwrap()
+}
+
+/// Every link instant is a grid point, no step straddles one, and the grid still reaches T⁻, T
+/// and t_end; the natural points between instants are those of the grid without links (the
+/// ramp does not restart at link instants).
+fn check_lands_on_link_instants(s: &Scenario) -> Vec<f64> {
+    let clock = Clock::new(s).unwrap();
+    let times: Vec<f64> = clock.cursor().map(|p| p.entry.t).collect();
+    assert_eq!(times.len(), clock.len());
+    let instants = s.links.instants();
+    assert!(!instants.is_empty());
+    for &t in &instants {
+        assert!(times.binary_search_by(|x| x.total_cmp(&t)).is_ok(), "{t} is not a grid point");
+    }
+    assert!(times.windows(2).all(|w| w[0] < w[1]), "grid not strictly increasing");
+    assert_eq!(*times.last().unwrap(), s.solver.t_end);
+    times
+}
+
+#[test]
+fn the_clock_lands_on_sampling_arrival_and_switch_instants() {
+    let s = with_links(
+        "[links]\nsample_period = 1e-2\n[[links.edges]]\nbetween = [2, 3]\ndelay = 5e-3\nloss = 0.3\n\
+         active = [[0.0, 1.0], [1.5, 10.0]]\n",
+    );
+    let times = check_lands_on_link_instants(&s);
+    for t in [1.0, 1.5, 0.01, 2.99] {
+        assert!(times.contains(&t), "{t}");
+    }
+    // Without links the same scenario has the same natural points: every point of the plain
+    // grid that is not within 1e-9 of a link instant is still there.
+    let plain = Scenario::paper_example().unwrap();
+    let plain_times: Vec<f64> = Clock::new(&plain).unwrap().cursor().map(|p| p.entry.t).collect();
+    let instants = s.links.instants();
+    let near = |t: f64| {
+        let k = instants.partition_point(|&x| x < t);
+        [k.wrapping_sub(1), k]
+            .iter()
+            .filter_map(|&k| instants.get(k))
+            .any(|&x| (x - t).abs() <= 1e-9 * t.abs().max(1.0))
+    };
+    let missing = plain_times
+        .iter()
+        .filter(|&&t| !near(t) && times.binary_search_by(|x| x.total_cmp(&t)).is_err())
+        .count();
+    assert_eq!(missing, 0);
+    assert_eq!(
+        Clock::new(&s).unwrap().len(),
+        Clock::new(&s).unwrap().cursor().count()
+    );
+}
+
+#[test]
+fn link_instants_one_ulp_apart_are_two_grid_points() {
+    // 3 × 0.1 = 0.30000000000000004, one ulp above 0.3 = 1 × 0.3: both are sampling instants.
+    let s = with_links(
+        "[links]\nsample_period = 0.1\n[[links.agents]]\nid = 2\nsample_period = 0.3\n",
+    );
+    let times = check_lands_on_link_instants(&s);
+    let (a, b): (f64, f64) = (0.3, 3.0 * 0.1);
+    assert!(a < b && b == f64::from_bits(a.to_bits() + 1));
+    assert!(times.contains(&a) && times.contains(&b));
+}
+
+#[test]
+fn link_instants_count_in_the_step_budget() {
+    let mut s = with_links("[links]\nsample_period = 1e-4\n");
+    s.solver.max_steps = 50_000;
+    assert!(matches!(
+        Clock::new(&s),
+        Err(ClockError::TooManySteps { .. })
+    ));
+}
+
+#[test]
+fn an_instant_in_the_skipped_interval_lands_on_t() {
+    // Samples every T/3 = 1 s land on 3.0 = t0 + T itself; with a period of (T − ε/2)/3 the
+    // third would fall in (T⁻, T) and moves to T.
+    let eps = 3.0 * (-25.0f64).exp();
+    let ts = (3.0 - 0.5 * eps) / 3.0;
+    let s = with_links(&format!("[links]\nsample_period = {ts:e}\n"));
+    let times = check_lands_on_link_instants(&s);
+    assert!(times.contains(&3.0));
+    let skipped = s.links.timing().skipped.unwrap();
+    assert!(3.0 * ts > skipped.t_minus && 3.0 * ts < 3.0);
+    assert!(!times.iter().any(|&t| t > skipped.t_minus && t < 3.0));
+}
