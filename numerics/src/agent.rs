@@ -3,12 +3,18 @@
 //! protocol (docs/model.md §2–§4). The same code runs inside `ptbc-agent` and in the in-process
 //! reference, so the two agree bit for bit.
 //!
-//! Per grid point an agent does, for each stage s of the step: publish `stage_xhat()`, receive
-//! the neighbours' stage-s estimates into `neighbour_xhat_mut()`, call `evaluate(entry, s)`.
-//! Stage 0 is evaluated at the grid point itself and fills the telemetry for that point.
+//! Per grid point an agent does: `begin(entry)`; with sampled or switching links (docs/model.md
+//! §10.5) it offers its own sample if `sample_index(t)` says it takes one, receives its sampled
+//! neighbours' samples (`push_sample`, at least up to `required_sample`) and calls
+//! `apply_links(entry)`, which fixes the held values and the activity for the whole step. Then,
+//! for each stage s of the step: publish `stage_xhat()` (continuous senders only), receive the
+//! continuous neighbours' stage-s estimates into `neighbour_xhat_mut()` (slots with
+//! `exchanges_stages(slot)`), call `evaluate(entry, s)`. Stage 0 is evaluated at the grid point
+//! itself and fills the telemetry for that point.
 
 use crate::clock::{ClockEntry, StepKind};
 use crate::expr::{Dynamics, ExprError};
+use crate::links::{DirectedLink, HeldCounts, HeldLinks, LinkError, LinkTiming};
 use crate::scenario::{AgentSetup, Scenario, Scheme};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -53,6 +59,25 @@ pub struct AgentConfig {
     pub scheme: Scheme,
     /// Initial values and disturbance.
     pub setup: AgentSetup,
+    /// Sampled or switching links; `None`: every link continuous and always there (§4 exactly).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub links: Option<AgentLinks>,
+}
+
+/// What agent i knows of its links (docs/model.md §10): its own sample period and the links
+/// into it, from which it decides every arrival and loss itself.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentLinks {
+    /// The run's time frame.
+    pub timing: LinkTiming,
+    /// The seed of the loss decisions.
+    pub seed: u64,
+    /// This agent's Ts as a sender; 0 = continuous.
+    pub sample_period: f64,
+    /// The link from each neighbour, in the order of `neighbours`.
+    pub incoming: Vec<DirectedLink>,
+    /// x̂_j(t0) of each neighbour, n values each: held until its first sample arrives.
+    pub initial: Vec<f64>,
 }
 
 fn row_major(m: &nalgebra::DMatrix<f64>) -> Vec<f64> {
@@ -65,13 +90,30 @@ fn row_major(m: &nalgebra::DMatrix<f64>) -> Vec<f64> {
 impl AgentConfig {
     /// The configuration of agent `id` (0-based) of a validated scenario.
     pub fn from_scenario(s: &Scenario, id: usize) -> Self {
+        let neighbours = s.graph.neighbours(id);
+        let links = (!s.links.is_continuous()).then(|| {
+            let incoming: Vec<DirectedLink> = neighbours
+                .iter()
+                .filter_map(|nb| s.links.link(nb.agent, id).cloned())
+                .collect();
+            AgentLinks {
+                timing: *s.links.timing(),
+                seed: s.links.seed(),
+                sample_period: s.links.sample_period(id),
+                initial: incoming
+                    .iter()
+                    .flat_map(|l| s.agents[l.sender].xhat0.iter().copied())
+                    .collect(),
+                incoming,
+            }
+        });
         Self {
             id,
             group_sign: s.graph.signs()[id],
             n: s.n(),
             m: s.m(),
             l: s.l(),
-            f: s.dynamics.texts().to_vec(),
+            f: s.dynamics_of(id).texts().to_vec(),
             c: row_major(&s.c),
             q: row_major(&s.q),
             k: row_major(&s.k),
@@ -88,6 +130,7 @@ impl AgentConfig {
                 .collect(),
             scheme: s.solver.scheme,
             setup: s.agents[id].clone(),
+            links,
         }
     }
 }
@@ -187,6 +230,14 @@ pub enum StepError {
         /// The entry's kind.
         kind: StepKind,
     },
+    /// A sample came out of order, was missing when due, or arrived between grid points.
+    #[error("agent {agent}: {source}")]
+    Link {
+        /// 1-based agent.
+        agent: usize,
+        /// What went wrong.
+        source: LinkError,
+    },
 }
 
 /// Why a configuration cannot make an agent.
@@ -195,6 +246,9 @@ pub enum AgentConfigError {
     /// An expression of f does not compile (the error, and the 0-based agent).
     #[error("agent {agent}: {0}", agent = .1 + 1)]
     Expr(ExprError, usize),
+    /// The link settings do not fit the agent.
+    #[error("agent {agent}: {0}", agent = .1 + 1)]
+    Links(LinkError, usize),
     /// A matrix or vector has the wrong number of values.
     #[error("agent {agent}: configuration field {field} has {got} values, expected {want}", agent = .agent + 1)]
     Shape {
@@ -221,7 +275,10 @@ pub struct AgentStepper {
     k: Vec<f64>,
     alpha: f64,
     weights: Vec<f64>,
+    /// a_ij(t) of the current grid point: `weights`, with 0 for inactive edges.
+    weights_now: Vec<f64>,
     signs: Vec<f64>,
+    links: Option<LinkState>,
     f: Dynamics,
     scheme: Scheme,
     onset: Option<f64>,
@@ -237,6 +294,17 @@ pub struct AgentStepper {
     neighbour_xhat: Vec<f64>,
     telemetry: Vec<f64>,
     scratch: Scratch,
+}
+
+/// The sampled and switching links of a receiver.
+#[derive(Debug, Clone)]
+struct LinkState {
+    held: HeldLinks,
+    timing: LinkTiming,
+    /// This agent's Ts as a sender.
+    sample_period: f64,
+    /// Per slot: the neighbour samples (held values) instead of exchanging stage estimates.
+    sampled: Vec<bool>,
 }
 
 #[derive(Debug, Clone)]
@@ -276,6 +344,21 @@ impl AgentStepper {
         shape("d0", cfg.setup.d0.len(), l)?;
         shape("dhat0", cfg.setup.dhat0.len(), l)?;
         let f = Dynamics::compile(&cfg.f).map_err(|e| AgentConfigError::Expr(e, cfg.id))?;
+        let links = match &cfg.links {
+            Some(l) => {
+                shape("links.incoming", l.incoming.len(), cfg.neighbours.len())?;
+                let held =
+                    HeldLinks::new(l.timing, l.seed, cfg.id, l.incoming.clone(), &l.initial, n)
+                        .map_err(|e| AgentConfigError::Links(e, cfg.id))?;
+                Some(LinkState {
+                    sampled: l.incoming.iter().map(DirectedLink::is_sampled).collect(),
+                    held,
+                    timing: l.timing,
+                    sample_period: l.sample_period,
+                })
+            }
+            None => None,
+        };
         let len = 2 * n + 2 * l;
         let mut z = vec![0.0; len];
         z[..n].copy_from_slice(&cfg.setup.x0);
@@ -301,7 +384,9 @@ impl AgentStepper {
             k: cfg.k.clone(),
             alpha: cfg.alpha,
             weights: cfg.neighbours.iter().map(|nb| nb.weight).collect(),
+            weights_now: cfg.neighbours.iter().map(|nb| nb.weight).collect(),
             signs: cfg.neighbours.iter().map(|nb| nb.sign).collect(),
+            links,
             f,
             scheme: cfg.scheme,
             onset: cfg.setup.onset,
@@ -352,6 +437,95 @@ impl AgentStepper {
             self.z[2 * n + l..].copy_from_slice(&self.dhat0);
         }
         self.stage_state.copy_from_slice(&self.z);
+    }
+
+    /// The index of the sample this agent takes at grid time `t` (its x̂ there, `sample_value`),
+    /// if it is a sampled sender and `t` is one of its sampling instants.
+    pub fn sample_index(&self, t: f64) -> Option<u64> {
+        let l = self.links.as_ref()?;
+        (l.sample_period > 0.0)
+            .then(|| l.timing.sample_at(l.sample_period, t))
+            .flatten()
+    }
+
+    /// Is this agent a sampled sender (publishes samples, not stage estimates)?
+    pub fn is_sampled_sender(&self) -> bool {
+        self.links.as_ref().is_some_and(|l| l.sample_period > 0.0)
+    }
+
+    /// x̂ at the current grid point (after `begin`): the value of a sample taken there.
+    pub fn sample_value(&self) -> &[f64] {
+        &self.z[self.n..2 * self.n]
+    }
+
+    /// Does neighbour `slot` send stage estimates (continuous) rather than samples?
+    pub fn exchanges_stages(&self, slot: usize) -> bool {
+        self.links
+            .as_ref()
+            .is_none_or(|l| !l.sampled.get(slot).copied().unwrap_or(false))
+    }
+
+    /// The next sample index `push_sample` expects from neighbour `slot`.
+    pub fn next_sample(&self, slot: usize) -> u64 {
+        self.links.as_ref().map_or(0, |l| l.held.next_sample(slot))
+    }
+
+    /// The last sample of neighbour `slot` that must be pushed before `apply_links` at `t`, if
+    /// one is still missing: the receiver waits for nothing else.
+    pub fn required_sample(&self, slot: usize, t: f64) -> Option<u64> {
+        let l = self.links.as_ref()?;
+        if !l.sampled.get(slot).copied().unwrap_or(false) {
+            return None;
+        }
+        l.held.required_sample(slot, t)
+    }
+
+    /// Sample k of neighbour `slot`, in order from 0 (a dropped one is counted and forgotten).
+    pub fn push_sample(&mut self, slot: usize, k: u64, value: &[f64]) -> Result<(), StepError> {
+        let agent = self.id + 1;
+        let l = self.links.as_mut().ok_or(StepError::Link {
+            agent,
+            source: LinkError::NotALink {
+                sender: 0,
+                receiver: agent,
+            },
+        })?;
+        l.held
+            .push(slot, k, value)
+            .map_err(|source| StepError::Link { agent, source })
+    }
+
+    /// Fixes the held values and the activity of every incoming link at grid point `entry`, for
+    /// all stages of its step (§10.5); nothing to do for continuous links that always exist.
+    pub fn apply_links(&mut self, entry: &ClockEntry) -> Result<(), StepError> {
+        let n = self.n;
+        let Some(l) = &mut self.links else {
+            return Ok(());
+        };
+        l.held
+            .advance_to(entry.t)
+            .map_err(|source| StepError::Link {
+                agent: self.id + 1,
+                source,
+            })?;
+        for slot in 0..l.held.len() {
+            self.weights_now[slot] = if l.held.is_active(slot, entry.t) {
+                self.weights[slot]
+            } else {
+                0.0
+            };
+            if let Some(held) = l.held.held(slot) {
+                self.neighbour_xhat[slot * n..(slot + 1) * n].copy_from_slice(held);
+            }
+        }
+        Ok(())
+    }
+
+    /// What this agent received on each incoming link so far (all 0 for continuous links).
+    pub fn received_counts(&self) -> Vec<HeldCounts> {
+        self.links.as_ref().map_or_else(Vec::new, |l| {
+            (0..l.held.len()).map(|s| l.held.counts(s)).collect()
+        })
     }
 
     /// x̂ at the current stage: what the neighbours need.
@@ -453,7 +627,7 @@ impl AgentStepper {
         mat_vec(&self.c, m, n, xhat, &mut sc.yhat);
         for p in 0..n {
             let mut consensus = 0.0;
-            for (j, (w, s)) in self.weights.iter().zip(&self.signs).enumerate() {
+            for (j, (w, s)) in self.weights_now.iter().zip(&self.signs).enumerate() {
                 consensus += w * (xhat[p] - s * self.neighbour_xhat[j * n + p]);
             }
             sc.u[p] = -self.alpha * c * consensus - sc.what[p];

@@ -1,6 +1,6 @@
 //! The in-process reference: every agent's [`AgentStepper`] in one process, exchanging stage
-//! estimates through memory in exactly the order the distributed runtime does, so its result
-//! files equal those of `ptbc run` bit for bit.
+//! estimates and link samples through memory in exactly the order the distributed runtime does,
+//! so its result files equal those of `ptbc run` bit for bit.
 
 use crate::agent::{AgentConfig, AgentConfigError, AgentStepper, StepError};
 use crate::clock::{Clock, ClockEntry};
@@ -45,6 +45,8 @@ pub struct Network {
     agents: Vec<AgentStepper>,
     /// For agent i, the agent indices of its neighbours in configuration order.
     neighbour_ids: Vec<Vec<usize>>,
+    /// For sender j, its (receiver, slot at the receiver) pairs.
+    readers: Vec<Vec<(usize, usize)>>,
     telemetry: Vec<f64>,
     n: usize,
 }
@@ -53,17 +55,24 @@ impl Network {
     /// Every agent of the scenario at its initial values.
     pub fn new(scenario: &Scenario) -> Result<Self, AgentConfigError> {
         let mut agents = Vec::with_capacity(scenario.n_agents());
-        let mut neighbour_ids = Vec::with_capacity(scenario.n_agents());
+        let mut neighbour_ids: Vec<Vec<usize>> = Vec::with_capacity(scenario.n_agents());
         for i in 0..scenario.n_agents() {
             let cfg = AgentConfig::from_scenario(scenario, i);
             neighbour_ids.push(cfg.neighbours.iter().map(|nb| nb.agent).collect());
             agents.push(AgentStepper::new(&cfg)?);
         }
         let len = agents.first().map_or(0, |a| a.layout().len());
+        let mut readers = vec![Vec::new(); agents.len()];
+        for (i, ids) in neighbour_ids.iter().enumerate() {
+            for (slot, &j) in ids.iter().enumerate() {
+                readers[j].push((i, slot));
+            }
+        }
         Ok(Self {
             telemetry: vec![0.0; len * agents.len()],
             agents,
             neighbour_ids,
+            readers,
             n: scenario.n(),
         })
     }
@@ -80,11 +89,15 @@ impl Network {
         for a in &mut self.agents {
             a.begin(entry);
         }
+        self.exchange_samples(entry)?;
         let stages = self.agents.first().map_or(0, |a| a.stages(entry));
         for stage in 0..stages {
             // All stage estimates are read before any agent moves on, as over the network.
             for i in 0..self.agents.len() {
                 for (slot, &j) in self.neighbour_ids[i].iter().enumerate() {
+                    if !self.agents[i].exchanges_stages(slot) {
+                        continue;
+                    }
                     let (src, dst) = if j < i {
                         let (lo, hi) = self.agents.split_at_mut(i);
                         (&lo[j], &mut hi[0])
@@ -104,6 +117,25 @@ impl Network {
                     self.telemetry[i * len..(i + 1) * len].copy_from_slice(a.telemetry());
                 }
             }
+        }
+        Ok(())
+    }
+
+    /// The link part of grid point `entry` (docs/model.md §10.5): every sampled sender with a
+    /// sampling instant here hands its sample to each reader, then every agent fixes its held
+    /// values and activity for the step.
+    fn exchange_samples(&mut self, entry: &ClockEntry) -> Result<(), StepError> {
+        for j in 0..self.agents.len() {
+            let Some(k) = self.agents[j].sample_index(entry.t) else {
+                continue;
+            };
+            let value = self.agents[j].sample_value().to_vec();
+            for &(i, slot) in &self.readers[j] {
+                self.agents[i].push_sample(slot, k, &value)?;
+            }
+        }
+        for a in &mut self.agents {
+            a.apply_links(entry)?;
         }
         Ok(())
     }
@@ -191,4 +223,54 @@ pub fn simulate(
         },
     )?;
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::PAPER_EXAMPLE;
+
+    fn scenario(extra: &str) -> Scenario {
+        let mut f: crate::scenario::ScenarioFile =
+            toml::from_str(&format!("{PAPER_EXAMPLE}\n{extra}")).unwrap();
+        f.solver.t_end = 1.0;
+        f.solver.checkpoints.retain(|&t| t <= 1.0);
+        Scenario::from_file(f).unwrap()
+    }
+
+    /// What each receiver saw equals the link model's counts from the settings alone, and the
+    /// held values differ from the continuous run (the links do something).
+    #[test]
+    fn receivers_see_what_the_link_model_counts() {
+        let s = scenario(
+            "[links]\nsample_period = 1e-2\nloss = 0.3\n[[links.edges]]\nbetween = [1, 5]\n\
+             delay = 2.5e-2\n",
+        );
+        assert_eq!(s.solver.t_end, 1.0);
+        let clock = Clock::new(&s).unwrap();
+        let mut net = Network::new(&s).unwrap();
+        for p in clock.cursor() {
+            net.advance(&p.entry).unwrap();
+        }
+        let counts = s.links.counts(s.solver.t_end);
+        let mut checked = 0;
+        for (i, agent) in net.agents().iter().enumerate() {
+            for (slot, got) in agent.received_counts().into_iter().enumerate() {
+                let j = s.graph.neighbours(i)[slot].agent;
+                let k = s
+                    .links
+                    .links()
+                    .iter()
+                    .position(|l| l.sender == j && l.receiver == i)
+                    .unwrap();
+                let want = counts[k];
+                assert_eq!(got.received, want.sent, "{j} → {i}");
+                assert_eq!(got.dropped, want.dropped, "{j} → {i}");
+                assert_eq!(got.delivered, want.delivered, "{j} → {i}");
+                checked += 1;
+            }
+        }
+        assert_eq!(checked, 2 * s.graph.edges().len());
+        assert!(counts.iter().all(|c| c.sent == 101 && c.dropped > 10));
+    }
 }

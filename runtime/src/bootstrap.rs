@@ -318,7 +318,7 @@ pub fn step_error_code(e: &StepError) -> u32 {
             };
             100_000 * v + 1000 * (q + 1) + (*component as u32).min(999)
         }
-        StepError::BadStage { .. } => abort_code::PROTOCOL,
+        StepError::BadStage { .. } | StepError::Link { .. } => abort_code::PROTOCOL,
     }
 }
 

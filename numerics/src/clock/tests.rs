@@ -177,9 +177,15 @@ fn check_lands_on_link_instants(s: &Scenario) -> Vec<f64> {
     let instants = s.links.instants();
     assert!(!instants.is_empty());
     for &t in &instants {
-        assert!(times.binary_search_by(|x| x.total_cmp(&t)).is_ok(), "{t} is not a grid point");
+        assert!(
+            times.binary_search_by(|x| x.total_cmp(&t)).is_ok(),
+            "{t} is not a grid point"
+        );
     }
-    assert!(times.windows(2).all(|w| w[0] < w[1]), "grid not strictly increasing");
+    assert!(
+        times.windows(2).all(|w| w[0] < w[1]),
+        "grid not strictly increasing"
+    );
     assert_eq!(*times.last().unwrap(), s.solver.t_end);
     times
 }
@@ -197,7 +203,11 @@ fn the_clock_lands_on_sampling_arrival_and_switch_instants() {
     // Without links the same scenario has the same natural points: every point of the plain
     // grid that is not within 1e-9 of a link instant is still there.
     let plain = Scenario::paper_example().unwrap();
-    let plain_times: Vec<f64> = Clock::new(&plain).unwrap().cursor().map(|p| p.entry.t).collect();
+    let plain_times: Vec<f64> = Clock::new(&plain)
+        .unwrap()
+        .cursor()
+        .map(|p| p.entry.t)
+        .collect();
     let instants = s.links.instants();
     let near = |t: f64| {
         let k = instants.partition_point(|&x| x < t);
@@ -220,9 +230,8 @@ fn the_clock_lands_on_sampling_arrival_and_switch_instants() {
 #[test]
 fn link_instants_one_ulp_apart_are_two_grid_points() {
     // 3 × 0.1 = 0.30000000000000004, one ulp above 0.3 = 1 × 0.3: both are sampling instants.
-    let s = with_links(
-        "[links]\nsample_period = 0.1\n[[links.agents]]\nid = 2\nsample_period = 0.3\n",
-    );
+    let s =
+        with_links("[links]\nsample_period = 0.1\n[[links.agents]]\nid = 2\nsample_period = 0.3\n");
     let times = check_lands_on_link_instants(&s);
     let (a, b): (f64, f64) = (0.3, 3.0 * 0.1);
     assert!(a < b && b == f64::from_bits(a.to_bits() + 1));

@@ -229,7 +229,11 @@ fn apply_edge_entry(
             ));
         }
     };
-    let key_of = if directed { ["from", "to"] } else { ["between"; 2] };
+    let key_of = if directed {
+        ["from", "to"]
+    } else {
+        ["between"; 2]
+    };
     let a = agent_index(&format!("{field}.{}", key_of[0]), ends[0], n_agents)?;
     let b = agent_index(&format!("{field}.{}", key_of[1]), ends[1], n_agents)?;
     let what = if directed {
@@ -311,10 +315,7 @@ fn active_intervals(
         let Ok(pair) = <[f64; 2]>::try_from(pair.as_slice()) else {
             return Err(invalid(
                 format!("{field}[{m}]"),
-                format!(
-                    "has {} entries: an interval is [start, end]",
-                    pair.len()
-                ),
+                format!("has {} entries: an interval is [start, end]", pair.len()),
             ));
         };
         pairs.push(pair);

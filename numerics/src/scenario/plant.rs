@@ -104,9 +104,8 @@ pub(super) fn validate_agent_dynamics(
                 ),
             ));
         }
-        let f = Dynamics::compile(&entry.f).map_err(|e| {
-            invalid(format!("{field}.f"), format!("agent {}: {e}", i + 1))
-        })?;
+        let f = Dynamics::compile(&entry.f)
+            .map_err(|e| invalid(format!("{field}.f"), format!("agent {}: {e}", i + 1)))?;
         out[i] = Some(f);
     }
     Ok(out)
