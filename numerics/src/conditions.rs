@@ -89,12 +89,15 @@ pub fn conditions(s: &Scenario) -> Vec<Condition> {
     let rho = sp.rho.value;
     let k1_bound = (numer + rho * rho) / sp.cct_min;
     let rho_note = format!(
-        "ρ = {rho} ({}); {case}. Needs ρ ≤ {:.4} for k1 = {} to meet it",
+        "ρ = {rho} ({}{}); {case}. Needs ρ ≤ {:.4} for k1 = {} to meet it",
         if sp.rho.exact {
             "exact"
         } else {
             &sp.rho.method
         },
+        sp.rho_agent
+            .map(|i| format!(", the largest ρ_i, of agent {i}'s own f"))
+            .unwrap_or_default(),
         (p.k1 * sp.cct_min - numer).max(0.0).sqrt(),
         p.k1
     );
@@ -140,5 +143,48 @@ pub fn conditions(s: &Scenario) -> Vec<Condition> {
         0.0,
     ));
     out.push(simple("4e", "λmin(KKᵀ) > 0", sp.kkt_min, 0.0));
+    let epochs = epoch_conditions(s, &out);
+    out.extend(epochs);
+    out
+}
+
+/// Conditions 1 and 4c for every topology epoch when edges switch (docs/model.md §11.1), as
+/// rows `1@eK` and `4c@eK`: indications per epoch, since Theorem 1 assumes one fixed connected
+/// graph; a disconnected epoch is reported (λ2 = 0), not refused. Empty without switching.
+fn epoch_conditions(s: &Scenario, conds: &[Condition]) -> Vec<Condition> {
+    if s.links.switch_instants().is_empty() {
+        return Vec::new();
+    }
+    let sp = &s.spectra;
+    let n_edges = s.graph.edges().len();
+    let mut out = Vec::new();
+    for (k, e) in s.links.epochs().iter().enumerate() {
+        let lambda2 = s.graph.lambda2_of(&e.active);
+        let active = e.active.iter().filter(|&&a| a).count();
+        let note = format!(
+            "epoch {} [{}, {}): {active} of {n_edges} edges active{}",
+            k + 1,
+            e.start,
+            e.end,
+            if lambda2 > 0.0 {
+                ""
+            } else {
+                ", graph disconnected (reported, not refused)"
+            }
+        );
+        for c in conds.iter().filter(|c| c.id == "1" || c.id == "4c") {
+            let mut row = c.clone();
+            row.id = format!("{}@e{}", c.id, k + 1);
+            if c.id == "1" {
+                row.rhs = (sp.cct_max + sp.cct_min) / (2.0 * lambda2);
+                row.holds = row.lhs >= row.rhs;
+            } else {
+                row.lhs = lambda2;
+                row.holds = row.lhs > row.rhs;
+            }
+            row.note = Some(note.clone());
+            out.push(row);
+        }
+    }
     out
 }

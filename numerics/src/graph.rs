@@ -234,6 +234,24 @@ impl SignedGraph {
         l
     }
 
+    /// λ2 of the Laplacian of the edges with `active[e]` (edge order), 0 when that graph is
+    /// disconnected (round-off below 1e-12 counts as 0): a topology epoch's (docs/model.md §11.1).
+    pub fn lambda2_of(&self, active: &[bool]) -> f64 {
+        let edges: Vec<Edge> = self
+            .edges
+            .iter()
+            .zip(active)
+            .filter(|(_, on)| **on)
+            .map(|(e, _)| *e)
+            .collect();
+        let sub = Self {
+            edges,
+            ..self.clone()
+        };
+        let (lambda2, _) = sub.laplacian_spectrum();
+        if lambda2 <= 1e-12 { 0.0 } else { lambda2 }
+    }
+
     /// (λ2, λmax) of the Laplacian.
     pub fn laplacian_spectrum(&self) -> (f64, f64) {
         let mut ev: Vec<f64> = SymmetricEigen::new(self.laplacian())

@@ -5,7 +5,8 @@
 //! with exactly this code.
 //!
 //! Module dependencies run one way: `rng`, `expr`, `graph` → `spectra` → `scenario` →
-//! `conditions`, `clock` → `agent` → `results` → `simulate`.
+//! `conditions`, `clock` → `agent` → `link_report` → `results` → `simulate` (`links` is
+//! plain settings, used from `scenario` on).
 
 #![warn(missing_docs)]
 
@@ -14,6 +15,7 @@ pub mod clock;
 pub mod conditions;
 pub mod expr;
 pub mod graph;
+pub mod link_report;
 pub mod links;
 pub mod results;
 pub mod rng;

@@ -11,6 +11,7 @@
 use crate::agent::TelemetryLayout;
 use crate::clock::{Clock, ClockEntry};
 use crate::conditions::{Condition, conditions};
+use crate::link_report::LinkReport;
 use crate::scenario::Scenario;
 use crate::spectra::Spectra;
 use serde::{Deserialize, Serialize};
@@ -269,6 +270,11 @@ pub struct Summary {
     pub execution: Execution,
     /// Remarks on the results (no settling time, a failing condition).
     pub notes: Vec<String>,
+    /// Link settings, sample counts and topology epochs (docs/model.md §10.6); only for a
+    /// scenario with sampled or switching links or agents of their own f, which also get
+    /// links.csv.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub links: Option<LinkReport>,
 }
 
 /// Thresholds relative to E_y(0) for the first-below / stays-below times.
@@ -607,6 +613,14 @@ impl ResultWriter {
             }
         }
         notes.extend(conds.iter().filter_map(|c| c.failure_note()));
+        let links = scenario.has_links().then(|| {
+            let t_last = a.last_t.unwrap_or(f64::NEG_INFINITY);
+            LinkReport::new(scenario, t_last)
+        });
+        if let Some(report) = &links {
+            let path = self.dir.join("links.csv");
+            std::fs::write(&path, report.csv()).map_err(io_err(&path))?;
+        }
         let summary = Summary {
             status,
             reason,
@@ -638,6 +652,7 @@ impl ResultWriter {
             spectra: scenario.spectra.clone(),
             execution,
             notes,
+            links,
         };
         let path = self.dir.join("summary.json");
         let text = serde_json::to_string_pretty(&summary).unwrap_or_else(|e| {

@@ -226,6 +226,9 @@ pub struct RunInfo {
     pub reason: Option<String>,
     /// Disturbance onsets after t0 (scenario.toml), in time order, with the agents switched on.
     pub onsets: Vec<(f64, Vec<usize>)>,
+    /// Switch instants of the topology inside (t0, t_end) (scenario.toml's `links.edges`
+    /// `active` bounds), in time order.
+    pub switches: Vec<f64>,
     /// Every sufficient condition of Theorem 1 that fails, in words (summary.json).
     pub failing_conditions: Vec<String>,
 }
@@ -276,6 +279,7 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
             status: s_str("status"),
             reason: s_str("reason"),
             onsets: onsets(f),
+            switches: switches(f),
             failing_conditions,
         },
         None => {
@@ -296,11 +300,30 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
                 status: s_str("status"),
                 reason: s_str("reason"),
                 onsets: Vec::new(),
+                switches: Vec::new(),
                 failing_conditions,
             }
         }
     };
     Ok(info)
+}
+
+/// The bounds of every `active` interval strictly inside (t0, t_end), sorted, each once.
+fn switches(f: &ptbc_numerics::scenario::ScenarioFile) -> Vec<f64> {
+    let (t0, t_end) = (f.protocol.t0, f.solver.t_end);
+    let mut at: Vec<f64> = f
+        .links
+        .iter()
+        .flat_map(|l| &l.edges)
+        .filter_map(|e| e.active.as_ref())
+        .flatten()
+        .flatten()
+        .copied()
+        .filter(|&t| t > t0 && t < t_end)
+        .collect();
+    at.sort_by(f64::total_cmp);
+    at.dedup();
+    at
 }
 
 /// The instants after t0 at which σ switches on, each with its agents.

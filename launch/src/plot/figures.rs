@@ -220,6 +220,52 @@ pub fn onset_markers(
         .collect()
 }
 
+pub const SWITCH: RGBColor = RGBColor(200, 120, 20);
+
+/// Vertical dotted-dashed lines at the topology's switch instants inside `trange`, across `y`;
+/// with `labelled`, the first carries a legend entry.
+pub fn switch_markers(
+    info: &RunInfo,
+    y: (f64, f64),
+    trange: (f64, f64),
+    labelled: bool,
+) -> Vec<Line> {
+    let inside: Vec<f64> = info
+        .switches
+        .iter()
+        .copied()
+        .filter(|t| *t >= trange.0 && *t <= trange.1)
+        .collect();
+    let label = match inside.as_slice() {
+        [t] => format!("topology switch at {} s", t_text(*t)),
+        [first, .., last] if inside.len() > 4 => format!(
+            "topology switches: {} instants, t = {} … {} s",
+            inside.len(),
+            t_text(*first),
+            t_text(*last)
+        ),
+        _ => format!(
+            "topology switches at {} s",
+            inside
+                .iter()
+                .map(|t| t_text(*t))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    };
+    inside
+        .iter()
+        .enumerate()
+        .map(|(i, t)| Line {
+            label: (labelled && i == 0).then(|| label.clone()),
+            color: SWITCH,
+            width: 1.1,
+            dashed: true,
+            segs: vec![vec![(*t, y.0), (*t, y.1)]],
+        })
+        .collect()
+}
+
 fn lin_segs(t: &[f64], v: &[f64]) -> Vec<Pts> {
     segments(t, v, Some).0
 }
@@ -286,6 +332,7 @@ pub fn time_panel(
         linear_range(&lines)
     };
     lines.extend(onset_markers(info, range, trange, true));
+    lines.extend(switch_markers(info, range, trange, true));
     lines.push(t_marker(info, range));
     Panel {
         caption: None,
@@ -484,6 +531,7 @@ fn agent_panels(
             // Draw V1 over V2 in the order of the legend.
             let y = linear_range(&lines);
             lines.extend(onset_markers(info, y, trange, k == 0));
+            lines.extend(switch_markers(info, y, trange, k == 0));
             if info.t_star >= trange.0 && info.t_star <= trange.1 {
                 let mut marker = t_marker(info, y);
                 if k != 0 {
