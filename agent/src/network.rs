@@ -6,6 +6,7 @@
 use crate::error::AgentError;
 use crate::wait::Waiting;
 use anyhow::{Context, anyhow};
+use ptbc_numerics::agent::AgentStepper;
 use ptbc_numerics::clock::ClockEntry;
 use ptbc_runtime::bootstrap::{self, AgentBootstrap};
 use ptbc_runtime::ipc::{
@@ -14,6 +15,10 @@ use ptbc_runtime::ipc::{
 };
 use std::collections::VecDeque;
 use std::sync::Arc;
+
+/// The `stage` of an estimate that is a link sample (docs/model.md §10.5): its `step` is the
+/// sample index k, not a grid point. A sampled sender publishes nothing else.
+pub const SAMPLE_STAGE: u32 = u32::MAX;
 
 /// Every port agent i holds while running.
 pub struct Network<'n> {
@@ -37,6 +42,8 @@ pub struct Network<'n> {
     /// Which neighbours' estimates of the current stage are in (kept to spare an allocation
     /// per stage).
     have: Vec<bool>,
+    /// One received sample (n values).
+    sample: Vec<f64>,
 }
 
 /// What [`Network::connect`] hands the waits.
@@ -121,6 +128,7 @@ impl<'n> Network<'n> {
             coordinator,
             control,
             have: Vec::new(),
+            sample: vec![0.0; n],
         };
         Ok(Connected {
             network,
@@ -194,19 +202,77 @@ impl<'n> Network<'n> {
         })
     }
 
-    /// Reads every neighbour's estimate of (step, stage) into `buf` (neighbour order, n values
-    /// each); false on abort.
+    /// Publishes sample `k` of this (sampled) agent's x̂: once per sampling instant, not per
+    /// stage.
+    pub fn publish_sample(&mut self, k: u64, xhat: &[f64]) -> Result<(), AgentError> {
+        self.publish_xhat(k, SAMPLE_STAGE, xhat)
+    }
+
+    /// Hands every sample the sampled neighbours have published to `stepper`, in order, until
+    /// none that arrives by grid time `t` is missing (a receiver waits for nothing else, so it
+    /// may run ahead of a sender by the link's delay); false on abort. A sample out of order or
+    /// a gap in a stream is an error, never used.
+    pub fn receive_samples(
+        &mut self,
+        waiting: &mut Waiting,
+        stepper: &mut AgentStepper,
+        t: f64,
+    ) -> Result<bool, AgentError> {
+        let subs = &mut self.neighbours;
+        let clock = &mut self.clock;
+        let pending = &mut self.pending;
+        let buf = &mut self.sample;
+        let id = self.id;
+        waiting.wait(|| {
+            let mut missing = false;
+            for (slot, sub) in subs.iter_mut().enumerate() {
+                if stepper.exchanges_stages(slot) {
+                    continue;
+                }
+                while let Some(h) = sub
+                    .try_next_into(buf)
+                    .context("reading a neighbour's sample")?
+                {
+                    let want = stepper.next_sample(slot);
+                    if h.stage != SAMPLE_STAGE || h.step != want {
+                        return Err(anyhow!(
+                            "agent {}: expected sample {want} from agent {}, got step {} stage {}",
+                            id + 1,
+                            sub.agent() + 1,
+                            h.step,
+                            h.stage
+                        )
+                        .into());
+                    }
+                    stepper.push_sample(slot, h.step, buf)?;
+                }
+                missing |= stepper.required_sample(slot, t).is_some();
+            }
+            if !missing {
+                return Ok(Some(true));
+            }
+            Self::drain_clock(clock, pending)?;
+            if pending.iter().any(Option::is_none) {
+                return Ok(Some(false));
+            }
+            Ok(None)
+        })
+    }
+
+    /// Reads the estimate of (step, stage) of every neighbour `wanted(slot)` names into `buf`
+    /// (neighbour order, n values each); false on abort.
     pub fn gather(
         &mut self,
         waiting: &mut Waiting,
         step: u64,
         stage: u32,
         buf: &mut [f64],
+        wanted: impl Fn(usize) -> bool,
     ) -> Result<bool, AgentError> {
         let n = self.n;
         let have = &mut self.have;
         have.clear();
-        have.resize(self.neighbours.len(), false);
+        have.extend((0..self.neighbours.len()).map(|slot| !wanted(slot)));
         let subs = &mut self.neighbours;
         let clock = &mut self.clock;
         let pending = &mut self.pending;

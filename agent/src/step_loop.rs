@@ -1,6 +1,9 @@
-//! The step loop: for every clock entry, each Runge–Kutta stage publishes this agent's x̂,
-//! gathers its neighbours' x̂ and evaluates the stage with the shared step function; stage 0
-//! also reports telemetry. An agent that fails tells the coordinator why (an abort code).
+//! The step loop: for every clock entry, a sampled agent publishes its sample when the entry is
+//! one of its sampling instants and every agent takes in its sampled neighbours' samples
+//! (docs/model.md §10.5); then each Runge–Kutta stage publishes this agent's x̂ (continuous
+//! senders only), gathers its continuous neighbours' x̂ and evaluates the stage with the shared
+//! step function; stage 0 also reports telemetry. An agent that fails tells the coordinator why
+//! (an abort code).
 
 use crate::error::{AgentError, Outcome};
 use crate::network::{Connected, Network};
@@ -20,6 +23,10 @@ pub struct StepLoop<'n> {
     stepper: AgentStepper,
     /// Grid point being worked on, for the abort report.
     step: u64,
+    /// Link samples this agent published (one per sampling instant).
+    samples_published: u64,
+    /// Per neighbour: it sends stage estimates (continuous) rather than samples.
+    exchanges: Vec<bool>,
 }
 
 impl<'n> StepLoop<'n> {
@@ -34,6 +41,9 @@ impl<'n> StepLoop<'n> {
         let stepper =
             AgentStepper::new(&boot.config).context("building the agent from its configuration")?;
         let id = boot.config.id as u32;
+        let exchanges = (0..boot.config.neighbours.len())
+            .map(|slot| stepper.exchanges_stages(slot))
+            .collect();
         let Connected {
             network,
             listener,
@@ -55,6 +65,8 @@ impl<'n> StepLoop<'n> {
             waiting,
             stepper,
             step: 0,
+            samples_published: 0,
+            exchanges,
         })
     }
 
@@ -63,6 +75,15 @@ impl<'n> StepLoop<'n> {
     pub fn run(mut self) -> Result<Outcome, AgentError> {
         let result = self.run_grid();
         self.waiting.log_stats(self.id + 1);
+        let received = self.stepper.received_counts();
+        tracing::debug!(
+            agent = self.id + 1,
+            samples_published = self.samples_published,
+            samples_received = received.iter().map(|c| c.received).sum::<u64>(),
+            samples_delivered = received.iter().map(|c| c.delivered).sum::<u64>(),
+            samples_dropped = received.iter().map(|c| c.dropped).sum::<u64>(),
+            "link samples"
+        );
         if let Err(e) = &result {
             let code = match e {
                 AgentError::Step(s) => bootstrap::step_error_code(s),
@@ -83,14 +104,37 @@ impl<'n> StepLoop<'n> {
             };
             self.step = entry.index;
             self.stepper.begin(&entry);
-            for stage in 0..self.stepper.stages(&entry) {
+            if let Some(k) = self.stepper.sample_index(entry.t) {
                 self.network
-                    .publish_xhat(entry.index, stage as u32, self.stepper.stage_xhat())?;
-                let buf = self.stepper.neighbour_xhat_mut();
-                if !self
+                    .publish_sample(k, self.stepper.sample_value())?;
+                self.samples_published += 1;
+            }
+            if self.exchanges.contains(&false)
+                && !self
                     .network
-                    .gather(&mut self.waiting, entry.index, stage as u32, buf)?
-                {
+                    .receive_samples(&mut self.waiting, &mut self.stepper, entry.t)?
+            {
+                return Ok(Outcome::Aborted);
+            }
+            self.stepper.apply_links(&entry)?;
+            let continuous = !self.stepper.is_sampled_sender();
+            let exchanges = &self.exchanges;
+            for stage in 0..self.stepper.stages(&entry) {
+                if continuous {
+                    self.network.publish_xhat(
+                        entry.index,
+                        stage as u32,
+                        self.stepper.stage_xhat(),
+                    )?;
+                }
+                let buf = self.stepper.neighbour_xhat_mut();
+                if !self.network.gather(
+                    &mut self.waiting,
+                    entry.index,
+                    stage as u32,
+                    buf,
+                    |slot| exchanges[slot],
+                )? {
                     return Ok(Outcome::Aborted);
                 }
                 self.stepper.evaluate(&entry, stage)?;

@@ -60,7 +60,8 @@ pub struct AgentConfig {
     /// Initial values and disturbance.
     pub setup: AgentSetup,
     /// Sampled or switching links; `None`: every link continuous and always there (§4 exactly).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// (Always written: the configuration travels in bincode, which cannot skip fields.)
+    #[serde(default)]
     pub links: Option<AgentLinks>,
 }
 

@@ -57,8 +57,9 @@ pub struct Spectra {
     /// The Lipschitz constant of f over the initial states' box (the largest of the agents'
     /// when some have their own f).
     pub rho: RhoEstimate,
-    /// The agent (1-based) whose own f gives ρ; `None` when it is `dynamics.f`'s.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// The agent (1-based) whose own f gives ρ; `None` when it is `dynamics.f`'s. (Always
+    /// written: spectra also travel in bincode, which cannot skip fields.)
+    #[serde(default)]
     pub rho_agent: Option<usize>,
 }
 

@@ -243,7 +243,18 @@ pub fn topology(scenario: &Scenario, window: u32) -> Result<Topology, ipc::Topol
                 .collect()
         })
         .collect();
-    Ok(Topology::new(neighbours, window)?.with_extra_readers(EXTRA_READERS))
+    let topo = Topology::new(neighbours, window)?.with_extra_readers(EXTRA_READERS);
+    // A sampled sender may run ahead of a reader (by the reverse link's delay, and never by
+    // more than the clock window), publishing up to one sample per grid point the reader has
+    // not taken yet: its readers' buffers hold the window and a margin, so that no sample is
+    // overwritten (which the reader would see as a gap in the sequence, an error).
+    Ok(
+        if scenario.links.sample_periods().iter().any(|&ts| ts > 0.0) {
+            topo.with_xhat_buffer(window.saturating_add(2).max(4))
+        } else {
+            topo
+        },
+    )
 }
 
 pub fn to_wire(e: &ClockEntry) -> ipc::ClockSample {
