@@ -235,14 +235,7 @@ impl<'n> Network<'n> {
                 {
                     let want = stepper.next_sample(slot);
                     if h.stage != SAMPLE_STAGE || h.step != want {
-                        return Err(anyhow!(
-                            "agent {}: expected sample {want} from agent {}, got step {} stage {}",
-                            id + 1,
-                            sub.agent() + 1,
-                            h.step,
-                            h.stage
-                        )
-                        .into());
+                        return Err(unexpected(id, sub, &format!("sample {want}"), &h));
                     }
                     stepper.push_sample(slot, h.step, buf)?;
                 }
@@ -287,14 +280,12 @@ impl<'n> Network<'n> {
                     .context("reading a neighbour's estimate")?
                 {
                     if h.step != step || h.stage != stage {
-                        return Err(anyhow!(
-                            "agent {}: expected step {step} stage {stage} from agent {}, got step {} stage {}",
-                            id + 1,
-                            sub.agent() + 1,
-                            h.step,
-                            h.stage
-                        )
-                        .into());
+                        return Err(unexpected(
+                            id,
+                            sub,
+                            &format!("step {step} stage {stage}"),
+                            &h,
+                        ));
                     }
                     have[slot] = true;
                 }
@@ -309,4 +300,17 @@ impl<'n> Network<'n> {
             Ok(None)
         })
     }
+}
+
+/// A neighbour's estimate that is not the one due next: a gap, a reordering, or a sample where a
+/// stage estimate was due (or the reverse). Never used.
+fn unexpected(id: u32, sub: &XhatSubscriber, want: &str, h: &ipc::XhatHeader) -> AgentError {
+    anyhow!(
+        "agent {}: expected {want} from agent {}, got step {} stage {}",
+        id + 1,
+        sub.agent() + 1,
+        h.step,
+        h.stage
+    )
+    .into()
 }

@@ -82,6 +82,26 @@ pub(super) fn agent_index(
     Ok(id - 1)
 }
 
+/// The 0-based agent of entry `k` of a per-agent list `list` (`links.agents`, …), refused when
+/// an earlier entry (recorded in `seen`) has the same agent: `what` says what there is one of.
+pub(super) fn agent_entry(
+    list: &str,
+    k: usize,
+    id: usize,
+    seen: &mut [Option<usize>],
+    what: &str,
+) -> Result<usize, ScenarioErrorKind> {
+    let field = format!("{list}[{k}].id");
+    let i = agent_index(&field, id, seen.len())?;
+    if let Some(first) = seen[i].replace(k) {
+        return Err(invalid(
+            field,
+            format!("agent {} already has {list}[{first}]: {what}", i + 1),
+        ));
+    }
+    Ok(i)
+}
+
 /// `len` finite components; `what` names the quantity whose length it must have.
 pub(super) fn vector(
     field: &str,

@@ -3,7 +3,7 @@
 //! setting resolved per directed link (from/to entry, else the edge's `between` entry, else the
 //! default). Every error names the key and the agent, edge or link.
 
-use super::checks::agent_index;
+use super::checks::{agent_entry, agent_index};
 use super::error::{ScenarioErrorKind, invalid};
 use super::file::{LinkEdge, LinksSection, NetworkSection, ProtocolKind};
 use super::model::{Protocol, Solver, pre_t_gap};
@@ -140,17 +140,14 @@ fn sample_periods(
     let mut periods = vec![sec.sample_period; n_agents];
     let mut seen: Vec<Option<usize>> = vec![None; n_agents];
     for (k, entry) in sec.agents.iter().enumerate() {
+        let i = agent_entry(
+            "links.agents",
+            k,
+            entry.id,
+            &mut seen,
+            "one entry per agent",
+        )?;
         let field = format!("links.agents[{k}]");
-        let i = agent_index(&format!("{field}.id"), entry.id, n_agents)?;
-        if let Some(first) = seen[i].replace(k) {
-            return Err(invalid(
-                format!("{field}.id"),
-                format!(
-                    "agent {} already has links.agents[{first}]: one entry per agent",
-                    i + 1
-                ),
-            ));
-        }
         check_period(
             &format!("{field}.sample_period (agent {})", i + 1),
             entry.sample_period,
@@ -185,7 +182,7 @@ fn check_period(field: &str, v: f64, timing: &LinkTiming) -> Result<(), Scenario
 /// A delay (finite, ≥ 0) or a loss probability (in [0, 1)).
 fn check_setting(field: &str, v: f64, is_loss: bool) -> Result<(), ScenarioErrorKind> {
     if is_loss {
-        if !(v >= 0.0 && v < 1.0) {
+        if !(0.0..1.0).contains(&v) {
             return Err(invalid(
                 field,
                 format!("{v}: a loss is a probability in [0, 1)"),

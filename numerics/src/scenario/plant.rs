@@ -1,7 +1,7 @@
 //! Validation of the agents' model: `[dynamics]` (f and C) and `[exosystem]` (Q and K), with
 //! their dimensions n, m and l.
 
-use super::checks::{agent_index, matrix};
+use super::checks::{agent_entry, matrix};
 use super::error::{ScenarioErrorKind, invalid};
 use super::file::{DynamicsSection, ExosystemSection};
 use super::limits::MAX_DIMENSION;
@@ -83,17 +83,8 @@ pub(super) fn validate_agent_dynamics(
     let mut out: Vec<Option<Dynamics>> = vec![None; n_agents];
     let mut seen: Vec<Option<usize>> = vec![None; n_agents];
     for (k, entry) in d.agents.iter().enumerate() {
+        let i = agent_entry("dynamics.agents", k, entry.id, &mut seen, "one f per agent")?;
         let field = format!("dynamics.agents[{k}]");
-        let i = agent_index(&format!("{field}.id"), entry.id, n_agents)?;
-        if let Some(first) = seen[i].replace(k) {
-            return Err(invalid(
-                format!("{field}.id"),
-                format!(
-                    "agent {} already has dynamics.agents[{first}]: one f per agent",
-                    i + 1
-                ),
-            ));
-        }
         if entry.f.len() != n {
             return Err(invalid(
                 format!("{field}.f"),
