@@ -244,13 +244,19 @@ pub fn topology(scenario: &Scenario, window: u32) -> Result<Topology, ipc::Topol
         })
         .collect();
     let topo = Topology::new(neighbours, window)?.with_extra_readers(EXTRA_READERS);
-    // A sampled sender may run ahead of a reader (by the reverse link's delay, and never by
-    // more than the clock window), publishing up to one sample per grid point the reader has
-    // not taken yet: its readers' buffers hold the window and a margin, so that no sample is
-    // overwritten (which the reader would see as a gap in the sequence, an error).
+    // With sampled links agents leave lock-step: a receiver may run ahead of a sender by the
+    // link's delay, and so may a continuous sender ahead of a reader that waits for it while
+    // it waits for nobody. An agent is never more than the clock window ahead of the slowest,
+    // so a reader's buffer holds every estimate (one per stage) of window + 1 grid points: none
+    // is ever overwritten, which the reader would see as a gap in the sequence, an error.
+    let stages = scenario.solver.scheme.stages() as u32;
+    let buffer = stages
+        .saturating_mul(window.saturating_add(1))
+        .saturating_add(1)
+        .max(4);
     Ok(
         if scenario.links.sample_periods().iter().any(|&ts| ts > 0.0) {
-            topo.with_xhat_buffer(window.saturating_add(2).max(4))
+            topo.with_xhat_buffer(buffer)
         } else {
             topo
         },

@@ -315,3 +315,45 @@ fn sampled_delayed_lossy_links_agree_with_an_independent_solver() {
         }
     }
 }
+
+/// Sampled and continuous senders side by side, with delays that let agents run ahead of each
+/// other, under the smallest clock window: no estimate or sample is overwritten or reordered,
+/// and the files are those of simulate.
+#[test]
+fn mixed_senders_under_a_small_window_run_as_they_simulate() {
+    let dir = tempdir("links-mixed");
+    let scenario = write_scenario(
+        &dir,
+        "mixed",
+        &with(
+            "[links]\n[[links.agents]]\nid = 3\nsample_period = 2e-3\n\
+             [[links.agents]]\nid = 8\nsample_period = 1e-3\n\
+             [[links.edges]]\nfrom = 8\nto = 3\ndelay = 2e-2\nloss = 0.3\n\
+             [[links.edges]]\nfrom = 3\nto = 2\ndelay = 7e-3\n",
+        ),
+    );
+    let sim = dir.join("sim");
+    simulate(&scenario, &sim);
+    for window in ["2", "16"] {
+        let net = dir.join(format!("run-w{window}"));
+        let mut cmd = Command::new(bin("ptbc"));
+        cmd.args([
+            "run",
+            &scenario.to_string_lossy(),
+            "--out",
+            &net.to_string_lossy(),
+            "--quiet",
+            "--window",
+            window,
+        ]);
+        let o = run_with_deadline(&mut cmd, TIMEOUT);
+        assert!(
+            o.status.success(),
+            "ptbc run --window {window}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        for file in ["metrics.csv", "trajectory.csv", "links.csv"] {
+            same_bytes(&sim, &net, file, &format!("window {window}"));
+        }
+    }
+}
