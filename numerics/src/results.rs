@@ -3,7 +3,10 @@
 //! `scenario.toml` (the scenario with every initial value explicit) and `summary.json`.
 //!
 //! Rows are streamed and flushed as they come, so a run that fails keeps everything it gathered;
-//! `finish` writes the summary with the status and reason. Formatting and writing the rows
+//! `finish` writes the summary with the status and reason. The CSV files only ever end at a
+//! complete row ([`rows`]), and whole files appear complete or not at all
+//! ([`write_atomic`]); when a write fails (a full disk) the summary is that of the rows on disk
+//! ([`salvage`]). Formatting and writing the rows
 //! happen on a writer thread of their own: they cost about as much as the numerics of the
 //! paper example, and in the coordinator they would otherwise sit on the lock-step's critical
 //! path. A bounded queue keeps memory flat when the disk is slow.
@@ -12,19 +15,22 @@ use crate::agent::TelemetryLayout;
 use crate::clock::{Clock, ClockEntry};
 use crate::conditions::{Condition, Spectra, conditions};
 use crate::scenario::Scenario;
+use rows::RowFile;
 use serde::{Deserialize, Serialize};
-use std::fs::File;
-use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
 use thiserror::Error;
 
+mod rows;
+mod salvage;
+pub use salvage::{salvage_summary, trim_to_complete_rows, write_atomic};
+
 pub const METRICS_HEADER: &str = "t,E_yhat,E_y,observer_error,disturbance_error,control_max";
 
 #[derive(Debug, Error)]
 pub enum ResultsError {
-    #[error("results directory {path}: {source}")]
+    #[error("writing {path}: {}", io_text(source))]
     Io {
         path: PathBuf,
         #[source]
@@ -32,6 +38,15 @@ pub enum ResultsError {
     },
     #[error("results directory {path}: the writer thread {what}")]
     Writer { path: PathBuf, what: &'static str },
+}
+
+/// An I/O error in plain words; a full disk as such, whatever the platform's wording.
+fn io_text(e: &std::io::Error) -> String {
+    if e.kind() == std::io::ErrorKind::StorageFull {
+        "no space left on device".into()
+    } else {
+        e.to_string()
+    }
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ResultsError + '_ {
@@ -208,6 +223,46 @@ struct Accumulator {
     points: usize,
 }
 
+impl Accumulator {
+    /// Takes in grid point `k` (T− and T at `t_minus_index`, `t_star_index`).
+    fn add(&mut self, k: usize, row: &MetricsRow, t_minus_index: usize, t_star_index: usize) {
+        let a = self;
+        a.points += 1;
+        a.last_t = Some(row.t);
+        a.last_disturbance_error = Some(row.disturbance_error);
+        if k == 0 {
+            a.e_y0 = Some(row.e_y);
+        }
+        if k == t_minus_index {
+            a.e_yhat_t_minus = Some(row.e_yhat);
+            a.e_y_t_minus = Some(row.e_y);
+        }
+        if k >= t_star_index {
+            a.e_yhat_max_after = Some(a.e_yhat_max_after.map_or(row.e_yhat, |m| m.max(row.e_yhat)));
+            a.e_y_max_after = Some(a.e_y_max_after.map_or(row.e_y, |m| m.max(row.e_y)));
+        }
+        a.control_max = Some(
+            a.control_max
+                .map_or(row.control_max, |m| m.max(row.control_max)),
+        );
+        if let Some(e0) = a.e_y0 {
+            for (i, rel) in THRESHOLDS.iter().enumerate() {
+                let tol = rel * e0;
+                if row.e_y < tol {
+                    if a.first_below[i].is_none() {
+                        a.first_below[i] = Some(row.t);
+                    }
+                    if a.stays_candidate[i].is_none() {
+                        a.stays_candidate[i] = Some(row.t);
+                    }
+                } else {
+                    a.stays_candidate[i] = None;
+                }
+            }
+        }
+    }
+}
+
 /// Streams the result files of one run.
 pub struct ResultWriter {
     dir: PathBuf,
@@ -223,6 +278,8 @@ pub struct ResultWriter {
     /// Batches to the writer thread; `None` once it was closed.
     jobs: Option<SyncSender<Job>>,
     thread: Option<JoinHandle<Result<(), ResultsError>>>,
+    /// A write failed: the files hold fewer rows than were pushed.
+    broken: bool,
 }
 
 enum Row {
@@ -246,9 +303,8 @@ const QUEUE: usize = 64;
 
 /// The writer thread's side: the open CSV files.
 struct CsvFiles {
-    dir: PathBuf,
-    metrics: BufWriter<File>,
-    trajectory: BufWriter<File>,
+    metrics: RowFile,
+    trajectory: RowFile,
     layout: TelemetryLayout,
     signs: Vec<i8>,
     line: String,
@@ -284,9 +340,7 @@ impl CsvFiles {
             push_f64(line, v);
         }
         line.push('\n');
-        self.metrics
-            .write_all(line.as_bytes())
-            .map_err(io_err(&self.dir.join("metrics.csv")))
+        self.metrics.push(line.as_bytes())
     }
 
     fn trajectory_rows(&mut self, t: f64, telemetry: &[f64]) -> Result<(), ResultsError> {
@@ -304,18 +358,12 @@ impl CsvFiles {
             }
             line.push('\n');
         }
-        self.trajectory
-            .write_all(line.as_bytes())
-            .map_err(io_err(&self.dir.join("trajectory.csv")))
+        self.trajectory.push(line.as_bytes())
     }
 
     fn flush(&mut self) -> Result<(), ResultsError> {
-        self.metrics
-            .flush()
-            .map_err(io_err(&self.dir.join("metrics.csv")))?;
-        self.trajectory
-            .flush()
-            .map_err(io_err(&self.dir.join("trajectory.csv")))
+        self.metrics.write_out()?;
+        self.trajectory.write_out()
     }
 }
 
@@ -324,25 +372,22 @@ impl ResultWriter {
     pub fn create(dir: &Path, scenario: &Scenario, clock: &Clock) -> Result<Self, ResultsError> {
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         let path = dir.join("scenario.toml");
-        std::fs::write(&path, scenario.resolved_toml()).map_err(io_err(&path))?;
+        write_atomic(&path, scenario.resolved_toml().as_bytes()).map_err(io_err(&path))?;
         let path = dir.join("initial_conditions.json");
         let ic = initial_conditions_json(scenario);
-        std::fs::write(&path, ic).map_err(io_err(&path))?;
+        write_atomic(&path, ic.as_bytes()).map_err(io_err(&path))?;
         // A stale summary from an earlier run in the same directory would be misleading while
         // this one is going.
         let _ = std::fs::remove_file(dir.join("summary.json"));
 
         let (n, m) = (scenario.n(), scenario.m());
         let layout = TelemetryLayout { n, m };
-        let path = dir.join("metrics.csv");
-        let mut metrics = BufWriter::new(File::create(&path).map_err(io_err(&path))?);
-        writeln!(metrics, "{METRICS_HEADER}").map_err(io_err(&path))?;
-        let path = dir.join("trajectory.csv");
-        let mut trajectory = BufWriter::new(File::create(&path).map_err(io_err(&path))?);
-        writeln!(trajectory, "{}", trajectory_header(n, m)).map_err(io_err(&path))?;
+        let mut metrics = RowFile::create(&dir.join("metrics.csv"))?;
+        metrics.push(format!("{METRICS_HEADER}\n").as_bytes())?;
+        let mut trajectory = RowFile::create(&dir.join("trajectory.csv"))?;
+        trajectory.push(format!("{}\n", trajectory_header(n, m)).as_bytes())?;
         let signs = scenario.graph.signs().to_vec();
         let files = CsvFiles {
-            dir: dir.to_path_buf(),
             metrics,
             trajectory,
             layout,
@@ -365,6 +410,7 @@ impl ResultWriter {
             batch_values: 0,
             jobs: Some(jobs),
             thread: Some(thread),
+            broken: false,
         })
     }
 
@@ -416,13 +462,15 @@ impl ResultWriter {
             }
         }
         self.jobs = None;
-        match self.thread.take() {
+        let joined = match self.thread.take() {
             Some(t) => t.join().map_err(|_| ResultsError::Writer {
                 path: self.dir.clone(),
                 what: "panicked",
             })?,
             None => Ok(()),
-        }
+        };
+        self.broken |= joined.is_err();
+        joined
     }
 
     pub fn dir(&self) -> &Path {
@@ -452,45 +500,8 @@ impl ResultWriter {
                 telemetry: telemetry.to_vec(),
             })?;
         }
-        self.accumulate(k, &row);
+        self.acc.add(k, &row, self.t_minus_index, self.t_star_index);
         Ok(row)
-    }
-
-    fn accumulate(&mut self, k: usize, row: &MetricsRow) {
-        let a = &mut self.acc;
-        a.points += 1;
-        a.last_t = Some(row.t);
-        a.last_disturbance_error = Some(row.disturbance_error);
-        if k == 0 {
-            a.e_y0 = Some(row.e_y);
-        }
-        if k == self.t_minus_index {
-            a.e_yhat_t_minus = Some(row.e_yhat);
-            a.e_y_t_minus = Some(row.e_y);
-        }
-        if k >= self.t_star_index {
-            a.e_yhat_max_after = Some(a.e_yhat_max_after.map_or(row.e_yhat, |m| m.max(row.e_yhat)));
-            a.e_y_max_after = Some(a.e_y_max_after.map_or(row.e_y, |m| m.max(row.e_y)));
-        }
-        a.control_max = Some(
-            a.control_max
-                .map_or(row.control_max, |m| m.max(row.control_max)),
-        );
-        if let Some(e0) = a.e_y0 {
-            for (i, rel) in THRESHOLDS.iter().enumerate() {
-                let tol = rel * e0;
-                if row.e_y < tol {
-                    if a.first_below[i].is_none() {
-                        a.first_below[i] = Some(row.t);
-                    }
-                    if a.stays_candidate[i].is_none() {
-                        a.stays_candidate[i] = Some(row.t);
-                    }
-                } else {
-                    a.stays_candidate[i] = None;
-                }
-            }
-        }
     }
 
     /// Asks the writer thread to put everything so far on disk (it does so after the rows
@@ -511,63 +522,93 @@ impl ResultWriter {
         wall_time_s: f64,
         execution: Execution,
     ) -> Result<Summary, ResultsError> {
-        self.close()?;
-        let a = &self.acc;
-        let conds = conditions(scenario);
-        let complete = status == Status::Completed;
-        let mut notes = Vec::new();
-        for (i, rel) in THRESHOLDS.iter().enumerate() {
-            if complete && a.stays_candidate[i].is_none() {
-                notes.push(format!(
-                    "E_y does not stay below {rel:e}·E_y(0) up to t_end: no settling time for that tolerance"
-                ));
-            }
-        }
-        if let Some(c) = conds.iter().find(|c| c.id == "3a" && !c.holds) {
-            notes.push(format!(
-                "sufficient condition 3a fails (k1 = {} ≤ {:.4}); convergence is not guaranteed by Theorem 1, the run shows what happens",
-                c.lhs, c.rhs
-            ));
-        }
-        let summary = Summary {
-            status,
-            reason,
-            scenario: scenario.name.clone(),
-            agents: scenario.n_agents(),
-            protocol: scenario.protocol.kind.as_str().into(),
-            scheme: scenario.solver.scheme.as_str().into(),
-            scheme_order: scenario.solver.scheme.order(),
-            steps: clock.steps(),
-            grid_points: clock.len(),
-            grid_points_done: a.points,
-            t_reached: a.last_t,
-            wall_time_s,
-            t_prescribed: scenario.protocol.t_star(),
-            t_minus: clock.entries()[clock.t_minus_index()].t,
-            e_y0: a.e_y0,
-            e_yhat_t_minus: a.e_yhat_t_minus,
-            e_y_t_minus: a.e_y_t_minus,
-            e_yhat_max_after_t: a.e_yhat_max_after,
-            e_y_max_after_t: a.e_y_max_after,
-            first_below_1e3: a.first_below[0],
-            first_below_1e6: a.first_below[1],
-            stays_below_1e3_from: if complete { a.stays_candidate[0] } else { None },
-            stays_below_1e6_from: if complete { a.stays_candidate[1] } else { None },
-            control_max: a.control_max,
-            disturbance_error_final: a.last_disturbance_error,
-            conditions_all_hold: conds.iter().all(|c| c.holds),
-            conditions: conds,
-            spectra: scenario.spectra.clone(),
-            execution,
-            notes,
+        // A write that fails at the end fails the run; after a failed write the rows on disk
+        // are fewer than those pushed, and the summary is that of the rows on disk.
+        let (status, reason) = match self.close() {
+            Err(e) if status == Status::Completed => (Status::Failed, Some(e.to_string())),
+            _ => (status, reason),
         };
-        let path = self.dir.join("summary.json");
-        let text = serde_json::to_string_pretty(&summary).unwrap_or_else(|e| {
-            format!("{{\"status\":\"failed\",\"reason\":\"summary not serialisable: {e}\"}}")
-        });
-        std::fs::write(&path, text + "\n").map_err(io_err(&path))?;
+        let disk;
+        let acc = if self.broken {
+            disk =
+                salvage::accumulate_metrics_file(&self.dir, self.t_minus_index, self.t_star_index)?;
+            &disk
+        } else {
+            &self.acc
+        };
+        let summary = summary_of(acc, scenario, clock, status, reason, wall_time_s, execution);
+        write_summary(&self.dir, &summary)?;
         Ok(summary)
     }
+}
+
+/// summary.json of a run whose grid points `a` sums up.
+fn summary_of(
+    a: &Accumulator,
+    scenario: &Scenario,
+    clock: &Clock,
+    status: Status,
+    reason: Option<String>,
+    wall_time_s: f64,
+    execution: Execution,
+) -> Summary {
+    let conds = conditions(scenario);
+    let complete = status == Status::Completed;
+    let mut notes = Vec::new();
+    for (i, rel) in THRESHOLDS.iter().enumerate() {
+        if complete && a.stays_candidate[i].is_none() {
+            notes.push(format!(
+                "E_y does not stay below {rel:e}·E_y(0) up to t_end: no settling time for that tolerance"
+            ));
+        }
+    }
+    if let Some(c) = conds.iter().find(|c| c.id == "3a" && !c.holds) {
+        notes.push(format!(
+            "sufficient condition 3a fails (k1 = {} ≤ {:.4}); convergence is not guaranteed by Theorem 1, the run shows what happens",
+            c.lhs, c.rhs
+        ));
+    }
+    Summary {
+        status,
+        reason,
+        scenario: scenario.name.clone(),
+        agents: scenario.n_agents(),
+        protocol: scenario.protocol.kind.as_str().into(),
+        scheme: scenario.solver.scheme.as_str().into(),
+        scheme_order: scenario.solver.scheme.order(),
+        steps: clock.steps(),
+        grid_points: clock.len(),
+        grid_points_done: a.points,
+        t_reached: a.last_t,
+        wall_time_s,
+        t_prescribed: scenario.protocol.t_star(),
+        t_minus: clock.entries()[clock.t_minus_index()].t,
+        e_y0: a.e_y0,
+        e_yhat_t_minus: a.e_yhat_t_minus,
+        e_y_t_minus: a.e_y_t_minus,
+        e_yhat_max_after_t: a.e_yhat_max_after,
+        e_y_max_after_t: a.e_y_max_after,
+        first_below_1e3: a.first_below[0],
+        first_below_1e6: a.first_below[1],
+        stays_below_1e3_from: if complete { a.stays_candidate[0] } else { None },
+        stays_below_1e6_from: if complete { a.stays_candidate[1] } else { None },
+        control_max: a.control_max,
+        disturbance_error_final: a.last_disturbance_error,
+        conditions_all_hold: conds.iter().all(|c| c.holds),
+        conditions: conds,
+        spectra: scenario.spectra.clone(),
+        execution,
+        notes,
+    }
+}
+
+/// Writes `dir/summary.json`, complete or not at all.
+pub fn write_summary(dir: &Path, summary: &Summary) -> Result<(), ResultsError> {
+    let path = dir.join("summary.json");
+    let text = serde_json::to_string_pretty(summary).unwrap_or_else(|e| {
+        format!("{{\"status\":\"failed\",\"reason\":\"summary not serialisable: {e}\"}}")
+    });
+    write_atomic(&path, (text + "\n").as_bytes()).map_err(io_err(&path))
 }
 
 impl Drop for ResultWriter {
