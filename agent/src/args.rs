@@ -29,4 +29,8 @@ pub struct Args {
     /// /proc during the handshake instead of by listing the run's iceoryx2 nodes.
     #[arg(long)]
     pub coordinator_pid: Option<u32>,
+    /// Started by `ptbc run`, which reports the run's failure: a step error (a non-finite
+    /// value), which the coordinator is told of and names in full, is not printed again here.
+    #[arg(long, hide = true)]
+    pub launched: bool,
 }

@@ -2,7 +2,7 @@
 //! it ended (exit codes: see the library).
 
 use clap::Parser;
-use ptbc_agent::{Args, Outcome, exit_code, run};
+use ptbc_agent::{AgentError, Args, Outcome, exit_code, run};
 use ptbc_runtime::{bootstrap, signals};
 use std::process::ExitCode;
 
@@ -20,6 +20,10 @@ fn main() -> ExitCode {
     match &result {
         Ok(Outcome::Finished) => {}
         Ok(Outcome::Aborted) => tracing::info!(agent = args.agent, "stopped by the coordinator"),
+        // One line for the whole run: the coordinator's reason, printed by `ptbc run`.
+        Err(e @ AgentError::Step(_)) if args.launched => {
+            tracing::debug!(agent = args.agent, "{e}; reported to the coordinator")
+        }
         Err(e) => bootstrap::eprint_line(&format!("ptbc-agent {}: error: {e:#}", args.agent)),
     }
     exit_code(&result)

@@ -44,9 +44,14 @@ pub struct Args {
     /// Seconds without progress before a live agent counts as hung.
     #[arg(long, default_value_t = bootstrap::DEFAULT_PROGRESS_TIMEOUT.as_secs_f64())]
     pub progress_timeout: f64,
-    /// Seconds for all agents to connect and report ready.
-    #[arg(long, default_value_t = 60.0)]
+    /// Seconds for all agents to connect and report ready (and, with --resolved-stdin, for
+    /// the scenario to arrive).
+    #[arg(long, default_value_t = bootstrap::DEFAULT_STARTUP_TIMEOUT.as_secs_f64())]
     pub startup_timeout: f64,
+    /// Started by `ptbc run`, which reports the run's outcome: the reason of a failure goes to
+    /// it on the line protocol instead of to stderr, and the protocol never blocks.
+    #[arg(long, hide = true)]
+    pub launched: bool,
 }
 
 impl Args {

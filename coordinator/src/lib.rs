@@ -7,8 +7,9 @@
 //! live `metrics` stream ([`collection`]), and watches its peers' liveness and progress
 //! ([`peer_watch`]). [`session`] runs these from the arguments to the summary.
 //!
-//! Stdout carries a line protocol for `ptbc run`: `ready <run-id>`, then
-//! `progress <done> <total> <t>` lines, then `done <status>`.
+//! Stdout carries a line protocol for `ptbc run` ([`launcher`]): `ready <run-id>`, then
+//! `progress <done> <total> <t>` lines, then `failed <reason>` if the run failed, and
+//! `done <status>` once summary.json is written.
 //! Exit codes: 0 completed, 1 failed, 2 bad input, 128 + signal when interrupted.
 
 pub mod admission;
@@ -16,6 +17,7 @@ mod args;
 pub mod clock_feed;
 pub mod collection;
 mod drive;
+pub mod launcher;
 pub mod orphan;
 pub mod peer_watch;
 pub mod run_info;
@@ -26,11 +28,4 @@ pub use args::Args;
 pub use session::run;
 pub use stop::Stop;
 
-use std::io::Write;
-
-/// One line of the protocol to `ptbc run`, flushed at once.
-pub(crate) fn say(line: &str) {
-    let mut out = std::io::stdout().lock();
-    let _ = writeln!(out, "{line}");
-    let _ = out.flush();
-}
+pub(crate) use launcher::say;

@@ -2,7 +2,8 @@
 //! ([`ptbc_coordinator::run`]) and reports (exit codes: see the library).
 
 use clap::Parser;
-use ptbc_coordinator::{Args, orphan, run};
+use ptbc_coordinator::session::{exit_code_for, tell_failure};
+use ptbc_coordinator::{Args, launcher, orphan, run};
 use ptbc_runtime::ipc::RunId;
 use ptbc_runtime::{bootstrap, signals};
 use std::process::ExitCode;
@@ -17,12 +18,19 @@ fn main() -> ExitCode {
     };
     bootstrap::init_logging("warn");
     signals::install();
+    if args.launched {
+        launcher::make_stdout_non_blocking();
+    }
     let parent = std::os::unix::process::parent_id();
     let code = match run(&args) {
         Ok(code) => code,
+        Err(e) if args.launched => {
+            tell_failure(true, &format!("{e:#}"));
+            ExitCode::from(exit_code_for(&e))
+        }
         Err(e) => {
             bootstrap::eprint_line(&format!("ptbc-coordinator: error: {e:#}"));
-            ExitCode::from(2)
+            ExitCode::from(exit_code_for(&e))
         }
     };
     if std::os::unix::process::parent_id() != parent

@@ -17,7 +17,9 @@
 //! }
 //! ```
 
+use crate::session::RunFailure;
 use anyhow::Context;
+use ptbc_numerics::results;
 use ptbc_numerics::{Clock, Scenario};
 use ptbc_runtime::ipc::RunId;
 use std::path::Path;
@@ -38,8 +40,7 @@ pub fn write(dir: &Path, run: RunId, scenario: &Scenario, clock: &Clock) -> anyh
         },
     });
     let path = dir.join("run.json");
-    let tmp = dir.join(".run.json.tmp");
     let text = serde_json::to_string_pretty(&info).context("serialising run.json")?;
-    std::fs::write(&tmp, text + "\n").with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))
+    results::write_atomic(&path, (text + "\n").as_bytes())
+        .map_err(|e| RunFailure(format!("writing {}: {e}", path.display())).into())
 }

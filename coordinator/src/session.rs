@@ -58,6 +58,65 @@ impl Plan {
     }
 }
 
+/// A failure of the run that is not bad input: exit 1, not 2.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct RunFailure(pub String);
+
+/// Exit code of an error that ended the coordinator before a summary: 1 for a failure of the
+/// run (the result files cannot be written, the start-up timed out), 2 for bad input.
+pub fn exit_code_for(e: &anyhow::Error) -> u8 {
+    let failure = e.chain().any(|c| {
+        c.downcast_ref::<RunFailure>().is_some()
+            || c.downcast_ref::<ptbc_numerics::results::ResultsError>()
+                .is_some()
+    });
+    if failure { 1 } else { 2 }
+}
+
+/// Who started this coordinator, and its state, for a start-up that timed out: ", and ptbc
+/// run (pid P), which starts the agents, is stopped (SIGSTOP)" or nothing.
+fn launcher_state(args: &Args) -> String {
+    if !args.launched {
+        return String::new();
+    }
+    let parent = std::os::unix::process::parent_id();
+    match ptbc_runtime::procfs::state(parent) {
+        Some('T') | Some('t') => format!(
+            "; ptbc run (pid {parent}), which hands over the scenario and starts the agents, is \
+             stopped (SIGSTOP)"
+        ),
+        _ => String::new(),
+    }
+}
+
+/// Stdin to its end, within the start-up limit: a launcher that is stopped (or gone without
+/// closing the pipe) must not hold the coordinator forever.
+fn read_stdin_within(args: &Args) -> anyhow::Result<Vec<u8>> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::Builder::new()
+        .name("stdin".into())
+        .spawn(move || {
+            let mut bytes = Vec::new();
+            let read = std::io::stdin()
+                .lock()
+                .read_to_end(&mut bytes)
+                .map(|_| bytes);
+            let _ = tx.send(read);
+        })
+        .context("--resolved-stdin: starting the reader of stdin")?;
+    let limit = Duration::from_secs_f64(args.startup_timeout.max(0.1));
+    match rx.recv_timeout(limit) {
+        Ok(read) => read.context("--resolved-stdin: reading the resolved scenario from stdin"),
+        Err(_) => Err(RunFailure(format!(
+            "the scenario did not arrive on stdin within {} s (--startup-timeout){}",
+            args.startup_timeout,
+            launcher_state(args)
+        ))
+        .into()),
+    }
+}
+
 /// The scenario `ptbc run` resolved (on stdin), or the one the command line names.
 fn load_scenario(args: &Args) -> anyhow::Result<Scenario> {
     if !args.resolved_stdin {
@@ -67,11 +126,7 @@ fn load_scenario(args: &Args) -> anyhow::Result<Scenario> {
             &args.disturb,
         )?);
     }
-    let mut bytes = Vec::new();
-    std::io::stdin()
-        .lock()
-        .read_to_end(&mut bytes)
-        .context("--resolved-stdin: reading the resolved scenario from stdin")?;
+    let bytes = read_stdin_within(args)?;
     let resolved = ResolvedScenario::decode(&bytes)
         .context("--resolved-stdin: stdin does not hold a scenario resolved by `ptbc run`")?;
     Ok(resolved.scenario()?)
@@ -183,11 +238,20 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let node = ipc::create_node(plan.run, ipc::COORDINATOR_NODE)?;
     let mut session = Session::open(&plan, &node, args)?;
     let start = Instant::now();
-    let admitted = session.admission.admit(
-        &mut session.control,
-        &mut session.watch,
-        args.startup_timeout,
-    );
+    let admitted = session
+        .admission
+        .admit(
+            &mut session.control,
+            &mut session.watch,
+            args.startup_timeout,
+        )
+        .map_err(|stop| match stop {
+            // Agents that never came: say whether the launcher, which starts them, is stopped.
+            Stop::Failed(why) if session.watch.pids.iter().all(|&p| p == 0) => {
+                Stop::Failed(format!("{why}{}", launcher_state(args)))
+            }
+            other => other,
+        });
     let startup_s = admitted.is_ok().then(|| launched.elapsed().as_secs_f64());
     let phase = Instant::now();
     let outcome = admitted.and_then(|()| session.drive());
@@ -196,7 +260,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         startup_s,
         run_phase_s: startup_s.map(|_| phase.elapsed().as_secs_f64()),
     };
-    finish(&mut session, outcome, timing)
+    finish(&mut session, outcome, timing, args.launched)
 }
 
 struct Timing {
@@ -205,11 +269,21 @@ struct Timing {
     run_phase_s: Option<f64>,
 }
 
+/// Why the run failed: to `ptbc run` on the line protocol (it reports it), or to stderr.
+pub fn tell_failure(launched: bool, reason: &str) {
+    if launched {
+        say(&format!("failed {}", reason.replace('\n', " ")));
+    } else {
+        bootstrap::eprint_line(&format!("ptbc-coordinator: {reason}"));
+    }
+}
+
 /// Stops the agents after a failure, writes summary.json, and says `done` to the launcher.
 fn finish(
     session: &mut Session,
     outcome: Result<(), Stop>,
     timing: Timing,
+    launched: bool,
 ) -> anyhow::Result<ExitCode> {
     let plan = session.plan;
     let (scenario, clock) = (&plan.scenario, &plan.clock);
@@ -241,7 +315,7 @@ fn finish(
         .collector
         .take_writer()
         .ok_or_else(|| anyhow!("result writer missing"))?;
-    let summary = writer.finish(
+    let written = writer.finish(
         scenario,
         clock,
         status,
@@ -258,9 +332,25 @@ fn finish(
             exchange_rounds: Some(exchange_rounds),
             stopped_at_unix_s,
         },
-    )?;
-    if let Some(r) = &reason {
-        bootstrap::eprint_line(&format!("ptbc-coordinator: {r}"));
+    );
+    let summary = match written {
+        Ok(s) => s,
+        Err(e) => {
+            let why = match &reason {
+                Some(r) => format!("{r}; summary.json not written: {e}"),
+                None => e.to_string(),
+            };
+            // The launcher reports it (exit 1); nothing is left to write.
+            return Err(RunFailure(why).into());
+        }
+    };
+    // A write that failed at the end fails a run that was otherwise complete.
+    let code = match (summary.status, code) {
+        (Status::Failed, c) if c == ExitCode::SUCCESS => ExitCode::from(1),
+        (_, c) => c,
+    };
+    if let Some(r) = &summary.reason {
+        tell_failure(launched, r);
     }
     say(&format!(
         "done {}",

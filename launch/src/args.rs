@@ -51,6 +51,10 @@ pub struct NetArgs {
     /// Seconds without progress before a live agent counts as hung.
     #[arg(long, default_value_t = ptbc_runtime::bootstrap::DEFAULT_PROGRESS_TIMEOUT.as_secs_f64())]
     pub progress_timeout: f64,
+    /// Seconds for the coordinator to get ready and for all agents to connect and report
+    /// ready; a run that is not going by then fails.
+    #[arg(long, default_value_t = ptbc_runtime::bootstrap::DEFAULT_STARTUP_TIMEOUT.as_secs_f64())]
+    pub startup_timeout: f64,
 }
 
 pub fn load_scenario(args: &ScenarioArgs) -> Result<Scenario> {

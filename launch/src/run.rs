@@ -82,20 +82,32 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
     let n = scenario.n_agents();
     tracing::info!(%run, agents = n, steps = clock.steps(), out = %out.display(), "starting the network");
 
-    let (sigint, sigterm) = Supervisor::signals()?;
+    let signals = Supervisor::signals()?;
     let started = Instant::now();
     let spawned = spawn::spawn_coordinator(&exes.coordinator, run, n, &out, &net, resolved)?;
     let (mut launched, pgid) = (spawned.launched, spawned.pgid);
-    let mut sup = Supervisor::new(spawned.stdout, pgid, sigint, sigterm, net.progress_timeout);
+    let mut sup = Supervisor::new(
+        spawned.stdout,
+        pgid,
+        signals,
+        net.progress_timeout,
+        net.startup_timeout,
+    );
 
     // Agents start once the coordinator's services exist ("ready"): their connect timeout then
     // covers the handshake alone, not the coordinator's set-up, which takes seconds for a
     // large N on a loaded machine. A coordinator that fails its set-up ends the run before any
     // agent is started.
     let mut ended = sup.supervise(&mut launched, Phase::Startup).await?;
+    if ended.is_none() {
+        // A coordinator that was ready and then gave up (its start-up limit passed while this
+        // launcher was stopped) gets no agents.
+        ended = launched.coordinator.try_wait().ok().flatten();
+    }
     if ended.is_none() && sup.launcher_signal.is_none() {
         spawn::spawn_agents(&mut launched, &exes.agent, run, n, pgid, &net).await?;
     }
+    let agent_pids: Vec<u32> = launched.agents.iter().filter_map(|a| a.id()).collect();
     let tty = std::io::stderr().is_terminal() && !quiet && !args.json;
     sup.show_progress(tty, quiet, clock.len(), started);
     let coordinator = loop {
@@ -105,6 +117,8 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
         }
     };
     sup.finish_progress();
+    let ended_at_unix_s = outcome::unix_now();
+    sup.drain_lines().await;
 
     let agents = ending::wait_for_agents(&mut launched).await;
     ending::terminate_all(&mut launched, pgid).await;
@@ -120,8 +134,17 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
         agents,
         verdict: sup.watchdog.verdict.take(),
         launcher_signal: sup.launcher_signal,
-        last_progress: sup.last_progress,
-        grid_points: clock.len(),
+        coordinator_reason: sup.coordinator_reason.take(),
+        record: outcome::RunRecord {
+            scenario: &scenario,
+            clock: &clock,
+            run_id: run.to_string(),
+            coordinator_pid: pgid as u32,
+            agent_pids,
+            wait_strategy: format!("{:?}", net.wait.strategy()),
+            wall_time_s: started.elapsed().as_secs_f64(),
+            ended_at_unix_s,
+        },
     }
     .report())
 }

@@ -24,6 +24,9 @@ pub const DEFAULT_WINDOW: u32 = 16;
 /// A peer that makes no progress for this long is reported as hung (SIGSTOP, deadlock, …).
 pub const DEFAULT_PROGRESS_TIMEOUT: Duration = Duration::from_secs(4);
 
+/// How long the coordinator's set-up, and then the agents' connection, may take.
+pub const DEFAULT_STARTUP_TIMEOUT: Duration = Duration::from_secs(60);
+
 /// Waits are cut in slices this long so liveness, signals and deadlines are checked.
 pub const WAIT_SLICE: Duration = Duration::from_millis(100);
 

@@ -97,7 +97,10 @@ pub fn spawn_coordinator(
         .arg(net.window.to_string())
         .arg("--progress-timeout")
         .arg(net.progress_timeout.to_string())
+        .arg("--startup-timeout")
+        .arg(net.startup_timeout.to_string())
         .arg("--resolved-stdin")
+        .arg("--launched")
         .args(net.wait.to_args());
     stop_with_launcher(&mut cmd);
     // Own process group: a terminal's Ctrl-C reaches only the launcher, which stops the run
@@ -152,6 +155,7 @@ pub async fn spawn_agents(
             .arg(n.to_string())
             .arg("--coordinator-pid")
             .arg(pgid.to_string())
+            .arg("--launched")
             .args(net.wait.to_args());
         // No parent-death signal here: should the launcher die, the coordinator (which gets
         // one) stops the agents in order; a signal of their own would make them abort first

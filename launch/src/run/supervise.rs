@@ -1,6 +1,10 @@
 //! Supervision of a running network: one loop that reads the coordinator's line protocol,
 //! shows progress, forwards signals, and ends a coordinator that cannot end the run itself
 //! ([`Watchdog`]) — from the coordinator's start until it is ready, and again until it ends.
+//!
+//! The run never waits for this loop: the coordinator drops a line it cannot write at once
+//! (`ptbc_coordinator::launcher`), so a launcher that is stopped (SIGSTOP, Ctrl-Z) or starved
+//! only misses progress lines; once it runs again it says how long it was away.
 
 use super::ending::{describe, forward};
 use super::spawn::Launched;
@@ -12,7 +16,7 @@ use std::time::{Duration, Instant};
 use tokio::io::{AsyncBufReadExt, BufReader, Lines};
 use tokio::process::ChildStdout;
 use tokio::signal::unix::{Signal, SignalKind, signal};
-use tokio::time::Interval;
+use tokio::time::{Interval, MissedTickBehavior};
 
 /// How long a coordinator may outlive all its agents before it counts as hung: longer than
 /// its own start-up timeout (60 s) and progress deadline, so it normally ends the run itself
@@ -24,6 +28,17 @@ const ORPHANED_COORDINATOR_GRACE: Duration = Duration::from_secs(70);
 pub enum Phase {
     Startup,
     Running,
+}
+
+/// A gap between two ticks longer than this means the launcher itself was not running.
+const AWAY: Duration = Duration::from_secs(1);
+
+/// The launcher's signal handlers.
+pub struct Signals {
+    pub int: Signal,
+    pub term: Signal,
+    /// SIGCONT: the launcher was stopped and goes on.
+    pub cont: Signal,
 }
 
 /// Progress shown while the run goes on.
@@ -55,9 +70,11 @@ impl ProgressView {
 pub struct Supervisor {
     lines: Lines<BufReader<ChildStdout>>,
     stdout_open: bool,
-    sigint: Signal,
-    sigterm: Signal,
+    signals: Signals,
     tick: Interval,
+    last_tick: Instant,
+    /// The gap before the latest tick.
+    last_gap: Duration,
     pgid: i32,
     /// A coordinator that can no longer end the run itself is ended here.
     pub watchdog: Watchdog,
@@ -65,6 +82,8 @@ pub struct Supervisor {
     pub launcher_signal: Option<i32>,
     /// The coordinator's last progress line: (grid points done, t).
     pub last_progress: Option<(usize, f64)>,
+    /// The reason of its `failed` line.
+    pub coordinator_reason: Option<String>,
     view: Option<ProgressView>,
 }
 
@@ -72,30 +91,40 @@ impl Supervisor {
     pub fn new(
         stdout: ChildStdout,
         pgid: i32,
-        sigint: Signal,
-        sigterm: Signal,
+        signals: Signals,
         progress_timeout: f64,
+        startup_timeout: f64,
     ) -> Self {
+        let mut tick = tokio::time::interval(Duration::from_millis(250));
+        // After a stop, one tick, not a burst of the missed ones.
+        tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
         Self {
             lines: BufReader::new(stdout).lines(),
             stdout_open: true,
-            sigint,
-            sigterm,
-            tick: tokio::time::interval(Duration::from_millis(250)),
+            signals,
+            tick,
+            last_tick: Instant::now(),
+            last_gap: Duration::ZERO,
             pgid,
-            watchdog: Watchdog::new(Duration::from_secs_f64(progress_timeout.max(0.1))),
+            watchdog: Watchdog::new(
+                Duration::from_secs_f64(progress_timeout.max(0.1)),
+                Duration::from_secs_f64(startup_timeout.max(0.1)),
+            ),
             launcher_signal: None,
             last_progress: None,
+            coordinator_reason: None,
             view: None,
         }
     }
 
-    /// The launcher's SIGINT and SIGTERM handlers, installed before anything is spawned.
-    pub fn signals() -> Result<(Signal, Signal)> {
-        Ok((
-            signal(SignalKind::interrupt()).context("installing the SIGINT handler")?,
-            signal(SignalKind::terminate()).context("installing the SIGTERM handler")?,
-        ))
+    /// The launcher's signal handlers, installed before anything is spawned.
+    pub fn signals() -> Result<Signals> {
+        Ok(Signals {
+            int: signal(SignalKind::interrupt()).context("installing the SIGINT handler")?,
+            term: signal(SignalKind::terminate()).context("installing the SIGTERM handler")?,
+            cont: signal(SignalKind::from_raw(libc::SIGCONT))
+                .context("installing the SIGCONT handler")?,
+        })
     }
 
     /// From now on progress lines move a bar (on a terminal) or are logged.
@@ -129,24 +158,65 @@ impl Supervisor {
                 status = l.coordinator.wait() => {
                     return Ok(Some(status.context("waiting for the coordinator")?));
                 }
-                _ = self.tick.tick() => self.watchdog.check(l),
+                _ = self.tick.tick() => self.on_tick(l),
                 line = self.lines.next_line(), if self.stdout_open => match line {
                     Ok(Some(line)) => {
                         self.watchdog.heard();
                         if self.on_line(&line) && phase == Phase::Startup {
+                            self.watchdog.ready();
                             return Ok(None);
                         }
                     }
                     _ => self.stdout_open = false,
                 },
-                _ = self.sigint.recv() => {
+                _ = self.signals.int.recv() => {
                     forward(l, self.pgid, libc::SIGINT, &mut self.launcher_signal);
                 }
-                _ = self.sigterm.recv() => {
+                _ = self.signals.term.recv() => {
                     forward(l, self.pgid, libc::SIGTERM, &mut self.launcher_signal);
                 }
+                _ = self.signals.cont.recv() => self.on_resumed(),
             }
         }
+    }
+
+    /// The lines the coordinator wrote before it ended (its `failed` reason among them).
+    pub async fn drain_lines(&mut self) {
+        let deadline = tokio::time::Instant::now() + Duration::from_millis(500);
+        while self.stdout_open {
+            match tokio::time::timeout_at(deadline, self.lines.next_line()).await {
+                Ok(Ok(Some(line))) => {
+                    self.on_line(&line);
+                }
+                _ => self.stdout_open = false,
+            }
+        }
+    }
+
+    fn on_tick(&mut self, l: &mut Launched) {
+        self.last_gap = self.last_tick.elapsed();
+        self.last_tick = Instant::now();
+        if self.last_gap > AWAY {
+            // This process was not running (stopped, or starved): what the coordinator said
+            // meanwhile is still to be read, so judge it only from the next tick on.
+            self.watchdog.heard();
+            return;
+        }
+        self.watchdog.check(l);
+    }
+
+    /// SIGCONT: the launcher was stopped; the run went on without it.
+    fn on_resumed(&mut self) {
+        let away = self.last_tick.elapsed().max(self.last_gap);
+        self.watchdog.heard();
+        tracing::warn!(
+            "ptbc run was stopped for {:.1} s and goes on (SIGCONT); the run did not wait for it{}",
+            away.as_secs_f64(),
+            self.last_progress
+                .map_or_else(String::new, |(done, t)| format!(
+                    " (last progress seen: {done} grid points, t = {t})"
+                ))
+        );
     }
 
     /// One line of the coordinator's protocol; true for `ready`.
@@ -162,26 +232,32 @@ impl Supervisor {
         } else if let Some(r) = line.strip_prefix("ready ") {
             tracing::debug!(run = r, "coordinator ready");
             return true;
+        } else if let Some(r) = line.strip_prefix("failed ") {
+            self.coordinator_reason = Some(r.to_owned());
         }
         false
     }
 }
 
-/// Ends a coordinator that cannot end the run itself: one stopped with SIGSTOP (alive to
-/// iceoryx2, so nothing else notices) that has said nothing for the progress timeout, or one
-/// still there [`ORPHANED_COORDINATOR_GRACE`] after every agent has ended (they give up on a
-/// coordinator that makes no progress). A traced process (a debugger) is left alone.
+/// Ends a coordinator that cannot end the run itself: one that is not ready within the
+/// start-up timeout, one stopped with SIGSTOP (alive to iceoryx2, so nothing else notices)
+/// that has said nothing for the progress timeout, or one still there
+/// [`ORPHANED_COORDINATOR_GRACE`] after every agent has ended (they give up on a coordinator
+/// that makes no progress). A traced process (a debugger) is left alone.
 pub struct Watchdog {
     progress_timeout: Duration,
+    /// Until the coordinator is ready: when it started, and how long it may take.
+    startup: Option<(Instant, Duration)>,
     last_heard: Instant,
     agents_ended: Option<Instant>,
     pub verdict: Option<String>,
 }
 
 impl Watchdog {
-    fn new(progress_timeout: Duration) -> Self {
+    fn new(progress_timeout: Duration, startup_timeout: Duration) -> Self {
         Self {
             progress_timeout,
+            startup: Some((Instant::now(), startup_timeout)),
             last_heard: Instant::now(),
             agents_ended: None,
             verdict: None,
@@ -192,6 +268,10 @@ impl Watchdog {
         self.last_heard = Instant::now();
     }
 
+    fn ready(&mut self) {
+        self.startup = None;
+    }
+
     fn check(&mut self, l: &mut Launched) {
         if self.verdict.is_some() {
             return;
@@ -200,7 +280,14 @@ impl Watchdog {
             return;
         };
         let quiet = self.last_heard.elapsed();
-        if procfs::state(pid) == Some('T') && quiet > self.progress_timeout {
+        if let Some((since, limit)) = self.startup
+            && since.elapsed() > limit
+        {
+            self.verdict = Some(format!(
+                "the coordinator (pid {pid}) was not ready within {} s (--startup-timeout)",
+                limit.as_secs_f64()
+            ));
+        } else if procfs::state(pid) == Some('T') && quiet > self.progress_timeout {
             self.verdict = Some(format!(
                 "the coordinator (pid {pid}) is stopped (SIGSTOP) and said nothing for {:.1} s",
                 quiet.as_secs_f64()
