@@ -336,11 +336,12 @@ fn finish(
     let summary = match written {
         Ok(s) => s,
         Err(e) => {
-            let why = match &reason {
+            // The launcher tries the summary again and says whether it could write it.
+            let why = match reason {
+                Some(r) if launched => r,
                 Some(r) => format!("{r}; summary.json not written: {e}"),
                 None => e.to_string(),
             };
-            // The launcher reports it (exit 1); nothing is left to write.
             return Err(RunFailure(why).into());
         }
     };

@@ -65,7 +65,8 @@ pub fn load_scenario(args: &ScenarioArgs) -> Result<Scenario> {
     )?)
 }
 
-/// Refuses an --out that cannot be written before any work is done, so nothing is half-written.
+/// Refuses an --out that cannot be written before any work is done, so nothing is half-written,
+/// and removes what an earlier run wrote there ([`crate::results_dir`]).
 pub fn prepare_out_dir(out: Option<&Path>, scenario: &Scenario) -> Result<PathBuf> {
     let dir = out
         .map(Path::to_path_buf)
@@ -91,5 +92,6 @@ pub fn prepare_out_dir(out: Option<&Path>, scenario: &Scenario) -> Result<PathBu
         ))
     })?;
     let _ = std::fs::remove_file(&probe);
+    crate::results_dir::clear_earlier_run(&dir)?;
     Ok(dir)
 }

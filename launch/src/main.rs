@@ -10,6 +10,7 @@ mod compare;
 mod error;
 mod plot;
 mod report;
+mod results_dir;
 mod run;
 mod simulate;
 

@@ -23,6 +23,7 @@ mod text;
 
 use anyhow::{Context, Result, anyhow};
 use figures::PerAgent;
+use ptbc_numerics::results::write_atomic;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -46,11 +47,11 @@ pub struct PlotReport {
 pub fn write_figure(fig: &render::Figure, dir: &Path, stem: &str) -> Result<Vec<PathBuf>> {
     let t = Instant::now();
     let png = dir.join(format!("{stem}.png"));
-    std::fs::write(&png, render::png(fig)?)
-        .with_context(|| format!("writing {}", png.display()))?;
+    // Complete or absent, also on a full disk.
+    write_atomic(&png, &render::png(fig)?).with_context(|| format!("writing {}", png.display()))?;
     let t_png = t.elapsed();
     let svg = dir.join(format!("{stem}.svg"));
-    std::fs::write(&svg, render::svg(fig)?)
+    write_atomic(&svg, render::svg(fig)?.as_bytes())
         .with_context(|| format!("writing {}", svg.display()))?;
     tracing::debug!(
         "{stem}: png {:.1} ms, svg {:.1} ms",
@@ -139,12 +140,21 @@ pub fn plot_dir(dir: &Path) -> Result<PlotReport> {
 }
 
 /// After `ptbc simulate` / `ptbc run`: draws what the run wrote; a plotting problem is reported
-/// but never changes the run's outcome.
-pub fn after_run(dir: &Path) {
+/// but never changes the run's outcome. After a run that `failed`, figures are drawn as far as
+/// its files allow, and what cannot be drawn is only logged (the run's error says what
+/// happened, once).
+pub fn after_run(dir: &Path, failed: bool) {
+    let warn = |msg: String| {
+        if failed {
+            tracing::info!("{msg}");
+        } else {
+            tracing::warn!("{msg}");
+        }
+    };
     match plot_dir(dir) {
         Ok(r) => {
             for s in &r.skipped {
-                tracing::warn!("figure not drawn: {s}");
+                warn(format!("figure not drawn: {s}"));
             }
             tracing::info!(
                 "{} figures in {} ({:.0} ms)",
@@ -153,7 +163,7 @@ pub fn after_run(dir: &Path) {
                 r.elapsed.as_secs_f64() * 1e3
             );
         }
-        Err(e) => tracing::warn!("plots not written: {e:#}"),
+        Err(e) => warn(format!("plots not written: {e:#}")),
     }
 }
 

@@ -67,7 +67,8 @@ pub fn run_in_process(
     );
     bar.finish();
     if plots {
-        crate::plot::after_run(dir);
+        let failed = !matches!(&result, Ok(s) if s.status == Status::Completed);
+        crate::plot::after_run(dir, failed);
     }
     result
 }

@@ -30,11 +30,12 @@ pub const METRICS_HEADER: &str = "t,E_yhat,E_y,observer_error,disturbance_error,
 
 #[derive(Debug, Error)]
 pub enum ResultsError {
-    #[error("writing {path}: {}", io_text(source))]
+    // The message is whole (the I/O error in it, not a source below it), so that a one-line
+    // report of the chain does not say it twice.
+    #[error("writing {path}: {}", io_text(error))]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("results directory {path}: the writer thread {what}")]
     Writer { path: PathBuf, what: &'static str },
@@ -50,9 +51,9 @@ fn io_text(e: &std::io::Error) -> String {
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ResultsError + '_ {
-    move |source| ResultsError::Io {
+    move |error| ResultsError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
     }
 }
 

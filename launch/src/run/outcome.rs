@@ -59,7 +59,7 @@ impl Ending<'_> {
             written_here = Some(note);
         }
         if !self.no_plots {
-            crate::plot::after_run(self.out);
+            crate::plot::after_run(self.out, !self.coordinator.success());
         }
         for f in &self.agents.failures {
             if self.coordinator.success() {
