@@ -58,11 +58,12 @@ pub struct NetArgs {
 }
 
 pub fn load_scenario(args: &ScenarioArgs) -> Result<Scenario> {
-    Ok(ptbc_runtime::bootstrap::load_scenario(
+    let (file, origin) = ptbc_runtime::bootstrap::read_scenario(
         args.scenario.as_deref(),
         args.no_disturbance,
         &args.disturb,
-    )?)
+    )?;
+    Ok(crate::phase::validate(file, origin)?)
 }
 
 /// Refuses an --out that cannot be written before any work is done, so nothing is half-written,

@@ -8,26 +8,34 @@ mod check;
 mod cli;
 mod compare;
 mod error;
+mod phase;
 mod plot;
 mod report;
 mod results_dir;
 mod run;
 mod simulate;
+mod usage_error;
 
 use clap::Parser;
+use clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand;
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
     let args = match cli::Cli::try_parse() {
         Ok(a) => a,
-        Err(e) => {
-            let code = if e.use_stderr() {
+        // Help and version, and the help shown for a missing subcommand, as clap prints them.
+        Err(e) if !e.use_stderr() || e.kind() == DisplayHelpOnMissingArgumentOrSubcommand => {
+            let _ = e.print();
+            return ExitCode::from(if e.use_stderr() {
                 error::EXIT_BAD_INPUT
             } else {
                 0
-            };
-            let _ = e.print();
-            return ExitCode::from(code);
+            });
+        }
+        Err(e) => {
+            let args: Vec<String> = std::env::args().skip(1).collect();
+            eprintln!("{}", usage_error::two_lines(&e, &args));
+            return ExitCode::from(error::EXIT_BAD_INPUT);
         }
     };
     ptbc_runtime::bootstrap::init_logging(if args.quiet { "warn" } else { "info" });

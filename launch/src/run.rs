@@ -56,7 +56,7 @@ fn prepare(net: &NetArgs) -> Result<Prepared> {
     // Limits that depend on N only come before validation, whose spectra cost O(N³): a huge N
     // is refused at once, and nothing is spawned or written for a network that cannot run.
     bootstrap::check_network_limits(file.network.agents).map_err(BadInput)?;
-    let scenario = bootstrap::validate_scenario(file, origin)?;
+    let scenario = crate::phase::validate(file, origin)?;
     let clock = Clock::new(&scenario).map_err(|e| BadInput(e.to_string()))?;
     bootstrap::topology(&scenario, net.window).map_err(|e| BadInput(e.to_string()))?;
     let out = prepare_out_dir(args.out.as_deref(), &scenario)?;

@@ -905,6 +905,7 @@ fn validate(file: ScenarioFile, known: Option<Spectra>) -> Result<Scenario, Scen
             format!("{} < 0: the gain must not be negative", p.k2),
         ));
     }
+    check_t_resolvable(p, file.solver.tau_max)?;
     let protocol = Protocol {
         kind: p.kind,
         t_prescribed: p.t_prescribed,
@@ -1103,6 +1104,60 @@ fn check_onset(
         }
     }
     Ok(())
+}
+
+/// Below this the last gap before T, ε = T·e^(−τ_max), loses double precision: near T the
+/// steps are fractions of ε and the gain c is about k2·h/ε, so ε stays 2^52 times above the
+/// smallest normal double (below it the grid collapses and the run shows nothing of the
+/// protocol).
+const MIN_PRE_T_GAP: f64 = f64::MIN_POSITIVE * 4_503_599_627_370_496.0;
+
+/// The smallest T the clock resolves under the prescribed protocol: ε ≥ [`MIN_PRE_T_GAP`], and
+/// T spans at least 128 units in the last place of t0 (or no grid lies between t0 and T).
+pub fn min_resolvable_t(t0: f64, tau_max: f64) -> f64 {
+    (MIN_PRE_T_GAP * tau_max.exp()).max(128.0 * f64::EPSILON * t0.abs())
+}
+
+/// `v` to three significant digits, rounded up (a limit the user can copy).
+fn three_digits_up(v: f64) -> String {
+    let exp = v.log10().floor();
+    let mantissa = (v / 10f64.powf(exp) * 100.0).ceil() / 100.0;
+    format!("{mantissa}e{exp}")
+}
+
+/// Refuses a prescribed time the clock cannot resolve ([`min_resolvable_t`]).
+fn check_t_resolvable(p: &ProtocolSection, tau_max: f64) -> Result<(), ScenarioErrorKind> {
+    if p.kind != ProtocolKind::Prescribed {
+        return Ok(());
+    }
+    // A bad τ_max is reported by the solver section; the limit is then that of the default.
+    let tau_max = if tau_max.is_finite() && tau_max > 0.0 {
+        tau_max
+    } else {
+        default_tau_max()
+    };
+    let t_min = min_resolvable_t(p.t0, tau_max);
+    if p.t_prescribed >= t_min {
+        return Ok(());
+    }
+    let why = if MIN_PRE_T_GAP * tau_max.exp() >= t_min {
+        format!(
+            "with solver.tau_max = {tau_max} the last step before T ends ε = T·e^(−τ_max) before \
+             it, and below ε = {} steps and gains lose double precision",
+            three_digits_up(MIN_PRE_T_GAP)
+        )
+    } else {
+        format!("T must span 128 units in the last place of t0 = {}", p.t0)
+    };
+    let mut t = String::new();
+    crate::results::push_f64(&mut t, p.t_prescribed);
+    Err(invalid(
+        "protocol.T",
+        format!(
+            "{t} is below what the clock can resolve: T must be at least {} ({why})",
+            three_digits_up(t_min)
+        ),
+    ))
 }
 
 fn validate_solver(s: &SolverSection, p: &Protocol) -> Result<Solver, ScenarioErrorKind> {
