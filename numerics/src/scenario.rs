@@ -1136,6 +1136,10 @@ fn check_t_resolvable(p: &ProtocolSection, tau_max: f64) -> Result<(), ScenarioE
     } else {
         default_tau_max()
     };
+    // A τ_max that no T satisfies is the solver section's to report.
+    if (-tau_max).exp() <= 64.0 * f64::EPSILON {
+        return Ok(());
+    }
     let t_min = min_resolvable_t(p.t0, tau_max);
     if p.t_prescribed >= t_min {
         return Ok(());

@@ -1,5 +1,7 @@
 //! Faults (issue 4, parts 1–8 and 11): every way a run can break ends cleanly, says why, keeps
-//! what it gathered and leaves nothing behind. Real processes, real signals.
+//! what it gathered and leaves nothing behind. Real processes, real signals. The faults of
+//! issue 12 (a coordinator that cannot write its summary, a full disk, a stopped launcher) are
+//! in `reliability.rs`.
 //!
 //! Every test owns its processes through [`Net`] (see `ptbc_tests::net`), whose `Drop` kills
 //! whatever of its run is still there and removes the run's iceoryx2 files, so a failing test
@@ -227,7 +229,13 @@ fn coordinator_killed_mid_run_every_agent_exits_on_its_own_within_two_seconds() 
         "rows lost: {}",
         metrics_rows(&net.out)
     );
-    assert!(!net.out.join("summary.json").exists());
+    // The coordinator could not write a summary; ptbc run wrote it from those rows (issue 12).
+    let s = net.summary();
+    assert_eq!(s["status"], "failed", "{s}");
+    assert_eq!(
+        s["grid_points_done"].as_u64(),
+        Some(metrics_rows(&net.out) as u64)
+    );
     net.assert_nothing_left();
 }
 
