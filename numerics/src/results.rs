@@ -537,22 +537,39 @@ impl ResultWriter {
         } else {
             &self.acc
         };
-        let summary = summary_of(acc, scenario, clock, status, reason, wall_time_s, execution);
+        let end = RunEnd {
+            status,
+            reason,
+            wall_time_s,
+            execution,
+        };
+        let summary = summary_of(acc, scenario, clock, end);
         write_summary(&self.dir, &summary)?;
         Ok(summary)
     }
 }
 
+/// How a run ended, for its summary.
+#[derive(Debug, Clone)]
+pub struct RunEnd {
+    /// Completed, failed or interrupted.
+    pub status: Status,
+    /// Why it stopped early.
+    pub reason: Option<String>,
+    /// Seconds the run took.
+    pub wall_time_s: f64,
+    /// How it was executed.
+    pub execution: Execution,
+}
+
 /// summary.json of a run whose grid points `a` sums up.
-fn summary_of(
-    a: &Accumulator,
-    scenario: &Scenario,
-    clock: &Clock,
-    status: Status,
-    reason: Option<String>,
-    wall_time_s: f64,
-    execution: Execution,
-) -> Summary {
+fn summary_of(a: &Accumulator, scenario: &Scenario, clock: &Clock, end: RunEnd) -> Summary {
+    let RunEnd {
+        status,
+        reason,
+        wall_time_s,
+        execution,
+    } = end;
     let conds = conditions(scenario);
     let complete = status == Status::Completed;
     let mut notes = Vec::new();

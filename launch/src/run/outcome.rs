@@ -6,7 +6,7 @@
 
 use super::ending::{AgentsEnded, describe};
 use crate::report;
-use ptbc_numerics::results::{self, Execution, Status};
+use ptbc_numerics::results::{self, Execution, RunEnd, Status};
 use ptbc_numerics::{Clock, Scenario, Summary};
 use std::path::Path;
 use std::process::{ExitCode, ExitStatus};
@@ -150,20 +150,19 @@ impl Ending<'_> {
             stopped_at_unix_s: Some(r.ended_at_unix_s),
             ..Default::default()
         };
-        let salvaged = results::salvage_summary(
-            self.out,
-            r.scenario,
-            r.clock,
+        let end = RunEnd {
             status,
-            Some(reason),
-            r.wall_time_s,
+            reason: Some(reason),
+            wall_time_s: r.wall_time_s,
             execution,
-        )
-        .and_then(|mut s| {
-            s.notes
-                .push("written by ptbc run: the coordinator could not write this summary".into());
-            results::write_summary(self.out, &s).map(|()| s)
-        });
+        };
+        let salvaged =
+            results::salvage_summary(self.out, r.scenario, r.clock, end).and_then(|mut s| {
+                s.notes.push(
+                    "written by ptbc run: the coordinator could not write this summary".into(),
+                );
+                results::write_summary(self.out, &s).map(|()| s)
+            });
         match salvaged {
             Ok(s) => (Some(s), "summary.json written by ptbc run".into()),
             Err(e) => (None, format!("no summary.json: {e}")),

@@ -7,9 +7,9 @@
 //! result writer itself when a write failed (a full disk), so the summary describes exactly the
 //! rows that are on disk.
 
+use super::RunEnd;
 use super::{Accumulator, ResultsError, Summary, io_err};
 use crate::clock::Clock;
-use crate::results::{Execution, Status};
 use crate::scenario::Scenario;
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, Read, Seek, SeekFrom};
@@ -129,27 +129,17 @@ fn parse_metrics_line(line: &str) -> Option<super::MetricsRow> {
 
 /// The summary of a run whose writer could not write one (it died or hung): metrics.csv and
 /// trajectory.csv are cut back to complete rows, and the summary is that of exactly the rows
-/// in metrics.csv. `ptbc run` writes it with [`write_summary`](super::write_summary) when its coordinator could not.
+/// in metrics.csv. `ptbc run` writes it with [`write_summary`](super::write_summary) when its
+/// coordinator could not.
 pub fn salvage_summary(
     dir: &Path,
     scenario: &Scenario,
     clock: &Clock,
-    status: Status,
-    reason: Option<String>,
-    wall_time_s: f64,
-    execution: Execution,
+    end: RunEnd,
 ) -> Result<Summary, ResultsError> {
     trim_to_complete_rows(&dir.join("trajectory.csv"))?;
     let acc = accumulate_metrics_file(dir, clock.t_minus_index(), clock.t_star_index())?;
-    Ok(super::summary_of(
-        &acc,
-        scenario,
-        clock,
-        status,
-        reason,
-        wall_time_s,
-        execution,
-    ))
+    Ok(super::summary_of(&acc, scenario, clock, end))
 }
 
 #[cfg(test)]
