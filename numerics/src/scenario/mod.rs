@@ -39,6 +39,7 @@ pub use limits::{
 };
 pub use model::{AgentSetup, Protocol, Scenario, Solver, pre_t_gap};
 pub use overrides::{DisturbanceOverride, apply_disturbance_overrides};
+pub use protocol::min_resolvable_t;
 pub use read::{PAPER_EXAMPLE, read_file};
 
 /// The generator of the initial-value draw, at the path it had before it moved to
