@@ -9,7 +9,8 @@
 //!
 //! Stdout carries a line protocol for `ptbc run`: `ready <run-id>`, then
 //! `progress <done> <total> <t>` lines, then `done <status>`.
-//! Exit codes: 0 completed, 1 failed, 2 bad input, 128 + signal when interrupted.
+//! Exit codes: 0 completed, 1 failed (also: the run's iceoryx2 node or root could not be set up,
+//! or an outside process asked for a stop), 2 bad input, 128 + signal when interrupted.
 
 pub mod admission;
 mod args;

@@ -3,7 +3,7 @@
 
 use clap::Parser;
 use ptbc_coordinator::{Args, orphan, run};
-use ptbc_runtime::ipc::RunId;
+use ptbc_runtime::ipc::{RunError, RunId};
 use ptbc_runtime::{bootstrap, signals};
 use std::process::ExitCode;
 
@@ -22,7 +22,12 @@ fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) => {
             bootstrap::eprint_line(&format!("ptbc-coordinator: error: {e:#}"));
-            ExitCode::from(2)
+            // The machine, not the input: no node or no iceoryx2 root for this user.
+            ExitCode::from(if e.downcast_ref::<RunError>().is_some() {
+                1
+            } else {
+                2
+            })
         }
     };
     if std::os::unix::process::parent_id() != parent

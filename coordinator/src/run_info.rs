@@ -10,6 +10,7 @@
 //! {
 //!   "run_id": "0123456789abcdef",
 //!   "iceoryx2_prefix": "ptbc_0123456789abcdef_",
+//!   "iceoryx2_root": "/tmp/iceoryx2-1000/",
 //!   "coordinator_pid": 4242,
 //!   "agents": 10,
 //!   "grid_points": 9680,
@@ -19,14 +20,17 @@
 
 use anyhow::Context;
 use ptbc_numerics::{Clock, Scenario};
-use ptbc_runtime::ipc::RunId;
+use ptbc_runtime::ipc::{self, RunId};
 use std::path::Path;
 
 pub fn write(dir: &Path, run: RunId, scenario: &Scenario, clock: &Clock) -> anyhow::Result<()> {
     let (n, m) = (scenario.n(), scenario.m());
+    // A reader needs the root as much as the prefix: it is this user's (see ipc::iceoryx2_root).
+    let root = ipc::iceoryx2_root()?.to_string_lossy().into_owned();
     let info = serde_json::json!({
         "run_id": run.to_string(),
         "iceoryx2_prefix": run.prefix(),
+        "iceoryx2_root": root,
         "coordinator_pid": std::process::id(),
         "agents": scenario.n_agents(),
         "grid_points": clock.len(),

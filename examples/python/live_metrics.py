@@ -30,6 +30,7 @@ import json
 import math
 import os
 import re
+import stat
 import sys
 import time
 
@@ -118,9 +119,12 @@ def telemetry_service(agent_index):
 class RunInfo:
     """What the reader needs to know about the run (from DIR/run.json, or the id alone)."""
 
-    def __init__(self, run_id, grid_points=None, n=None, m=None, agents=None):
+    def __init__(self, run_id, grid_points=None, n=None, m=None, agents=None, root=None):
         self.run_id = run_id
         self.prefix = f"ptbc_{run_id}_"
+        # The run's iceoryx2 root (a folder per user); run.json has it, else the same rule
+        # ptbc uses (runtime/src/ipc/root.rs) gives it.
+        self.root = root if root else default_iceoryx2_root()
         self.grid_points = grid_points
         self.n = n
         self.m = m
@@ -149,18 +153,49 @@ def read_run_info(target):
         n=telemetry.get("n"),
         m=telemetry.get("m"),
         agents=info.get("agents"),
+        root=info.get("iceoryx2_root"),
     )
 
 
-def run_config(info):
-    """The iceoryx2 config of the run: default values with the run's prefix.
+# Longest event-socket name in the root (ptbc_<16 hex>_, a u128 in decimal, .event) and the
+# room a Unix socket path has.
+LONGEST_SOCKET_NAME = 22 + 39 + 6
+SOCKET_PATH_MAX = 107
 
-    iceoryx2 0.10's Python binding exposes `Config.global_cfg.prefix` as a writable property
-    (upstream example examples/python/domains): the same namespace the Rust processes get from
-    `cfg.global.prefix = FileName::new(b"ptbc_<id>_")`.
+
+def default_iceoryx2_root():
+    """This user's iceoryx2 root as ptbc chooses it: $XDG_RUNTIME_DIR/iceoryx2/ when that is a
+    private folder of this user (and short enough for socket paths), else /tmp/iceoryx2-<uid>/."""
+    uid = os.geteuid()
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    if xdg and os.path.isabs(xdg):
+        try:
+            st = os.lstat(xdg)
+        except OSError:
+            st = None
+        root = os.path.join(xdg, "iceoryx2") + "/"
+        private = (
+            st is not None
+            and stat.S_ISDIR(st.st_mode)
+            and st.st_uid == uid
+            and st.st_mode & 0o077 == 0
+        )
+        if private and len(os.fsencode(root)) + LONGEST_SOCKET_NAME <= SOCKET_PATH_MAX:
+            return root
+    return f"/tmp/iceoryx2-{uid}/"
+
+
+def run_config(info):
+    """The iceoryx2 config of the run: default values with the run's prefix and root.
+
+    iceoryx2 0.10's Python binding exposes `Config.global_cfg.prefix` and `.root_path` as
+    writable properties (upstream example examples/python/domains): the same namespace the Rust
+    processes get from `cfg.global.prefix = FileName::new(b"ptbc_<id>_")` and
+    `cfg.global.set_root_path(...)`.
     """
     cfg = iox2.config.default()
     cfg.global_cfg.prefix = iox2.FileName.new(info.prefix)
+    cfg.global_cfg.root_path = iox2.Path.new(info.root)
     return cfg
 
 

@@ -40,7 +40,7 @@ pub enum Command {
         after_help = "Examples:\n  ptbc bench                                   # N = 10, 50, 100 with spin-block\n  ptbc bench --agents 10 --wait block,spin-block,yield\n  ptbc bench --agents 256 --repeat 1\n  ptbc bench --agents 10 --wait block,spin-block --hogs 2   # beside two busy loops\n  ptbc bench --agents 10,100 --idle --repeat 1             # CPU while an agent is stopped\n  ptbc bench --agents none                     # step function and simulate only"
     )]
     Bench(crate::bench::BenchArgs),
-    /// Remove what dead runs left under /dev/shm and /tmp/iceoryx2 (never touches a live run).
+    /// Remove what dead runs left under /dev/shm and your iceoryx2 root (never touches a live run).
     #[command(
         after_help = "Examples:\n  ptbc clean\n  ptbc clean --dry-run\n  ptbc clean --grace 0"
     )]

@@ -20,7 +20,7 @@ use crate::error::BadInput;
 use anyhow::{Context, Result};
 use ptbc_numerics::{Clock, Scenario};
 use ptbc_runtime::bootstrap::{self, ResolvedScenario};
-use ptbc_runtime::ipc::RunId;
+use ptbc_runtime::ipc::{self, RunId};
 use spawn::Executables;
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -59,6 +59,9 @@ fn prepare(net: &NetArgs) -> Result<Prepared> {
     let scenario = bootstrap::validate_scenario(file, origin)?;
     let clock = Clock::new(&scenario).map_err(|e| BadInput(e.to_string()))?;
     bootstrap::topology(&scenario, net.window).map_err(|e| BadInput(e.to_string()))?;
+    // This user's iceoryx2 folder, made or checked before anything is spawned or written: one
+    // another user made is an error of the machine (exit 1) that says what to do.
+    ipc::iceoryx2_root()?;
     let out = prepare_out_dir(args.out.as_deref(), &scenario)?;
     let exes = Executables::find()?;
     Ok(Prepared {

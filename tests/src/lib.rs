@@ -148,12 +148,19 @@ pub fn assert_same_file(a: &Path, b: &Path, name: &str) {
     }
 }
 
-/// Everything under /dev/shm and /tmp/iceoryx2 that belongs to run `run_id`.
+/// This user's iceoryx2 root (the one `ptbc run` uses in the tests' environment).
+pub fn iceoryx2_root() -> PathBuf {
+    ptbc_runtime::ipc::iceoryx2_root()
+        .unwrap_or_else(|e| panic!("{e}"))
+        .to_owned()
+}
+
+/// Everything under /dev/shm and this user's iceoryx2 root that belongs to run `run_id`.
 pub fn leftovers(run_id: &str) -> Vec<PathBuf> {
     let prefix = format!("ptbc_{run_id}_");
     let mut found = Vec::new();
-    for root in ["/dev/shm", "/tmp/iceoryx2"] {
-        walk(Path::new(root), &prefix, &mut found);
+    for root in [PathBuf::from("/dev/shm"), iceoryx2_root()] {
+        walk(&root, &prefix, &mut found);
     }
     found
 }

@@ -1,4 +1,5 @@
-//! `ptbc clean`: what dead runs left in /dev/shm and the iceoryx2 root.
+//! `ptbc clean`: what dead runs left in /dev/shm and this user's iceoryx2 root (the one
+//! `ptbc run` uses in the same environment: see `ipc::iceoryx2_root`).
 
 use crate::error::BadInput;
 use anyhow::{Context, Result, anyhow};
@@ -29,7 +30,9 @@ pub fn clean(args: CleanArgs, quiet: bool) -> Result<ExitCode> {
         .into());
     }
     let grace = Duration::from_secs_f64(args.grace);
-    let runs = ipc::list_runs().context("listing ptbc runs under /dev/shm and /tmp/iceoryx2")?;
+    let root = ipc::iceoryx2_root()?.display().to_string();
+    let runs =
+        ipc::list_runs().with_context(|| format!("listing ptbc runs under /dev/shm and {root}"))?;
     let stale = ipc::list_stale_runs(grace).context("inspecting ptbc runs")?;
     let mut removed = Vec::new();
     if args.dry_run {
@@ -66,7 +69,7 @@ pub fn clean(args: CleanArgs, quiet: bool) -> Result<ExitCode> {
             }
         }
         if runs.is_empty() {
-            println!("nothing to clean");
+            println!("nothing to clean (in /dev/shm and {root})");
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -161,7 +161,7 @@ pub fn cleanup(run: RunId) -> Result<()> {
                 };
                 return Err(anyhow!(
                     "{nodes} still attached {} s after the run ended, so the run's {left} files \
-                     stay in /dev/shm and /tmp/iceoryx2: `ptbc clean` removes them once {which} \
+                     stay in /dev/shm and the iceoryx2 root: `ptbc clean` removes them once {which} \
                      exited",
                     READER_GRACE.as_secs()
                 ));

@@ -1,4 +1,5 @@
-//! Removal of a run's iceoryx2 files from `/dev/shm` and the iceoryx2 root (`/tmp/iceoryx2`).
+//! Removal of a run's iceoryx2 files from `/dev/shm` and the user's iceoryx2 root
+//! ([`super::iceoryx2_root`]).
 //!
 //! iceoryx2 leaves files behind even after a clean exit (the 16-byte
 //! `<prefix>…global_mgmt` segment per prefix), and a killed process leaves its segments,

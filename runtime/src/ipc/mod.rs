@@ -3,14 +3,18 @@
 //! This module owns everything that crosses a process boundary at run time: the per-run
 //! iceoryx2 namespace, the wire types, the services and their limits, the wake-up events, the
 //! wait strategy, the start-up handshake, peer liveness, removal of leftovers in `/dev/shm` and
-//! `/tmp/iceoryx2`, and the file-descriptor budget. Nothing outside this module should touch
-//! iceoryx2 directly, so that the layout described here stays the single source of truth.
+//! the user's iceoryx2 root ([`iceoryx2_root`]), and the file-descriptor budget. Nothing outside
+//! this module should touch iceoryx2 directly, so that the layout described here stays the
+//! single source of truth.
 //!
 //! # Run namespace
 //!
 //! Every run has a random [`RunId`]; all iceoryx2 files of the run start with the prefix
 //! `ptbc_<16 hex digits>_` (see [`RunId::prefix`]), so concurrent runs never see each other.
-//! Service and node names below are *inside* that namespace.
+//! Service and node names below are *inside* that namespace. The files outside `/dev/shm` go
+//! into the iceoryx2 root of the user ([`iceoryx2_root`]: `$XDG_RUNTIME_DIR/iceoryx2/` or
+//! `/tmp/iceoryx2-<uid>/`), so runs of different users share no folder, and every file of a
+//! run is its user's alone (mode 0600, the global management segment included).
 //!
 //! # Nodes
 //!
@@ -91,6 +95,7 @@ mod fds;
 mod handshake;
 mod liveness;
 mod messages;
+mod root;
 mod run;
 mod sleepers;
 mod streams;
@@ -116,6 +121,7 @@ pub use messages::{
     ClockEntry, ClockKind, ConfigReplyHeader, ControlKind, ControlMsg, Hello, MetricsSample,
     SeqHeader, TelemetryHeader, XhatHeader,
 };
+pub use root::{RootError, iceoryx2_root};
 pub use run::{
     COORDINATOR_NODE, Node, RunError, RunId, RunIdParseError, agent_node_name, create_node,
     init_iceoryx2_logging, run_config,

@@ -9,9 +9,11 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use iceoryx2::prelude::{
-    CallbackProgression, Config, FileName, LogLevel, NodeBuilder, NodeName, SemanticString,
-    SignalHandlingMode, WaitSetBuilder, ipc, set_log_level,
+    CallbackProgression, Config, FileName, LogLevel, NodeBuilder, NodeName, Path as IoxPath,
+    SemanticString, SignalHandlingMode, WaitSetBuilder, ipc, set_log_level,
 };
+
+use super::root::{RootError, iceoryx2_root};
 
 /// An iceoryx2 node living in the process-local (non thread-safe) IPC flavour.
 pub type Node = iceoryx2::node::Node<ipc::Service>;
@@ -122,12 +124,17 @@ pub enum RunError {
     Prefix { run: RunId, prefix: String },
     #[error("run {run}: node name {name:?} is invalid (at most 128 chars)")]
     NodeName { run: RunId, name: String },
+    #[error(transparent)]
+    Root(#[from] RootError),
+    #[error("the iceoryx2 root {root:?} is not a valid iceoryx2 path (at most 255 bytes)")]
+    RootPath { root: String },
     #[error(
-        "run {run}: creating node {name:?} failed: {source} (check permissions on /dev/shm and /tmp/iceoryx2, and `ulimit -n`)"
+        "run {run}: creating node {name:?} failed: {source} (check permissions on /dev/shm and {root}, and `ulimit -n`)"
     )]
     CreateNode {
         run: RunId,
         name: String,
+        root: String,
         #[source]
         source: iceoryx2::node::NodeCreationFailure,
     },
@@ -137,12 +144,18 @@ pub enum RunError {
 ///
 /// Built from `Config::default()` instead of the global config on purpose: no config file of the
 /// machine or user can change limits or paths under us, and iceoryx2 does not print its "No config
-/// file was loaded" warning (it only does so when the global config is looked up).
+/// file was loaded" warning (it only does so when the global config is looked up). The root path
+/// is this user's own ([`super::iceoryx2_root`]), so runs of different users never meet.
 pub fn run_config(run: RunId) -> Result<Config, RunError> {
     // Every iceoryx2 call of ptbc gets its config here, so this is where its logging is set.
     init_iceoryx2_logging();
     let prefix = run.prefix();
     let mut cfg = Config::default();
+    let root = iceoryx2_root()?.to_string_lossy();
+    let root_path = IoxPath::new(root.as_bytes()).map_err(|_| RunError::RootPath {
+        root: root.clone().into_owned(),
+    })?;
+    cfg.global.set_root_path(&root_path);
     cfg.global.prefix = FileName::new(prefix.as_bytes()).map_err(|_| RunError::Prefix {
         run,
         prefix: prefix.clone(),
@@ -177,7 +190,7 @@ pub fn create_node(run: RunId, name: &str) -> Result<Node, RunError> {
         run,
         name: name.to_owned(),
     })?;
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
         .name(&node_name)
         .config(&cfg)
         .signal_handling_mode(SignalHandlingMode::Disabled)
@@ -185,8 +198,70 @@ pub fn create_node(run: RunId, name: &str) -> Result<Node, RunError> {
         .map_err(|source| RunError::CreateNode {
             run,
             name: name.to_owned(),
+            root: String::from_utf8_lossy(cfg.global.root_path().as_bytes()).into_owned(),
             source,
+        })?;
+    restrict_global_mgmt(run);
+    Ok(node)
+}
+
+/// The end of the name in `/dev/shm` of a run's global management segment, after the prefix
+/// (iceoryx2 0.10.0: the hash of its type name, `_node`, the package version and
+/// `.global_mgmt`; pinned by a test).
+const GLOBAL_MGMT_TAIL: &str = "9204dd183d1c4d8e1ff592a30766ffa6765aa8b5_node.0_10_0.global_mgmt";
+
+/// The run's global management segment in `/dev/shm`: the name iceoryx2 0.10.0 gives it, or
+/// else any file of the run ending in `.global_mgmt`.
+pub(crate) fn global_mgmt_files(run: RunId) -> Vec<std::path::PathBuf> {
+    let shm = std::path::Path::new("/dev/shm");
+    let prefix = run.prefix();
+    let known = shm.join(format!("{prefix}{GLOBAL_MGMT_TAIL}"));
+    if known.exists() {
+        return vec![known];
+    }
+    std::fs::read_dir(shm)
+        .map(|rd| {
+            rd.flatten()
+                .filter(|e| {
+                    e.file_name()
+                        .to_str()
+                        .is_some_and(|n| n.starts_with(&prefix) && n.ends_with(".global_mgmt"))
+                })
+                .map(|e| e.path())
+                .collect()
         })
+        .unwrap_or_default()
+}
+
+/// Makes the run's global management segment 0600 like every other file of the run.
+///
+/// iceoryx2 creates it readable and writable by everybody on purpose (`enable_global_access`,
+/// for domains shared by several users); a ptbc run is one user's, and another user's process
+/// must not be able to map it (it holds the counter from which node ids are made). The first
+/// node of the run creates it, so that node's process narrows it at once; later nodes find it
+/// narrowed. Opened without following symlinks and changed only when it is this user's.
+fn restrict_global_mgmt(run: RunId) {
+    use rustix::fs::{Mode, OFlags};
+    let private = Mode::RUSR | Mode::WUSR;
+    let permissions = Mode::RWXU | Mode::RWXG | Mode::RWXO;
+    for path in global_mgmt_files(run) {
+        let Ok(fd) = rustix::fs::open(
+            &path,
+            OFlags::RDONLY | OFlags::NOFOLLOW | OFlags::CLOEXEC,
+            Mode::empty(),
+        ) else {
+            continue;
+        };
+        let Ok(st) = rustix::fs::fstat(&fd) else {
+            continue;
+        };
+        if st.st_uid == rustix::process::geteuid().as_raw()
+            && Mode::from_raw_mode(st.st_mode) & permissions != private
+            && let Err(e) = rustix::fs::fchmod(&fd, private)
+        {
+            tracing::warn!("could not make {} private (mode 0600): {e}", path.display());
+        }
+    }
 }
 
 /// Sets iceoryx2's own log level once per process.

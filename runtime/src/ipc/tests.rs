@@ -598,6 +598,55 @@ fn cleanup_and_stale_runs() -> TestResult {
     Ok(())
 }
 
+/// Issue 12.6: every file of a run is its user's alone, the global management segment (made
+/// 0666 by iceoryx2) included, and the run's folder files are in this user's own root.
+#[test]
+fn every_file_of_a_run_is_private_to_its_user() -> TestResult {
+    use std::os::unix::fs::MetadataExt;
+    let _g = serial();
+    let run = RunId::random();
+    let node = small_run(run)?;
+    let _agent = create_node(run, &agent_node_name(0))?;
+    let known = super::run::global_mgmt_files(run);
+    assert_eq!(known.len(), 1, "{known:?}");
+    assert!(
+        known[0]
+            .to_string_lossy()
+            .contains("_node.0_10_0.global_mgmt"),
+        "{known:?}"
+    );
+    let files = list_run_files(run)?;
+    let root = iceoryx2_root()?;
+    assert!(files.iter().any(|f| f.starts_with(root)), "{files:?}");
+    for f in &files {
+        let meta = std::fs::symlink_metadata(f)?;
+        assert_eq!(
+            meta.uid(),
+            rustix::process::geteuid().as_raw(),
+            "{}",
+            f.display()
+        );
+        assert_eq!(
+            meta.mode() & 0o077,
+            0,
+            "{} has mode {:o}",
+            f.display(),
+            meta.mode()
+        );
+    }
+    let root_mode = std::fs::metadata(root)?.mode();
+    assert_eq!(
+        root_mode & 0o077,
+        0,
+        "{} has mode {root_mode:o}",
+        root.display()
+    );
+    drop(node);
+    drop(_agent);
+    remove_run_resources(run)?;
+    Ok(())
+}
+
 #[test]
 fn runs_are_isolated() -> TestResult {
     let _g = serial();
