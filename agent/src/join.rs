@@ -7,7 +7,9 @@ use crate::step_loop::StepLoop;
 use crate::wait::CoordinatorWatch;
 use anyhow::{Context, anyhow};
 use ptbc_runtime::bootstrap::{self, AgentBootstrap};
-use ptbc_runtime::ipc::{self, HandshakeError, PeerState, RunId, WaitStrategy};
+use ptbc_runtime::ipc::{
+    self, ControlPublisher, HandshakeError, Hello, PeerState, RunId, WaitStrategy,
+};
 use std::time::Duration;
 
 use crate::Args;
@@ -18,7 +20,7 @@ pub fn join(args: &Args, run: RunId, strategy: WaitStrategy) -> Result<Outcome, 
     let node = ipc::create_node(run, &ipc::agent_node_name(id))
         .with_context(|| format!("creating the iceoryx2 node of agent {}", args.agent))?;
     let mut watch = CoordinatorWatch::new(run, args.coordinator_pid);
-    let (boot, lease) = ask_for_config(&node, run, args, &mut watch)?;
+    let (boot, lease, control) = ask_for_config(&node, run, args, &mut watch)?;
     let actual = boot.topology.n_agents();
     if actual != args.agents {
         return Err(AgentError::BadArgs(format!(
@@ -27,45 +29,52 @@ pub fn join(args: &Args, run: RunId, strategy: WaitStrategy) -> Result<Outcome, 
         )));
     }
     watch.learn_pid(boot.coordinator_pid);
-    let outcome = StepLoop::start(&node, run, boot, strategy, watch)?.run();
+    let outcome = StepLoop::start(&node, run, boot, control, strategy, watch)?.run();
     drop(lease);
     outcome
 }
 
 /// The config handshake. The coordinator may start after us (a hand-started agent); once
-/// seen, its death ends the wait at once.
+/// seen, its death ends the wait at once. The hello carries the id of this agent's `control`
+/// publisher, made for it here: the coordinator takes this agent's `Ready` and `Abort` from
+/// that publisher only.
 fn ask_for_config(
     node: &ipc::Node,
     run: RunId,
     args: &Args,
     watch: &mut CoordinatorWatch,
-) -> Result<(AgentBootstrap, ipc::ConfigLease), AgentError> {
+) -> Result<(AgentBootstrap, ipc::ConfigLease, ControlPublisher), AgentError> {
     let timeout = Duration::from_secs_f64(args.connect_timeout);
     let give_up = || watch.check().err();
-    match ipc::request_config_checked(
-        node,
-        run,
-        args.agents,
-        bootstrap::EXTRA_READERS,
-        args.agent - 1,
-        timeout,
-        give_up,
-    ) {
-        Ok(b) => Ok(b),
-        Err(HandshakeError::Rejected { message, .. }) => Err(AgentError::Rejected(message)),
-        Err(e @ HandshakeError::AgentCountMismatch { .. }) => {
-            Err(AgentError::BadArgs(format!("cannot join run {run}: {e}")))
+    let (id, extra) = (args.agent - 1, bootstrap::EXTRA_READERS);
+    let request = ipc::ConfigRequest::open(node, args.agents, extra, id)
+        .map_err(|e| handshake_failed(run, args, e))?;
+    let control = ControlPublisher::for_run(node, args.agents, extra, id)
+        .context("creating the control publisher")?;
+    let hello = Hello::new(run.as_u64(), id, control.id());
+    let (boot, lease) = request
+        .ask(hello, timeout, give_up)
+        .map_err(|e| handshake_failed(run, args, e))?;
+    Ok((boot, lease, control))
+}
+
+/// What a failed handshake means for the agent (and its exit code).
+fn handshake_failed(run: RunId, args: &Args, e: HandshakeError) -> AgentError {
+    match e {
+        HandshakeError::Rejected { message, .. } => AgentError::Rejected(message),
+        e @ HandshakeError::AgentCountMismatch { .. } => {
+            AgentError::BadArgs(format!("cannot join run {run}: {e}"))
         }
-        Err(HandshakeError::GaveUp { reason, .. }) => Err(AgentError::CoordinatorGone(format!(
-            "{reason} (during the config handshake)"
-        ))),
-        Err(HandshakeError::Timeout {
+        HandshakeError::GaveUp { reason, .. } => {
+            AgentError::CoordinatorGone(format!("{reason} (during the config handshake)"))
+        }
+        HandshakeError::Timeout {
             server_seen: false,
             waited,
             ..
-        }) => {
+        } => {
             let others = live_runs(run);
-            Err(AgentError::NoSuchRun(format!(
+            AgentError::NoSuchRun(format!(
                 "no coordinator of run {run} answered within {:.1} s: no such run is going on \
                  here; check --run-id (`ptbc run` logs it at start-up, summary.json has it){}",
                 waited.as_secs_f64(),
@@ -74,14 +83,14 @@ fn ask_for_config(
                 } else {
                     format!(" — runs going on now: {}", others.join(", "))
                 }
-            )))
+            ))
         }
-        Err(e) => Err(anyhow!(e)
+        e => anyhow!(e)
             .context(format!(
                 "asking the coordinator of run {run} for the configuration of agent {}",
                 args.agent
             ))
-            .into()),
+            .into(),
     }
 }
 

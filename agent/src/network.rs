@@ -49,12 +49,14 @@ pub struct Connected<'n> {
 }
 
 impl<'n> Network<'n> {
-    /// Creates every port (subscribers first: every reader must exist before the first sample
-    /// is sent, since nothing relies on history), then reports ready to the coordinator.
+    /// Creates every other port (subscribers first: every reader must exist before the first
+    /// sample is sent, since nothing relies on history), then reports ready to the coordinator
+    /// on `control`, the publisher whose id the hello carried.
     pub fn connect(
         node: &'n ipc::Node,
         run: RunId,
         boot: &AgentBootstrap,
+        mut control: ControlPublisher,
         telemetry_len: usize,
     ) -> Result<Connected<'n>, AgentError> {
         let cfg = &boot.config;
@@ -100,7 +102,6 @@ impl<'n> Network<'n> {
             }
         }
         let coordinator = Waker::to_coordinator(node, topo).context("coordinator waker")?;
-        let mut control = ControlPublisher::create(node, topo, id).context("control publisher")?;
         control
             .send(ControlKind::Ready, 0, 0)
             .context("reporting ready")?;

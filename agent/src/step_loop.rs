@@ -9,7 +9,7 @@ use anyhow::Context;
 use ptbc_numerics::agent::AgentStepper;
 use ptbc_numerics::clock::StepKind;
 use ptbc_runtime::bootstrap::{self, AgentBootstrap, abort_code};
-use ptbc_runtime::ipc::{self, RunId, SpinAdapt, WaitStrategy};
+use ptbc_runtime::ipc::{self, ControlPublisher, RunId, SpinAdapt, WaitStrategy};
 use std::time::Duration;
 
 /// Everything agent i holds while running.
@@ -28,6 +28,7 @@ impl<'n> StepLoop<'n> {
         node: &'n ipc::Node,
         run: RunId,
         boot: AgentBootstrap,
+        control: ControlPublisher,
         strategy: WaitStrategy,
         watch: CoordinatorWatch,
     ) -> Result<Self, AgentError> {
@@ -39,7 +40,7 @@ impl<'n> StepLoop<'n> {
             listener,
             board,
             slots,
-        } = Network::connect(node, run, &boot, stepper.layout().len())?;
+        } = Network::connect(node, run, &boot, control, stepper.layout().len())?;
         let waiting = Waiting {
             listener,
             strategy,

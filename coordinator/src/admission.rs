@@ -1,13 +1,12 @@
 //! Admission: the config handshake (every agent's bootstrap encoded once, answered with the
 //! same bytes however often it asks) and the wait until all N agents have reported ready.
 
+use crate::control::{Control, ControlReader, stop_reason};
 use crate::peer_watch::PeerWatch;
 use crate::stop::{Stop, agent_label, check_signal};
 use ptbc_numerics::Scenario;
 use ptbc_runtime::bootstrap::{self, AgentBootstrap};
-use ptbc_runtime::ipc::{
-    self, Admitted, ConfigServer, ControlKind, ControlSubscriber, HandshakeError, Topology,
-};
+use ptbc_runtime::ipc::{self, Admitted, ConfigServer, HandshakeError, Topology};
 use std::time::{Duration, Instant};
 
 /// How often start-up checks that admitted agents are still alive (listing N nodes is not
@@ -52,10 +51,11 @@ impl Admission {
         })
     }
 
-    /// Answers config requests and waits until every agent reported ready.
+    /// Answers config requests and waits until every agent reported ready (each from its own
+    /// control publisher, made known to `control` as it is admitted).
     pub fn admit(
         &mut self,
-        control: &mut ControlSubscriber,
+        control: &mut ControlReader,
         watch: &mut PeerWatch,
         startup_timeout: f64,
     ) -> Result<(), Stop> {
@@ -71,6 +71,7 @@ impl Admission {
             for a in admitted {
                 tracing::debug!(agent = a.agent + 1, pid = a.pid, "admitted");
                 watch.pids[a.agent as usize] = a.pid;
+                control.admit(&a);
             }
             read_ready(control, &mut ready)?;
             if ready.iter().all(|&r| r) {
@@ -98,30 +99,28 @@ impl Admission {
     }
 }
 
-/// Marks the agents whose `Ready` has come; an abort or a stop request fails the start-up.
-fn read_ready(control: &mut ControlSubscriber, ready: &mut [bool]) -> Result<(), Stop> {
+/// Marks the agents whose `Ready` has come; an abort or a stop request ends the start-up.
+fn read_ready(control: &mut ControlReader, ready: &mut [bool]) -> Result<(), Stop> {
     let n = ready.len();
     while let Some(msg) = control
         .try_next()
         .map_err(|e| Stop::Failed(format!("control stream: {e}")))?
     {
-        let Ok(msg) = msg else { continue };
-        let agent = msg.msg.agent as usize;
-        match msg.kind {
-            ControlKind::Ready if agent < n => ready[agent] = true,
-            ControlKind::Ready => {}
-            ControlKind::Abort => {
+        match msg {
+            Control::Ready(agent) => {
+                if let Some(r) = ready.get_mut(agent as usize) {
+                    *r = true;
+                }
+            }
+            Control::Abort(f) => {
                 return Err(Stop::Failed(format!(
                     "{} {} during start-up",
-                    agent_label(msg.msg.agent, n, msg.msg.pid),
-                    bootstrap::describe_abort_code(msg.msg.code)
+                    agent_label(f.agent, n, f.pid),
+                    bootstrap::describe_abort_code(f.code)
                 )));
             }
-            ControlKind::Stop => {
-                return Err(Stop::Failed(format!(
-                    "stop requested by process {} during start-up",
-                    msg.msg.pid
-                )));
+            Control::Stop { pid } => {
+                return Err(Stop::Requested(stop_reason(pid, "during start-up")));
             }
         }
     }

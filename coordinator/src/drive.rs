@@ -2,11 +2,12 @@
 //! telemetry ([`crate::collection`]), reads the agents' control messages, answers late config
 //! requests, and turns quiet slices over to the peer watch ([`crate::peer_watch`]).
 
+use crate::control::{Control, ControlReader, stop_reason};
 use crate::peer_watch::Failing;
 use crate::session::Session;
 use crate::stop::{Stop, check_signal};
 use ptbc_runtime::bootstrap;
-use ptbc_runtime::ipc::{ControlKind, ControlSubscriber, StreamError, WaitError};
+use ptbc_runtime::ipc::{StreamError, WaitError};
 use std::time::{Duration, Instant};
 
 /// How often late config requests (hand-started agents) are answered during the run.
@@ -23,20 +24,12 @@ enum Event {
 }
 
 /// The first control message that matters to the run phase (`Ready` does not).
-fn control_event(control: &mut ControlSubscriber) -> Result<Option<Event>, StreamError> {
+fn control_event(control: &mut ControlReader) -> Result<Option<Event>, StreamError> {
     while let Some(msg) = control.try_next()? {
-        let Ok(msg) = msg else { continue };
-        match msg.kind {
-            ControlKind::Abort => {
-                return Ok(Some(Event::Abort(Failing {
-                    agent: msg.msg.agent,
-                    pid: msg.msg.pid,
-                    code: msg.msg.code,
-                    step: msg.msg.step,
-                })));
-            }
-            ControlKind::Stop => return Ok(Some(Event::StopRequested { pid: msg.msg.pid })),
-            ControlKind::Ready => {}
+        match msg {
+            Control::Abort(f) => return Ok(Some(Event::Abort(f))),
+            Control::Stop { pid } => return Ok(Some(Event::StopRequested { pid })),
+            Control::Ready(_) => {}
         }
     }
     Ok(None)
@@ -94,10 +87,8 @@ impl Session<'_> {
                 Ok(Event::Abort(f)) => self.watch.gave_up(f),
                 Ok(Event::StopRequested { pid }) => {
                     let entry = &clock.entries()[self.collector.done()];
-                    return Err(Stop::Failed(format!(
-                        "stop requested by process {pid} at step {} (t = {}); the run stopped there",
-                        entry.index, entry.t
-                    )));
+                    let when = format!("at step {} (t = {})", entry.index, entry.t);
+                    return Err(Stop::Requested(stop_reason(pid, &when)));
                 }
                 Err(WaitError::Condition(e)) => {
                     return Err(Stop::Failed(format!("telemetry: {e}")));

@@ -16,6 +16,7 @@ pub mod admission;
 mod args;
 pub mod clock_feed;
 pub mod collection;
+pub mod control;
 mod drive;
 pub mod orphan;
 pub mod peer_watch;

@@ -6,6 +6,7 @@ use crate::admission::{self, Admission};
 use crate::args::Args;
 use crate::clock_feed::ClockFeed;
 use crate::collection::Collector;
+use crate::control::ControlReader;
 use crate::peer_watch::PeerWatch;
 use crate::stop::Stop;
 use crate::{run_info, say};
@@ -87,7 +88,7 @@ fn doorbell(board: &Arc<SleepBoard>, slot: usize, which: Counter) -> anyhow::Res
 pub struct Session<'a> {
     pub(crate) plan: &'a Plan,
     pub(crate) admission: Admission,
-    pub(crate) control: ControlSubscriber,
+    pub(crate) control: ControlReader,
     pub(crate) listener: WakeListener,
     /// The publication counters that spare empty receives, and one flag per waiter (agents
     /// 0..N−1, this coordinator at N): wake only who is blocking.
@@ -164,7 +165,7 @@ impl<'a> Session<'a> {
         Ok(Self {
             plan,
             admission: Admission::new(ports.server, replies),
-            control: ports.control,
+            control: ControlReader::new(ports.control, n),
             listener: ports.listener,
             board: ports.board.clone(),
             adapt: SpinAdapt::for_processes(n + 1),
@@ -228,6 +229,8 @@ fn finish(
             ExitCode::from((128 + sig).clamp(0, 255) as u8),
         ),
         Err(Stop::Failed(why)) => (Status::Failed, Some(why.clone()), ExitCode::from(1)),
+        // Not a signal: the run did not complete, so `ptbc run` exits 1 as for a failure.
+        Err(Stop::Requested(why)) => (Status::Interrupted, Some(why.clone()), ExitCode::from(1)),
     };
     let stopped_at_unix_s = outcome.is_err().then(|| {
         SystemTime::now()

@@ -5,6 +5,9 @@
 pub enum Stop {
     #[error("interrupted by signal {0}")]
     Interrupted(i32),
+    /// Stopped on a `Stop` request on `control` (the reason, see `control::stop_reason`).
+    #[error("{0}")]
+    Requested(String),
     #[error("{0}")]
     Failed(String),
 }

@@ -204,6 +204,8 @@ fn open_config(node: &Node, n_agents: u32, extra: u32) -> Result<ConfigFactory, 
 pub struct Admitted {
     pub agent: u32,
     pub pid: u32,
+    /// The agent's `control` publisher ([`Hello::control_publisher`]).
+    pub control_publisher: u128,
 }
 
 /// The coordinator's side of `config`.
@@ -213,12 +215,13 @@ pub struct ConfigServer {
     port: Server<ipc::Service, Hello, (), [u8], ConfigReplyHeader>,
     /// Largest reply the static response segment holds.
     capacity: usize,
-    taken: HashMap<u32, u32>,
+    /// Agent id → (pid, control publisher) of the admitted agent.
+    taken: HashMap<u32, (u32, u128)>,
 }
 
 impl ConfigServer {
     /// `extra` reserves client slots for outside tools; agents must pass the same value to
-    /// [`request_config_checked`] (use [`crate::ipc::Topology::extra_readers`]).
+    /// [`ConfigRequest::open`] (use [`crate::ipc::Topology::extra_readers`]).
     ///
     /// `max_reply_len` is the length of the largest [`encode_config`]. The reply segment is static (one
     /// segment of exactly that size): with a growing segment iceoryx2 0.10 keeps bookkeeping
@@ -255,7 +258,11 @@ impl ConfigServer {
         let mut v: Vec<_> = self
             .taken
             .iter()
-            .map(|(&agent, &pid)| Admitted { agent, pid })
+            .map(|(&agent, &(pid, control_publisher))| Admitted {
+                agent,
+                pid,
+                control_publisher,
+            })
             .collect();
         v.sort_by_key(|a| a.agent);
         v
@@ -265,8 +272,9 @@ impl ConfigServer {
     ///
     /// `reply_for` is asked for the encoded config ([`encode_config`]) of an agent that passed
     /// the checks; returning `Err(reason)` rejects it with [`RejectReason::Other`]. A second
-    /// hello from the same agent and pid (e.g. after a lost response) is answered again; one
-    /// from another pid is rejected as [`RejectReason::AgentIdTaken`].
+    /// hello from the same agent, pid and control publisher (e.g. after a lost response) is
+    /// answered again; any other hello for a taken id is rejected as
+    /// [`RejectReason::AgentIdTaken`], so the first admission of an id is the one that counts.
     pub fn poll<'a, F>(&mut self, mut reply_for: F) -> Result<Vec<Admitted>, HandshakeError>
     where
         F: FnMut(&Hello) -> Result<&'a [u8], String>,
@@ -331,10 +339,12 @@ impl ConfigServer {
                     Err(())
                 }
             };
-            if sent.is_ok() && status == 0 && self.taken.insert(hello.agent, hello.pid).is_none() {
+            let claim = (hello.pid, hello.control_publisher());
+            if sent.is_ok() && status == 0 && self.taken.insert(hello.agent, claim).is_none() {
                 admitted.push(Admitted {
                     agent: hello.agent,
                     pid: hello.pid,
+                    control_publisher: claim.1,
                 });
             }
         }
@@ -365,13 +375,17 @@ impl ConfigServer {
             ));
         }
         match self.taken.get(&hello.agent) {
-            Some(&pid) if pid != hello.pid => Err((
-                RejectReason::AgentIdTaken,
-                format!(
-                    "agent {number} of run {} is already taken by pid {pid} (hello from pid {})",
-                    self.run, hello.pid
-                ),
-            )),
+            Some(&(pid, publisher))
+                if (pid, publisher) != (hello.pid, hello.control_publisher()) =>
+            {
+                Err((
+                    RejectReason::AgentIdTaken,
+                    format!(
+                        "agent {number} of run {} is already taken by pid {pid} (hello from pid {})",
+                        self.run, hello.pid
+                    ),
+                ))
+            }
             _ => Ok(()),
         }
     }
@@ -387,35 +401,45 @@ pub struct ConfigLease {
 
 type ConfigClient = Client<ipc::Service, Hello, (), [u8], ConfigReplyHeader>;
 
-/// An agent's request for its config; blocks (polling every 200 µs, backing off to 5 ms) until
-/// the answer arrives or `timeout` passes, and asks `give_up` every [`GIVE_UP_CHECK`] whether
-/// to stop waiting (e.g. because the coordinator's node died); `Some(reason)` ends the wait
-/// with [`HandshakeError::GaveUp`].
-///
-/// While no coordinator server is connected the hello is resent every 10 ms, so agents may be
-/// started before the coordinator has opened `config`.
-pub fn request_config_checked<T: DeserializeOwned>(
-    node: &Node,
-    run: RunId,
-    n_agents: u32,
-    extra: u32,
-    agent: u32,
-    timeout: Duration,
-    give_up: impl FnMut() -> Option<String>,
-) -> Result<(T, ConfigLease), HandshakeError> {
-    let hello = Hello {
-        run_id: run.as_u64(),
-        agent,
-        pid: std::process::id(),
-    };
-    request_config_inner(node, n_agents, extra, hello, timeout, give_up)
-}
-
-/// How often [`request_config_checked`] consults its `give_up` check (listing a run's nodes is
-/// not free; N agents do it at once).
+/// How often [`ConfigRequest::ask`] consults its `give_up` check (listing a run's nodes is not
+/// free; N agents do it at once).
 pub const GIVE_UP_CHECK: Duration = Duration::from_millis(500);
 
-/// [`request_config_checked`] with a hand-made [`Hello`] and no give-up check (tools, tests).
+/// An agent's `config` client, open but not asked yet: opening it finds out whether the run has
+/// this many agents ([`HandshakeError::AgentCountMismatch`]) before the agent opens anything
+/// else of the run (its `control` publisher, whose id goes into the [`Hello`]).
+pub struct ConfigRequest {
+    client: ConfigClient,
+}
+
+impl ConfigRequest {
+    pub fn open(
+        node: &Node,
+        n_agents: u32,
+        extra: u32,
+        agent: u32,
+    ) -> Result<Self, HandshakeError> {
+        config_client(node, n_agents, extra, agent).map(|client| Self { client })
+    }
+
+    /// Sends `hello` and blocks (polling every 200 µs, backing off to 5 ms) until the answer
+    /// arrives or `timeout` passes, asking `give_up` every [`GIVE_UP_CHECK`] whether to stop
+    /// waiting (e.g. because the coordinator's node died); `Some(reason)` ends the wait with
+    /// [`HandshakeError::GaveUp`].
+    ///
+    /// While no coordinator server is connected the hello is resent every 10 ms, so agents may
+    /// be started before the coordinator has opened `config`.
+    pub fn ask<T: DeserializeOwned>(
+        self,
+        hello: Hello,
+        timeout: Duration,
+        give_up: impl FnMut() -> Option<String>,
+    ) -> Result<(T, ConfigLease), HandshakeError> {
+        request_config_inner(self.client, hello, timeout, give_up)
+    }
+}
+
+/// The whole request with a hand-made [`Hello`] and no give-up check (tools, tests).
 pub fn request_config_with<T: DeserializeOwned>(
     node: &Node,
     n_agents: u32,
@@ -423,7 +447,9 @@ pub fn request_config_with<T: DeserializeOwned>(
     hello: Hello,
     timeout: Duration,
 ) -> Result<T, HandshakeError> {
-    request_config_inner(node, n_agents, extra, hello, timeout, || None).map(|(c, _)| c)
+    ConfigRequest::open(node, n_agents, extra, hello.agent)?
+        .ask(hello, timeout, || None)
+        .map(|(c, _)| c)
 }
 
 /// The agent's config client, on a `config` service sized for `n_agents`.
@@ -499,9 +525,7 @@ fn config_client(
 }
 
 fn request_config_inner<T: DeserializeOwned>(
-    node: &Node,
-    n_agents: u32,
-    extra: u32,
+    client: ConfigClient,
     hello: Hello,
     timeout: Duration,
     mut give_up: impl FnMut() -> Option<String>,
@@ -510,7 +534,6 @@ fn request_config_inner<T: DeserializeOwned>(
     let start = Instant::now();
     let deadline = start + timeout;
     let mut next_check = start + GIVE_UP_CHECK;
-    let client = config_client(node, n_agents, extra, agent)?;
     let mut server_seen = false;
     loop {
         let pending = client

@@ -107,7 +107,7 @@ pub struct MetricsSample {
     pub control_max: f64,
 }
 
-/// Request of the `config` handshake. Type name `ptbc::Hello`, 16 bytes, alignment 8.
+/// Request of the `config` handshake. Type name `ptbc::Hello`, 32 bytes, alignment 8.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("ptbc::Hello")]
@@ -115,6 +115,32 @@ pub struct Hello {
     pub run_id: u64,
     pub agent: u32,
     pub pid: u32,
+    /// The iceoryx2 id of the agent's `control` publisher (`UniquePublisherId::value()`, a
+    /// `u128`, as `[low 64 bits, high 64 bits]`): the coordinator accepts `Ready` and `Abort`
+    /// of this agent only from that publisher. 0 when the caller has none.
+    pub control_publisher: [u64; 2],
+}
+
+impl Hello {
+    /// The hello of agent `agent` of run `run_id` from this process, whose `control` publisher
+    /// is `control_publisher`.
+    pub fn new(run_id: u64, agent: u32, control_publisher: u128) -> Self {
+        Self {
+            run_id,
+            agent,
+            pid: std::process::id(),
+            control_publisher: split_u128(control_publisher),
+        }
+    }
+
+    /// [`Hello::control_publisher`] as the `u128` iceoryx2 uses.
+    pub fn control_publisher(&self) -> u128 {
+        u128::from(self.control_publisher[0]) | (u128::from(self.control_publisher[1]) << 64)
+    }
+}
+
+fn split_u128(v: u128) -> [u64; 2] {
+    [v as u64, (v >> 64) as u64]
 }
 
 /// Response user header of the `config` handshake. Type name `ptbc::ConfigReplyHeader`,
@@ -136,7 +162,8 @@ pub enum ControlKind {
     Ready = 1,
     /// The sending agent gives up; `code` says why (application defined).
     Abort = 2,
-    /// An outside tool asks the coordinator to stop the run.
+    /// An outside tool asks the coordinator to stop the run (accepted from anyone, recorded as
+    /// unverified).
     Stop = 3,
 }
 
@@ -154,7 +181,9 @@ impl TryFrom<u32> for ControlKind {
 }
 
 /// Message on the `control` service (agents / tools -> coordinator).
-/// Type name `ptbc::ControlMsg`, 24 bytes, alignment 8.
+/// Type name `ptbc::ControlMsg`, 24 bytes, alignment 8. `agent` and `pid` are claims: the
+/// coordinator checks a `Ready` or `Abort` against the publisher the sample came from (see
+/// [`Hello::control_publisher`]); a `Stop` is taken from anyone and recorded as unverified.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("ptbc::ControlMsg")]
@@ -182,7 +211,25 @@ const _: () = {
     assert!(size_of::<XhatHeader>() == 24 && align_of::<XhatHeader>() == 8);
     assert!(size_of::<TelemetryHeader>() == 24 && align_of::<TelemetryHeader>() == 8);
     assert!(size_of::<MetricsSample>() == 56 && align_of::<MetricsSample>() == 8);
-    assert!(size_of::<Hello>() == 16 && align_of::<Hello>() == 8);
+    assert!(size_of::<Hello>() == 32 && align_of::<Hello>() == 8);
     assert!(size_of::<ConfigReplyHeader>() == 8 && align_of::<ConfigReplyHeader>() == 4);
     assert!(size_of::<ControlMsg>() == 24 && align_of::<ControlMsg>() == 8);
 };
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_control_publisher_id_survives_the_wire() {
+        for v in [
+            0,
+            1,
+            u128::from(u64::MAX),
+            u128::MAX,
+            0x0123_4567_89ab_cdef_fedc_ba98_7654_3210,
+        ] {
+            assert_eq!(Hello::new(1, 2, v).control_publisher(), v);
+        }
+    }
+}

@@ -39,8 +39,8 @@
 //! | `agent/<i>/xhat`      | pub/sub | agent i                     | agents listing i as neighbour (+X) | slice of `f64` (type name `f64`, 8, 8), length n  | `ptbc::XhatHeader`, 24, 8                        | pub 1, sub deg_in(i)+X, nodes deg_in(i)+1+X, buffer 4     |
 //! | `agent/<i>/telemetry` | pub/sub | agent i                     | coordinator (+X)                | slice of `f64` (type name `f64`, 8, 8), length m     | `ptbc::TelemetryHeader`, 24, 8                   | pub 1, sub 1+X, nodes 2+X, buffer W+2                     |
 //! | `metrics`             | pub/sub | coordinator                 | outside readers (up to 1+X)     | `ptbc::MetricsSample`, 56, 8 (fixed size)            | `ptbc::SeqHeader`, 8, 8                          | pub 1, sub 1+X, nodes 2+X, buffer 64, lossy by contract   |
-//! | `control`             | pub/sub | agents, outside tools (X)   | coordinator (+X)                | `ptbc::ControlMsg`, 24, 8 (fixed size)               | `ptbc::SeqHeader`, 8, 8                          | pub N+X, sub 1+X, nodes N+1+2X, buffer 8                  |
-//! | `config`              | req/resp| agents (client) send `ptbc::Hello`, 16, 8 | coordinator (server) answers | response: slice of `u8` (`u8`, 1, 1): bincode config or UTF-8 reason | request header none; response header `ptbc::ConfigReplyHeader`, 8, 4 | servers 1, clients N+X+8, nodes N+1+X+8 (agents keep their client for the run; 8 for late callers), 2 active requests/client |
+//! | `control`             | pub/sub | agents, outside tools (X)   | coordinator (+X)                | `ptbc::ControlMsg`, 24, 8 (fixed size)               | `ptbc::SeqHeader`, 8, 8                          | pub N+X+8, sub 1+X, nodes N+1+2X+8, buffer 8 (8 for late `config` callers, who open it first) |
+//! | `config`              | req/resp| agents (client) send `ptbc::Hello`, 32, 8 | coordinator (server) answers | response: slice of `u8` (`u8`, 1, 1): bincode config or UTF-8 reason | request header none; response header `ptbc::ConfigReplyHeader`, 8, 4 | servers 1, clients N+X+8, nodes N+1+X+8 (agents keep their client for the run; 8 for late callers), 2 active requests/client |
 //! | `agent/<i>/wake`      | event   | coordinator, neighbours of i (+X) | agent i                    | event ids: 0 data, 1 notifier dead, 2 notifier dropped |                                               | notifiers deg(i)+1+X, listeners 1, nodes deg(i)+2+X       |
 //! | `coordinator/wake`    | event   | all agents (+X)             | coordinator                     | event ids as above                                   |                                                  | notifiers N+X, listeners 1, nodes N+1+X                   |
 //!
@@ -54,12 +54,14 @@
 //!    subscribers, the `clock` publisher and its wake listener, then prints `ready <run>`;
 //!    only then does `ptbc run` spawn the agents (so their connect timeout covers the
 //!    handshake alone, not the coordinator's set-up).
-//! 2. Agent i creates its node and asks for its configuration on `config`
-//!    ([`request_config_checked`]); the coordinator answers with the bincode of the agent's
-//!    config, encoded once per agent ([`encode_config`]), or a rejection
-//!    ([`ConfigServer::poll`]).
-//! 3. Agent i creates all its ports (subscribers first), then publishes `ControlKind::Ready` on
-//!    `control` and notifies `coordinator/wake`.
+//! 2. Agent i creates its node, opens its `config` client ([`ConfigRequest::open`]) and its
+//!    `control` publisher, and asks for its configuration with a [`Hello`] that carries the
+//!    publisher's id ([`ConfigRequest::ask`]); the coordinator answers with the bincode of the
+//!    agent's config, encoded once per agent ([`encode_config`]), or a rejection
+//!    ([`ConfigServer::poll`]), and from then on takes `Ready` and `Abort` of agent i only from
+//!    that publisher ([`ControlSubscriber::admit`]).
+//! 3. Agent i creates all its other ports (subscribers first), then publishes
+//!    `ControlKind::Ready` on `control` and notifies `coordinator/wake`.
 //! 4. The coordinator waits until all N agents are ready (checking meanwhile that the admitted
 //!    ones are alive) and only then publishes step 0. Because every subscriber exists before
 //!    the first sample of any stream is sent, no sample needs history (history does not
@@ -81,7 +83,8 @@
 //! |--------------------------------|-------------|---------------------------------------------------------------------|
 //! | agent killed / crashed         | coordinator | its node is `Dead` in [`list_nodes`] (matched by name and pid)       |
 //! | agent stopped / hung           | coordinator | no grid point for `--progress-timeout`; `/proc` state `T` names it   |
-//! | agent gives up (non-finite, …) | coordinator | `ControlKind::Abort` with step and code (quantity, component, NaN/±inf) |
+//! | agent gives up (non-finite, …) | coordinator | `ControlKind::Abort` with step and code (quantity, component, NaN/±inf), from the agent's own publisher |
+//! | outside process on `control`   | coordinator | a `Ready`/`Abort` not from the named agent's admitted publisher is forged: logged and ignored; a `Stop` ends the run as `interrupted`, recorded as unverified |
 //! | coordinator killed             | agents      | [`peer_state`] of `ptbc-coordinator` is `Dead` or gone               |
 //! | coordinator stopped / hung     | `ptbc run`, agents | launcher: `/proc` state `T` and no output for the progress timeout; agents: no progress for their stall timeout |
 //! | launcher killed                | coordinator | parent-death signal (SIGTERM): stops in order, then removes the run's files itself |
@@ -111,8 +114,8 @@ pub use fds::{
     FdLimit, FdLimitError, PortCounts, UNLIMITED, ensure_fd_limit, estimate_fds, open_fd_count,
 };
 pub use handshake::{
-    Admitted, ConfigLease, ConfigServer, GIVE_UP_CHECK, HandshakeError, RejectReason,
-    encode_config, request_config_checked, request_config_with,
+    Admitted, ConfigLease, ConfigRequest, ConfigServer, GIVE_UP_CHECK, HandshakeError,
+    RejectReason, encode_config, request_config_with,
 };
 pub use liveness::{
     DeadNodeCleanup, LivenessError, NodeInfo, PeerState, cleanup_dead_nodes, list_nodes, peer_state,

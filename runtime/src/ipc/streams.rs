@@ -28,7 +28,7 @@ use super::messages::{
 };
 use super::run::Node;
 use super::sleepers::Doorbell;
-use super::topology::{PubSubLimits, Topology};
+use super::topology::{PubSubLimits, Topology, control_limits};
 
 /// Names of the services inside a run's namespace.
 pub mod service_names {
@@ -429,10 +429,30 @@ pub struct ControlPublisher {
 impl ControlPublisher {
     /// `agent` is the sender's id, `u32::MAX` for an outside tool.
     pub fn create(node: &Node, topology: &Topology, agent: u32) -> Result<Self, StreamError> {
+        Self::for_run(node, topology.n_agents(), topology.extra_readers(), agent)
+    }
+
+    /// [`ControlPublisher::create`] for a run of `n_agents` agents and `extra` spare slots,
+    /// before the topology is known (an agent puts [`ControlPublisher::id`] into its hello).
+    pub fn for_run(
+        node: &Node,
+        n_agents: u32,
+        extra: u32,
+        agent: u32,
+    ) -> Result<Self, StreamError> {
         Ok(Self {
-            port: FixedPub::new(node, service_names::CONTROL, topology.control_limits())?,
+            port: FixedPub::new(
+                node,
+                service_names::CONTROL,
+                control_limits(n_agents, extra),
+            )?,
             agent,
         })
+    }
+
+    /// The publisher's iceoryx2 id, as every sample it sends carries it.
+    pub fn id(&self) -> u128 {
+        self.port.port.id().value()
     }
 
     pub fn send(&mut self, kind: ControlKind, step: u64, code: u32) -> Result<usize, StreamError> {
@@ -449,40 +469,54 @@ impl ControlPublisher {
 /// A control message as received by the coordinator.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ReceivedControl {
-    pub kind: ControlKind,
+    /// The decoded kind; `Err(raw)` for a kind this build does not know.
+    pub kind: Result<ControlKind, u32>,
     pub msg: ControlMsg,
+    /// The sample came from the publisher admitted for the agent it names
+    /// ([`ControlSubscriber::admit`]). Only then are its agent and pid more than claims.
+    pub verified: bool,
 }
 
-/// Coordinator side of `control`. Several publishers share the service, so sequence numbers are
-/// checked per publisher.
+/// Coordinator side of `control`. Several publishers share the service: each agent's own,
+/// made known by [`ControlSubscriber::admit`], and any an outside tool opens. Sequence numbers
+/// are checked for the agents' publishers only; what others send is never an error of the run.
 pub struct ControlSubscriber {
     port: FixedSub<ControlMsg>,
-    seqs: HashMap<iceoryx2::identifiers::UniquePublisherId, SeqTracker>,
+    /// Admitted publisher id → its agent, and the sequence of each.
+    agents: HashMap<u128, (u32, SeqTracker)>,
 }
 
 impl ControlSubscriber {
     pub fn create(node: &Node, topology: &Topology) -> Result<Self, StreamError> {
         Ok(Self {
             port: FixedSub::new(node, service_names::CONTROL, topology.control_limits())?,
-            seqs: HashMap::new(),
+            agents: HashMap::new(),
         })
     }
 
-    /// The next control message. `Ok(Some(Err(msg)))` is a message of a kind this build does
-    /// not know (sequence already checked), so the caller can log it and go on.
-    pub fn try_next(&mut self) -> Result<Option<Result<ReceivedControl, ControlMsg>>, StreamError> {
+    /// From now on, messages from `publisher` that name `agent` are that agent's.
+    pub fn admit(&mut self, agent: u32, publisher: u128) {
+        self.agents
+            .insert(publisher, (agent, SeqTracker::default()));
+    }
+
+    /// The next control message, if one is pending.
+    pub fn try_next(&mut self) -> Result<Option<ReceivedControl>, StreamError> {
         let Some((seq, publisher, msg)) = self.port.next_raw()? else {
             return Ok(None);
         };
-        self.seqs
-            .entry(publisher)
-            .or_default()
-            .check(&self.port.service, seq)?;
-        Ok(Some(
-            msg.kind()
-                .map(|kind| ReceivedControl { kind, msg })
-                .map_err(|_| msg),
-        ))
+        let verified = match self.agents.get_mut(&publisher.value()) {
+            Some((agent, seqs)) if *agent == msg.agent => {
+                seqs.check(&self.port.service, seq)?;
+                true
+            }
+            _ => false,
+        };
+        Ok(Some(ReceivedControl {
+            kind: msg.kind(),
+            msg,
+            verified,
+        }))
     }
 }
 

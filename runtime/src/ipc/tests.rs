@@ -140,19 +140,20 @@ fn agent_thread(
     }
 }
 
-/// The coordinator's wait for every agent's `Ready` (agent, pid), in agent order.
+/// The coordinator's wait for every agent's `Ready` (agent, pid, from the admitted publisher),
+/// in agent order.
 fn wait_ready(
     control: &mut ControlSubscriber,
     listener: &WakeListener,
     strategy: WaitStrategy,
     n: u32,
-) -> Result<Vec<(u32, u32)>, RingError> {
-    let mut ready: Vec<Option<u32>> = vec![None; n as usize];
+) -> Result<Vec<(u32, u32, bool)>, RingError> {
+    let mut ready: Vec<Option<(u32, bool)>> = vec![None; n as usize];
     strategy.wait(listener, WAIT, || {
         while let Some(msg) = control.try_next()? {
-            let Ok(msg) = msg else { continue };
-            match (msg.kind, ready.get_mut(msg.msg.agent as usize)) {
-                (ControlKind::Ready, Some(slot)) => *slot = Some(msg.msg.pid),
+            let Ok(kind) = msg.kind else { continue };
+            match (kind, ready.get_mut(msg.msg.agent as usize)) {
+                (ControlKind::Ready, Some(slot)) => *slot = Some((msg.msg.pid, msg.verified)),
                 (kind, _) => {
                     return Err(RingError::Protocol(format!(
                         "{kind:?} from agent {} during start-up",
@@ -163,7 +164,10 @@ fn wait_ready(
         }
         Ok(ready.iter().all(Option::is_some).then_some(()))
     })?;
-    Ok((0u32..).zip(ready.into_iter().flatten()).collect())
+    Ok((0u32..)
+        .zip(ready.into_iter().flatten())
+        .map(|(agent, (pid, verified))| (agent, pid, verified))
+        .collect())
 }
 
 struct RingStats {
@@ -416,6 +420,7 @@ fn config_handshake() -> TestResult {
         run_id: run.as_u64(),
         agent: 1,
         pid,
+        control_publisher: [0; 2],
     });
     let replies = (0..n)
         .map(|a| encode_config(a, &make(a)))
@@ -440,7 +445,14 @@ fn config_handshake() -> TestResult {
     serve_until(&mut server, &|| good.is_finished())?;
     let got = good.join().map_err(|_| "client panicked")??;
     assert_eq!(got, make(1));
-    assert_eq!(server.admitted(), vec![Admitted { agent: 1, pid }]);
+    assert_eq!(
+        server.admitted(),
+        vec![Admitted {
+            agent: 1,
+            pid,
+            control_publisher: 0
+        }]
+    );
 
     let cases = [
         (
@@ -448,6 +460,7 @@ fn config_handshake() -> TestResult {
                 run_id: run.as_u64() ^ 1,
                 agent: 0,
                 pid,
+                control_publisher: [0; 2],
             },
             RejectReason::WrongRunId,
             "belongs to run",
@@ -457,6 +470,18 @@ fn config_handshake() -> TestResult {
                 run_id: run.as_u64(),
                 agent: 1,
                 pid: pid + 1,
+                control_publisher: [0; 2],
+            },
+            RejectReason::AgentIdTaken,
+            "already taken",
+        ),
+        (
+            // The same pid with another control publisher is not the admitted agent.
+            Hello {
+                run_id: run.as_u64(),
+                agent: 1,
+                pid,
+                control_publisher: [1, 0],
             },
             RejectReason::AgentIdTaken,
             "already taken",
@@ -466,6 +491,7 @@ fn config_handshake() -> TestResult {
                 run_id: run.as_u64(),
                 agent: 3,
                 pid,
+                control_publisher: [0; 2],
             },
             RejectReason::AgentIdOutOfRange,
             "out of range",
@@ -475,6 +501,7 @@ fn config_handshake() -> TestResult {
                 run_id: run.as_u64(),
                 agent: 2,
                 pid: 7,
+                control_publisher: [0; 2],
             },
             RejectReason::Other,
             "switched off",
@@ -493,11 +520,12 @@ fn config_handshake() -> TestResult {
             other => panic!("expected rejection {want_reason:?}, got {other:?}"),
         }
     }
-    // The same agent and pid again (a lost answer) is served again.
+    // The same agent, pid and publisher again (a lost answer) is served again.
     let again = client(Hello {
         run_id: run.as_u64(),
         agent: 1,
         pid,
+        control_publisher: [0; 2],
     });
     serve_until(&mut server, &|| again.is_finished())?;
     assert_eq!(again.join().map_err(|_| "client panicked")??, make(1));
@@ -508,6 +536,7 @@ fn config_handshake() -> TestResult {
         run_id: run.as_u64(),
         agent: 0,
         pid,
+        control_publisher: [0; 2],
     })
     .join()
     .map_err(|_| "client panicked")?;
@@ -519,6 +548,48 @@ fn config_handshake() -> TestResult {
         "{lonely:?}"
     );
     drop(node);
+    remove_run_resources(run)?;
+    Ok(())
+}
+
+/// Issue 12.5: a control message counts as an agent's only when it comes from the publisher
+/// admitted for that agent; whatever else arrives (another publisher naming the agent, one
+/// naming an agent never admitted) is delivered unverified and is never an error.
+#[test]
+fn control_messages_are_verified_by_their_publisher() -> TestResult {
+    let _g = serial();
+    let run = RunId::random();
+    let topo = Topology::ring(2, 4)?;
+    let node = create_node(run, COORDINATOR_NODE)?;
+    let mut control = ControlSubscriber::create(&node, &topo)?;
+    let agent_node = create_node(run, &agent_node_name(0))?;
+    let mut agent = ControlPublisher::for_run(&agent_node, 2, topo.extra_readers(), 0)?;
+    let tool_node = create_node(run, "forger")?;
+    let mut forger = ControlPublisher::create(&tool_node, &topo, 0)?;
+    let mut other = ControlPublisher::create(&tool_node, &topo, 1)?;
+    control.admit(0, agent.id());
+    let mut next = || -> Result<(Result<ControlKind, u32>, u32, bool), StreamError> {
+        let m = control
+            .try_next()?
+            .ok_or_else(|| StreamError::ServiceName {
+                service: "nothing received".into(),
+            })?;
+        Ok((m.kind, m.msg.agent, m.verified))
+    };
+    agent.send(ControlKind::Ready, 0, 0)?;
+    assert_eq!(next()?, (Ok(ControlKind::Ready), 0, true));
+    forger.send(ControlKind::Abort, 5, 9)?;
+    assert_eq!(next()?, (Ok(ControlKind::Abort), 0, false));
+    // Agent 1 was never admitted: nobody is verified as agent 1.
+    other.send(ControlKind::Ready, 0, 0)?;
+    assert_eq!(next()?, (Ok(ControlKind::Ready), 1, false));
+    forger.send(ControlKind::Stop, 5, 0)?;
+    assert_eq!(next()?, (Ok(ControlKind::Stop), 0, false));
+    agent.send(ControlKind::Abort, 7, 3)?;
+    assert_eq!(next()?, (Ok(ControlKind::Abort), 0, true));
+    assert_ne!(agent.id(), forger.id());
+    drop((agent, forger, other, control));
+    drop((agent_node, tool_node, node));
     remove_run_resources(run)?;
     Ok(())
 }
@@ -728,11 +799,12 @@ fn child_agent_main() -> TestResult {
     };
     let run: RunId = run.parse()?;
     let node = create_node(run, &agent_node_name(0))?;
-    let (cfg, _lease): (AgentConfig, _) =
-        request_config_checked(&node, run, 1, 1, 0, WAIT, || None)?;
+    let request = ConfigRequest::open(&node, 1, 1, 0)?;
+    let mut control = ControlPublisher::for_run(&node, 1, 1, 0)?;
+    let hello = Hello::new(run.as_u64(), 0, control.id());
+    let (cfg, _lease): (AgentConfig, _) = request.ask(hello, WAIT, || None)?;
     let topo = cfg.topology;
     let coordinator = Waker::to_coordinator(&node, &topo)?;
-    let mut control = ControlPublisher::create(&node, &topo, 0)?;
     control.send(ControlKind::Ready, 0, 0)?;
     coordinator.wake()?;
     // Wait to be killed.
@@ -775,15 +847,17 @@ fn child_process_agent() -> TestResult {
             server.poll(|_| Ok(&reply))?;
             thread::sleep(Duration::from_millis(1));
         }
+        let admitted = server.admitted();
         assert_eq!(
-            server.admitted(),
-            vec![Admitted {
-                agent: 0,
-                pid: child_pid
-            }]
+            admitted
+                .iter()
+                .map(|a| (a.agent, a.pid))
+                .collect::<Vec<_>>(),
+            vec![(0, child_pid)]
         );
+        control.admit(0, admitted[0].control_publisher);
         let ready = wait_ready(&mut control, &listener, WaitStrategy::Block, 1)?;
-        assert_eq!(ready, vec![(0, child_pid)]);
+        assert_eq!(ready, vec![(0, child_pid, true)]);
         assert_eq!(
             peer_state(run, &agent_node_name(0))?,
             Some(PeerState::Alive)

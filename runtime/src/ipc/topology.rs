@@ -211,14 +211,7 @@ impl Topology {
     }
 
     pub(crate) fn control_limits(&self) -> PubSubLimits {
-        PubSubLimits {
-            max_publishers: self.n() + self.x(),
-            max_subscribers: 1 + self.x(),
-            max_nodes: self.n() + 1 + 2 * self.x(),
-            // Buffers are per publisher-subscriber connection; an agent sends Ready and at
-            // most one Abort.
-            buffer: 8,
-        }
+        control_limits(self.n_agents(), self.extra_readers)
     }
 
     pub(crate) fn agent_wake_limits(&self, agent: u32) -> EventLimits {
@@ -245,6 +238,21 @@ impl Topology {
 /// for the whole run (see `ConfigLease`), so hand-started agents and tools asking later need
 /// slots of their own to be told why they are turned away.
 pub(crate) const LATE_CONFIG_CLIENTS: usize = 8;
+
+/// Limits of `control`, from N and X alone: an agent opens it before it knows the topology
+/// (its publisher id goes into its hello), and so does every late caller of `config` before it
+/// is turned away, hence the same spare slots for them.
+pub(crate) fn control_limits(n_agents: u32, extra: u32) -> PubSubLimits {
+    let (n, x) = (n_agents as usize, extra as usize);
+    PubSubLimits {
+        max_publishers: n + x + LATE_CONFIG_CLIENTS,
+        max_subscribers: 1 + x,
+        max_nodes: n + 1 + 2 * x + LATE_CONFIG_CLIENTS,
+        // Buffers are per publisher-subscriber connection; an agent sends Ready and at most
+        // one Abort.
+        buffer: 8,
+    }
+}
 
 pub(crate) fn config_limits(n_agents: u32, extra: u32) -> ReqRespLimits {
     let (n, x) = (n_agents as usize, extra as usize);
