@@ -17,7 +17,7 @@ const FORGED_LOGGED: u64 = 20;
 /// A control message that matters to the run.
 #[derive(Debug, Clone, Copy)]
 pub enum Control {
-    /// Agent `0` (0-based) has created its ports.
+    /// The agent (0-based id) has created its ports.
     Ready(u32),
     /// An agent gives up.
     Abort(Failing),
