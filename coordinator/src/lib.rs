@@ -11,13 +11,15 @@
 //! Stdout carries a line protocol for `ptbc run` ([`launcher`]): `ready <run-id>`, then
 //! `progress <done> <total> <t>` lines, then `failed <reason>` if the run failed, and
 //! `done <status>` once summary.json is written.
-//! Exit codes: 0 completed, 1 failed, 2 bad input, 128 + signal when interrupted.
+//! Exit codes: 0 completed, 1 failed (also: the run's iceoryx2 node or root could not be set up,
+//! or an outside process asked for a stop), 2 bad input, 128 + signal when interrupted.
 
 pub mod admission;
 mod args;
 pub mod clock_feed;
 pub mod clock_window;
 pub mod collection;
+pub mod control;
 mod drive;
 pub mod launcher;
 pub mod orphan;

@@ -7,6 +7,7 @@ use crate::args::Args;
 use crate::clock_feed::{ClockFeed, Pace};
 use crate::clock_window::ClockWindow;
 use crate::collection::Collector;
+use crate::control::ControlReader;
 use crate::peer_watch::PeerWatch;
 use crate::stop::Stop;
 use crate::{run_info, say};
@@ -16,8 +17,8 @@ use ptbc_numerics::{Clock, Scenario, TelemetryLayout};
 use ptbc_runtime::bootstrap::{self, ResolvedScenario};
 use ptbc_runtime::ipc::{
     self, ClockPublisher, ConfigServer, ControlSubscriber, Counter, Doorbell, MetricsPublisher,
-    PortCounts, RunId, SleepBoard, SpinAdapt, TelemetrySubscriber, Topology, WaitStrategy,
-    WakeListener,
+    PortCounts, RunError, RunId, SleepBoard, SpinAdapt, TelemetrySubscriber, Topology,
+    WaitStrategy, WakeListener,
 };
 use std::io::Read;
 use std::process::ExitCode;
@@ -65,12 +66,14 @@ impl Plan {
 pub struct RunFailure(pub String);
 
 /// Exit code of an error that ended the coordinator before a summary: 1 for a failure of the
-/// run (the result files cannot be written, the start-up timed out), 2 for bad input.
+/// run (the result files cannot be written, the start-up timed out, the machine has no iceoryx2
+/// node or root for this user), 2 for bad input.
 pub fn exit_code_for(e: &anyhow::Error) -> u8 {
     let failure = e.chain().any(|c| {
         c.downcast_ref::<RunFailure>().is_some()
             || c.downcast_ref::<ptbc_numerics::results::ResultsError>()
                 .is_some()
+            || c.downcast_ref::<RunError>().is_some()
     });
     if failure { 1 } else { 2 }
 }
@@ -143,7 +146,7 @@ fn doorbell(board: &Arc<SleepBoard>, slot: usize, which: Counter) -> anyhow::Res
 pub struct Session<'a> {
     pub(crate) plan: &'a Plan,
     pub(crate) admission: Admission,
-    pub(crate) control: ControlSubscriber,
+    pub(crate) control: ControlReader,
     pub(crate) listener: WakeListener,
     /// The publication counters that spare empty receives, and one flag per waiter (agents
     /// 0..N−1, this coordinator at N): wake only who is blocking.
@@ -222,7 +225,7 @@ impl<'a> Session<'a> {
         Ok(Self {
             plan,
             admission: Admission::new(ports.server, replies),
-            control: ports.control,
+            control: ControlReader::new(ports.control, n),
             listener: ports.listener,
             board: ports.board.clone(),
             adapt: SpinAdapt::for_processes(n + 1),
@@ -309,6 +312,8 @@ fn finish(
             ExitCode::from((128 + sig).clamp(0, 255) as u8),
         ),
         Err(Stop::Failed(why)) => (Status::Failed, Some(why.clone()), ExitCode::from(1)),
+        // Not a signal: the run did not complete, so `ptbc run` exits 1 as for a failure.
+        Err(Stop::Requested(why)) => (Status::Interrupted, Some(why.clone()), ExitCode::from(1)),
     };
     let stopped_at_unix_s = outcome.is_err().then(|| {
         SystemTime::now()

@@ -440,12 +440,19 @@ fn a_launcher_stopped_before_it_starts_the_agents_fails_the_run_by_the_startup_l
         .iter()
         .filter(|(_, a)| a.first().is_some_and(|p| p.ends_with("ptbc-agent")))
         .count();
-    // The coordinator gives up on its own, the launcher still stopped.
+    // The coordinator gives up on its own, the launcher still stopped: it writes the failed
+    // summary itself once it has the scenario; stopped before it even handed the scenario
+    // over, the coordinator cannot, exits, and `ptbc run` writes the summary after SIGCONT.
     let summary = out.join("summary.json");
     let start = Instant::now();
-    wait_for("the coordinator gives up", DEADLINE, || summary.exists());
-    let s = summary_of(&out);
-    let reason = s["reason"].as_str().unwrap_or_default().to_owned();
+    wait_for("the coordinator gives up", DEADLINE, || {
+        summary.exists()
+            || !children(launcher.pid)
+                .iter()
+                .any(|(_, a)| a.first().is_some_and(|p| p.ends_with("ptbc-coordinator")))
+    });
+    let gave_up_after = start.elapsed();
+    let had_scenario = summary.exists();
     launcher.signal(Signal::CONT);
     let end = net.finish();
     if agents > 0 {
@@ -453,13 +460,19 @@ fn a_launcher_stopped_before_it_starts_the_agents_fails_the_run_by_the_startup_l
         return;
     }
     assert!(
-        start.elapsed() < Duration::from_secs(30),
-        "gave up only after {:?}",
-        start.elapsed()
+        gave_up_after < Duration::from_secs(30),
+        "gave up only after {gave_up_after:?}"
     );
+    let s = summary_of(&out);
+    let reason = s["reason"].as_str().unwrap_or_default().to_owned();
     assert_eq!(s["status"], "failed", "{s}");
+    let limit = if had_scenario {
+        "did not connect and report ready within 2 s"
+    } else {
+        "the scenario did not arrive on stdin within 2 s"
+    };
     for want in [
-        "did not connect and report ready within 2 s",
+        limit,
         &format!("ptbc run (pid {})", launcher.pid),
         "is stopped (SIGSTOP)",
     ] {
