@@ -889,3 +889,33 @@ fn child_process_agent() -> TestResult {
     remove_run_resources(run)?;
     Ok(())
 }
+
+#[test]
+fn a_wait_shorter_than_a_microsecond_returns() -> TestResult {
+    // iceoryx2 truncates timeouts to whole microseconds and a zero socket timeout blocks
+    // forever: a paced coordinator whose next point was due in a few hundred nanoseconds
+    // blocked until an agent gave up. Each of these must come back at once.
+    let _g = serial();
+    let run = RunId::random();
+    let topo = Topology::ring(1, 4)?;
+    let (tx, rx) = mpsc::channel();
+    let waiter = thread::spawn(move || -> Result<(), String> {
+        let node = create_node(run, COORDINATOR_NODE).map_err(|e| e.to_string())?;
+        let listener = WakeListener::for_coordinator(&node, &topo).map_err(|e| e.to_string())?;
+        for nanos in [0, 1, 500, 999, 1000, 1001] {
+            let r = listener.block(Duration::from_nanos(nanos));
+            let _ = tx.send((nanos, r.is_ok()));
+        }
+        Ok(())
+    });
+    for _ in 0..6 {
+        // A wait that blocks forever never reports; the others report at once.
+        let (nanos, ok) = rx.recv_timeout(Duration::from_secs(10)).map_err(|_| {
+            "a wait of about a microsecond did not return within 10 s (it blocks until an event)"
+        })?;
+        assert!(ok, "block({nanos} ns) failed");
+    }
+    waiter.join().map_err(|_| "waiter panicked")??;
+    remove_run_resources(run)?;
+    Ok(())
+}

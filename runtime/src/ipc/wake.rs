@@ -165,6 +165,15 @@ impl WakeListener {
     /// wake-up like any other: the caller re-checks its condition (where a stop flag set by the
     /// process' own signal handler belongs).
     pub(crate) fn block(&self, timeout: Duration) -> Result<(), WakeError> {
+        // iceoryx2 0.10 sets the timeout as SO_RCVTIMEO in whole microseconds, truncated, and
+        // a zero SO_RCVTIMEO means "no timeout": a wait of less than 1 µs would block until the
+        // next event, possibly forever. So: nothing left to wait is a poll, and the rest is
+        // rounded up to whole microseconds.
+        let micros = timeout.as_nanos().div_ceil(1000);
+        if micros == 0 {
+            return self.drain();
+        }
+        let timeout = Duration::from_micros(u64::try_from(micros).unwrap_or(u64::MAX));
         match self.port.timed_wait(|a| self.record(a.id), timeout) {
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
             Err(source) => Err(self.wait_err(source)),
