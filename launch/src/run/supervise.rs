@@ -156,6 +156,7 @@ impl Supervisor {
         loop {
             tokio::select! {
                 status = l.coordinator.wait() => {
+                    self.resumed_meanwhile().await;
                     return Ok(Some(status.context("waiting for the coordinator")?));
                 }
                 _ = self.tick.tick() => self.on_tick(l),
@@ -203,6 +204,20 @@ impl Supervisor {
             return;
         }
         self.watchdog.check(l);
+    }
+
+    /// A coordinator that ended while this process was stopped is seen in the same wake-up as
+    /// the SIGCONT, and `select!` may take either first: when the ticks show a gap, the SIGCONT
+    /// (if that is what it was) is taken here, so the stop is reported either way.
+    async fn resumed_meanwhile(&mut self) {
+        // A tick may have come first after the stop: its gap counts too.
+        if self.last_tick.elapsed().max(self.last_gap) <= AWAY {
+            return;
+        }
+        let cont = tokio::time::timeout(Duration::from_millis(200), self.signals.cont.recv());
+        if let Ok(Some(())) = cont.await {
+            self.on_resumed();
+        }
     }
 
     /// SIGCONT: the launcher was stopped; the run went on without it.
