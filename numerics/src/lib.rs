@@ -20,6 +20,7 @@ pub mod rng;
 pub mod scenario;
 pub mod simulate;
 pub mod spectra;
+pub mod sweep;
 
 pub use agent::{AgentConfig, AgentStepper, StepError, TelemetryLayout};
 pub use clock::{Clock, ClockCursor, ClockEntry, GridPoint, StepKind};

@@ -21,6 +21,9 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
 use thiserror::Error;
 
+mod run_metrics;
+pub use run_metrics::{MetricsAccumulator, RunMetrics};
+
 /// The header line of metrics.csv.
 pub const METRICS_HEADER: &str = "t,E_yhat,E_y,observer_error,disturbance_error,control_max";
 
@@ -290,6 +293,46 @@ struct Accumulator {
     points: usize,
 }
 
+impl Accumulator {
+    /// Takes in grid point `k` (T− and T at `t_minus_index`, `t_star_index`).
+    fn add(&mut self, k: usize, row: &MetricsRow, t_minus_index: usize, t_star_index: usize) {
+        let a = self;
+        a.points += 1;
+        a.last_t = Some(row.t);
+        a.last_disturbance_error = Some(row.disturbance_error);
+        if k == 0 {
+            a.e_y0 = Some(row.e_y);
+        }
+        if k == t_minus_index {
+            a.e_yhat_t_minus = Some(row.e_yhat);
+            a.e_y_t_minus = Some(row.e_y);
+        }
+        if k >= t_star_index {
+            a.e_yhat_max_after = Some(a.e_yhat_max_after.map_or(row.e_yhat, |m| m.max(row.e_yhat)));
+            a.e_y_max_after = Some(a.e_y_max_after.map_or(row.e_y, |m| m.max(row.e_y)));
+        }
+        a.control_max = Some(
+            a.control_max
+                .map_or(row.control_max, |m| m.max(row.control_max)),
+        );
+        if let Some(e0) = a.e_y0 {
+            for (i, rel) in THRESHOLDS.iter().enumerate() {
+                let tol = rel * e0;
+                if row.e_y < tol {
+                    if a.first_below[i].is_none() {
+                        a.first_below[i] = Some(row.t);
+                    }
+                    if a.stays_candidate[i].is_none() {
+                        a.stays_candidate[i] = Some(row.t);
+                    }
+                } else {
+                    a.stays_candidate[i] = None;
+                }
+            }
+        }
+    }
+}
+
 /// Streams the result files of one run.
 pub struct ResultWriter {
     dir: PathBuf,
@@ -535,45 +578,8 @@ impl ResultWriter {
                 telemetry: telemetry.to_vec(),
             })?;
         }
-        self.accumulate(k, &row);
+        self.acc.add(k, &row, self.t_minus_index, self.t_star_index);
         Ok(row)
-    }
-
-    fn accumulate(&mut self, k: usize, row: &MetricsRow) {
-        let a = &mut self.acc;
-        a.points += 1;
-        a.last_t = Some(row.t);
-        a.last_disturbance_error = Some(row.disturbance_error);
-        if k == 0 {
-            a.e_y0 = Some(row.e_y);
-        }
-        if k == self.t_minus_index {
-            a.e_yhat_t_minus = Some(row.e_yhat);
-            a.e_y_t_minus = Some(row.e_y);
-        }
-        if k >= self.t_star_index {
-            a.e_yhat_max_after = Some(a.e_yhat_max_after.map_or(row.e_yhat, |m| m.max(row.e_yhat)));
-            a.e_y_max_after = Some(a.e_y_max_after.map_or(row.e_y, |m| m.max(row.e_y)));
-        }
-        a.control_max = Some(
-            a.control_max
-                .map_or(row.control_max, |m| m.max(row.control_max)),
-        );
-        if let Some(e0) = a.e_y0 {
-            for (i, rel) in THRESHOLDS.iter().enumerate() {
-                let tol = rel * e0;
-                if row.e_y < tol {
-                    if a.first_below[i].is_none() {
-                        a.first_below[i] = Some(row.t);
-                    }
-                    if a.stays_candidate[i].is_none() {
-                        a.stays_candidate[i] = Some(row.t);
-                    }
-                } else {
-                    a.stays_candidate[i] = None;
-                }
-            }
-        }
     }
 
     /// Asks the writer thread to put everything so far on disk (it does so after the rows

@@ -4,7 +4,7 @@
 
 use crate::agent::{AgentConfig, AgentConfigError, AgentStepper, StepError};
 use crate::clock::{Clock, ClockEntry};
-use crate::results::{Execution, ResultWriter, ResultsError, Status, Summary};
+use crate::results::{Execution, MetricsRow, ResultWriter, ResultsError, Status, Summary};
 use crate::scenario::Scenario;
 use std::path::Path;
 use std::time::Instant;
@@ -144,41 +144,29 @@ pub fn simulate(
     scenario: &Scenario,
     clock: &Clock,
     out: &Path,
-    mut progress: impl FnMut(Progress),
+    progress: impl FnMut(Progress),
     interrupted: impl Fn() -> bool,
+) -> Result<Summary, SimulateError> {
+    simulate_with(scenario, clock, out, progress, interrupted, |_| {})
+}
+
+/// [`simulate`], handing every metrics row to `on_row` as well.
+pub fn simulate_with(
+    scenario: &Scenario,
+    clock: &Clock,
+    out: &Path,
+    progress: impl FnMut(Progress),
+    interrupted: impl Fn() -> bool,
+    mut on_row: impl FnMut(&MetricsRow),
 ) -> Result<Summary, SimulateError> {
     let start = Instant::now();
     let mut writer = ResultWriter::create(out, scenario, clock)?;
-    let mut net = Network::new(scenario)?;
-    let points = clock.len();
-    let mut outcome: Result<(), StopReason> = Ok(());
-    for (k, point) in clock.cursor().enumerate() {
-        let entry = &point.entry;
-        if k % 256 == 0 {
-            if interrupted() {
-                outcome = Err(StopReason::Interrupted);
-                break;
-            }
-            progress(Progress {
-                point: k,
-                points,
-                t: entry.t,
-            });
-        }
-        if let Err(e) = net.advance(entry) {
-            outcome = Err(e.into());
-            break;
-        }
-        if let Err(e) = writer.push(entry, point.recorded, net.telemetry()) {
-            outcome = Err(e.into());
-            break;
-        }
-    }
-    let (status, reason) = match outcome {
-        Ok(()) => (Status::Completed, None),
-        Err(StopReason::Interrupted) => (Status::Interrupted, Some("interrupted by signal".into())),
-        Err(e) => (Status::Failed, Some(e.to_string())),
-    };
+    let net = Network::new(scenario)?;
+    let outcome = walk(net, clock, progress, interrupted, |entry, recorded, telemetry| {
+        on_row(&writer.push(entry, recorded, telemetry)?);
+        Ok(())
+    });
+    let (status, reason) = status_of(outcome);
     let summary = writer.finish(
         scenario,
         clock,
@@ -191,4 +179,41 @@ pub fn simulate(
         },
     )?;
     Ok(summary)
+}
+
+/// How a run that stopped with `outcome` ended, for its summary.
+pub fn status_of(outcome: Result<(), StopReason>) -> (Status, Option<String>) {
+    match outcome {
+        Ok(()) => (Status::Completed, None),
+        Err(StopReason::Interrupted) => (Status::Interrupted, Some("interrupted by signal".into())),
+        Err(e) => (Status::Failed, Some(e.to_string())),
+    }
+}
+
+/// Walks `net` through the whole clock, handing each grid point's telemetry to `on_point`;
+/// `interrupted` and `progress` are consulted every 256 points.
+pub fn walk(
+    mut net: Network,
+    clock: &Clock,
+    mut progress: impl FnMut(Progress),
+    interrupted: impl Fn() -> bool,
+    mut on_point: impl FnMut(&ClockEntry, bool, &[f64]) -> Result<(), StopReason>,
+) -> Result<(), StopReason> {
+    let points = clock.len();
+    for (k, point) in clock.cursor().enumerate() {
+        let entry = &point.entry;
+        if k % 256 == 0 {
+            if interrupted() {
+                return Err(StopReason::Interrupted);
+            }
+            progress(Progress {
+                point: k,
+                points,
+                t: entry.t,
+            });
+        }
+        net.advance(entry)?;
+        on_point(entry, point.recorded, net.telemetry())?;
+    }
+    Ok(())
 }

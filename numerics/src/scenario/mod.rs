@@ -11,7 +11,8 @@
 //! - `network`, `plant`, `protocol`, `solver`, `initial`, `disturbance`: one section each;
 //! - `checks`, `limits`, `error`: what the sections share;
 //! - `model`: the validated types;
-//! - `overrides`: `--disturb` and `--no-disturbance`.
+//! - `overrides`: `--disturb` and `--no-disturbance`;
+//! - `set`: any key by its dotted path (`ptbc sweep --set`, `ptbc compare --vary`).
 
 mod checks;
 mod disturbance;
@@ -25,6 +26,7 @@ mod overrides;
 mod plant;
 mod protocol;
 mod read;
+mod set;
 mod solver;
 mod validate;
 
@@ -39,7 +41,8 @@ pub use limits::{
 };
 pub use model::{AgentSetup, Protocol, Scenario, Solver, pre_t_gap};
 pub use overrides::{DisturbanceOverride, apply_disturbance_overrides};
-pub use read::{PAPER_EXAMPLE, read_file};
+pub use read::{PAPER_EXAMPLE, read_document, read_file};
+pub use set::{KeyPath, ScenarioDoc, SetError, Setting, linspace, split_values, value_text};
 
 /// The generator of the initial-value draw, at the path it had before it moved to
 /// [`crate::rng`].

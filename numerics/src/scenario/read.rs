@@ -5,6 +5,7 @@ use super::error::{ScenarioError, ScenarioErrorKind};
 use super::file::ScenarioFile;
 use super::limits::MAX_SCENARIO_BYTES;
 use super::model::Scenario;
+use super::set::ScenarioDoc;
 use super::validate::validate;
 use crate::spectra::Spectra;
 use std::io::Read;
@@ -85,7 +86,29 @@ fn excerpt(message: &str) -> String {
 /// Reads a scenario file without validating it (`None`: the embedded paper example); returns it
 /// with its origin for error messages.
 pub fn read_file(path: Option<&Path>) -> Result<(ScenarioFile, String), ScenarioError> {
-    let (text, origin) = match path {
+    let (text, origin) = read_source(path)?;
+    match parse(&text) {
+        Ok(file) => Ok((file, origin)),
+        Err(kind) => Err(ScenarioError { origin, kind }),
+    }
+}
+
+/// Reads a scenario file (`None`: the embedded paper example) as a TOML document, before it is
+/// a [`ScenarioFile`], so that keys can be set in it by their path ([`ScenarioDoc`]).
+pub fn read_document(path: Option<&Path>) -> Result<ScenarioDoc, ScenarioError> {
+    let (text, origin) = read_source(path)?;
+    match toml::from_str::<toml::Table>(&text) {
+        Ok(table) => Ok(ScenarioDoc { table, origin }),
+        Err(e) => Err(ScenarioError {
+            origin,
+            kind: ScenarioErrorKind::Syntax(excerpt(&e.to_string())),
+        }),
+    }
+}
+
+/// The text of a scenario file and its origin for messages.
+fn read_source(path: Option<&Path>) -> Result<(String, String), ScenarioError> {
+    Ok(match path {
         None => (PAPER_EXAMPLE.to_string(), PAPER_ORIGIN.to_string()),
         Some(p) => {
             let origin = p.display().to_string();
@@ -95,11 +118,7 @@ pub fn read_file(path: Option<&Path>) -> Result<(ScenarioFile, String), Scenario
             })?;
             (text, origin)
         }
-    };
-    match parse(&text) {
-        Ok(file) => Ok((file, origin)),
-        Err(kind) => Err(ScenarioError { origin, kind }),
-    }
+    })
 }
 
 /// The file's text, refused when it is too large or not UTF-8.
