@@ -64,6 +64,12 @@ pub enum Command {
         mut_arg("no_plots", |a| a.help("Do not draw DIR/prescribed/plots and DIR/asymptotic/plots (compare.png/.svg are drawn)"))
     )]
     Compare(crate::args::RunArgs),
+    /// Run a scenario over a grid of settings and seeds (in process, in parallel): a table of
+    /// every run, aggregates and figures.
+    #[command(
+        after_help = "Examples:\n  ptbc sweep --set protocol.T=0.5,1,2,3,5 --out results/T\n  ptbc sweep --seeds 1..1000 --jobs 2          # Monte Carlo over the initial values\n  ptbc sweep --set protocol.k1=1:5:5 --set protocol.alpha=2,3\n  ptbc sweep --set initial.x_range=[-20,20] --seeds 1..100\n  ptbc sweep ... --resume                      # after Ctrl-C: only the rows not done"
+    )]
+    Sweep(crate::sweep::SweepArgs),
 }
 
 /// Runs the command; `typed_disturb` holds the --disturb values as typed, for messages.
@@ -95,5 +101,6 @@ fn run_command(cli: Cli) -> CliResult {
         Command::Bench(args) => crate::bench::bench(args),
         Command::Plot(args) => crate::plot::plot_command(args, cli.quiet),
         Command::Compare(args) => crate::compare::compare(args, cli.quiet),
+        Command::Sweep(args) => crate::sweep::sweep(args, cli.quiet),
     }
 }

@@ -12,6 +12,7 @@ mod plot;
 mod report;
 mod run;
 mod simulate;
+mod sweep;
 
 use clap::{CommandFactory, FromArgMatches};
 use std::process::ExitCode;

@@ -180,6 +180,9 @@ pub fn plot_command(args: PlotArgs, quiet: bool) -> crate::error::CliResult {
     if dir.exists() && !dir.is_dir() {
         return bad("not a directory (give the results directory of a run)");
     }
+    if dir.join("sweep.json").is_file() {
+        return plot_sweep(dir, quiet);
+    }
     let compare = dir.join("compare.json").is_file();
     let runs: Vec<PathBuf> = if compare {
         vec![dir.join("prescribed"), dir.join("asymptotic")]
@@ -247,4 +250,22 @@ fn not_plottable(dir: &Path) -> Option<String> {
         return None;
     };
     Some(format!("{}: {why}", dir.display()))
+}
+
+/// `ptbc plot DIR` of a `ptbc sweep` directory: its figures from sweep.json, sweep.csv and
+/// sweep_series.csv.
+fn plot_sweep(dir: &Path, quiet: bool) -> crate::error::CliResult {
+    let files = crate::sweep::figures::draw(dir)?;
+    if quiet {
+        println!(
+            "{} figures (PNG and SVG) in {}",
+            files.len() / 2,
+            dir.join("plots").display()
+        );
+    } else {
+        for f in &files {
+            println!("{}", f.display());
+        }
+    }
+    Ok(std::process::ExitCode::SUCCESS)
 }
