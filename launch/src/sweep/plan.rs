@@ -63,9 +63,15 @@ pub fn prepare(
         .into());
     }
     let plan = SweepPlan { axes, seeds };
+    let start = std::time::Instant::now();
     let runs = (0..plan.len())
-        .map(|row| validate_row(&doc, &plan, row, flag))
+        .map(|row| validate_row(&doc, &plan, row, flag, &base))
         .collect::<Result<Vec<_>>>()?;
+    tracing::info!(
+        "{} combinations validated in {:.2} s",
+        runs.len(),
+        start.elapsed().as_secs_f64()
+    );
     Ok(Prepared {
         doc,
         base,
@@ -125,7 +131,13 @@ fn parse_seeds(text: &str) -> Result<(u64, u64)> {
 }
 
 /// The scenario and clock of run `row`; exit 2 naming the setting the problem is in.
-fn validate_row(doc: &ScenarioDoc, plan: &SweepPlan, row: usize, flag: &str) -> Result<Run> {
+fn validate_row(
+    doc: &ScenarioDoc,
+    plan: &SweepPlan,
+    row: usize,
+    flag: &str,
+    base: &Scenario,
+) -> Result<Run> {
     let settings = plan.combination(row);
     let combo = || {
         settings
@@ -137,7 +149,7 @@ fn validate_row(doc: &ScenarioDoc, plan: &SweepPlan, row: usize, flag: &str) -> 
     let file = doc
         .file_with(&settings)
         .map_err(|e| BadInput(format!("{flag} {e} (combination {})", combo())))?;
-    let scenario = Scenario::from_file(file).map_err(|kind| {
+    let scenario = Scenario::from_file_sharing(file, base).map_err(|kind| {
         let culprit = kind_field(&kind).and_then(|field| {
             settings
                 .iter()

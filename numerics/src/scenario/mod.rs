@@ -85,4 +85,22 @@ mod tests {
         let e = Scenario::from_resolved_toml("name = 1", "x", s.spectra.clone()).unwrap_err();
         assert!(e.to_string().contains('x'), "{e}");
     }
+
+    #[test]
+    fn variants_share_the_spectra_only_where_they_are_the_same() {
+        let base = Scenario::paper_example().unwrap();
+        let (file, _) = read_file(None).unwrap();
+        let mut seeded = file.clone();
+        seeded.initial.seed = 77;
+        let shared = Scenario::from_file_sharing(seeded.clone(), &base).unwrap();
+        let fresh = Scenario::from_file(seeded).unwrap();
+        assert_eq!(shared.resolved_toml(), fresh.resolved_toml());
+        assert_eq!(format!("{:?}", shared.spectra), format!("{:?}", fresh.spectra));
+        let mut wide = file;
+        wide.initial.x_range = [-20.0, 20.0];
+        let shared = Scenario::from_file_sharing(wide.clone(), &base).unwrap();
+        let fresh = Scenario::from_file(wide).unwrap();
+        assert_eq!(shared.spectra.rho.box_hi, vec![20.0; 3]);
+        assert_eq!(format!("{:?}", shared.spectra), format!("{:?}", fresh.spectra));
+    }
 }

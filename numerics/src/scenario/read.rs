@@ -43,6 +43,21 @@ impl Scenario {
         validate(file, None)
     }
 
+    /// [`Self::from_file`] for one of many variants of `earlier` (a sweep): when the file has
+    /// the network, dynamics and exosystem of `earlier` and its initial states span the same
+    /// box, the spectra are those of `earlier` (they depend on nothing else) instead of being
+    /// computed again; everything else is validated as always.
+    pub fn from_file_sharing(
+        file: ScenarioFile,
+        earlier: &Scenario,
+    ) -> Result<Self, ScenarioErrorKind> {
+        let r = &earlier.resolved;
+        let same = file.network == r.network
+            && file.dynamics == r.dynamics
+            && file.exosystem == r.exosystem;
+        validate(file, same.then(|| earlier.spectra.clone()))
+    }
+
     /// The scenario of a resolved file ([`Self::resolved_toml`]) that was validated before,
     /// with the spectra computed then: everything is checked again except the spectra, whose
     /// ρ estimation is the costly part. `ptbc run` hands its coordinator the scenario this way,

@@ -17,7 +17,8 @@ use crate::spectra::Spectra;
 use nalgebra::DMatrix;
 
 /// The scenario of `file`, or the first thing wrong with it. `known`: the spectra of this very
-/// file, computed by an earlier validation (their ρ estimation is the costly part).
+/// file (or of one with the same network, dynamics and exosystem), computed by an earlier
+/// validation (their ρ estimation is the costly part); used when their box is this file's.
 pub(super) fn validate(
     file: ScenarioFile,
     known: Option<Spectra>,
@@ -90,9 +91,10 @@ fn spectra(
             }
         }
     }
+    // Known spectra of another box (a variant with a wider x_range) would carry the wrong ρ.
     let spectra = match known {
-        Some(s) => s,
-        None => Spectra::new(graph, dynamics, c, q, k, &box_lo, &box_hi)?,
+        Some(s) if s.rho.box_lo == box_lo && s.rho.box_hi == box_hi => s,
+        _ => Spectra::new(graph, dynamics, c, q, k, &box_lo, &box_hi)?,
     };
     if agents.iter().any(|a| a.onset.is_some()) && !spectra.g0.is_finite() {
         return Err(invalid(
