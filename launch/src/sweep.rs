@@ -65,15 +65,27 @@ const SERIES: &str = "sweep_series.csv";
 
 /// Writes `path` through a temporary name and a rename: it is whole or absent.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let name = path.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    let name = path
+        .file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
     let tmp = path.with_file_name(format!(".{name}.tmp"));
     std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
 }
 
 pub fn sweep(args: SweepArgs, quiet: bool) -> CliResult {
-    let prepared = plan::prepare(args.scenario.as_deref(), &args.set, args.seeds.as_deref(), "--set")?;
-    let keys: Vec<String> = prepared.plan.axes.iter().map(|a| a.key.as_str().to_string()).collect();
+    let prepared = plan::prepare(
+        args.scenario.as_deref(),
+        &args.set,
+        args.seeds.as_deref(),
+        "--set",
+    )?;
+    let keys: Vec<String> = prepared
+        .plan
+        .axes
+        .iter()
+        .map(|a| a.key.as_str().to_string())
+        .collect();
     let out = out_dir(&args, &prepared.base.name)?;
     let definition = definition(&args, &prepared);
     let earlier = earlier_rows(&args, &out, &keys, &definition)?;
@@ -137,7 +149,11 @@ pub fn sweep(args: SweepArgs, quiet: bool) -> CliResult {
     }
     let rate = work.todo.len().saturating_sub(done.interrupted) as f64
         / done.elapsed.as_secs_f64().max(1e-9);
-    let status = if interrupted { "interrupted" } else { "completed" };
+    let status = if interrupted {
+        "interrupted"
+    } else {
+        "completed"
+    };
     let timing = json!({
         "runs_this_time": rows.len().saturating_sub(prepared.runs.len() - work.todo.len()),
         "wall_time_s": done.elapsed.as_secs_f64(),
@@ -147,7 +163,11 @@ pub fn sweep(args: SweepArgs, quiet: bool) -> CliResult {
     let doc = write_json(&out, &definition, &rows, status, Some(timing))?;
     if !args.no_plots {
         match figures::draw(&out) {
-            Ok(files) => tracing::info!("{} figures in {}", files.len() / 2, out.join("plots").display()),
+            Ok(files) => tracing::info!(
+                "{} figures in {}",
+                files.len() / 2,
+                out.join("plots").display()
+            ),
             Err(e) => tracing::warn!("sweep figures not drawn: {e:#}"),
         }
     }
@@ -285,7 +305,10 @@ fn write_json(
 
 fn report(args: &SweepArgs, doc: &Value, out: &Path, quiet: bool) -> Result<()> {
     if args.json {
-        println!("{}", serde_json::to_string_pretty(doc).map_err(|e| anyhow!(e))?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(doc).map_err(|e| anyhow!(e))?
+        );
         return Ok(());
     }
     let n = |k: &str| doc[k].as_u64().unwrap_or(0);
@@ -306,7 +329,13 @@ fn report(args: &SweepArgs, doc: &Value, out: &Path, quiet: bool) -> Result<()> 
         out.display()
     );
     if !quiet {
-        for k in ["e_yhat_t_minus", "e_y_t_minus", "first_below_1e6", "e_yhat_max_after_t", "control_max"] {
+        for k in [
+            "e_yhat_t_minus",
+            "e_y_t_minus",
+            "first_below_1e6",
+            "e_yhat_max_after_t",
+            "control_max",
+        ] {
             println!(
                 "  {k:<20} min {:>11}  median {:>11}  max {:>11}",
                 stat(k, "min"),

@@ -162,10 +162,16 @@ pub fn simulate_with(
     let start = Instant::now();
     let mut writer = ResultWriter::create(out, scenario, clock)?;
     let net = Network::new(scenario)?;
-    let outcome = walk(net, clock, progress, interrupted, |entry, recorded, telemetry| {
-        on_row(&writer.push(entry, recorded, telemetry)?);
-        Ok(())
-    });
+    let outcome = walk(
+        net,
+        clock,
+        progress,
+        interrupted,
+        |entry, recorded, telemetry| {
+            on_row(&writer.push(entry, recorded, telemetry)?);
+            Ok(())
+        },
+    );
     let (status, reason) = status_of(outcome);
     let summary = writer.finish(
         scenario,

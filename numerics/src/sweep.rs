@@ -4,11 +4,11 @@
 //! writes into summary.json, bit for bit: the same validation, clock, step function and
 //! accumulation.
 
+use crate::TelemetryLayout;
 use crate::clock::Clock;
 use crate::results::{MetricsAccumulator, MetricsRow, RunMetrics, Status, metrics_row};
 use crate::scenario::{KeyPath, Scenario, Setting};
 use crate::simulate::{Network, SimulateError, StopReason, simulate_with, status_of, walk};
-use crate::TelemetryLayout;
 use std::path::Path;
 use std::time::Instant;
 
@@ -113,12 +113,18 @@ pub fn run_one(
     let layout = TelemetryLayout::of(scenario);
     let signs = scenario.graph.signs();
     let mut acc = MetricsAccumulator::new(clock);
-    let outcome = walk(net, clock, |_| {}, interrupted, |entry, _, telemetry| {
-        let row = metrics_row(entry.t, layout, signs, telemetry);
-        acc.add(entry.index as usize, &row);
-        on_row(&row);
-        Ok::<(), StopReason>(())
-    });
+    let outcome = walk(
+        net,
+        clock,
+        |_| {},
+        interrupted,
+        |entry, _, telemetry| {
+            let row = metrics_row(entry.t, layout, signs, telemetry);
+            acc.add(entry.index as usize, &row);
+            on_row(&row);
+            Ok::<(), StopReason>(())
+        },
+    );
     let (status, reason) = status_of(outcome);
     Ok(RunOutcome {
         status,
@@ -137,7 +143,10 @@ mod tests {
     fn axis(doc: &ScenarioDoc, key: &str, values: &[&str]) -> SweepAxis {
         let key = KeyPath::parse(key).unwrap();
         SweepAxis {
-            values: values.iter().map(|v| doc.setting(&key, v).unwrap()).collect(),
+            values: values
+                .iter()
+                .map(|v| doc.setting(&key, v).unwrap())
+                .collect(),
             key,
         }
     }

@@ -53,7 +53,9 @@ fn variant(replace: &[(&str, &str)]) -> String {
     }
     for (k, _) in replace {
         assert!(
-            PAPER_EXAMPLE.lines().any(|l| l.split('=').next().unwrap_or("").trim() == *k),
+            PAPER_EXAMPLE
+                .lines()
+                .any(|l| l.split('=').next().unwrap_or("").trim() == *k),
             "{k} is not a line of the example"
         );
     }
@@ -84,7 +86,11 @@ fn assert_row_equals_simulate(
     );
     let s = summary(&out);
     assert_eq!(row[col(header, "status")], "completed");
-    assert_eq!(row[col(header, "steps")], s["steps"].to_string(), "{replace:?}");
+    assert_eq!(
+        row[col(header, "steps")],
+        s["steps"].to_string(),
+        "{replace:?}"
+    );
     assert_eq!(row[col(header, "seed")], s_seed(&out), "{replace:?}");
     for m in METRICS {
         let ours = &row[col(header, m)];
@@ -145,7 +151,10 @@ fn two_keys_every_row_equals_simulate_of_its_combination() {
     assert!(json["aggregates"]["e_yhat_t_minus"]["median"].is_number());
     assert!(out.join("plots/sweep_heatmap.png").is_file());
     assert!(out.join("plots/sweep_heatmap.svg").is_file());
-    assert!(!out.join("runs").exists(), "no per-run files without --keep-runs");
+    assert!(
+        !out.join("runs").exists(),
+        "no per-run files without --keep-runs"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -158,7 +167,14 @@ fn seeds_equal_simulate_runs_with_initial_seed_set() {
     let dir = tempdir("sweep-seeds");
     let out = dir.join("sweep");
     ptbc_ok(
-        &["-q", "sweep", "--seeds", "1..20", "--out", out.to_str().unwrap()],
+        &[
+            "-q",
+            "sweep",
+            "--seeds",
+            "1..20",
+            "--out",
+            out.to_str().unwrap(),
+        ],
         TIMEOUT,
     );
     let (header, rows) = read_csv(&out);
@@ -183,7 +199,10 @@ fn bad_keys_values_and_combinations_exit_2_before_any_run() {
             &["--set", "protocol.T=1,2", "--set", "protocol.h=3,1.5"],
             &["protocol.h=1.5"],
         ),
-        (&["--set", "network.edges[99].weight=1"], &["network.edges[99].weight"]),
+        (
+            &["--set", "network.edges[99].weight=1"],
+            &["network.edges[99].weight"],
+        ),
         (&["--seeds", "5..2"], &["--seeds 5..2"]),
     ];
     for (i, (args, expect)) in cases.iter().enumerate() {
@@ -211,7 +230,15 @@ fn resume_skips_finished_rows() {
     let dir = tempdir("sweep-resume");
     let out = dir.join("sweep");
     let o = out.to_str().unwrap();
-    let args = ["-q", "sweep", "--set", "protocol.T=1,2,3", "--no-plots", "--out", o];
+    let args = [
+        "-q",
+        "sweep",
+        "--set",
+        "protocol.T=1,2,3",
+        "--no-plots",
+        "--out",
+        o,
+    ];
     ptbc_ok(&args, TIMEOUT);
     let (header, rows) = read_csv(&out);
     assert_eq!(rows.len(), 3);
@@ -230,9 +257,21 @@ fn resume_skips_finished_rows() {
     let wall = col(&header, "wall_time_s");
     // The rows kept are the very same lines (their wall time too): they did not run again.
     assert_eq!(again[..2], rows[..2]);
-    assert_eq!(again[2][..wall], rows[2][..wall], "the rerun row has the same numbers");
+    assert_eq!(
+        again[2][..wall],
+        rows[2][..wall],
+        "the rerun row has the same numbers"
+    );
     // Another sweep in the same directory is not a resume.
-    let other = ["-q", "sweep", "--set", "protocol.T=1,2", "--resume", "--out", o];
+    let other = [
+        "-q",
+        "sweep",
+        "--set",
+        "protocol.T=1,2",
+        "--resume",
+        "--out",
+        o,
+    ];
     assert_eq!(ptbc(&other, TIMEOUT).status.code(), Some(2));
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -243,7 +282,15 @@ fn sigint_keeps_the_finished_rows_whole() {
     let out = dir.join("sweep");
     let mut child = spawn_piped(
         std::process::Command::new(bin("ptbc"))
-            .args(["sweep", "--seeds", "1..400", "--jobs", "2", "--no-plots", "--out"])
+            .args([
+                "sweep",
+                "--seeds",
+                "1..400",
+                "--jobs",
+                "2",
+                "--no-plots",
+                "--out",
+            ])
             .arg(&out),
     );
     let start = Instant::now();
@@ -263,7 +310,10 @@ fn sigint_keeps_the_finished_rows_whole() {
         if let Some(s) = child.try_wait().expect("wait") {
             break s;
         }
-        assert!(Instant::now() < deadline, "the sweep did not stop at SIGINT");
+        assert!(
+            Instant::now() < deadline,
+            "the sweep did not stop at SIGINT"
+        );
         std::thread::sleep(Duration::from_millis(20));
     };
     assert_eq!(status.code(), Some(130));

@@ -45,7 +45,11 @@ fn read(dir: &Path) -> Result<Sweep> {
     .map_err(|e| anyhow!("{}: {e}", dir.join(JSON).display()))?;
     let keys: Vec<String> = doc["keys"]
         .as_array()
-        .map(|a| a.iter().filter_map(|k| k["key"].as_str().map(String::from)).collect())
+        .map(|a| {
+            a.iter()
+                .filter_map(|k| k["key"].as_str().map(String::from))
+                .collect()
+        })
         .unwrap_or_default();
     let (_, rows, _) = table::read(&dir.join(CSV), keys.len())?;
     Ok(Sweep {
@@ -88,7 +92,13 @@ pub fn draw(dir: &Path) -> Result<Vec<PathBuf>> {
 
 /// Blue to red through purple, by position f in [0, 1].
 fn ramp(f: f64) -> RGBColor {
-    let stops = [(68.0, 1.0, 84.0), (59.0, 82.0, 139.0), (33.0, 145.0, 140.0), (94.0, 201.0, 98.0), (253.0, 231.0, 37.0)];
+    let stops = [
+        (68.0, 1.0, 84.0),
+        (59.0, 82.0, 139.0),
+        (33.0, 145.0, 140.0),
+        (94.0, 201.0, 98.0),
+        (253.0, 231.0, 37.0),
+    ];
     let f = f.clamp(0.0, 1.0) * (stops.len() - 1) as f64;
     let i = (f.floor() as usize).min(stops.len() - 2);
     let (a, b) = (stops[i], stops[i + 1]);
@@ -129,9 +139,19 @@ fn one_key(s: &Sweep) -> Figure {
             tlo = tlo.min(*a);
             thi = thi.max(*b);
         }
-        let f = if count <= 1 { 0.0 } else { i as f64 / (count - 1) as f64 };
+        let f = if count <= 1 {
+            0.0
+        } else {
+            i as f64 / (count - 1) as f64
+        };
         let label = format!("{key} = {}", r.values[0]);
-        lines.push(pf::log_line(&ser.t, &ser.e_yhat, &label, ramp(f * 0.9), 1.4));
+        lines.push(pf::log_line(
+            &ser.t,
+            &ser.e_yhat,
+            &label,
+            ramp(f * 0.9),
+            1.4,
+        ));
     }
     if !tlo.is_finite() {
         (tlo, thi) = (0.0, 1.0);
@@ -153,11 +173,17 @@ fn one_key(s: &Sweep) -> Figure {
     let overlay = Panel {
         caption: Some(format!("E(t) on ŷ of every value of {key}")),
         x: pf::t_axis((tlo, thi)),
-        y: Axis { scale: Scale::Log, range: yr, desc: "E(t) [output units], log".into() },
+        y: Axis {
+            scale: Scale::Log,
+            range: yr,
+            desc: "E(t) [output units], log".into(),
+        },
         lines,
         legend: true,
         notes: if s.series.is_empty() {
-            vec!["no E(t) kept (sweep_series.csv is written for one key and at most 64 runs)".into()]
+            vec![
+                "no E(t) kept (sweep_series.csv is written for one key and at most 64 runs)".into(),
+            ]
         } else {
             vec![]
         },
@@ -182,16 +208,28 @@ fn one_key(s: &Sweep) -> Figure {
             .collect();
         dots.push(l);
         let yr = pf::log_range(&dots);
-        let (lo, hi) = x.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
+        let (lo, hi) = x
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+                (a.min(*v), b.max(*v))
+            });
         let pad = if hi > lo { 0.05 * (hi - lo) } else { 0.5 };
         Panel {
             caption: Some(format!("{desc} against {key}")),
             x: Axis {
                 scale: Scale::Linear,
                 range: (lo - pad, hi + pad),
-                desc: if numeric { key.clone() } else { format!("{key} (position in the list)") },
+                desc: if numeric {
+                    key.clone()
+                } else {
+                    format!("{key} (position in the list)")
+                },
             },
-            y: Axis { scale: Scale::Log, range: yr, desc: format!("{desc}, log") },
+            y: Axis {
+                scale: Scale::Log,
+                range: yr,
+                desc: format!("{desc}, log"),
+            },
             lines: dots,
             legend: false,
             notes: vec![],
@@ -203,9 +241,20 @@ fn one_key(s: &Sweep) -> Figure {
     ];
     Figure {
         title: format!("{} — sweep of {key}", s.name),
-        subtitle: vec![format!("{count} runs in process; E(t) thinned per pixel column (first, min, max, last)")],
+        subtitle: vec![format!(
+            "{count} runs in process; E(t) thinned per pixel column (first, min, max, last)"
+        )],
         width: WIDTH,
-        rows: vec![Row { height: 380, panels: vec![overlay] }, Row { height: 300, panels: row2 }],
+        rows: vec![
+            Row {
+                height: 380,
+                panels: vec![overlay],
+            },
+            Row {
+                height: 300,
+                panels: row2,
+            },
+        ],
     }
 }
 
@@ -228,7 +277,14 @@ fn histogram(v: &[f64], lo: f64, hi: f64, bins: usize) -> (Vec<(f64, f64)>, f64)
     (pts, top)
 }
 
-fn histogram_panel(caption: String, desc: &str, v: &[f64], scale_log: bool, marks: &[f64], notes: Vec<String>) -> Panel {
+fn histogram_panel(
+    caption: String,
+    desc: &str,
+    v: &[f64],
+    scale_log: bool,
+    marks: &[f64],
+    notes: Vec<String>,
+) -> Panel {
     let mut lo = v.iter().copied().fold(f64::INFINITY, f64::min);
     let mut hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     for m in marks {
@@ -239,19 +295,41 @@ fn histogram_panel(caption: String, desc: &str, v: &[f64], scale_log: bool, mark
         (lo, hi) = (0.0, 1.0);
     }
     if hi - lo < 1e-12 * hi.abs().max(1.0) {
-        let d = if scale_log { 0.5 } else { 0.01 * hi.abs().max(1e-3) };
+        let d = if scale_log {
+            0.5
+        } else {
+            0.01 * hi.abs().max(1e-3)
+        };
         (lo, hi) = (lo - d, hi + d);
     }
     let (pts, top) = histogram(v, lo, hi, 30);
     let yr = (0.0, (top * 1.1).max(1.0));
-    let mut lines = vec![Line { label: Some(format!("{} runs", v.len())), color: pf::E_YHAT, width: 1.6, dashed: false, segs: vec![pts] }];
+    let mut lines = vec![Line {
+        label: Some(format!("{} runs", v.len())),
+        color: pf::E_YHAT,
+        width: 1.6,
+        dashed: false,
+        segs: vec![pts],
+    }];
     for (i, m) in marks.iter().enumerate() {
-        lines.push(t_line(*m, yr, (i == 0).then(|| format!("T = {} s", pf::t_text(*m)))));
+        lines.push(t_line(
+            *m,
+            yr,
+            (i == 0).then(|| format!("T = {} s", pf::t_text(*m))),
+        ));
     }
     Panel {
         caption: Some(caption),
-        x: Axis { scale: if scale_log { Scale::Log } else { Scale::Linear }, range: (lo, hi), desc: desc.into() },
-        y: Axis { scale: Scale::Linear, range: yr, desc: "runs".into() },
+        x: Axis {
+            scale: if scale_log { Scale::Log } else { Scale::Linear },
+            range: (lo, hi),
+            desc: desc.into(),
+        },
+        y: Axis {
+            scale: Scale::Linear,
+            range: yr,
+            desc: "runs".into(),
+        },
         lines,
         legend: true,
         notes,
@@ -266,7 +344,10 @@ fn seeds(s: &Sweep) -> Figure {
         .filter(|v| *v > 0.0 && v.is_finite())
         .map(f64::log10)
         .collect();
-    let first: Vec<f64> = done.iter().filter_map(|r| r.metrics.first_below_1e6).collect();
+    let first: Vec<f64> = done
+        .iter()
+        .filter_map(|r| r.metrics.first_below_1e6)
+        .collect();
     let never = done.len() - first.len();
     let mut stars: Vec<f64> = done.iter().map(|r| r.t_star).collect();
     stars.sort_by(f64::total_cmp);
@@ -275,14 +356,24 @@ fn seeds(s: &Sweep) -> Figure {
         .iter()
         .filter(|r| r.metrics.first_below_1e6.is_none_or(|t| t > r.t_star))
         .count();
-    let emax = done.iter().filter_map(|r| r.metrics.e_yhat_t_minus).fold(f64::NEG_INFINITY, f64::max);
+    let emax = done
+        .iter()
+        .filter_map(|r| r.metrics.e_yhat_t_minus)
+        .fold(f64::NEG_INFINITY, f64::max);
     let p1 = histogram_panel(
         "E(T−) on ŷ of every run".into(),
         "E(T−) [output units], log",
         &e,
         true,
         &[],
-        vec![format!("largest E(T−) {}", if emax.is_finite() { human(emax, 2) } else { "–".into() })],
+        vec![format!(
+            "largest E(T−) {}",
+            if emax.is_finite() {
+                human(emax, 2)
+            } else {
+                "–".into()
+            }
+        )],
     );
     let p2 = histogram_panel(
         "first time E_y < 10⁻⁶·E_y(0)".into(),
@@ -290,13 +381,22 @@ fn seeds(s: &Sweep) -> Figure {
         &first,
         false,
         &stars,
-        vec![format!("{late} of {} runs not below 10⁻⁶·E_y(0) by T ({never} never)", done.len())],
+        vec![format!(
+            "{late} of {} runs not below 10⁻⁶·E_y(0) by T ({never} never)",
+            done.len()
+        )],
     );
     Figure {
         title: format!("{} — Monte Carlo over {} seeds", s.name, s.rows.len()),
-        subtitle: vec![format!("{} completed runs; initial values drawn per seed", done.len())],
+        subtitle: vec![format!(
+            "{} completed runs; initial values drawn per seed",
+            done.len()
+        )],
         width: WIDTH,
-        rows: vec![Row { height: 340, panels: vec![p1, p2] }],
+        rows: vec![Row {
+            height: 340,
+            panels: vec![p1, p2],
+        }],
     }
 }
 
@@ -320,15 +420,26 @@ fn heatmap(s: &Sweep) -> Figure {
         .collect();
     let lo = logs.iter().copied().fold(f64::INFINITY, f64::min);
     let hi = logs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let (lo, hi) = if lo.is_finite() { (lo.floor(), hi.ceil().max(lo.floor() + 1.0)) } else { (0.0, 1.0) };
+    let (lo, hi) = if lo.is_finite() {
+        (lo.floor(), hi.ceil().max(lo.floor() + 1.0))
+    } else {
+        (0.0, 1.0)
+    };
     let mut lines = Vec::new();
     // Cells as stacks of thick horizontal strokes: the figure model has lines only.
     const STROKES: usize = 48;
     for r in &s.rows {
-        let (Some(i), Some(j)) = (kx.iter().position(|v| *v == r.values[1]), ky.iter().position(|v| *v == r.values[0])) else {
+        let (Some(i), Some(j)) = (
+            kx.iter().position(|v| *v == r.values[1]),
+            ky.iter().position(|v| *v == r.values[0]),
+        ) else {
             continue;
         };
-        let color = match r.metrics.e_yhat_t_minus.filter(|v| *v > 0.0 && v.is_finite()) {
+        let color = match r
+            .metrics
+            .e_yhat_t_minus
+            .filter(|v| *v > 0.0 && v.is_finite())
+        {
             Some(v) => ramp((v.log10() - lo) / (hi - lo)),
             None => RGBColor(200, 200, 200),
         };
@@ -338,7 +449,13 @@ fn heatmap(s: &Sweep) -> Figure {
                 vec![(i as f64 - 0.5, y), (i as f64 + 0.5, y)]
             })
             .collect();
-        lines.push(Line { label: None, color, width: 4.0, dashed: false, segs });
+        lines.push(Line {
+            label: None,
+            color,
+            width: 4.0,
+            dashed: false,
+            segs,
+        });
     }
     for k in 0..=4 {
         let v = lo + (hi - lo) * k as f64 / 4.0;
@@ -356,9 +473,20 @@ fn heatmap(s: &Sweep) -> Figure {
         "grey: no E(T−) (failed run)".to_string(),
     ];
     let panel = Panel {
-        caption: Some(format!("E(T−) on ŷ over {} × {}, log colour", s.keys[1], s.keys[0])),
-        x: Axis { scale: Scale::Linear, range: (-0.5, kx.len() as f64 - 0.5), desc: format!("{} (position in the list)", s.keys[1]) },
-        y: Axis { scale: Scale::Linear, range: (-0.5, ky.len() as f64 - 0.5), desc: format!("{} (position)", s.keys[0]) },
+        caption: Some(format!(
+            "E(T−) on ŷ over {} × {}, log colour",
+            s.keys[1], s.keys[0]
+        )),
+        x: Axis {
+            scale: Scale::Linear,
+            range: (-0.5, kx.len() as f64 - 0.5),
+            desc: format!("{} (position in the list)", s.keys[1]),
+        },
+        y: Axis {
+            scale: Scale::Linear,
+            range: (-0.5, ky.len() as f64 - 0.5),
+            desc: format!("{} (position)", s.keys[0]),
+        },
         lines,
         legend: true,
         notes,
@@ -367,6 +495,9 @@ fn heatmap(s: &Sweep) -> Figure {
         title: format!("{} — sweep of {} and {}", s.name, s.keys[0], s.keys[1]),
         subtitle: vec![format!("{} runs", s.rows.len())],
         width: WIDTH,
-        rows: vec![Row { height: 460, panels: vec![panel] }],
+        rows: vec![Row {
+            height: 460,
+            panels: vec![panel],
+        }],
     }
 }

@@ -34,11 +34,9 @@ pub fn prepare(
     flag: &str,
 ) -> Result<Prepared> {
     let doc = read_document(scenario)?;
-    let base = Scenario::from_file(doc.file()?).map_err(|kind| {
-        ptbc_numerics::ScenarioError {
-            origin: doc.origin.clone(),
-            kind,
-        }
+    let base = Scenario::from_file(doc.file()?).map_err(|kind| ptbc_numerics::ScenarioError {
+        origin: doc.origin.clone(),
+        kind,
     })?;
     let mut axes: Vec<SweepAxis> = Vec::new();
     for arg in sets {
@@ -151,9 +149,11 @@ fn validate_row(
         .map_err(|e| BadInput(format!("{flag} {e} (combination {})", combo())))?;
     let scenario = Scenario::from_file_sharing(file, base).map_err(|kind| {
         let culprit = kind_field(&kind).and_then(|field| {
-            settings
-                .iter()
-                .find(|s| field == s.key.as_str() || field.starts_with(&format!("{}.", s.key.as_str())) || field.starts_with(&format!("{}[", s.key.as_str())))
+            settings.iter().find(|s| {
+                field == s.key.as_str()
+                    || field.starts_with(&format!("{}.", s.key.as_str()))
+                    || field.starts_with(&format!("{}[", s.key.as_str()))
+            })
         });
         match culprit {
             Some(s) => BadInput(format!(
@@ -165,8 +165,8 @@ fn validate_row(
             None => BadInput(format!("combination {}: {kind}", combo())),
         }
     })?;
-    let clock = Clock::new(&scenario)
-        .map_err(|e| BadInput(format!("combination {}: {e}", combo())))?;
+    let clock =
+        Clock::new(&scenario).map_err(|e| BadInput(format!("combination {}: {e}", combo())))?;
     Ok(Run {
         settings,
         scenario,

@@ -106,8 +106,7 @@ pub fn read(path: &Path) -> Result<Vec<Series>> {
         let (Some(r), Some(t), Some(e)) = (f.next(), f.next(), f.next()) else {
             continue;
         };
-        let (Ok(r), Ok(t), Ok(e)) = (r.parse::<usize>(), t.parse::<f64>(), e.parse::<f64>())
-        else {
+        let (Ok(r), Ok(t), Ok(e)) = (r.parse::<usize>(), t.parse::<f64>(), e.parse::<f64>()) else {
             continue;
         };
         if out.last().is_none_or(|s| s.row != r) {

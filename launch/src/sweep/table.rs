@@ -200,10 +200,7 @@ pub fn aggregates(rows: &[RowRecord]) -> Value {
             )
         })
         .collect();
-    columns.push((
-        "wall_time_s",
-        done.iter().map(|r| r.wall_time_s).collect(),
-    ));
+    columns.push(("wall_time_s", done.iter().map(|r| r.wall_time_s).collect()));
     for (name, mut v) in columns {
         v.sort_by(f64::total_cmp);
         let stats = if v.is_empty() {

@@ -95,12 +95,18 @@ mod tests {
         let shared = Scenario::from_file_sharing(seeded.clone(), &base).unwrap();
         let fresh = Scenario::from_file(seeded).unwrap();
         assert_eq!(shared.resolved_toml(), fresh.resolved_toml());
-        assert_eq!(format!("{:?}", shared.spectra), format!("{:?}", fresh.spectra));
+        assert_eq!(
+            format!("{:?}", shared.spectra),
+            format!("{:?}", fresh.spectra)
+        );
         let mut wide = file;
         wide.initial.x_range = [-20.0, 20.0];
         let shared = Scenario::from_file_sharing(wide.clone(), &base).unwrap();
         let fresh = Scenario::from_file(wide).unwrap();
         assert_eq!(shared.spectra.rho.box_hi, vec![20.0; 3]);
-        assert_eq!(format!("{:?}", shared.spectra), format!("{:?}", fresh.spectra));
+        assert_eq!(
+            format!("{:?}", shared.spectra),
+            format!("{:?}", fresh.spectra)
+        );
     }
 }

@@ -246,9 +246,13 @@ fn parse_value(text: &str) -> Option<Value> {
 
 /// The document as a scenario file; `Err` is serde's message on one line.
 fn to_file(t: Table) -> Result<ScenarioFile, String> {
-    Value::Table(t)
-        .try_into::<ScenarioFile>()
-        .map_err(|e| e.to_string().lines().map(str::trim).collect::<Vec<_>>().join(" "))
+    Value::Table(t).try_into::<ScenarioFile>().map_err(|e| {
+        e.to_string()
+            .lines()
+            .map(str::trim)
+            .collect::<Vec<_>>()
+            .join(" ")
+    })
 }
 
 /// Splits a list of values at the commas outside brackets and quotes:
@@ -367,7 +371,9 @@ mod tests {
         assert!(e.to_string().starts_with("initial.seed=1.5: "), "{e}");
         let e = d.setting(&key("protocol.T"), "abc").unwrap_err();
         assert!(e.to_string().starts_with("protocol.T=abc: "), "{e}");
-        let e = d.setting(&key("network.edges[99].weight"), "1").unwrap_err();
+        let e = d
+            .setting(&key("network.edges[99].weight"), "1")
+            .unwrap_err();
         assert!(e.message.contains("past the end"), "{e}");
         let e = d.setting(&key("name.x"), "1").unwrap_err();
         assert!(e.message.contains("not a table"), "{e}");
@@ -377,11 +383,20 @@ mod tests {
 
     #[test]
     fn lists_and_ranges() {
-        assert_eq!(split_values("1, 2,[3,4],\"a,b\""), ["1", "2", "[3,4]", "\"a,b\""]);
+        assert_eq!(
+            split_values("1, 2,[3,4],\"a,b\""),
+            ["1", "2", "[3,4]", "\"a,b\""]
+        );
         // 0 and 1 do not split into two whole steps: floats
         assert_eq!(linspace("0:1:3").unwrap().unwrap(), ["0.0", "0.5", "1.0"]);
-        assert_eq!(linspace("1:5:5").unwrap().unwrap(), ["1", "2", "3", "4", "5"]);
-        assert_eq!(linspace("0.5:2.5:3").unwrap().unwrap(), ["0.5", "1.5", "2.5"]);
+        assert_eq!(
+            linspace("1:5:5").unwrap().unwrap(),
+            ["1", "2", "3", "4", "5"]
+        );
+        assert_eq!(
+            linspace("0.5:2.5:3").unwrap().unwrap(),
+            ["0.5", "1.5", "2.5"]
+        );
         assert!(linspace("1,2").is_none());
         assert!(linspace("1:2:x").unwrap().is_err());
         assert!(linspace("1:2:0").unwrap().is_err());
