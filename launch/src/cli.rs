@@ -58,12 +58,12 @@ pub enum Command {
     Plot(crate::plot::PlotArgs),
     /// Run the prescribed and the asymptotic protocol on one scenario and compare them.
     #[command(
-        after_help = "Examples:\n  ptbc compare                       # the paper's Example 1 into results/paper-example-1-compare\n  ptbc compare my.toml --out results/cmp\n  ptbc compare --json                # the table as JSON on stdout",
+        after_help = "Examples:\n  ptbc compare                       # the paper's Example 1 into results/paper-example-1-compare\n  ptbc compare my.toml --out results/cmp\n  ptbc compare --json                # the table as JSON on stdout\n  ptbc compare --vary protocol.T=1,2,3 --out results/T   # E(t) of the variants overlaid, with a table",
         mut_arg("out", |a| a.help("Results directory. Default: results/<file stem>-compare (the example: results/paper-example-1-compare)")),
         mut_arg("json", |a| a.help("Print compare.json on stdout instead of the table")),
         mut_arg("no_plots", |a| a.help("Do not draw DIR/prescribed/plots and DIR/asymptotic/plots (compare.png/.svg are drawn)"))
     )]
-    Compare(crate::args::RunArgs),
+    Compare(crate::compare::CompareArgs),
     /// Run a scenario over a grid of settings and seeds (in process, in parallel): a table of
     /// every run, aggregates and figures.
     #[command(
@@ -76,7 +76,8 @@ pub enum Command {
 pub fn dispatch(cli: Cli, typed_disturb: &[String]) -> CliResult {
     let scenario_args = match &cli.command {
         Command::Run(a) => Some(&a.run.scenario),
-        Command::Simulate(a) | Command::Compare(a) => Some(&a.scenario),
+        Command::Simulate(a) => Some(&a.scenario),
+        Command::Compare(a) => Some(&a.run.scenario),
         Command::Check(a) => Some(&a.scenario),
         _ => None,
     }

@@ -208,7 +208,58 @@ fn table(name: &str, t_star: f64, p: &Row1, a: &Row1, out: &Path) -> String {
     o
 }
 
-pub fn compare(args: RunArgs, quiet: bool) -> CliResult {
+/// `ptbc compare`: the two protocols, or with --vary the variants of one key.
+#[derive(Debug, clap::Args)]
+pub struct CompareArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// Instead of the two protocols: the scenario with KEY set to each of V1,V2,... (or
+    /// lo:hi:count), E(t) of every variant overlaid (plots/sweep.png) and a table of E(T−),
+    /// max E after T and max ‖u‖ per variant (variants.txt, sweep.csv, sweep.json in DIR).
+    #[arg(long, value_name = "KEY=V1,V2,...")]
+    pub vary: Option<String>,
+}
+
+pub fn compare(args: CompareArgs, quiet: bool) -> CliResult {
+    let Some(vary) = args.vary else {
+        return compare_protocols(args.run, quiet);
+    };
+    let run = args.run;
+    if !run.scenario.disturb.is_empty() || run.scenario.no_disturbance {
+        return Err(BadInput(
+            "--vary: not with --disturb or --no-disturbance (vary disturbance.* keys instead)"
+                .into(),
+        )
+        .into());
+    }
+    let out = run.out.clone().unwrap_or_else(|| {
+        let stem = run
+            .scenario
+            .scenario
+            .as_deref()
+            .and_then(Path::file_stem)
+            .map_or_else(
+                || "paper-example-1".into(),
+                |s| s.to_string_lossy().into_owned(),
+            );
+        PathBuf::from("results").join(format!("{stem}-vary"))
+    });
+    let sweep = crate::sweep::SweepArgs {
+        scenario: run.scenario.scenario,
+        set: vec![vary],
+        seeds: None,
+        jobs: None,
+        out: Some(out),
+        keep_runs: false,
+        resume: false,
+        force: run.force,
+        no_plots: run.no_plots,
+        json: run.json,
+    };
+    crate::sweep::sweep_as(sweep, quiet, "--vary")
+}
+
+fn compare_protocols(args: RunArgs, quiet: bool) -> CliResult {
     let (mut file, origin) = read_file(args.scenario.scenario.as_deref())?;
     apply_disturbance_overrides(
         &mut file,

@@ -74,11 +74,17 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 pub fn sweep(args: SweepArgs, quiet: bool) -> CliResult {
+    sweep_as(args, quiet, "--set")
+}
+
+/// The sweep of `args`; `flag` is how the command line named the swept keys (`--set`, or
+/// `--vary` for `ptbc compare`, which prints a table of the variants).
+pub fn sweep_as(args: SweepArgs, quiet: bool, flag: &str) -> CliResult {
     let prepared = plan::prepare(
         args.scenario.as_deref(),
         &args.set,
         args.seeds.as_deref(),
-        "--set",
+        flag,
     )?;
     let keys: Vec<String> = prepared
         .plan
@@ -134,19 +140,7 @@ pub fn sweep(args: SweepArgs, quiet: bool) -> CliResult {
     let mut rows = earlier;
     rows.extend(done.rows);
     rows.sort_by_key(|r| r.row);
-    // The whole file once more in combination order (a resumed sweep appended out of order).
-    let mut text = table::header(&keys) + "\n";
-    for r in &rows {
-        text.push_str(&table::line(r));
-    }
-    write_atomic(&csv_path, text.as_bytes())?;
-    if overlay {
-        let mut all = series::read(&out.join(SERIES)).unwrap_or_default();
-        all.retain(|s| done.series.iter().all(|d| d.row != s.row));
-        all.extend(done.series);
-        all.sort_by_key(|s| s.row);
-        series::write(&out.join(SERIES), &all)?;
-    }
+    write_rows(&out, &keys, &rows, overlay.then_some(done.series))?;
     let rate = work.todo.len().saturating_sub(done.interrupted) as f64
         / done.elapsed.as_secs_f64().max(1e-9);
     let status = if interrupted {
@@ -171,7 +165,20 @@ pub fn sweep(args: SweepArgs, quiet: bool) -> CliResult {
             Err(e) => tracing::warn!("sweep figures not drawn: {e:#}"),
         }
     }
-    report(&args, &doc, &out, quiet)?;
+    if flag == "--vary" {
+        let text = variants_table(&keys[0], &rows, &out);
+        write_atomic(&out.join("variants.txt"), text.as_bytes())?;
+        if args.json {
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&doc).map_err(|e| anyhow!(e))?
+            );
+        } else {
+            print!("{text}");
+        }
+    } else {
+        report(&args, &doc, &out, quiet)?;
+    }
     let failed = rows.iter().any(|r| r.status != "completed");
     Ok(if interrupted {
         ExitCode::from(signals::exit_code())
@@ -180,6 +187,66 @@ pub fn sweep(args: SweepArgs, quiet: bool) -> CliResult {
     } else {
         ExitCode::SUCCESS
     })
+}
+
+/// sweep.csv once more, whole and in combination order (a resumed sweep appended out of
+/// order), and with `series` the E(t) of the runs beside those of earlier ones.
+fn write_rows(
+    out: &Path,
+    keys: &[String],
+    rows: &[RowRecord],
+    series: Option<Vec<series::Series>>,
+) -> Result<()> {
+    let mut text = table::header(keys) + "\n";
+    for r in rows {
+        text.push_str(&table::line(r));
+    }
+    write_atomic(&out.join(CSV), text.as_bytes())?;
+    if let Some(new) = series {
+        let mut all = series::read(&out.join(SERIES)).unwrap_or_default();
+        all.retain(|s| new.iter().all(|d| d.row != s.row));
+        all.extend(new);
+        all.sort_by_key(|s| s.row);
+        series::write(&out.join(SERIES), &all)?;
+    }
+    Ok(())
+}
+
+/// `ptbc compare --vary`: E(T−), max E after T and max ‖u‖ of every variant.
+fn variants_table(key: &str, rows: &[RowRecord], out: &Path) -> String {
+    use std::fmt::Write as _;
+    let num = |v: Option<f64>| v.map_or_else(|| "–".to_string(), |x| format!("{x:.4e}"));
+    let width = rows
+        .iter()
+        .map(|r| r.values[0].len())
+        .max()
+        .unwrap_or(0)
+        .max(key.len());
+    let mut o = String::new();
+    let _ = writeln!(
+        o,
+        "  {key:<width$}  {:>11}  {:>11}  {:>11}  {:>11}  status",
+        "E_yhat(T−)", "E_y(T−)", "max E after T", "max ‖u‖"
+    );
+    for r in rows {
+        let m = &r.metrics;
+        let _ = writeln!(
+            o,
+            "  {:<width$}  {:>11}  {:>11}  {:>13}  {:>11}  {}",
+            r.values[0],
+            num(m.e_yhat_t_minus),
+            num(m.e_y_t_minus),
+            num(m.e_yhat_max_after_t),
+            num(m.control_max),
+            r.status
+        );
+    }
+    let _ = writeln!(
+        o,
+        "  (max E after T: of E on ŷ; results in {}: sweep.csv, sweep.json, variants.txt, plots/sweep.png)",
+        out.display()
+    );
+    o
 }
 
 /// What identifies a sweep for --resume: the base scenario resolved, the swept keys with

@@ -331,3 +331,40 @@ fn sigint_keeps_the_finished_rows_whole() {
     assert_eq!(json["finished"], rows.len());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn compare_vary_overlays_the_variants_with_a_table() {
+    // protocol.T stands in for links.sample_period (issue 13), which another branch adds.
+    let dir = tempdir("compare-vary");
+    let out = dir.join("vary");
+    let o = ptbc_ok(
+        &[
+            "compare",
+            "--vary",
+            "protocol.T=2,3",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        TIMEOUT,
+    );
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("protocol.T") && stdout.contains("max E after T"),
+        "{stdout}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("variants.txt")).unwrap(),
+        stdout,
+        "the table printed is the one written"
+    );
+    let (header, rows) = read_csv(&out);
+    assert_eq!(rows.len(), 2);
+    assert_row_equals_simulate(&header, &rows[1], &[("T", "3")], &dir);
+    for f in ["plots/sweep.png", "plots/sweep.svg", "sweep_series.csv"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    let bad = ptbc(&["compare", "--vary", "protocol.nope=1"], TIMEOUT);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--vary protocol.nope=1"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
