@@ -48,9 +48,14 @@ pub struct Args {
     /// (1 = real time), so a live reader or a person can follow the run; results unchanged.
     #[arg(long, value_parser = bootstrap::parse_pace)]
     pub pace: Option<f64>,
-    /// Seconds for all agents to connect and report ready.
-    #[arg(long, default_value_t = 60.0)]
+    /// Seconds for all agents to connect and report ready (and, with --resolved-stdin, for
+    /// the scenario to arrive).
+    #[arg(long, default_value_t = bootstrap::DEFAULT_STARTUP_TIMEOUT.as_secs_f64())]
     pub startup_timeout: f64,
+    /// Started by `ptbc run`, which reports the run's outcome: the reason of a failure goes to
+    /// it on the line protocol instead of to stderr, and the protocol never blocks.
+    #[arg(long, hide = true)]
+    pub launched: bool,
 }
 
 impl Args {

@@ -58,14 +58,19 @@ pub struct NetArgs {
     /// (1 = real time), so a live reader or a person can follow the run; results unchanged.
     #[arg(long, value_parser = ptbc_runtime::bootstrap::parse_pace)]
     pub pace: Option<f64>,
+    /// Seconds for the coordinator to get ready and for all agents to connect and report
+    /// ready; a run that is not going by then fails.
+    #[arg(long, default_value_t = ptbc_runtime::bootstrap::DEFAULT_STARTUP_TIMEOUT.as_secs_f64())]
+    pub startup_timeout: f64,
 }
 
 pub fn load_scenario(args: &ScenarioArgs) -> Result<Scenario> {
-    Ok(ptbc_runtime::bootstrap::load_scenario(
+    let (file, origin) = ptbc_runtime::bootstrap::read_scenario(
         args.scenario.as_deref(),
         args.no_disturbance,
         &args.disturb,
-    )?)
+    )?;
+    Ok(crate::phase::validate(file, origin)?)
 }
 
 /// The error of a scenario whose `disturbance.agents[k]` entry came from `--disturb`, told in the
@@ -193,6 +198,7 @@ pub fn prepare_out_dir(args: &RunArgs, results: Results<'_>) -> Result<PathBuf> 
         ))
     })?;
     let _ = std::fs::remove_file(&probe);
+    crate::results_dir::clear_earlier_run(&dir)?;
     Ok(dir)
 }
 

@@ -8,12 +8,16 @@ mod check;
 mod cli;
 mod compare;
 mod error;
+mod phase;
 mod plot;
 mod report;
+mod results_dir;
 mod run;
 mod simulate;
 mod sweep;
+mod usage_error;
 
+use clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand;
 use clap::{CommandFactory, FromArgMatches};
 use std::process::ExitCode;
 
@@ -23,14 +27,19 @@ fn main() -> ExitCode {
         .and_then(|m| cli::Cli::from_arg_matches(&m).map(|a| (a, m)));
     let (args, matches) = match parsed {
         Ok(a) => a,
-        Err(e) => {
-            let code = if e.use_stderr() {
+        // Help and version, and the help shown for a missing subcommand, as clap prints them.
+        Err(e) if !e.use_stderr() || e.kind() == DisplayHelpOnMissingArgumentOrSubcommand => {
+            let _ = e.print();
+            return ExitCode::from(if e.use_stderr() {
                 error::EXIT_BAD_INPUT
             } else {
                 0
-            };
-            let _ = e.print();
-            return ExitCode::from(code);
+            });
+        }
+        Err(e) => {
+            let args: Vec<String> = std::env::args().skip(1).collect();
+            eprintln!("{}", usage_error::two_lines(&e, &args));
+            return ExitCode::from(error::EXIT_BAD_INPUT);
         }
     };
     // The --disturb values as typed ("3@1.0"), which messages quote; parsing keeps only the

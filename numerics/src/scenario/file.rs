@@ -346,7 +346,7 @@ impl Default for SolverSection {
     }
 }
 
-fn default_tau_max() -> f64 {
+pub(super) fn default_tau_max() -> f64 {
     25.0
 }
 fn default_stability_fraction() -> f64 {

@@ -41,6 +41,7 @@ pub use limits::{
 };
 pub use model::{AgentSetup, Protocol, Scenario, Solver, pre_t_gap};
 pub use overrides::{DisturbanceOverride, apply_disturbance_overrides};
+pub use protocol::min_resolvable_t;
 pub use read::{PAPER_EXAMPLE, read_document, read_file};
 pub use set::{KeyPath, ScenarioDoc, SetError, Setting, linspace, split_values, value_text};
 

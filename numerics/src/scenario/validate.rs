@@ -27,7 +27,7 @@ pub(super) fn validate(
     let graph = validate_network(&file.network)?;
     let (dynamics, c) = validate_dynamics(&file.dynamics)?;
     let (q, k) = validate_exosystem(&file.exosystem, c.ncols())?;
-    let protocol = validate_protocol(&file.protocol)?;
+    let protocol = validate_protocol(&file.protocol, file.solver.tau_max)?;
     let solver = validate_solver(&file.solver, &protocol)?;
     let dims = Dims {
         n_agents: file.network.agents,
