@@ -24,7 +24,9 @@ use std::thread::JoinHandle;
 use thiserror::Error;
 
 mod rows;
+mod run_metrics;
 mod salvage;
+pub use run_metrics::{MetricsAccumulator, RunMetrics};
 pub use salvage::{salvage_summary, trim_to_complete_rows, write_atomic};
 
 /// The header line of metrics.csv.
