@@ -48,6 +48,11 @@ pub struct Args {
     /// (1 = real time), so a live reader or a person can follow the run; results unchanged.
     #[arg(long, value_parser = bootstrap::parse_pace)]
     pub pace: Option<f64>,
+    /// Before step 0, wait (within --startup-timeout) until K readers are attached to `metrics`,
+    /// and then never overwrite a sample they have not read: the run holds back while a
+    /// reader's buffer is full, and fails once one has read nothing for --progress-timeout.
+    #[arg(long, value_name = "K", default_value_t = 0, value_parser = bootstrap::parse_wait_for_readers)]
+    pub wait_for_readers: u32,
     /// Seconds for all agents to connect and report ready (and, with --resolved-stdin, for
     /// the scenario to arrive).
     #[arg(long, default_value_t = bootstrap::DEFAULT_STARTUP_TIMEOUT.as_secs_f64())]
@@ -60,7 +65,13 @@ pub struct Args {
 
 impl Args {
     /// Agents give up when nothing moves for this long and the coordinator still looks alive.
+    /// Waiting for readers, step 0 may come as late as the start-up limit.
     pub fn stall_timeout_ms(&self) -> u64 {
-        (self.progress_timeout * 5000.0).max(20_000.0) as u64
+        let stall = (self.progress_timeout * 5000.0).max(20_000.0);
+        if self.wait_for_readers > 0 {
+            stall.max(self.startup_timeout * 1000.0 + 5000.0) as u64
+        } else {
+            stall as u64
+        }
     }
 }

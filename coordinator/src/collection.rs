@@ -8,11 +8,12 @@
 //! as soon as it is complete.
 
 use crate::clock_window::ClockWindow;
+use crate::readers::MetricsOut;
 use crate::say;
 use crate::stop::Stop;
 use anyhow::anyhow;
 use ptbc_numerics::results::ResultWriter;
-use ptbc_runtime::ipc::{self, MetricsPublisher, MetricsSample, StreamError, TelemetrySubscriber};
+use ptbc_runtime::ipc::{self, MetricsSample, StreamError, TelemetrySubscriber};
 use std::time::{Duration, Instant};
 
 /// How often the results on disk are brought up to date, so a coordinator killed mid-run
@@ -24,7 +25,7 @@ pub struct Collector {
     /// Values of one agent's telemetry.
     len: usize,
     writer: Option<ResultWriter>,
-    metrics: MetricsPublisher,
+    pub metrics: MetricsOut,
     /// Last progress line to the launcher (and flush of the result files).
     last_report: Instant,
     /// Telemetry of grid point `collected`, filling up.
@@ -42,7 +43,7 @@ impl Collector {
         subs: Vec<TelemetrySubscriber>,
         len: usize,
         writer: ResultWriter,
-        metrics: MetricsPublisher,
+        metrics: MetricsOut,
     ) -> Self {
         let n = subs.len();
         Self {
@@ -143,9 +144,8 @@ impl Collector {
             .push(&p.entry, p.recorded, telemetry)
             .map_err(anyhow::Error::from)?;
         points.pop_written();
-        let _ = self
-            .metrics
-            .publish(&MetricsSample::from_row(p.entry.index, &row));
+        self.metrics
+            .push(MetricsSample::from_row(p.entry.index, &row))?;
         let done = points.done();
         if self.last_report.elapsed() >= FLUSH_EVERY || done == total {
             self.last_report = Instant::now();

@@ -1,9 +1,11 @@
 //! The run phase: one wait loop that feeds the clock ([`crate::clock_feed`]), collects the
 //! telemetry ([`crate::collection`]), reads the agents' control messages, answers late config
-//! requests, and turns quiet slices over to the peer watch ([`crate::peer_watch`]).
+//! requests, and turns quiet slices over to the peer watch ([`crate::peer_watch`]); it holds
+//! the clock back while metrics samples wait for a reader ([`crate::readers`]).
 
 use crate::control::{Control, ControlReader, stop_reason};
 use crate::peer_watch::Failing;
+use crate::readers;
 use crate::session::Session;
 use crate::stop::{Stop, check_signal};
 use ptbc_runtime::bootstrap;
@@ -56,6 +58,9 @@ impl Session<'_> {
         self.feed.publish_ahead(&mut self.points)?;
         while self.points.done() < total {
             check_signal()?;
+            if self.collector.metrics.backed_up() {
+                self.release_metrics()?;
+            }
             let done = self.points.done() as u64;
             let have = self.collector.have();
             if self.collector.holding()
@@ -81,6 +86,7 @@ impl Session<'_> {
             }
             if let Some(due) = self.feed.held_until()
                 && Instant::now() >= due
+                && !self.collector.metrics.backed_up()
             {
                 self.watch.progress();
                 self.feed.publish_ahead(&mut self.points)?;
@@ -100,9 +106,18 @@ impl Session<'_> {
                 }
                 Err(WaitError::Wake(e)) => return Err(Stop::Failed(format!("wake-up: {e}"))),
                 Err(WaitError::Timeout { .. }) => {
-                    // A paced slice ends at the held point's due time; the peers are still
-                    // checked, once a full slice.
-                    if self.feed.held_until().is_some()
+                    let backed_up = self.collector.metrics.backed_up();
+                    if backed_up {
+                        self.collector
+                            .metrics
+                            .check_stall(self.watch.progress_timeout())?;
+                        // The agents wait for the reader, not the other way round.
+                        self.watch.progress();
+                    }
+                    // A paced slice ends at the held point's due time, a held-back metrics
+                    // sample is tried again soon; the peers are still checked, once a full
+                    // slice.
+                    if (self.feed.held_until().is_some() || backed_up)
                         && last_peer_check.elapsed() < bootstrap::WAIT_SLICE
                     {
                         continue;
@@ -119,6 +134,27 @@ impl Session<'_> {
                 }
             }
         }
+        // The last samples still wait for a reader.
+        while self.collector.metrics.backed_up() {
+            check_signal()?;
+            self.collector.metrics.flush()?;
+            self.collector
+                .metrics
+                .check_stall(self.watch.progress_timeout())?;
+            std::thread::sleep(readers::RETRY);
+        }
+        Ok(())
+    }
+
+    /// Held-back metrics samples go out as the readers make room; once all are out, the clock
+    /// goes on.
+    fn release_metrics(&mut self) -> Result<(), Stop> {
+        if self.collector.metrics.flush()? {
+            self.watch.progress();
+            if !self.collector.metrics.backed_up() {
+                self.feed_if_room()?;
+            }
+        }
         Ok(())
     }
 
@@ -131,6 +167,11 @@ impl Session<'_> {
             due.saturating_duration_since(Instant::now())
                 .min(bootstrap::WAIT_SLICE)
         });
+        let slice = if collector.metrics.backed_up() {
+            slice.min(readers::RETRY)
+        } else {
+            slice
+        };
         self.plan
             .strategy
             .wait_with(&self.listener, slice, own_flag, &mut self.adapt, || {
@@ -146,11 +187,20 @@ impl Session<'_> {
     fn on_complete(&mut self) -> Result<(), Stop> {
         self.watch.progress();
         self.collector.complete(&mut self.points)?;
+        self.feed_if_room()
+    }
+
+    /// Feeds the clock once the agents have used half its window, unless the run is going
+    /// down or metrics samples wait for a reader.
+    fn feed_if_room(&mut self) -> Result<(), Stop> {
         let ahead = self
             .points
             .next()
             .saturating_sub(self.collector.collected());
-        if self.watch.failing().is_none() && ahead <= self.feed.window() / 2 {
+        if self.watch.failing().is_none()
+            && ahead <= self.feed.window() / 2
+            && !self.collector.metrics.backed_up()
+        {
             self.feed.publish_ahead(&mut self.points)?;
         }
         Ok(())

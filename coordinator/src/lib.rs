@@ -5,7 +5,7 @@
 //! bounded window ahead of the slowest agent ([`clock_feed`]), walking the grid as the run goes
 //! ([`clock_window`]), collects every agent's
 //! telemetry and writes the result files — the same files `ptbc simulate` writes — and the
-//! live `metrics` stream ([`collection`]), and watches its peers' liveness and progress
+//! live `metrics` stream ([`collection`], [`readers`]), and watches its peers' liveness and progress
 //! ([`peer_watch`]). [`session`] runs these from the arguments to the summary.
 //!
 //! Stdout carries a line protocol for `ptbc run` ([`launcher`]): `ready <run-id>`, then
@@ -24,6 +24,7 @@ mod drive;
 pub mod launcher;
 pub mod orphan;
 pub mod peer_watch;
+pub mod readers;
 pub mod run_info;
 pub mod session;
 mod stop;

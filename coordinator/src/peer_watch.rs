@@ -45,6 +45,10 @@ impl PeerWatch {
         }
     }
 
+    pub fn progress_timeout(&self) -> Duration {
+        self.progress_timeout
+    }
+
     /// Something moved: the progress deadline starts again.
     pub fn progress(&mut self) {
         self.last_progress = Instant::now();

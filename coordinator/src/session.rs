@@ -9,6 +9,7 @@ use crate::clock_window::ClockWindow;
 use crate::collection::Collector;
 use crate::control::ControlReader;
 use crate::peer_watch::PeerWatch;
+use crate::readers::MetricsOut;
 use crate::stop::Stop;
 use crate::{run_info, say};
 use anyhow::{Context, anyhow};
@@ -16,9 +17,8 @@ use ptbc_numerics::results::{Execution, ResultWriter, Status};
 use ptbc_numerics::{Clock, Scenario, TelemetryLayout};
 use ptbc_runtime::bootstrap::{self, ResolvedScenario};
 use ptbc_runtime::ipc::{
-    self, ClockPublisher, ConfigServer, ControlSubscriber, Counter, Doorbell, MetricsPublisher,
-    PortCounts, RunError, RunId, SleepBoard, SpinAdapt, TelemetrySubscriber, Topology,
-    WaitStrategy, WakeListener,
+    self, ClockPublisher, ConfigServer, ControlSubscriber, Counter, Doorbell, PortCounts, RunError,
+    RunId, SleepBoard, SpinAdapt, TelemetrySubscriber, Topology, WaitStrategy, WakeListener,
 };
 use std::io::Read;
 use std::process::ExitCode;
@@ -167,7 +167,7 @@ struct Ports {
     server: ConfigServer,
     control: ControlSubscriber,
     listener: WakeListener,
-    metrics: MetricsPublisher,
+    metrics: MetricsOut,
 }
 
 impl Ports {
@@ -176,6 +176,7 @@ impl Ports {
         plan: &Plan,
         telemetry_len: usize,
         max_reply: usize,
+        readers: u32,
     ) -> anyhow::Result<Self> {
         let topo = &plan.topo;
         let n = topo.n_agents() as usize;
@@ -201,7 +202,7 @@ impl Ports {
             )?,
             control: ControlSubscriber::create(node, topo)?,
             listener: WakeListener::for_coordinator(node, topo)?,
-            metrics: MetricsPublisher::create(node, topo)?,
+            metrics: MetricsOut::create(node, topo, plan.run, readers)?,
         })
     }
 }
@@ -214,7 +215,7 @@ impl<'a> Session<'a> {
         let replies = admission::encode_bootstraps(scenario, topo, args.stall_timeout_ms())?;
         let max_reply = replies.iter().map(Vec::len).max().unwrap_or(0);
         let telemetry_len = TelemetryLayout::of(scenario).len();
-        let ports = Ports::create(node, plan, telemetry_len, max_reply)
+        let ports = Ports::create(node, plan, telemetry_len, max_reply, args.wait_for_readers)
             .context("creating the coordinator's services")?;
         let writer = ResultWriter::create(&args.out, scenario, &plan.clock)?;
         // Outside readers (examples/python/live_metrics.py) find the run id here while it runs.
@@ -269,6 +270,13 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             }
             other => other,
         });
+    let admitted = admitted.and_then(|()| {
+        let deadline = start + Duration::from_secs_f64(args.startup_timeout.max(0.1));
+        session
+            .collector
+            .metrics
+            .wait_for_readers(&session.watch, deadline, args.startup_timeout)
+    });
     let startup_s = admitted.is_ok().then(|| launched.elapsed().as_secs_f64());
     let phase = Instant::now();
     let outcome = admitted.and_then(|()| session.drive());

@@ -13,6 +13,10 @@ Usage (see README.md next to this file):
     ptbc run --out results/live &
     python3 examples/python/live_metrics.py results/live --agent 3
 
+With ``ptbc run --wait-for-readers 1`` the run waits for this reader before its first grid
+point and never overwrites a sample it has not read: with ``--every 0`` it prints every row of
+metrics.csv (``--exact``: bit for bit).
+
 RUN is the results directory of the run (the coordinator writes DIR/run.json with the run id
 as soon as its services exist) or the run id itself (16 hex digits; then the total number of
 grid points is unknown and the script ends when the coordinator leaves).
@@ -347,8 +351,8 @@ class LiveReader:
         sample.delete()
         del sample
         seq = header.seq
-        # The run does not wait for outside readers: the first number seen is the start. A
-        # slow reader loses samples by design (the run never waits for it); they are counted.
+        # Unless started with --wait-for-readers, the run does not wait for outside readers:
+        # the first number seen is the start, and a slow reader loses samples (counted).
         if self.first_seq is None:
             self.first_seq = seq
         elif seq != self.next_seq:
@@ -394,18 +398,19 @@ class LiveReader:
         gc.collect()
 
 
-def metrics_line(seq, m, telemetry):
+def metrics_line(seq, m, telemetry, exact=False):
+    f = repr if exact else fmt
     line = (
-        f"seq={seq} step={m.step} t={m.t!r} E_y={fmt(m.e_y)} E_yhat={fmt(m.e_yhat)} "
-        f"obs_err={fmt(m.observer_error)} dist_err={fmt(m.disturbance_error)} "
-        f"u_max={fmt(m.control_max)}"
+        f"seq={seq} step={m.step} t={m.t!r} E_y={f(m.e_y)} E_yhat={f(m.e_yhat)} "
+        f"obs_err={f(m.observer_error)} dist_err={f(m.disturbance_error)} "
+        f"u_max={f(m.control_max)}"
     )
     if telemetry is not None:
         line += " | " + telemetry.describe()
     return line
 
 
-def follow(reader, every, out):
+def follow(reader, every, out, exact=False):
     """Prints the stream until the run ends; returns True when the final point was seen."""
     info = reader.info
     final_step = info.grid_points - 1 if info.grid_points else None
@@ -433,7 +438,7 @@ def follow(reader, every, out):
         now = time.monotonic()
         if final or reader.received == 1 or now - last_print >= every:
             reader.drain_telemetry()
-            print(metrics_line(seq, m, reader.latest_telemetry), file=out, flush=True)
+            print(metrics_line(seq, m, reader.latest_telemetry, exact), file=out, flush=True)
             last_print = now
         if final:
             return True
@@ -459,6 +464,12 @@ def main(argv=None):
         default=0.1,
         metavar="SECONDS",
         help="at most one line per SECONDS (default 0.1); 0 prints every sample received",
+    )
+    parser.add_argument(
+        "--exact",
+        action="store_true",
+        help="print the values as exact doubles (repr: shortest text that reads back bit for "
+        "bit, as in metrics.csv) instead of 6 digits",
     )
     parser.add_argument(
         "--timeout",
@@ -497,7 +508,7 @@ def main(argv=None):
     code = 1
     try:
         reader = LiveReader(info, cfg, args.agent)
-        if follow(reader, max(args.every, 0.0), sys.stdout):
+        if follow(reader, max(args.every, 0.0), sys.stdout, args.exact):
             outcome, code = "final grid point reached", 0
         elif info.grid_points is None:
             # Given only the run id, the reader cannot tell a finished run from a failed one.

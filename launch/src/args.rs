@@ -58,6 +58,12 @@ pub struct NetArgs {
     /// (1 = real time), so a live reader or a person can follow the run; results unchanged.
     #[arg(long, value_parser = ptbc_runtime::bootstrap::parse_pace)]
     pub pace: Option<f64>,
+    /// A live reader gets every metrics sample: step 0 waits (within --startup-timeout) until
+    /// K readers are attached to `metrics`, and the run then never overwrites a sample they have
+    /// not read. It holds back while a reader's buffer (64 samples) is full and fails once one
+    /// has read nothing for --progress-timeout. Results unchanged; 0 (default): nobody waited for.
+    #[arg(long, value_name = "K", default_value_t = 0, value_parser = ptbc_runtime::bootstrap::parse_wait_for_readers)]
+    pub wait_for_readers: u32,
     /// Seconds for the coordinator to get ready and for all agents to connect and report
     /// ready; a run that is not going by then fails.
     #[arg(long, default_value_t = ptbc_runtime::bootstrap::DEFAULT_STARTUP_TIMEOUT.as_secs_f64())]

@@ -405,6 +405,24 @@ pub fn parse_pace(s: &str) -> Result<f64, String> {
     }
 }
 
+/// Outside readers `metrics` has room for: one slot beyond the run's own spare reader for
+/// tools ([`EXTRA_READERS`]), as `Topology::metrics_limits` sets it.
+pub const METRICS_READER_SLOTS: u32 = 1 + EXTRA_READERS;
+
+/// `--wait-for-readers` of `ptbc run` and the coordinator: 0 (the default: the run waits for
+/// no one) up to the reader slots `metrics` has.
+pub fn parse_wait_for_readers(s: &str) -> Result<u32, String> {
+    match s.parse::<u32>() {
+        Ok(k) if k <= METRICS_READER_SLOTS => Ok(k),
+        Ok(_) => Err(format!(
+            "{s}: at most {METRICS_READER_SLOTS} (the reader slots of `metrics`)"
+        )),
+        Err(_) => Err(format!(
+            "{s}: must be a whole number >= 0 (readers of `metrics`)"
+        )),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -234,3 +234,96 @@ fn a_paced_run_takes_simulated_time_in_wall_time_and_writes_the_same_files() {
     );
     assert_nothing_left(&s);
 }
+
+/// The run id in `out/run.json`, once the coordinator has written it.
+fn wait_for_run_id(out: &Path) -> ptbc_runtime::ipc::RunId {
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    loop {
+        if let Ok(text) = std::fs::read_to_string(out.join("run.json"))
+            && let Ok(info) = serde_json::from_str::<serde_json::Value>(&text)
+            && let Some(id) = info["run_id"].as_str()
+        {
+            return id.parse().expect("run id in run.json");
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no run.json in {} within 60 s",
+            out.display()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// `--wait-for-readers 1` with a reader that attaches and never reads: the run holds back
+/// once the reader's buffer is full, and fails after --progress-timeout naming the reader,
+/// instead of hanging or overwriting its samples.
+#[test]
+fn a_reader_waited_for_that_never_reads_fails_the_run_by_the_progress_timeout() {
+    use ptbc_runtime::ipc::{self, MetricsSubscriber, PeerState, Topology};
+    let dir = tempdir("reader-never-reads");
+    let out = dir.join("run");
+    let out_s = out.to_string_lossy().to_string();
+    let started = std::time::Instant::now();
+    let run = std::thread::spawn(move || {
+        ptbc(
+            &[
+                "run",
+                "--out",
+                &out_s,
+                "--quiet",
+                "--wait-for-readers",
+                "1",
+                "--progress-timeout",
+                "1",
+            ],
+            TIMEOUT,
+        )
+    });
+    let id = wait_for_run_id(&out);
+    let name = "test-reader-that-never-reads";
+    let node = ipc::create_node(id, name).expect("reader node");
+    let topo = Topology::ring(2, 2).expect("topology");
+    let sub = MetricsSubscriber::create(&node, &topo).expect("metrics subscriber");
+    // Leaves once the coordinator has: the launcher then removes everything of the run.
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    while ipc::list_nodes(id).is_ok_and(|nodes| {
+        nodes
+            .iter()
+            .any(|n| n.name == ipc::COORDINATOR_NODE && n.state == PeerState::Alive)
+    }) {
+        assert!(std::time::Instant::now() < deadline, "the run did not end");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    drop(sub);
+    drop(node);
+    let result = run.join().expect("ptbc run thread");
+    let stderr = String::from_utf8_lossy(&result.stderr).into_owned();
+    assert_eq!(result.status.code(), Some(1), "{stderr}");
+    let s = summary(&out);
+    assert_eq!(s["status"], "failed", "{s}");
+    let reason = s["reason"].as_str().unwrap_or_default();
+    for part in [
+        "--wait-for-readers: a metrics reader read nothing for",
+        "its buffer of 64 samples is full",
+        &format!("node {name} (pid {})", std::process::id()),
+        "(--progress-timeout)",
+    ] {
+        assert!(reason.contains(part), "no {part:?} in {reason:?}");
+        assert!(stderr.contains(part), "no {part:?} in stderr {stderr:?}");
+    }
+    // The run held back: rows past the reader's 64 samples only as far as the clock window
+    // (16) had gone.
+    let rows = metrics(&out);
+    assert!(
+        (64..=64 + 16 + 2).contains(&rows.len()),
+        "{} rows written",
+        rows.len()
+    );
+    assert!(
+        started.elapsed() < Duration::from_secs(60),
+        "failing took {:?}",
+        started.elapsed()
+    );
+    assert_nothing_left(&s);
+    let _ = std::fs::remove_dir_all(&dir);
+}

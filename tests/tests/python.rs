@@ -57,10 +57,16 @@ impl Reader {
     /// Starts the reader on results directory `out_dir` and waits for its first line. It
     /// waits for DIR/run.json, so it attaches as soon as the coordinator's services exist.
     fn start(python: &Path, out_dir: &Path) -> Self {
+        Self::start_with(python, out_dir, &["--agent", "3", "--every", "0.05"])
+    }
+
+    /// [`Reader::start`] with other arguments of live_metrics.py.
+    fn start_with(python: &Path, out_dir: &Path, args: &[&str]) -> Self {
         let mut child = Command::new(python)
             .arg(script())
             .arg(out_dir)
-            .args(["--agent", "3", "--every", "0.05", "--timeout", "120"])
+            .args(args)
+            .args(["--timeout", "120"])
             .env("PYTHONUNBUFFERED", "1")
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
@@ -267,6 +273,67 @@ fn python_example_follows_a_live_run() {
     eprintln!("{}\n{last}\n{end}", lines[1].1);
 
     // Neither the run nor the reader left a node, a segment or a file behind.
+    assert_nothing_left(&s);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `ptbc run --wait-for-readers 1`: the reader, started before the run, receives every metrics
+/// sample, and each is its row of metrics.csv bit for bit.
+#[test]
+fn a_reader_waited_for_receives_every_sample() {
+    let python = python();
+    let dir = tempdir("python-every");
+    let out_dir = dir.join("run");
+    let reader = Reader::start_with(
+        &python,
+        &out_dir,
+        &["--agent", "0", "--every", "0", "--exact"],
+    );
+    let out_s = out_dir.to_string_lossy().into_owned();
+    let run = std::thread::spawn(move || {
+        ptbc(
+            &["run", "--out", &out_s, "--quiet", "--wait-for-readers", "1"],
+            TIMEOUT,
+        )
+    });
+    finish_run(run);
+    let (status, lines, stderr) = reader.finish();
+    let text: Vec<&str> = lines.iter().map(|(_, l)| l.as_str()).collect();
+    assert!(
+        status.success(),
+        "live_metrics.py exited with {status}\nstderr:\n{stderr}"
+    );
+    let rows = metrics(&out_dir);
+    let samples: Vec<&str> = text
+        .iter()
+        .copied()
+        .filter(|l| l.starts_with("seq="))
+        .collect();
+    assert_eq!(
+        samples.len(),
+        rows.len(),
+        "samples received vs rows of metrics.csv; last lines: {:?}",
+        &text[text.len().saturating_sub(3)..]
+    );
+    let keys = ["t", "E_yhat", "E_y", "obs_err", "dist_err", "u_max"];
+    for (k, (line, row)) in samples.iter().zip(&rows).enumerate() {
+        assert_eq!(number(line, "seq") as usize, k, "{line}");
+        assert_eq!(number(line, "step") as usize, k, "{line}");
+        for (c, key) in keys.iter().enumerate() {
+            let got = number(line, key);
+            assert_eq!(
+                got.to_bits(),
+                row[c].to_bits(),
+                "row {k} {key}: Python got {got:?}, metrics.csv has {:?}",
+                row[c]
+            );
+        }
+    }
+    let end = text.last().copied().unwrap_or_default();
+    assert!(end.contains("final grid point reached"), "{end}");
+    assert!(end.contains("(first seq 0, 0 lost)"), "{end}");
+    let s = summary(&out_dir);
+    assert_eq!(s["status"], "completed", "{s}");
     assert_nothing_left(&s);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -105,6 +105,10 @@ pub fn spawn_coordinator(
     if let Some(pace) = net.pace {
         cmd.arg("--pace").arg(pace.to_string());
     }
+    if net.wait_for_readers > 0 {
+        cmd.arg("--wait-for-readers")
+            .arg(net.wait_for_readers.to_string());
+    }
     stop_with_launcher(&mut cmd);
     // Own process group: a terminal's Ctrl-C reaches only the launcher, which stops the run
     // in order (coordinator first) instead of every process dying at once.

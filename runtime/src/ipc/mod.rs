@@ -134,8 +134,8 @@ pub use sleepers::{
 };
 pub use streams::{
     ClockPublisher, ClockSubscriber, ControlPublisher, ControlSubscriber, MetricsPublisher,
-    MetricsSubscriber, ReceivedControl, StreamError, TelemetryPublisher, TelemetrySubscriber,
-    XhatPublisher, XhatSubscriber, service_names,
+    MetricsReader, MetricsSubscriber, ReceivedControl, StreamError, TelemetryPublisher,
+    TelemetrySubscriber, XhatPublisher, XhatSubscriber, service_names,
 };
 pub use topology::{Topology, TopologyError};
 pub use wait::{

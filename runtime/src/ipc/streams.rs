@@ -4,7 +4,8 @@
 //! subscriber checks it and reports a missing or repeated number as [`StreamError::Gap`]. The
 //! services run with safe overflow, so a publisher never blocks on a slow reader; an overflow
 //! shows up at the reader as a gap instead of going unnoticed. Only `metrics` is lossy by
-//! contract: its reader counts lost samples ([`MetricsSubscriber::lost`]) instead of failing.
+//! contract: its reader counts lost samples ([`MetricsSubscriber::lost`]) instead of failing,
+//! unless the coordinator holds it back for its readers ([`MetricsPublisher::holding_for_readers`]).
 //!
 //! Connection failures are not tolerated either: iceoryx2 0.10's default degradation handler
 //! only *warns* when a publisher cannot connect to a subscriber (e.g. out of file descriptors)
@@ -16,6 +17,7 @@ use std::fmt::Debug;
 
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::port::{DegradationAction, LoanError, ReceiveError, SendError};
 use iceoryx2::prelude::{
     AllocationStrategy, BackpressureStrategy, IceoryxSend, PortFactory, ServiceName, ZeroCopySend,
@@ -220,12 +222,27 @@ struct FixedPub<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> {
 
 impl<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> FixedPub<T> {
     fn new(node: &Node, service: &str, limits: PubSubLimits) -> Result<Self, StreamError> {
+        Self::with_pool(node, service, limits, None)
+    }
+
+    /// `pool`: at most this many samples out at once (sent and not yet released by every
+    /// reader), so a loan fails instead of the oldest unread sample being overwritten.
+    fn with_pool(
+        node: &Node,
+        service: &str,
+        limits: PubSubLimits,
+        pool: Option<usize>,
+    ) -> Result<Self, StreamError> {
         let factory = open_fixed::<T>(node, service, limits)?;
-        let port = factory
+        let mut builder = factory
             .publisher_builder()
             .max_loaned_samples(2)
             .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .set_degradation_handler(degrade_and_fail)
+            .set_degradation_handler(degrade_and_fail);
+        if let Some(pool) = pool {
+            builder = builder.override_sample_preallocation(move |_| pool);
+        }
+        let port = builder
             .create()
             .map_err(|e| port_err(service, "publisher", e))?;
         Ok(Self {
@@ -366,16 +383,93 @@ impl ClockSubscriber {
 // ---------------------------------------------------------------------------------------------
 // metrics
 
-/// Coordinator side of `metrics`: never slows down, whatever the readers do.
-pub struct MetricsPublisher(FixedPub<MetricsSample>);
+/// Coordinator side of `metrics`. Lossy by default: it never slows down, whatever the readers
+/// do. Held for readers ([`MetricsPublisher::holding_for_readers`], `--wait-for-readers`), it
+/// never overwrites a sample a reader has not taken: its pool holds exactly one reader buffer of
+/// samples (a sample goes back to the pool once every reader has released it), so while the
+/// slowest reader's buffer is full the next loan fails and [`MetricsPublisher::try_publish`]
+/// says "not yet" instead of iceoryx2 dropping that reader's oldest sample.
+pub struct MetricsPublisher {
+    port: FixedPub<MetricsSample>,
+    /// Each reader's buffer when held for readers.
+    held_buffer: Option<usize>,
+}
+
+/// One subscriber of `metrics`, as the publisher sees it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MetricsReader {
+    /// iceoryx2's id of the reader's node (decimal, as [`super::NodeInfo::id`]).
+    pub node_id: String,
+    /// Samples its buffer holds.
+    pub buffer: usize,
+}
 
 impl MetricsPublisher {
     pub fn create(node: &Node, topology: &Topology) -> Result<Self, StreamError> {
-        FixedPub::new(node, service_names::METRICS, topology.metrics_limits()).map(Self)
+        let port = FixedPub::new(node, service_names::METRICS, topology.metrics_limits())?;
+        Ok(Self {
+            port,
+            held_buffer: None,
+        })
     }
 
+    /// A publisher that holds back instead of overwriting (see the type).
+    pub fn holding_for_readers(node: &Node, topology: &Topology) -> Result<Self, StreamError> {
+        let limits = topology.metrics_limits();
+        let port = FixedPub::with_pool(node, service_names::METRICS, limits, Some(limits.buffer))?;
+        Ok(Self {
+            port,
+            held_buffer: Some(limits.buffer),
+        })
+    }
+
+    /// Sends `sample`; the number of readers it reached.
     pub fn publish(&mut self, sample: &MetricsSample) -> Result<usize, StreamError> {
-        self.0.publish(*sample)
+        self.port.publish(*sample)
+    }
+
+    /// Sends `sample` if no reader's buffer is full: `Ok(false)` means try again later (only
+    /// when held for readers; otherwise the same as [`Self::publish`]).
+    pub fn try_publish(&mut self, sample: &MetricsSample) -> Result<bool, StreamError> {
+        let full = |r: &Result<usize, StreamError>| {
+            matches!(
+                r,
+                Err(StreamError::Loan {
+                    source: LoanError::OutOfMemory,
+                    ..
+                })
+            )
+        };
+        let mut sent = self.port.publish(*sample);
+        if self.held_buffer.is_some() && full(&sent) {
+            // A reader that left holds its samples until the connections are brought up to
+            // date (iceoryx2 does that on a send, which a failed loan never reaches).
+            let _ = self.port.port.update_connections();
+            sent = self.port.publish(*sample);
+            if full(&sent) {
+                return Ok(false);
+            }
+        }
+        sent.map(|_| true)
+    }
+
+    /// The buffer a reader needs so that holding back protects it: a smaller one would still
+    /// overflow. `None` unless held for readers.
+    pub fn held_buffer(&self) -> Option<usize> {
+        self.held_buffer
+    }
+
+    /// The subscribers attached now.
+    pub fn readers(&self) -> Vec<MetricsReader> {
+        let mut out = Vec::new();
+        self.port.factory.dynamic_config().list_subscribers(|s| {
+            out.push(MetricsReader {
+                node_id: s.node_id.value().to_string(),
+                buffer: s.buffer_size,
+            });
+            iceoryx2::prelude::CallbackProgression::Continue
+        });
+        out
     }
 }
 

@@ -382,6 +382,69 @@ fn gap_is_reported() -> TestResult {
     Ok(())
 }
 
+/// Held for readers, `metrics` refuses a sample while a reader's buffer is full (instead of
+/// dropping its oldest), and takes it again once the reader has read one.
+#[test]
+fn metrics_held_for_readers_never_overwrite() -> TestResult {
+    let _g = serial();
+    let run = RunId::random();
+    let topo = Topology::ring(2, 2)?;
+    {
+        let node = create_node(run, COORDINATOR_NODE)?;
+        let mut publ = MetricsPublisher::holding_for_readers(&node, &topo)?;
+        let buffer = publ.held_buffer().ok_or("held buffer")?;
+        let mut sub = MetricsSubscriber::create(&node, &topo)?;
+        assert_eq!(publ.readers().len(), 1);
+        assert_eq!(publ.readers()[0].buffer, buffer);
+        let sample = |step| MetricsSample {
+            step,
+            ..MetricsSample::default()
+        };
+        for step in 0..buffer as u64 {
+            assert!(publ.try_publish(&sample(step))?, "sample {step} refused");
+        }
+        // Full: refused, again and again, and nothing is lost.
+        for _ in 0..3 {
+            assert!(!publ.try_publish(&sample(buffer as u64))?);
+        }
+        assert_eq!(sub.try_next()?.map(|m| m.step), Some(0));
+        assert!(publ.try_publish(&sample(buffer as u64))?);
+        assert!(!publ.try_publish(&sample(buffer as u64 + 1))?);
+        for step in 1..=buffer as u64 {
+            assert_eq!(sub.try_next()?.map(|m| m.step), Some(step));
+        }
+        assert_eq!(sub.lost(), 0);
+        assert!(sub.try_next()?.is_none());
+        // A reader that leaves with a full buffer gives its samples back.
+        for step in 0..buffer as u64 {
+            assert!(publ.try_publish(&sample(step))?);
+        }
+        assert!(!publ.try_publish(&sample(0))?);
+        drop(sub);
+        assert!(
+            publ.try_publish(&sample(0))?,
+            "a departed reader still holds samples"
+        );
+        assert!(publ.readers().is_empty());
+
+        // Not held: the same publisher kind never refuses, and the reader loses samples.
+        let run2 = RunId::random();
+        let node2 = create_node(run2, COORDINATOR_NODE)?;
+        let mut lossy = MetricsPublisher::create(&node2, &topo)?;
+        let mut sub2 = MetricsSubscriber::create(&node2, &topo)?;
+        for step in 0..2 * buffer as u64 {
+            assert!(lossy.try_publish(&sample(step))?);
+        }
+        // The oldest half was overwritten.
+        assert_eq!(sub2.try_next()?.map(|m| m.step), Some(buffer as u64));
+        assert_eq!(lossy.held_buffer(), None);
+        drop((sub2, lossy, node2));
+        remove_run_resources(run2)?;
+    }
+    remove_run_resources(run)?;
+    Ok(())
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct AgentConfig {
     name: String,
