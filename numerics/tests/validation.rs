@@ -359,7 +359,11 @@ fn max_steps_must_be_positive_and_bounded() {
     refused_at(
         f,
         "solver.max_steps",
-        &["beyond what ptbc supports", "memory"],
+        &[
+            "beyond what ptbc supports",
+            "grid points of one run",
+            "metrics.csv",
+        ],
     );
     let mut f = paper();
     f.solver.max_steps = u64::MAX;

@@ -48,9 +48,11 @@ pub(super) fn validate_solver(
         return Err(invalid(
             "solver.max_steps",
             format!(
-                "{} is beyond what ptbc supports ({MAX_STEPS_LIMIT}): the step schedule is held in \
-                 memory, about 100 bytes a grid point",
-                s.max_steps
+                "{} is beyond what ptbc supports ({MAX_STEPS_LIMIT}): it bounds the grid points of \
+                 one run (the clock is walked as the run goes), and {MAX_STEPS_LIMIT} already \
+                 means hours of run and a metrics.csv of about {} GB (100 bytes a grid point)",
+                s.max_steps,
+                MAX_STEPS_LIMIT / 10_000_000
             ),
         ));
     }
