@@ -142,7 +142,7 @@ impl Drop for Hogs {
 fn process_cpu_s(pid: u32) -> Option<f64> {
     let stat = ptbc_runtime::procfs::stat(pid)?;
     // SAFETY: sysconf has no preconditions.
-    let tick = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+    let tick = rustix::param::clock_ticks_per_second().max(1) as f64;
     Some((stat.utime + stat.stime) as f64 / tick)
 }
 

@@ -5,6 +5,7 @@ use super::spawn::Launched;
 use anyhow::{Result, anyhow};
 use ptbc_runtime::ipc::{self, RunId};
 use ptbc_runtime::procfs;
+use rustix::process::{Pid, Signal, kill_process, kill_process_group};
 use std::os::unix::process::ExitStatusExt;
 use std::process::ExitStatus;
 use std::time::{Duration, Instant};
@@ -58,8 +59,7 @@ pub async fn wait_for_agents(l: &mut Launched) -> AgentsEnded {
         if let Some(pid) = a.id()
             && procfs::stat(pid).is_some_and(|s| s.is_stopped())
         {
-            // SAFETY: plain syscall on our own child.
-            unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+            signal_process(pid, Signal::KILL);
             ended.killed.push(i + 1);
             ended.failures.push(format!(
                 "agent {} was stopped (SIGSTOP) and was killed",
@@ -98,14 +98,18 @@ pub async fn wait_for_agents(l: &mut Launched) -> AgentsEnded {
 }
 
 pub fn describe(s: ExitStatus) -> String {
-    let name = |sig: i32| match sig {
-        libc::SIGKILL => " (SIGKILL)",
-        libc::SIGTERM => " (SIGTERM)",
-        libc::SIGINT => " (SIGINT)",
-        libc::SIGSEGV => " (SIGSEGV)",
-        libc::SIGABRT => " (SIGABRT)",
-        libc::SIGBUS => " (SIGBUS)",
-        _ => "",
+    let name = |sig: i32| {
+        [
+            (Signal::KILL, " (SIGKILL)"),
+            (Signal::TERM, " (SIGTERM)"),
+            (Signal::INT, " (SIGINT)"),
+            (Signal::SEGV, " (SIGSEGV)"),
+            (Signal::ABORT, " (SIGABRT)"),
+            (Signal::BUS, " (SIGBUS)"),
+        ]
+        .iter()
+        .find(|(s, _)| s.as_raw() == sig)
+        .map_or("", |(_, n)| n)
     };
     match (s.code(), s.signal()) {
         (Some(c), _) => format!("exit code {c}"),
@@ -114,25 +118,37 @@ pub fn describe(s: ExitStatus) -> String {
     }
 }
 
+/// `sig` to our child `pid`; one that is already gone is no error here.
+pub fn signal_process(pid: u32, sig: Signal) {
+    if let Some(pid) = i32::try_from(pid).ok().and_then(Pid::from_raw) {
+        let _ = kill_process(pid, sig);
+    }
+}
+
+/// SIGKILL to the process group the launcher created for the run.
+fn kill_group(pgid: i32) {
+    if pgid > 0
+        && let Some(pgid) = Pid::from_raw(pgid)
+    {
+        let _ = kill_process_group(pgid, Signal::KILL);
+    }
+}
+
 /// First signal: passed on to the coordinator, which stops the run in order. Second: kill all.
-pub fn forward(l: &mut Launched, pgid: i32, sig: i32, seen: &mut Option<i32>) {
+pub fn forward(l: &mut Launched, pgid: i32, sig: Signal, seen: &mut Option<i32>) {
     if seen.is_some() {
-        // SAFETY: plain syscall on a process group we created.
-        unsafe { libc::killpg(pgid, libc::SIGKILL) };
+        kill_group(pgid);
         return;
     }
-    *seen = Some(sig);
+    *seen = Some(sig.as_raw());
     if let Some(pid) = l.coordinator.id() {
-        // SAFETY: plain syscall on our child.
-        unsafe { libc::kill(pid as i32, sig) };
+        signal_process(pid, sig);
     }
 }
 
 pub async fn terminate_all(l: &mut Launched, pgid: i32) {
-    if pgid > 0 {
-        // SAFETY: the group holds only processes this launcher started.
-        unsafe { libc::killpg(pgid, libc::SIGKILL) };
-    }
+    // The group holds only processes this launcher started.
+    kill_group(pgid);
     let _ = l.coordinator.wait().await;
     for a in &mut l.agents {
         let _ = a.wait().await;

@@ -36,16 +36,15 @@ pub struct Launched {
 /// Makes a child die with the launcher: if `ptbc run` is killed (even with SIGKILL), the
 /// coordinator gets SIGTERM and stops the run in order instead of running on unsupervised.
 fn stop_with_launcher(cmd: &mut Command) {
-    let launcher = std::process::id() as libc::pid_t;
-    // SAFETY: between fork and exec only async-signal-safe calls (prctl, getppid, raise).
+    use rustix::process::{Signal, getpid, getppid, kill_process, set_parent_process_death_signal};
+    let launcher = getpid();
+    // SAFETY: between fork and exec only async-signal-safe calls (prctl, getppid, getpid, kill).
     unsafe {
         cmd.pre_exec(move || {
-            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
+            set_parent_process_death_signal(Some(Signal::TERM)).map_err(std::io::Error::from)?;
             // The launcher may have died between fork and prctl.
-            if libc::getppid() != launcher {
-                libc::raise(libc::SIGTERM);
+            if getppid() != Some(launcher) {
+                let _ = kill_process(getpid(), Signal::TERM);
             }
             Ok(())
         });

@@ -6,7 +6,7 @@
 //! (`ptbc_coordinator::launcher`), so a launcher that is stopped (SIGSTOP, Ctrl-Z) or starved
 //! only misses progress lines; once it runs again it says how long it was away.
 
-use super::ending::{describe, forward};
+use super::ending::{describe, forward, signal_process};
 use super::spawn::Launched;
 use crate::report;
 use anyhow::{Context, Result};
@@ -122,7 +122,7 @@ impl Supervisor {
         Ok(Signals {
             int: signal(SignalKind::interrupt()).context("installing the SIGINT handler")?,
             term: signal(SignalKind::terminate()).context("installing the SIGTERM handler")?,
-            cont: signal(SignalKind::from_raw(libc::SIGCONT))
+            cont: signal(SignalKind::from_raw(rustix::process::Signal::CONT.as_raw()))
                 .context("installing the SIGCONT handler")?,
         })
     }
@@ -170,10 +170,10 @@ impl Supervisor {
                     _ => self.stdout_open = false,
                 },
                 _ = self.signals.int.recv() => {
-                    forward(l, self.pgid, libc::SIGINT, &mut self.launcher_signal);
+                    forward(l, self.pgid, rustix::process::Signal::INT, &mut self.launcher_signal);
                 }
                 _ = self.signals.term.recv() => {
-                    forward(l, self.pgid, libc::SIGTERM, &mut self.launcher_signal);
+                    forward(l, self.pgid, rustix::process::Signal::TERM, &mut self.launcher_signal);
                 }
                 _ = self.signals.cont.recv() => self.on_resumed(),
             }
@@ -315,8 +315,8 @@ impl Watchdog {
             }
         }
         if self.verdict.is_some() {
-            // SAFETY: plain syscall on our own child; SIGKILL also ends a stopped process.
-            unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+            // SIGKILL also ends a stopped process.
+            signal_process(pid, rustix::process::Signal::KILL);
         }
     }
 }
