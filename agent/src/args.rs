@@ -1,7 +1,7 @@
 //! The command line of `ptbc-agent`.
 
 use clap::Parser;
-use ptbc_runtime::wait_args::WaitArgs;
+use ptbc_runtime::process_args::RunProcessArgs;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -11,17 +11,11 @@ use ptbc_runtime::wait_args::WaitArgs;
     after_help = "Example:\n  ptbc-agent --run-id 0123456789abcdef --agent 3 --agents 10"
 )]
 pub struct Args {
-    /// The run to join (16 hex digits, printed by `ptbc run` and the coordinator).
-    #[arg(long)]
-    pub run_id: String,
+    #[command(flatten)]
+    pub process: RunProcessArgs,
     /// This agent's number, 1-based as in the scenario.
     #[arg(long)]
     pub agent: u32,
-    /// Number of agents in the run.
-    #[arg(long)]
-    pub agents: u32,
-    #[command(flatten)]
-    pub wait: WaitArgs,
     /// How long to wait for the coordinator to answer the config request, in seconds.
     #[arg(long, default_value_t = 30.0)]
     pub connect_timeout: f64,

@@ -22,10 +22,10 @@ pub fn join(args: &Args, run: RunId, strategy: WaitStrategy) -> Result<Outcome, 
     let mut watch = CoordinatorWatch::new(run, args.coordinator_pid);
     let (boot, lease, control) = ask_for_config(&node, run, args, &mut watch)?;
     let actual = boot.topology.n_agents();
-    if actual != args.agents {
+    if actual != args.process.agents {
         return Err(AgentError::BadArgs(format!(
             "--agents {} does not match run {run}, which has {actual} agents",
-            args.agents
+            args.process.agents
         )));
     }
     watch.learn_pid(boot.coordinator_pid);
@@ -47,9 +47,9 @@ fn ask_for_config(
     let timeout = Duration::from_secs_f64(args.connect_timeout);
     let give_up = || watch.check().err();
     let (id, extra) = (args.agent - 1, bootstrap::EXTRA_READERS);
-    let request = ipc::ConfigRequest::open(node, args.agents, extra, id)
+    let request = ipc::ConfigRequest::open(node, args.process.agents, extra, id)
         .map_err(|e| handshake_failed(run, args, e))?;
-    let control = ControlPublisher::for_run(node, args.agents, extra, id)
+    let control = ControlPublisher::for_run(node, args.process.agents, extra, id)
         .context("creating the control publisher")?;
     let hello = Hello::new(run.as_u64(), id, control.id());
     let (boot, lease) = request

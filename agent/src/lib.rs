@@ -24,6 +24,7 @@ use ptbc_runtime::ipc::{self, RunId};
 /// Checks the arguments, joins the run and steps through its grid.
 pub fn run(args: &Args) -> Result<Outcome, AgentError> {
     let run: RunId = args
+        .process
         .run_id
         .parse()
         .map_err(|e| AgentError::BadArgs(format!("--run-id: {e}")))?;
@@ -32,10 +33,10 @@ pub fn run(args: &Args) -> Result<Outcome, AgentError> {
             "--agent: agents are numbered from 1".into(),
         ));
     }
-    if args.agent > args.agents {
+    if args.agent > args.process.agents {
         return Err(AgentError::BadArgs(format!(
             "--agent {} is beyond --agents {}: agents are numbered 1..={}",
-            args.agent, args.agents, args.agents
+            args.agent, args.process.agents, args.process.agents
         )));
     }
     if !(args.connect_timeout.is_finite() && args.connect_timeout > 0.0) {
@@ -43,7 +44,7 @@ pub fn run(args: &Args) -> Result<Outcome, AgentError> {
             "--connect-timeout must be a positive number of seconds".into(),
         ));
     }
-    let result = join::join(args, run, args.wait.strategy());
+    let result = join::join(args, run, args.process.wait.strategy());
     if matches!(result, Err(AgentError::NoSuchRun(_))) {
         // This process created the run's namespace itself; leave nothing behind. Refused (and
         // harmless) should a process of that run be alive after all.

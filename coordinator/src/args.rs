@@ -3,7 +3,7 @@
 use clap::Parser;
 use ptbc_numerics::scenario::DisturbanceOverride;
 use ptbc_runtime::bootstrap;
-use ptbc_runtime::wait_args::WaitArgs;
+use ptbc_runtime::process_args::RunProcessArgs;
 use std::path::PathBuf;
 
 #[derive(Debug, Parser)]
@@ -14,11 +14,8 @@ use std::path::PathBuf;
     after_help = "Example:\n  ptbc-coordinator --run-id 0123456789abcdef --agents 10 --out results/run"
 )]
 pub struct Args {
-    #[arg(long)]
-    pub run_id: String,
-    /// Number of agents the launcher starts; must match the scenario.
-    #[arg(long)]
-    pub agents: u32,
+    #[command(flatten)]
+    pub process: RunProcessArgs,
     /// Scenario file (TOML). Default: the paper's Example 1.
     #[arg(long)]
     pub scenario: Option<PathBuf>,
@@ -36,8 +33,6 @@ pub struct Args {
     pub resolved_stdin: bool,
     #[arg(long)]
     pub out: PathBuf,
-    #[command(flatten)]
-    pub wait: WaitArgs,
     /// Grid points the clock runs ahead of the slowest agent.
     #[arg(long, default_value_t = bootstrap::DEFAULT_WINDOW)]
     pub window: u32,

@@ -28,7 +28,7 @@ fn main() -> ExitCode {
         }
     };
     if std::os::unix::process::parent_id() != parent
-        && let Ok(run) = args.run_id.parse::<RunId>()
+        && let Ok(run) = args.process.run_id.parse::<RunId>()
     {
         orphan::clean_up_without_launcher(run);
     }

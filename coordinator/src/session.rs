@@ -37,13 +37,17 @@ pub struct Plan {
 impl Plan {
     /// Setup errors (bad input, limits) exit 2.
     pub fn new(args: &Args) -> anyhow::Result<Self> {
-        let run: RunId = args.run_id.parse().map_err(|e| anyhow!("--run-id: {e}"))?;
-        let strategy = args.wait.strategy();
+        let run: RunId = args
+            .process
+            .run_id
+            .parse()
+            .map_err(|e| anyhow!("--run-id: {e}"))?;
+        let strategy = args.process.wait.strategy();
         let scenario = load_scenario(args)?;
-        if scenario.n_agents() != args.agents as usize {
+        if scenario.n_agents() != args.process.agents as usize {
             anyhow::bail!(
                 "--agents {} does not match the scenario's network.agents = {}",
-                args.agents,
+                args.process.agents,
                 scenario.n_agents()
             );
         }

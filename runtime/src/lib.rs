@@ -5,6 +5,7 @@
 
 pub mod bootstrap;
 pub mod ipc;
+pub mod process_args;
 pub mod procfs;
 pub mod signals;
 pub mod wait_args;
