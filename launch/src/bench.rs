@@ -3,6 +3,7 @@
 //! for several N (exchange rounds/s, steps/s, start-up, CPU use).
 
 use crate::error::BadInput;
+use crate::stdout::outln;
 use anyhow::{Context, Result, anyhow};
 use ptbc_numerics::scenario::{EdgeSpec, NetworkSection, PAPER_EXAMPLE, ScenarioFile};
 use ptbc_numerics::simulate::{run_grid, simulate};
@@ -423,8 +424,8 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
         .map_err(|e| BadInput(format!("--out {}: {e}", args.out.display())))?;
     let micro = micro(args.repeat, &args.out)?;
     if !args.json {
-        println!("machine: {}", machine());
-        println!(
+        outln!("machine: {}", machine());
+        outln!(
             "expression f(x) (3 components): {:.1} ns   agent stage: {:.0} ns   reference grid (no files): {:.3} s   simulate (with files): {:.3} s, {} steps, {:.0} steps/s",
             micro.expression_eval_ns,
             micro.agent_stage_ns,
@@ -433,16 +434,23 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
             micro.simulate_steps,
             micro.simulate_steps_per_s
         );
-        println!(
+        outln!(
             "{:>5} {:>10} {:>8} {:>9} {:>9} {:>11} {:>9} {:>6}",
-            "N", "wait", "wall s", "start s", "run s", "rounds/s", "steps/s", "cores"
+            "N",
+            "wait",
+            "wall s",
+            "start s",
+            "run s",
+            "rounds/s",
+            "steps/s",
+            "cores"
         );
     }
     let mut figures = Vec::new();
     let mut idles = Vec::new();
     let hogs = (args.hogs > 0).then(|| Hogs::start(args.hogs));
     if args.hogs > 0 && !args.json {
-        println!("with {} busy-loop threads beside every run", args.hogs);
+        outln!("with {} busy-loop threads beside every run", args.hogs);
     }
     for &n in &args.agents.0 {
         for wait in &args.wait {
@@ -453,7 +461,7 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
             runs.sort_by(|a, b| a.rounds_per_s.total_cmp(&b.rounds_per_s));
             let m = runs.swap_remove(runs.len() / 2);
             if !args.json {
-                println!(
+                outln!(
                     "{:>5} {:>10} {:>8.2} {:>9.2} {:>9.2} {:>11.0} {:>9.0} {:>6.2}",
                     m.agents,
                     m.wait,
@@ -474,9 +482,12 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
             for wait in &args.wait {
                 let f = idle(n, *wait, args.t_end, &args.out)?;
                 if !args.json {
-                    println!(
+                    outln!(
                         "idle: N = {:>4} {:>10}: agent 1 stopped for {:.1} s, the others used {:.3} cores",
-                        f.agents, f.wait, f.stopped_s, f.cores_used_while_waiting
+                        f.agents,
+                        f.wait,
+                        f.stopped_s,
+                        f.cores_used_while_waiting
                     );
                 }
                 idles.push(f);
@@ -494,7 +505,7 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
     let json = serde_json::to_string_pretty(&report)?;
     std::fs::write(args.out.join("bench.json"), &json)?;
     if args.json {
-        println!("{json}");
+        outln!("{json}");
     }
     Ok(ExitCode::SUCCESS)
 }

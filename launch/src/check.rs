@@ -4,6 +4,7 @@
 use crate::args::{ScenarioArgs, load_scenario};
 use crate::error::{BadInput, CliResult};
 use crate::report;
+use crate::stdout::{out, outln};
 use clap::Args;
 use ptbc_numerics::Clock;
 use std::process::ExitCode;
@@ -21,9 +22,9 @@ pub fn check(args: CheckArgs) -> CliResult {
     let scenario = load_scenario(&args.scenario)?;
     let clock = Clock::new(&scenario).map_err(|e| BadInput(e.to_string()))?;
     if args.json {
-        println!("{}", report::check_json(&scenario, &clock));
+        outln!("{}", report::check_json(&scenario, &clock));
     } else {
-        print!("{}", report::check_text(&scenario, &clock));
+        out!("{}", report::check_text(&scenario, &clock));
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -1,6 +1,7 @@
 //! The command line of `ptbc`: the subcommands and the dispatch to the module of each.
 
 use crate::error::CliResult;
+use crate::stdout::out;
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
@@ -85,7 +86,7 @@ pub fn dispatch(cli: Cli, typed_disturb: &[String]) -> CliResult {
 fn run_command(cli: Cli) -> CliResult {
     match cli.command {
         Command::Example => {
-            print!("{}", ptbc_numerics::scenario::PAPER_EXAMPLE);
+            out!("{}", ptbc_numerics::scenario::PAPER_EXAMPLE);
             Ok(ExitCode::SUCCESS)
         }
         Command::Check(args) => crate::check::check(args),

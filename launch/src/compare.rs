@@ -11,6 +11,7 @@ use crate::error::{BadInput, CliResult, EXIT_FAILED};
 use crate::plot::data::{self, Metrics, RunInfo, Trajectory};
 use crate::plot::figures;
 use crate::plot::render::{Axis, Figure, Panel, Row, Scale, human, subscript};
+use crate::stdout::out;
 use anyhow::{Context, Result, anyhow};
 use plotters::prelude::RGBColor;
 use ptbc_numerics::scenario::{
@@ -300,11 +301,11 @@ pub fn compare(args: RunArgs, quiet: bool) -> CliResult {
         crate::plot::write_figure(&fig, &out, "compare")?;
     }
     if args.json {
-        print!("{text}");
+        out!("{text}");
     } else if quiet {
-        print!("{}", one_line(&name, &rp, &ra, &out));
+        out!("{}", one_line(&name, &rp, &ra, &out));
     } else {
-        print!("{}", table(&name, t_star, &rp, &ra, &out));
+        out!("{}", table(&name, t_star, &rp, &ra, &out));
     }
     Ok(match statuses.iter().find(|s| **s != Status::Completed) {
         None if statuses.len() == 2 => ExitCode::SUCCESS,

@@ -14,6 +14,7 @@ mod report;
 mod results_dir;
 mod run;
 mod simulate;
+mod stdout;
 mod usage_error;
 
 use clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand;

@@ -25,6 +25,7 @@ pub mod figures;
 pub mod render;
 mod text;
 
+use crate::stdout::outln;
 use anyhow::{Context, Result, anyhow};
 use figures::PerAgent;
 use ptbc_numerics::results::write_atomic;
@@ -230,10 +231,10 @@ pub fn plot_command(args: PlotArgs, quiet: bool) -> crate::error::CliResult {
         } else {
             dir.join("plots").display().to_string()
         };
-        println!("{} figures (PNG and SVG) in {at}", files.len() / 2);
+        outln!("{} figures (PNG and SVG) in {at}", files.len() / 2);
     } else {
         for f in &files {
-            println!("{}", f.display());
+            outln!("{}", f.display());
         }
     }
     Ok(if files.is_empty() {

@@ -4,6 +4,7 @@
 use crate::args::{Results, RunArgs, load_scenario, prepare_out_dir};
 use crate::error::{BadInput, CliResult, EXIT_FAILED};
 use crate::report;
+use crate::stdout::{out, outln};
 use anyhow::{Context, anyhow};
 use ptbc_numerics::simulate::SimulateError;
 use ptbc_numerics::{Clock, Scenario, Status, Summary};
@@ -28,12 +29,12 @@ pub fn simulate(args: RunArgs, quiet: bool) -> CliResult {
     let result = run_in_process(&scenario, &clock, &out, tty, !args.no_plots);
     let summary = result.with_context(|| format!("simulation of {}", scenario.name))?;
     if args.json {
-        println!(
+        outln!(
             "{}",
             serde_json::to_string_pretty(&summary).map_err(|e| anyhow!(e))?
         );
     } else {
-        print!("{}", report::summary_text(&summary, &out, quiet));
+        out!("{}", report::summary_text(&summary, &out, quiet));
     }
     Ok(match summary.status {
         Status::Completed => ExitCode::SUCCESS,

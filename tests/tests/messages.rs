@@ -583,3 +583,61 @@ fn results_of_another_scenario_are_never_replaced_without_force() {
     );
     let _ = std::fs::remove_dir_all(&cwd);
 }
+
+/// Stdout closed before the command writes to it (`ptbc … | head` whose reader has gone): no
+/// panic, nothing about it on stderr, and the command's own exit code, 0 for a success.
+#[test]
+fn a_closed_stdout_ends_the_output_quietly() {
+    let dir = tempdir("broken-pipe");
+    let path = |name: &str| dir.join(name).to_string_lossy().into_owned();
+    let (run, sim, cmp) = (path("run"), path("sim"), path("cmp"));
+    let cases: Vec<Vec<&str>> = vec![
+        vec!["example"],
+        vec!["--help"],
+        vec!["check"],
+        vec!["check", "--json"],
+        vec!["simulate", "--out", &sim],
+        vec!["plot", &sim],
+        vec!["run", "--out", &run, "--no-plots"],
+        vec!["run", "--out", &run, "--no-plots", "--json"],
+        vec!["compare", "--out", &cmp, "--no-plots"],
+        vec!["clean", "--dry-run"],
+    ];
+    for args in cases {
+        let (reader, writer) = std::io::pipe().expect("pipe");
+        drop(reader);
+        let mut child = Command::new(bin("ptbc"))
+            .args(&args)
+            .stdin(Stdio::null())
+            .stdout(writer)
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn ptbc");
+        let mut stderr = child.stderr.take().expect("stderr");
+        let err = std::thread::spawn(move || {
+            let mut s = String::new();
+            let _ = stderr.read_to_string(&mut s);
+            s
+        });
+        let deadline = std::time::Instant::now() + T;
+        let status = loop {
+            if let Some(s) = child.try_wait().expect("try_wait") {
+                break s;
+            }
+            if std::time::Instant::now() > deadline {
+                let _ = child.kill();
+                panic!("ptbc {args:?} did not end within {T:?} with stdout closed");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let stderr = err.join().expect("stderr reader");
+        assert_eq!(status.code(), Some(0), "ptbc {args:?}: {status}\n{stderr}");
+        for bad in ["panicked", "Broken pipe", "broken pipe", "failed printing"] {
+            assert!(
+                !stderr.contains(bad),
+                "ptbc {args:?} said {bad:?}:\n{stderr}"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -2,6 +2,7 @@
 //! `ptbc run` uses in the same environment: see `ipc::iceoryx2_root`).
 
 use crate::error::BadInput;
+use crate::stdout::outln;
 use anyhow::{Context, Result, anyhow};
 use ptbc_runtime::ipc;
 use std::process::ExitCode;
@@ -38,23 +39,25 @@ pub fn clean(args: CleanArgs, quiet: bool) -> Result<ExitCode> {
     if args.dry_run {
         for &run in &stale {
             let planned = ipc::list_run_resources(run).map_err(|e| anyhow!(e))?;
-            println!(
+            outln!(
                 "run {run}: would remove {} files and {} folders",
                 planned.files.len(),
                 planned.dirs.len()
             );
             if !quiet {
                 for f in planned.files.iter().chain(&planned.dirs) {
-                    println!("  {}", f.display());
+                    outln!("  {}", f.display());
                 }
             }
         }
     } else {
         removed = ipc::clean_stale(grace).context("removing stale runs")?;
         for (run, report) in &removed {
-            println!(
+            outln!(
                 "run {run}: removed {} files and {} folders ({} dead nodes cleaned up)",
-                report.removed_files, report.removed_dirs, report.dead_nodes_cleaned
+                report.removed_files,
+                report.removed_dirs,
+                report.dead_nodes_cleaned
             );
         }
     }
@@ -62,14 +65,14 @@ pub fn clean(args: CleanArgs, quiet: bool) -> Result<ExitCode> {
         for run in &runs {
             let done = stale.contains(run) || removed.iter().any(|(r, _)| r == run);
             if !done {
-                println!(
+                outln!(
                     "run {run}: live or younger than {} s, left alone",
                     args.grace
                 );
             }
         }
         if runs.is_empty() {
-            println!("nothing to clean (in /dev/shm and {root})");
+            outln!("nothing to clean (in /dev/shm and {root})");
         }
     }
     Ok(ExitCode::SUCCESS)

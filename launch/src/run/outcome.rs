@@ -6,6 +6,7 @@
 
 use super::ending::{AgentsEnded, describe};
 use crate::report;
+use crate::stdout::{out, outln};
 use ptbc_numerics::results::{self, Execution, RunEnd, Status};
 use ptbc_numerics::{Clock, Scenario, Summary};
 use std::path::Path;
@@ -70,9 +71,9 @@ impl Ending<'_> {
         }
         if let Some(s) = &summary {
             if self.json {
-                println!("{}", serde_json::to_string_pretty(s).unwrap_or_default());
+                outln!("{}", serde_json::to_string_pretty(s).unwrap_or_default());
             } else {
-                print!("{}", report::summary_text(s, self.out, self.quiet));
+                out!("{}", report::summary_text(s, self.out, self.quiet));
             }
         }
         if let Some(sig) = self.launcher_signal {
