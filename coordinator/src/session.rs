@@ -1,6 +1,6 @@
 //! One run of the coordinator from its arguments to its summary: the scenario (handed over by
 //! `ptbc run`, or loaded for a coordinator started by hand), the run's services, admission,
-//! the run phase ([`crate::drive`]) and the result files' summary.
+//! the run phase (module `drive`) and the result files' summary.
 
 use crate::admission::{self, Admission};
 use crate::args::Args;

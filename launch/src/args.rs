@@ -29,6 +29,8 @@ pub struct RunArgs {
     #[command(flatten)]
     pub scenario: ScenarioArgs,
     /// Results directory. Default: results/<file stem> (the example: results/paper-example-1).
+    // The help text is clap's (with its angle brackets), not HTML.
+    #[allow(rustdoc::invalid_html_tags)]
     #[arg(long, short)]
     pub out: Option<PathBuf>,
     /// Print summary.json on stdout instead of the human summary.

@@ -319,7 +319,7 @@ fn run_command(n: usize, wait: WaitKind, t_end: f64, out: &Path, dir: &Path) -> 
     Ok(cmd)
 }
 
-/// Stops agent 1 for [`IDLE_STOP`] once the run is going and measures the CPU the others use
+/// Stops agent 1 for `IDLE_STOP` once the run is going and measures the CPU the others use
 /// meanwhile: after the spin budget everyone should block.
 fn idle(n: usize, wait: WaitKind, t_end: f64, out: &Path) -> Result<IdleFigure> {
     const IDLE_STOP: Duration = Duration::from_secs(2);

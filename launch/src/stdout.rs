@@ -25,14 +25,14 @@ pub fn write(args: std::fmt::Arguments<'_>) {
     }
 }
 
-/// `print!` through [`write`].
+/// `print!` through [`write()`].
 macro_rules! out {
     ($($t:tt)*) => {
         $crate::stdout::write(format_args!($($t)*))
     };
 }
 
-/// `println!` through [`write`].
+/// `println!` through [`write()`].
 macro_rules! outln {
     ($($t:tt)*) => {
         $crate::stdout::write(format_args!("{}\n", format_args!($($t)*)))

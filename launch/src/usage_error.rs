@@ -49,7 +49,7 @@ fn subcommand(args: &[String]) -> Option<String> {
         .cloned()
 }
 
-/// "ptbc run [OPTIONS] [SCENARIO]" and the like.
+/// `ptbc run [OPTIONS] [SCENARIO]` and the like.
 fn usage_of(sub: Option<&str>) -> Option<String> {
     let mut cmd = crate::cli::Cli::command();
     cmd.build();

@@ -532,9 +532,9 @@ pub struct Direction {
 pub struct EdgeLinks {
     /// 0-based agents.
     pub between: [usize; 2],
-    /// The link between[0] → between[1].
+    /// The link `between[0]` → `between[1]`.
     pub forward: Direction,
-    /// The link between[1] → between[0].
+    /// The link `between[1]` → `between[0]`.
     pub backward: Direction,
     /// `None`: the edge is always there.
     pub active: Option<ActiveIntervals>,

@@ -4,9 +4,9 @@
 //!
 //! Rows are streamed and flushed as they come, so a run that fails keeps everything it gathered;
 //! `finish` writes the summary with the status and reason. The CSV files only ever end at a
-//! complete row ([`rows`]), and whole files appear complete or not at all
+//! complete row (module `rows`), and whole files appear complete or not at all
 //! ([`write_atomic`]); when a write fails (a full disk) the summary is that of the rows on disk
-//! ([`salvage`]). Formatting and writing the rows
+//! (module `salvage`). Formatting and writing the rows
 //! happen on a writer thread of their own: they cost about as much as the numerics of the
 //! paper example, and in the coordinator they would otherwise sit on the lock-step's critical
 //! path. A bounded queue keeps memory flat when the disk is slow.

@@ -10,15 +10,15 @@
 pub struct ProcStat {
     /// The command name, without its parentheses (lossily decoded).
     pub comm: String,
-    /// [3] R running, S sleeping, D disk wait, T stopped, t traced, Z zombie, X dead, ...
+    /// Field 3: R running, S sleeping, D disk wait, T stopped, t traced, Z zombie, X dead, ...
     pub state: char,
-    /// [4]
+    /// Field 4: the parent process id.
     pub ppid: i32,
-    /// [14] user-mode CPU time, in clock ticks.
+    /// Field 14: user-mode CPU time, in clock ticks.
     pub utime: u64,
-    /// [15] kernel-mode CPU time, in clock ticks.
+    /// Field 15: kernel-mode CPU time, in clock ticks.
     pub stime: u64,
-    /// [22] start time after boot, in clock ticks: with the pid, it names one process.
+    /// Field 22: start time after boot, in clock ticks: with the pid, it names one process.
     pub start_time: u64,
 }
 

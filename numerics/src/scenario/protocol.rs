@@ -68,7 +68,7 @@ pub(super) fn validate_protocol(
 /// protocol).
 const MIN_PRE_T_GAP: f64 = f64::MIN_POSITIVE * 4_503_599_627_370_496.0;
 
-/// The smallest T the clock resolves under the prescribed protocol: ε ≥ [`MIN_PRE_T_GAP`], and
+/// The smallest T the clock resolves under the prescribed protocol: ε ≥ `MIN_PRE_T_GAP`, and
 /// T spans at least 128 units in the last place of t0 (or no grid lies between t0 and T).
 pub fn min_resolvable_t(t0: f64, tau_max: f64) -> f64 {
     (MIN_PRE_T_GAP * tau_max.exp()).max(128.0 * f64::EPSILON * t0.abs())

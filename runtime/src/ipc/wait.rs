@@ -83,7 +83,7 @@ const TURN: Duration = Duration::from_micros(50);
 ///   agent, a paced clock) the budget drops back to the configured spin, so idle waiting
 ///   costs little CPU.
 /// * **Fallback.** When other work loads the cores, a yield hands the core to a process that
-///   keeps it for a whole slice ([`LONG_YIELD`]); polling then only delays the peers, and
+///   keeps it for a whole slice (`LONG_YIELD`); polling then only delays the peers, and
 ///   blocking (whose wake-ups preempt such processes) is faster. A wait that sees a long
 ///   yield blocks at once; once an eighth of a window of 32 polled waits saw one, or a window
 ///   ends with fewer than a quarter answered while polling, polling is switched off for
