@@ -74,8 +74,45 @@ pub fn run_with_deadline(cmd: &mut Command, timeout: Duration) -> Output {
     }
 }
 
-/// A fresh, empty directory for one test.
-pub fn tempdir(name: &str) -> PathBuf {
+/// A fresh, empty directory for one test under `$TMPDIR/ptbc-tests/`, removed when the test
+/// passes (dropped outside a panic) and kept for diagnosis when it fails, so repeated runs do
+/// not fill /tmp. Derefs to its path.
+#[derive(Debug)]
+pub struct TempDir(PathBuf);
+
+impl std::ops::Deref for TempDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl TempDir {
+    /// The path, no longer removed by this guard (its owner removes it).
+    pub fn keep(self) -> PathBuf {
+        let dir = self.0.clone();
+        std::mem::forget(self);
+        dir
+    }
+}
+
+impl AsRef<Path> for TempDir {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            eprintln!("kept for diagnosis: {}", self.0.display());
+        } else {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
+pub fn tempdir(name: &str) -> TempDir {
     static COUNTER: AtomicUsize = AtomicUsize::new(0);
     let dir = std::env::temp_dir().join("ptbc-tests").join(format!(
         "{name}-{}-{}",
@@ -84,7 +121,7 @@ pub fn tempdir(name: &str) -> PathBuf {
     ));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("create temp dir");
-    dir
+    TempDir(dir)
 }
 
 pub fn summary(dir: &Path) -> serde_json::Value {

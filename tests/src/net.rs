@@ -217,6 +217,8 @@ pub struct Net {
     coordinator: Option<Proc>,
     /// Index = agent number − 1.
     agents: Vec<Proc>,
+    /// The test's scratch directory, if the net owns it ([`Net::owning`]).
+    scratch: Option<crate::TempDir>,
 }
 
 impl Net {
@@ -241,6 +243,12 @@ impl Net {
         net
     }
 
+    /// Keeps `dir` (the scenario and results of this net) as long as the net lives.
+    pub fn owning(mut self, dir: crate::TempDir) -> Self {
+        self.scratch = Some(dir);
+        self
+    }
+
     pub fn spawn(mut cmd: Command, out: &Path) -> Self {
         let mut child = spawn_piped(&mut cmd);
         let pid = child.id() as i32;
@@ -256,6 +264,7 @@ impl Net {
             run_id: None,
             coordinator: None,
             agents: Vec::new(),
+            scratch: None,
         }
     }
 

@@ -85,7 +85,7 @@ fn long_run(name: &str, extra: &[&str]) -> Net {
     let scenario = long_scenario(&dir);
     let mut args = vec!["--wait", "block"];
     args.extend_from_slice(extra);
-    Net::going(&scenario, &dir.join("out"), &args, 10, 300)
+    Net::going(&scenario, &dir.join("out"), &args, 10, 300).owning(dir)
 }
 
 /// `ptbc simulate SCENARIO --out DIR/simulate --quiet`: the directory and how it ended.

@@ -8,7 +8,8 @@ use std::time::Duration;
 
 const TIMEOUT: Duration = Duration::from_secs(240);
 
-fn run_and_simulate(name: &str, extra: &[&str]) -> (PathBuf, PathBuf, serde_json::Value) {
+/// Also the scratch directory's guard: the paths live as long as it does.
+fn run_and_simulate(name: &str, extra: &[&str]) -> (PathBuf, PathBuf, serde_json::Value, TempDir) {
     let dir = tempdir(name);
     let net = dir.join("run");
     let sim = dir.join("simulate");
@@ -43,7 +44,7 @@ fn run_and_simulate(name: &str, extra: &[&str]) -> (PathBuf, PathBuf, serde_json
     assert_eq!(s["status"], "completed", "{s}");
     assert_eq!(s["execution"]["mode"], "run");
     assert_nothing_left(&s);
-    (net, sim, s)
+    (net, sim, s, dir)
 }
 
 fn distinct_pids(s: &serde_json::Value, n: usize) {
@@ -68,7 +69,7 @@ fn e_yhat_t_minus(s: &serde_json::Value) -> f64 {
 
 #[test]
 fn paper_example_over_ten_processes_equals_simulate() {
-    let (_, _, s) = run_and_simulate("paper", &[]);
+    let (_, _, s, _dir) = run_and_simulate("paper", &[]);
     distinct_pids(&s, 10);
     assert!(
         e_yhat_t_minus(&s) <= 1e-9,
@@ -89,7 +90,7 @@ fn asymptotic_baseline_equals_simulate() {
     let text = ptbc_numerics::scenario::PAPER_EXAMPLE
         .replace(r#"kind = "prescribed""#, r#"kind = "asymptotic""#);
     let path = write(&dir, "asym.toml", &text);
-    let (_, _, s) = run_and_simulate("asym", &[&path]);
+    let (_, _, s, _dir) = run_and_simulate("asym", &[&path]);
     assert_eq!(s["protocol"], "asymptotic");
     // Far from consensus at T without the time-varying gain (docs/model.md §9).
     assert!(e_yhat_t_minus(&s) > 1e-3, "{}", e_yhat_t_minus(&s));
@@ -97,7 +98,7 @@ fn asymptotic_baseline_equals_simulate() {
 
 #[test]
 fn without_disturbance_equals_simulate() {
-    let (net, _, s) = run_and_simulate("sigma0", &["--no-disturbance"]);
+    let (net, _, s, _dir) = run_and_simulate("sigma0", &["--no-disturbance"]);
     assert!(e_yhat_t_minus(&s) <= 1e-9);
     assert!(
         metrics(&net).iter().all(|r| r[4] == 0.0),
@@ -107,7 +108,7 @@ fn without_disturbance_equals_simulate() {
 
 #[test]
 fn disturbance_injected_at_agent_3_is_estimated_before_t() {
-    let (net, _, s) = run_and_simulate(
+    let (net, _, s, _dir) = run_and_simulate(
         "disturb3",
         &["--no-disturbance", "--disturb", "3@1.0=4,-3,2,1"],
     );
@@ -164,7 +165,7 @@ fn disturbance_injected_at_agent_3_is_estimated_before_t() {
 fn fifty_agents_on_a_random_balanced_signed_graph() {
     let dir = tempdir("n50-scenario");
     let path = write(&dir, "n50.toml", &random_balanced_scenario(50, 7, 3.2));
-    let (_, _, s) = run_and_simulate("n50", &[&path]);
+    let (_, _, s, _dir) = run_and_simulate("n50", &[&path]);
     distinct_pids(&s, 50);
     assert!(
         e_yhat_t_minus(&s) <= 1e-9,
@@ -193,12 +194,12 @@ fn two_runs_at_once_do_not_see_each_other() {
         .collect();
     let ids: Vec<&str> = results
         .iter()
-        .map(|(_, _, s)| s["execution"]["run_id"].as_str().unwrap())
+        .map(|(_, _, s, _)| s["execution"]["run_id"].as_str().unwrap())
         .collect();
     assert_ne!(ids[0], ids[1]);
     assert_eq!(results[0].2["agents"], 10);
     assert_eq!(results[1].2["agents"], 12);
-    for (_, _, s) in &results {
+    for (_, _, s, _) in &results {
         assert!(e_yhat_t_minus(s) <= 1e-9);
     }
 }

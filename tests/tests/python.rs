@@ -341,7 +341,7 @@ fn a_reader_waited_for_receives_every_sample() {
 /// A run in a fresh directory `name` (results in DIR/run) with a reader attached: returns once
 /// the reader has received samples while the run still goes.
 struct Attached {
-    dir: PathBuf,
+    dir: TempDir,
     out_dir: PathBuf,
     reader: Reader,
     run: JoinHandle<Output>,

@@ -160,6 +160,8 @@ fn coordinator_sigstop_mid_run_is_killed_and_leaves_a_failed_summary_naming_the_
 /// A small tmpfs mounted for one test, unmounted when dropped.
 struct SmallDisk {
     dir: PathBuf,
+    /// The mount point's parent, removed after the unmount (fields drop after `drop`).
+    _scratch: TempDir,
 }
 
 impl SmallDisk {
@@ -169,7 +171,8 @@ impl SmallDisk {
             eprintln!("skipped: mounting a small tmpfs needs root");
             return None;
         }
-        let dir = tempdir(name).join("disk");
+        let scratch = tempdir(name);
+        let dir = scratch.join("disk");
         std::fs::create_dir_all(&dir).expect("mount point");
         let o = Command::new("mount")
             .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
@@ -177,7 +180,10 @@ impl SmallDisk {
             .output()
             .expect("running mount");
         assert!(o.status.success(), "mount: {}", text(&o.stderr));
-        Some(Self { dir })
+        Some(Self {
+            dir,
+            _scratch: scratch,
+        })
     }
 }
 

@@ -185,7 +185,8 @@ impl TempUser {
 
     /// A fresh directory that belongs to the user.
     fn dir(&mut self, name: &str) -> PathBuf {
-        let dir = tempdir(name);
+        // Removed with the user's other directories.
+        let dir = tempdir(name).keep();
         rustix::fs::chown(
             &dir,
             Some(rustix::fs::Uid::from_raw(self.uid)),
