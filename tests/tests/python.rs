@@ -188,6 +188,18 @@ fn number(line: &str, key: &str) -> f64 {
         .unwrap_or_else(|| panic!("no number {key}= in {line:?}"))
 }
 
+/// The values `keys` of a line printed by live_metrics.py are `row` of metrics.csv bit for bit.
+fn assert_same_bits(line: &str, keys: &[&str; 6], row: &[f64; 6], what: &str) {
+    for (key, want) in keys.iter().zip(row) {
+        let got = number(line, key);
+        assert_eq!(
+            got.to_bits(),
+            want.to_bits(),
+            "{what}, {key}: Python got {got:?}, metrics.csv has {want:?}\n{line}"
+        );
+    }
+}
+
 #[test]
 fn python_example_follows_a_live_run() {
     let python = python();
@@ -259,15 +271,7 @@ fn python_example_follows_a_live_run() {
         "disturbance_error",
         "control_max",
     ];
-    for (k, key) in keys.iter().enumerate() {
-        let got = number(last, key);
-        assert_eq!(
-            got.to_bits(),
-            final_row[k].to_bits(),
-            "{key}: Python got {got:?}, metrics.csv has {:?}\n{last}",
-            final_row[k]
-        );
-    }
+    assert_same_bits(last, &keys, final_row, "the last sample");
     let end = text.last().copied().unwrap_or_default();
     assert!(end.contains("final grid point reached"), "{end}");
     eprintln!("{}\n{last}\n{end}", lines[1].1);
@@ -319,15 +323,7 @@ fn a_reader_waited_for_receives_every_sample() {
     for (k, (line, row)) in samples.iter().zip(&rows).enumerate() {
         assert_eq!(number(line, "seq") as usize, k, "{line}");
         assert_eq!(number(line, "step") as usize, k, "{line}");
-        for (c, key) in keys.iter().enumerate() {
-            let got = number(line, key);
-            assert_eq!(
-                got.to_bits(),
-                row[c].to_bits(),
-                "row {k} {key}: Python got {got:?}, metrics.csv has {:?}",
-                row[c]
-            );
-        }
+        assert_same_bits(line, &keys, row, &format!("row {k}"));
     }
     let end = text.last().copied().unwrap_or_default();
     assert!(end.contains("final grid point reached"), "{end}");
