@@ -1,6 +1,6 @@
 //! One run of the coordinator from its arguments to its summary: the scenario (handed over by
 //! `ptbc run`, or loaded for a coordinator started by hand), the run's services, admission,
-//! the run phase ([`crate::drive`]) and the result files' summary.
+//! the run phase (module `drive`) and the result files' summary.
 
 use crate::admission::{self, Admission};
 use crate::args::Args;
@@ -9,6 +9,7 @@ use crate::clock_window::ClockWindow;
 use crate::collection::Collector;
 use crate::control::ControlReader;
 use crate::peer_watch::PeerWatch;
+use crate::readers::MetricsOut;
 use crate::stop::Stop;
 use crate::{run_info, say};
 use anyhow::{Context, anyhow};
@@ -16,9 +17,8 @@ use ptbc_numerics::results::{Execution, ResultWriter, Status};
 use ptbc_numerics::{Clock, Scenario, TelemetryLayout};
 use ptbc_runtime::bootstrap::{self, ResolvedScenario};
 use ptbc_runtime::ipc::{
-    self, ClockPublisher, ConfigServer, ControlSubscriber, Counter, Doorbell, MetricsPublisher,
-    PortCounts, RunError, RunId, SleepBoard, SpinAdapt, TelemetrySubscriber, Topology,
-    WaitStrategy, WakeListener,
+    self, ClockPublisher, ConfigServer, ControlSubscriber, Counter, Doorbell, PortCounts, RunError,
+    RunId, SleepBoard, SpinAdapt, TelemetrySubscriber, Topology, WaitStrategy, WakeListener,
 };
 use std::io::Read;
 use std::process::ExitCode;
@@ -37,13 +37,17 @@ pub struct Plan {
 impl Plan {
     /// Setup errors (bad input, limits) exit 2.
     pub fn new(args: &Args) -> anyhow::Result<Self> {
-        let run: RunId = args.run_id.parse().map_err(|e| anyhow!("--run-id: {e}"))?;
-        let strategy = args.wait.strategy();
+        let run: RunId = args
+            .process
+            .run_id
+            .parse()
+            .map_err(|e| anyhow!("--run-id: {e}"))?;
+        let strategy = args.process.wait.strategy();
         let scenario = load_scenario(args)?;
-        if scenario.n_agents() != args.agents as usize {
+        if scenario.n_agents() != args.process.agents as usize {
             anyhow::bail!(
                 "--agents {} does not match the scenario's network.agents = {}",
-                args.agents,
+                args.process.agents,
                 scenario.n_agents()
             );
         }
@@ -167,7 +171,7 @@ struct Ports {
     server: ConfigServer,
     control: ControlSubscriber,
     listener: WakeListener,
-    metrics: MetricsPublisher,
+    metrics: MetricsOut,
 }
 
 impl Ports {
@@ -176,6 +180,7 @@ impl Ports {
         plan: &Plan,
         telemetry_len: usize,
         max_reply: usize,
+        readers: u32,
     ) -> anyhow::Result<Self> {
         let topo = &plan.topo;
         let n = topo.n_agents() as usize;
@@ -201,7 +206,7 @@ impl Ports {
             )?,
             control: ControlSubscriber::create(node, topo)?,
             listener: WakeListener::for_coordinator(node, topo)?,
-            metrics: MetricsPublisher::create(node, topo)?,
+            metrics: MetricsOut::create(node, topo, plan.run, readers)?,
         })
     }
 }
@@ -214,7 +219,7 @@ impl<'a> Session<'a> {
         let replies = admission::encode_bootstraps(scenario, topo, args.stall_timeout_ms())?;
         let max_reply = replies.iter().map(Vec::len).max().unwrap_or(0);
         let telemetry_len = TelemetryLayout::of(scenario).len();
-        let ports = Ports::create(node, plan, telemetry_len, max_reply)
+        let ports = Ports::create(node, plan, telemetry_len, max_reply, args.wait_for_readers)
             .context("creating the coordinator's services")?;
         let writer = ResultWriter::create(&args.out, scenario, &plan.clock)?;
         // Outside readers (examples/python/live_metrics.py) find the run id here while it runs.
@@ -269,6 +274,13 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             }
             other => other,
         });
+    let admitted = admitted.and_then(|()| {
+        let deadline = start + Duration::from_secs_f64(args.startup_timeout.max(0.1));
+        session
+            .collector
+            .metrics
+            .wait_for_readers(&session.watch, deadline, args.startup_timeout)
+    });
     let startup_s = admitted.is_ok().then(|| launched.elapsed().as_secs_f64());
     let phase = Instant::now();
     let outcome = admitted.and_then(|()| session.drive());

@@ -25,6 +25,7 @@ pub mod figures;
 pub mod render;
 mod text;
 
+use crate::stdout::outln;
 use anyhow::{Context, Result, anyhow};
 use figures::PerAgent;
 use ptbc_numerics::results::write_atomic;
@@ -233,10 +234,10 @@ pub fn plot_command(args: PlotArgs, quiet: bool) -> crate::error::CliResult {
         } else {
             dir.join("plots").display().to_string()
         };
-        println!("{} figures (PNG and SVG) in {at}", files.len() / 2);
+        outln!("{} figures (PNG and SVG) in {at}", files.len() / 2);
     } else {
         for f in &files {
-            println!("{}", f.display());
+            outln!("{}", f.display());
         }
     }
     Ok(if files.is_empty() {
@@ -267,14 +268,14 @@ fn not_plottable(dir: &Path) -> Option<String> {
 fn plot_sweep(dir: &Path, quiet: bool) -> crate::error::CliResult {
     let files = crate::sweep::figures::draw(dir)?;
     if quiet {
-        println!(
+        outln!(
             "{} figures (PNG and SVG) in {}",
             files.len() / 2,
             dir.join("plots").display()
         );
     } else {
         for f in &files {
-            println!("{}", f.display());
+            outln!("{}", f.display());
         }
     }
     Ok(std::process::ExitCode::SUCCESS)

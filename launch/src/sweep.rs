@@ -14,6 +14,7 @@ pub mod series;
 pub mod table;
 
 use crate::error::{BadInput, CliResult, EXIT_FAILED};
+use crate::stdout::{out, outln};
 use anyhow::{Context, Result, anyhow};
 use ptbc_runtime::signals;
 use serde_json::{Value, json};
@@ -169,12 +170,12 @@ pub fn sweep_as(args: SweepArgs, quiet: bool, flag: &str) -> CliResult {
         let text = variants_table(&keys[0], &rows, &out);
         write_atomic(&out.join("variants.txt"), text.as_bytes())?;
         if args.json {
-            println!(
+            outln!(
                 "{}",
                 serde_json::to_string_pretty(&doc).map_err(|e| anyhow!(e))?
             );
         } else {
-            print!("{text}");
+            out!("{text}");
         }
     } else {
         report(&args, &doc, &out, quiet)?;
@@ -372,7 +373,7 @@ fn write_json(
 
 fn report(args: &SweepArgs, doc: &Value, out: &Path, quiet: bool) -> Result<()> {
     if args.json {
-        println!(
+        outln!(
             "{}",
             serde_json::to_string_pretty(doc).map_err(|e| anyhow!(e))?
         );
@@ -386,7 +387,7 @@ fn report(args: &SweepArgs, doc: &Value, out: &Path, quiet: bool) -> Result<()> 
             .map_or_else(|| "–".to_string(), |v| format!("{v:.4e}"))
     };
     let rate = doc["timing"]["runs_per_s"].as_f64().unwrap_or(0.0);
-    println!(
+    outln!(
         "{}: {} of {} runs finished ({} completed, {} failed), {rate:.1} runs/s; results in {}",
         doc["scenario"].as_str().unwrap_or(""),
         n("finished"),
@@ -403,7 +404,7 @@ fn report(args: &SweepArgs, doc: &Value, out: &Path, quiet: bool) -> Result<()> 
             "e_yhat_max_after_t",
             "control_max",
         ] {
-            println!(
+            outln!(
                 "  {k:<20} min {:>11}  median {:>11}  max {:>11}",
                 stat(k, "min"),
                 stat(k, "median"),
