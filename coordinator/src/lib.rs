@@ -5,21 +5,26 @@
 //! bounded window ahead of the slowest agent ([`clock_feed`]), walking the grid as the run goes
 //! ([`clock_window`]), collects every agent's
 //! telemetry and writes the result files — the same files `ptbc simulate` writes — and the
-//! live `metrics` stream ([`collection`]), and watches its peers' liveness and progress
+//! live `metrics` stream ([`collection`], [`readers`]), and watches its peers' liveness and progress
 //! ([`peer_watch`]). [`session`] runs these from the arguments to the summary.
 //!
-//! Stdout carries a line protocol for `ptbc run`: `ready <run-id>`, then
-//! `progress <done> <total> <t>` lines, then `done <status>`.
-//! Exit codes: 0 completed, 1 failed, 2 bad input, 128 + signal when interrupted.
+//! Stdout carries a line protocol for `ptbc run` ([`launcher`]): `ready <run-id>`, then
+//! `progress <done> <total> <t>` lines, then `failed <reason>` if the run failed, and
+//! `done <status>` once summary.json is written.
+//! Exit codes: 0 completed, 1 failed (also: the run's iceoryx2 node or root could not be set up,
+//! or an outside process asked for a stop), 2 bad input, 128 + signal when interrupted.
 
 pub mod admission;
 mod args;
 pub mod clock_feed;
 pub mod clock_window;
 pub mod collection;
+pub mod control;
 mod drive;
+pub mod launcher;
 pub mod orphan;
 pub mod peer_watch;
+pub mod readers;
 pub mod run_info;
 pub mod session;
 mod stop;
@@ -28,11 +33,4 @@ pub use args::Args;
 pub use session::run;
 pub use stop::Stop;
 
-use std::io::Write;
-
-/// One line of the protocol to `ptbc run`, flushed at once.
-pub(crate) fn say(line: &str) {
-    let mut out = std::io::stdout().lock();
-    let _ = writeln!(out, "{line}");
-    let _ = out.flush();
-}
+pub(crate) use launcher::say;

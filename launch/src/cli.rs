@@ -1,6 +1,7 @@
 //! The command line of `ptbc`: the subcommands and the dispatch to the module of each.
 
 use crate::error::CliResult;
+use crate::stdout::out;
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
@@ -41,7 +42,7 @@ pub enum Command {
         after_help = "Examples:\n  ptbc bench                                   # N = 10, 50, 100 with spin-block\n  ptbc bench --agents 10 --wait block,spin-block,yield\n  ptbc bench --agents 256 --repeat 1\n  ptbc bench --agents 10 --wait block,spin-block --hogs 2   # beside two busy loops\n  ptbc bench --agents 10,100 --idle --repeat 1             # CPU while an agent is stopped\n  ptbc bench --agents none                     # step function and simulate only"
     )]
     Bench(crate::bench::BenchArgs),
-    /// Remove what dead runs left under /dev/shm and /tmp/iceoryx2 (never touches a live run).
+    /// Remove what dead runs left under /dev/shm and your iceoryx2 root (never touches a live run).
     #[command(
         after_help = "Examples:\n  ptbc clean\n  ptbc clean --dry-run\n  ptbc clean --grace 0"
     )]
@@ -58,19 +59,26 @@ pub enum Command {
     Plot(crate::plot::PlotArgs),
     /// Run the prescribed and the asymptotic protocol on one scenario and compare them.
     #[command(
-        after_help = "Examples:\n  ptbc compare                       # the paper's Example 1 into results/paper-example-1-compare\n  ptbc compare my.toml --out results/cmp\n  ptbc compare --json                # the table as JSON on stdout",
+        after_help = "Examples:\n  ptbc compare                       # the paper's Example 1 into results/paper-example-1-compare\n  ptbc compare my.toml --out results/cmp\n  ptbc compare --json                # the table as JSON on stdout\n  ptbc compare --vary protocol.T=1,2,3 --out results/T   # E(t) of the variants overlaid, with a table",
         mut_arg("out", |a| a.help("Results directory. Default: results/<file stem>-compare (the example: results/paper-example-1-compare)")),
         mut_arg("json", |a| a.help("Print compare.json on stdout instead of the table")),
         mut_arg("no_plots", |a| a.help("Do not draw DIR/prescribed/plots and DIR/asymptotic/plots (compare.png/.svg are drawn)"))
     )]
-    Compare(crate::args::RunArgs),
+    Compare(crate::compare::CompareArgs),
+    /// Run a scenario over a grid of settings and seeds (in process, in parallel): a table of
+    /// every run, aggregates and figures.
+    #[command(
+        after_help = "Examples:\n  ptbc sweep --set protocol.T=0.5,1,2,3,5 --out results/T\n  ptbc sweep --seeds 1..1000 --jobs 2          # Monte Carlo over the initial values\n  ptbc sweep --set protocol.k1=1:5:5 --set protocol.alpha=2,3\n  ptbc sweep --set initial.x_range=[-20,20] --seeds 1..100\n  ptbc sweep ... --resume                      # after Ctrl-C: only the rows not done"
+    )]
+    Sweep(crate::sweep::SweepArgs),
 }
 
 /// Runs the command; `typed_disturb` holds the --disturb values as typed, for messages.
 pub fn dispatch(cli: Cli, typed_disturb: &[String]) -> CliResult {
     let scenario_args = match &cli.command {
         Command::Run(a) => Some(&a.run.scenario),
-        Command::Simulate(a) | Command::Compare(a) => Some(&a.scenario),
+        Command::Simulate(a) => Some(&a.scenario),
+        Command::Compare(a) => Some(&a.run.scenario),
         Command::Check(a) => Some(&a.scenario),
         _ => None,
     }
@@ -85,7 +93,7 @@ pub fn dispatch(cli: Cli, typed_disturb: &[String]) -> CliResult {
 fn run_command(cli: Cli) -> CliResult {
     match cli.command {
         Command::Example => {
-            print!("{}", ptbc_numerics::scenario::PAPER_EXAMPLE);
+            out!("{}", ptbc_numerics::scenario::PAPER_EXAMPLE);
             Ok(ExitCode::SUCCESS)
         }
         Command::Check(args) => crate::check::check(args),
@@ -95,5 +103,6 @@ fn run_command(cli: Cli) -> CliResult {
         Command::Bench(args) => crate::bench::bench(args),
         Command::Plot(args) => crate::plot::plot_command(args, cli.quiet),
         Command::Compare(args) => crate::compare::compare(args, cli.quiet),
+        Command::Sweep(args) => crate::sweep::sweep(args, cli.quiet),
     }
 }

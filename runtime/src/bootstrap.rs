@@ -24,6 +24,9 @@ pub const DEFAULT_WINDOW: u32 = 16;
 /// A peer that makes no progress for this long is reported as hung (SIGSTOP, deadlock, …).
 pub const DEFAULT_PROGRESS_TIMEOUT: Duration = Duration::from_secs(4);
 
+/// How long the coordinator's set-up, and then the agents' connection, may take.
+pub const DEFAULT_STARTUP_TIMEOUT: Duration = Duration::from_secs(60);
+
 /// Waits are cut in slices this long so liveness, signals and deadlines are checked.
 pub const WAIT_SLICE: Duration = Duration::from_millis(100);
 
@@ -415,6 +418,24 @@ pub fn parse_pace(s: &str) -> Result<f64, String> {
         Ok(x) if x.is_finite() && x > 0.0 => Ok(x),
         _ => Err(format!(
             "{s}: must be a finite number > 0 (simulated seconds per wall second)"
+        )),
+    }
+}
+
+/// Outside readers `metrics` has room for: one slot beyond the run's own spare reader for
+/// tools ([`EXTRA_READERS`]), as `Topology::metrics_limits` sets it.
+pub const METRICS_READER_SLOTS: u32 = 1 + EXTRA_READERS;
+
+/// `--wait-for-readers` of `ptbc run` and the coordinator: 0 (the default: the run waits for
+/// no one) up to the reader slots `metrics` has.
+pub fn parse_wait_for_readers(s: &str) -> Result<u32, String> {
+    match s.parse::<u32>() {
+        Ok(k) if k <= METRICS_READER_SLOTS => Ok(k),
+        Ok(_) => Err(format!(
+            "{s}: at most {METRICS_READER_SLOTS} (the reader slots of `metrics`)"
+        )),
+        Err(_) => Err(format!(
+            "{s}: must be a whole number >= 0 (readers of `metrics`)"
         )),
     }
 }

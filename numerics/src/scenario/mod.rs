@@ -12,7 +12,8 @@
 //!   each (`plant` also the agents' own f);
 //! - `checks`, `limits`, `error`: what the sections share;
 //! - `model`: the validated types;
-//! - `overrides`: `--disturb` and `--no-disturbance`.
+//! - `overrides`: `--disturb` and `--no-disturbance`;
+//! - `set`: any key by its dotted path (`ptbc sweep --set`, `ptbc compare --vary`).
 
 mod checks;
 mod disturbance;
@@ -27,6 +28,7 @@ mod overrides;
 mod plant;
 mod protocol;
 mod read;
+mod set;
 mod solver;
 mod validate;
 
@@ -41,7 +43,9 @@ pub use limits::{
 };
 pub use model::{AgentSetup, Protocol, Scenario, Solver, pre_t_gap};
 pub use overrides::{DisturbanceOverride, apply_disturbance_overrides};
-pub use read::{PAPER_EXAMPLE, read_file};
+pub use protocol::min_resolvable_t;
+pub use read::{PAPER_EXAMPLE, read_document, read_file};
+pub use set::{KeyPath, ScenarioDoc, SetError, Setting, linspace, split_values, value_text};
 
 /// The generator of the initial-value draw, at the path it had before it moved to
 /// [`crate::rng`].
@@ -83,5 +87,29 @@ mod tests {
         assert_eq!(format!("{:?}", s.spectra), format!("{:?}", again.spectra));
         let e = Scenario::from_resolved_toml("name = 1", "x", s.spectra.clone()).unwrap_err();
         assert!(e.to_string().contains('x'), "{e}");
+    }
+
+    #[test]
+    fn variants_share_the_spectra_only_where_they_are_the_same() {
+        let base = Scenario::paper_example().unwrap();
+        let (file, _) = read_file(None).unwrap();
+        let mut seeded = file.clone();
+        seeded.initial.seed = 77;
+        let shared = Scenario::from_file_sharing(seeded.clone(), &base).unwrap();
+        let fresh = Scenario::from_file(seeded).unwrap();
+        assert_eq!(shared.resolved_toml(), fresh.resolved_toml());
+        assert_eq!(
+            format!("{:?}", shared.spectra),
+            format!("{:?}", fresh.spectra)
+        );
+        let mut wide = file;
+        wide.initial.x_range = [-20.0, 20.0];
+        let shared = Scenario::from_file_sharing(wide.clone(), &base).unwrap();
+        let fresh = Scenario::from_file(wide).unwrap();
+        assert_eq!(shared.spectra.rho.box_hi, vec![20.0; 3]);
+        assert_eq!(
+            format!("{:?}", shared.spectra),
+            format!("{:?}", fresh.spectra)
+        );
     }
 }
