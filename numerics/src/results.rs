@@ -14,6 +14,7 @@
 use crate::agent::TelemetryLayout;
 use crate::clock::{Clock, ClockEntry};
 use crate::conditions::{Condition, conditions};
+use crate::link_report::LinkReport;
 use crate::scenario::Scenario;
 use crate::spectra::Spectra;
 use rows::RowFile;
@@ -287,6 +288,11 @@ pub struct Summary {
     pub execution: Execution,
     /// Remarks on the results (no settling time, a failing condition).
     pub notes: Vec<String>,
+    /// Link settings, sample counts and topology epochs (docs/model.md §10.6); only for a
+    /// scenario with sampled or switching links or agents of their own f, which also get
+    /// links.csv.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub links: Option<LinkReport>,
 }
 
 /// Thresholds relative to E_y(0) for the first-below / stays-below times.
@@ -629,6 +635,10 @@ impl ResultWriter {
             execution,
         };
         let summary = summary_of(acc, scenario, clock, end);
+        if let Some(report) = &summary.links {
+            let path = self.dir.join("links.csv");
+            write_atomic(&path, report.csv().as_bytes()).map_err(io_err(&path))?;
+        }
         write_summary(&self.dir, &summary)?;
         Ok(summary)
     }
@@ -666,6 +676,11 @@ fn summary_of(a: &Accumulator, scenario: &Scenario, clock: &Clock, end: RunEnd) 
         }
     }
     notes.extend(conds.iter().filter_map(|c| c.failure_note()));
+    // The link counts up to the last grid point on disk (t0 before the first).
+    let links = scenario.has_links().then(|| {
+        let t_last = a.last_t.unwrap_or(f64::NEG_INFINITY);
+        LinkReport::new(scenario, t_last)
+    });
     Summary {
         status,
         reason,
@@ -697,6 +712,7 @@ fn summary_of(a: &Accumulator, scenario: &Scenario, clock: &Clock, end: RunEnd) 
         spectra: scenario.spectra.clone(),
         execution,
         notes,
+        links,
     }
 }
 

@@ -246,7 +246,24 @@ pub fn topology(scenario: &Scenario, window: u32) -> Result<Topology, ipc::Topol
                 .collect()
         })
         .collect();
-    Ok(Topology::new(neighbours, window)?.with_extra_readers(EXTRA_READERS))
+    let topo = Topology::new(neighbours, window)?.with_extra_readers(EXTRA_READERS);
+    // With sampled links agents leave lock-step: a receiver may run ahead of a sender by the
+    // link's delay, and so may a continuous sender ahead of a reader that waits for it while
+    // it waits for nobody. An agent is never more than the clock window ahead of the slowest,
+    // so a reader's buffer holds every estimate (one per stage) of window + 1 grid points: none
+    // is ever overwritten, which the reader would see as a gap in the sequence, an error.
+    let stages = scenario.solver.scheme.stages() as u32;
+    let buffer = stages
+        .saturating_mul(window.saturating_add(1))
+        .saturating_add(1)
+        .max(4);
+    Ok(
+        if scenario.links.sample_periods().iter().any(|&ts| ts > 0.0) {
+            topo.with_xhat_buffer(buffer)
+        } else {
+            topo
+        },
+    )
 }
 
 pub fn to_wire(e: &ClockEntry) -> ipc::ClockSample {
@@ -321,7 +338,7 @@ pub fn step_error_code(e: &StepError) -> u32 {
             };
             100_000 * v + 1000 * (q + 1) + (*component as u32).min(999)
         }
-        StepError::BadStage { .. } => abort_code::PROTOCOL,
+        StepError::BadStage { .. } | StepError::Link { .. } => abort_code::PROTOCOL,
     }
 }
 
