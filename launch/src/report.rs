@@ -1,6 +1,6 @@
 //! What `ptbc` prints for a person: the conditions table, the run summary, a progress line.
 
-use ptbc_numerics::conditions::conditions;
+use ptbc_numerics::conditions::{conditions, range_text};
 use ptbc_numerics::{Clock, Scenario, Status, Summary};
 use std::fmt::Write as _;
 use std::io::Write as _;
@@ -85,6 +85,12 @@ pub fn check_text(s: &Scenario, clock: &Clock) -> String {
     );
     let _ = writeln!(
         o,
+        "  ρ proven in {} ({})",
+        range_text(sp.rho.lower, sp.rho.upper),
+        sp.rho.bound_method
+    );
+    let _ = writeln!(
+        o,
         "\nschedule: {} grid points, {} steps; fastest mode bounded by Λ = {:.4}·c(t) + {:.4} 1/s",
         clock.len(),
         clock.steps(),
@@ -99,22 +105,31 @@ pub fn check_text(s: &Scenario, clock: &Clock) -> String {
         let _ = writeln!(
             o,
             "  [{}] {:<5} {}   {} {} {}   {}",
-            if c.holds { "ok" } else { "!!" },
+            match &c.proof {
+                Some(p) if !p.decided => "??",
+                _ if c.holds => "ok",
+                _ => "!!",
+            },
             c.id,
             c.statement,
             fmt_num(c.lhs),
             c.relation,
             fmt_num(c.rhs),
-            if c.holds { "holds" } else { "FAILS" }
+            c.status()
         );
         if let Some(n) = &c.note {
             let _ = writeln!(o, "                {n}");
         }
     }
-    if conditions(s).iter().any(|c| !c.holds) {
+    if conditions(s).iter().any(|c| !c.holds && !c.undecided()) {
         let _ = writeln!(
             o,
             "\nwarning: some sufficient conditions fail; the run is still allowed and shows what the mathematics gives"
+        );
+    } else if conditions(s).iter().any(|c| c.undecided()) {
+        let _ = writeln!(
+            o,
+            "\nwarning: a sufficient condition is undecided (ρ's proven bounds straddle its threshold); the run is still allowed and shows what the mathematics gives"
         );
     }
     o
@@ -201,9 +216,22 @@ pub fn summary_text(s: &Summary, out: &Path, quiet: bool) -> String {
     let failing: Vec<&str> = s
         .conditions
         .iter()
-        .filter(|c| !c.holds)
+        .filter(|c| !c.holds && !c.undecided())
         .map(|c| c.id.as_str())
         .collect();
+    let undecided: Vec<&str> = s
+        .conditions
+        .iter()
+        .filter(|c| c.undecided())
+        .map(|c| c.id.as_str())
+        .collect();
+    if !undecided.is_empty() {
+        let _ = writeln!(
+            o,
+            "  conditions undecided: {} (see `ptbc check`)",
+            undecided.join(", ")
+        );
+    }
     if !failing.is_empty() {
         let _ = writeln!(
             o,

@@ -22,19 +22,67 @@ pub struct Condition {
     /// How the sides were found, or what would make it hold.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub note: Option<String>,
+    /// For a condition on ρ (3a): whether ρ's proven bounds decide it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub proof: Option<Proof>,
+}
+
+/// A condition on ρ decided (or not) by ρ's proven bounds (docs/model.md §5).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Proof {
+    /// `holds (proven)`, `fails (proven)` or `undecided (ρ in [lo, hi])`.
+    pub verdict: String,
+    /// Whether the verdict is proven either way.
+    pub decided: bool,
+    /// The proven lower bound of ρ.
+    pub rho_lower: f64,
+    /// The proven upper bound of ρ; `None` when no finite one was found.
+    pub rho_upper: Option<f64>,
+    /// The right-hand side with ρ at its lower bound and at its upper bound.
+    pub rhs_range: (f64, Option<f64>),
+}
+
+/// How the tables print a number.
+fn num(v: f64) -> String {
+    if v == 0.0 || (1e-3..1e6).contains(&v.abs()) {
+        let s = format!("{v:.4}");
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        format!("{v:.3e}")
+    }
+}
+
+/// `[lo, hi]` in full precision (a rounded print of two close bounds would claim more than they
+/// prove), with `∞` for an unbounded end.
+pub fn range_text(lo: f64, hi: Option<f64>) -> String {
+    match hi {
+        Some(h) => format!("[{lo}, {h}]"),
+        None => format!("[{lo}, ∞)"),
+    }
 }
 
 impl Condition {
-    /// `sufficient condition 3a fails (k1 > …: 3.4 > 28.125 is false)`; `None` when it holds.
+    /// Whether the condition is undecided (ρ's bounds straddle its threshold).
+    pub fn undecided(&self) -> bool {
+        self.proof.as_ref().is_some_and(|p| !p.decided)
+    }
+}
+
+impl Condition {
+    /// `sufficient condition 3a fails (k1 > …: 3.4 > 28.125 is false)`, or `… is undecided (…)`
+    /// when ρ's bounds do not decide it; `None` when it holds.
     pub fn failure(&self) -> Option<String> {
-        let num = |v: f64| {
-            if v == 0.0 || (1e-3..1e6).contains(&v.abs()) {
-                let s = format!("{v:.4}");
-                s.trim_end_matches('0').trim_end_matches('.').to_string()
-            } else {
-                format!("{v:.3e}")
-            }
-        };
+        if let Some(p) = self.proof.as_ref().filter(|p| !p.decided) {
+            return Some(format!(
+                "sufficient condition {} is undecided ({}: {} {} {}, ρ in {})",
+                self.id,
+                self.statement,
+                num(self.lhs),
+                self.relation,
+                range_text(p.rhs_range.0, p.rhs_range.1),
+                range_text(p.rho_lower, p.rho_upper)
+            ));
+        }
         (!self.holds).then(|| {
             format!(
                 "sufficient condition {} fails ({}: {} {} {} is false)",
@@ -45,6 +93,19 @@ impl Condition {
                 num(self.rhs)
             )
         })
+    }
+
+    /// `holds`, `FAILS`, or the proof's verdict for a condition on ρ.
+    pub fn status(&self) -> String {
+        match &self.proof {
+            Some(p) if !p.decided => {
+                format!("UNDECIDED (ρ in {})", range_text(p.rho_lower, p.rho_upper))
+            }
+            Some(_) if self.holds => "holds (proven)".into(),
+            Some(_) => "FAILS (proven)".into(),
+            None if self.holds => "holds".into(),
+            None => "FAILS".into(),
+        }
     }
 
     /// [`Self::failure`] and what it means for a run, in one sentence (summary.json's notes).
@@ -70,6 +131,7 @@ pub fn conditions(s: &Scenario) -> Vec<Condition> {
         rhs: alpha_bound,
         holds: p.alpha >= alpha_bound,
         note: None,
+        proof: None,
     });
     let tol = 1e-12 * sp.ktk_max.max(1.0);
     out.push(Condition {
@@ -80,33 +142,14 @@ pub fn conditions(s: &Scenario) -> Vec<Condition> {
         rhs: 0.0,
         holds: sp.observer_lmi_max <= tol,
         note: None,
+        proof: None,
     });
     let (numer, case) = if disturbed {
         (2.0, "σ = 1")
     } else {
         (1.0, "σ = 0")
     };
-    let rho = sp.rho.value;
-    let k1_bound = (numer + rho * rho) / sp.cct_min;
-    let rho_note = format!(
-        "ρ = {rho} ({}); {case}. Needs ρ ≤ {:.4} for k1 = {} to meet it",
-        if sp.rho.exact {
-            "exact"
-        } else {
-            &sp.rho.method
-        },
-        (p.k1 * sp.cct_min - numer).max(0.0).sqrt(),
-        p.k1
-    );
-    out.push(Condition {
-        id: "3a".into(),
-        statement: format!("k1 > ({numer} + ρ²) / λmin(CCᵀ)"),
-        lhs: p.k1,
-        relation: ">".into(),
-        rhs: k1_bound,
-        holds: p.k1 > k1_bound,
-        note: Some(rho_note),
-    });
+    out.push(condition_3a(s, numer, case));
     out.push(Condition {
         id: "3b".into(),
         statement: "k2 > 0".into(),
@@ -115,6 +158,7 @@ pub fn conditions(s: &Scenario) -> Vec<Condition> {
         rhs: 0.0,
         holds: p.k2 > 0.0,
         note: None,
+        proof: None,
     });
     let simple = |id: &str, statement: &str, lhs: f64, rhs: f64| Condition {
         id: id.into(),
@@ -124,6 +168,7 @@ pub fn conditions(s: &Scenario) -> Vec<Condition> {
         rhs,
         holds: lhs > rhs,
         note: None,
+        proof: None,
     };
     out.push(simple("4a", "h > 2", p.h, 2.0));
     out.push(simple("4b", "T > 0", p.t_prescribed, 0.0));
@@ -141,4 +186,50 @@ pub fn conditions(s: &Scenario) -> Vec<Condition> {
     ));
     out.push(simple("4e", "λmin(KKᵀ) > 0", sp.kkt_min, 0.0));
     out
+}
+
+/// Condition 3a, k1 > (numer + ρ²)/λmin(CCᵀ): its right-hand side from the estimate of ρ (as
+/// printed since the first version), its verdict from ρ's proven bounds.
+fn condition_3a(s: &Scenario, numer: f64, case: &str) -> Condition {
+    let sp = &s.spectra;
+    let k1 = s.protocol.k1;
+    let rho = &sp.rho;
+    let bound = |r: f64| (numer + r * r) / sp.cct_min;
+    let rhs_lo = bound(rho.lower);
+    let rhs_hi = rho.upper.map(bound);
+    let (holds, verdict) = if rhs_hi.is_some_and(|b| k1 > b) {
+        (true, "holds (proven)".to_string())
+    } else if k1 <= rhs_lo {
+        (false, "fails (proven)".to_string())
+    } else {
+        (
+            false,
+            format!("undecided (ρ in {})", range_text(rho.lower, rho.upper)),
+        )
+    };
+    let decided = !verdict.starts_with("undecided");
+    let note = format!(
+        "ρ = {} ({}), proven in {} ({}); {case}. Needs ρ ≤ {:.4} for k1 = {k1} to meet it",
+        rho.value,
+        if rho.exact { "exact" } else { &rho.method },
+        range_text(rho.lower, rho.upper),
+        rho.bound_method,
+        (k1 * sp.cct_min - numer).max(0.0).sqrt(),
+    );
+    Condition {
+        id: "3a".into(),
+        statement: format!("k1 > ({numer} + ρ²) / λmin(CCᵀ)"),
+        lhs: k1,
+        relation: ">".into(),
+        rhs: bound(rho.value),
+        holds,
+        note: Some(note),
+        proof: Some(Proof {
+            verdict,
+            decided,
+            rho_lower: rho.lower,
+            rho_upper: rho.upper,
+            rhs_range: (rhs_lo, rhs_hi),
+        }),
+    }
 }

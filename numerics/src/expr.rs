@@ -12,6 +12,7 @@
 //! loop of every agent: a general evaluator cost ~37 ns per component here, the compiled program
 //! a few ns plus the cost of the functions it calls.
 
+use crate::interval::Interval;
 use std::fmt;
 use thiserror::Error;
 
@@ -141,6 +142,29 @@ impl Func1 {
     }
 }
 
+impl Func1 {
+    /// [`Self::apply`] over an interval.
+    fn apply_interval(self, v: Interval) -> Interval {
+        match self {
+            Self::Sin => v.sin(),
+            Self::Cos => v.cos(),
+            Self::Tan => v.tan(),
+            Self::Asin => v.asin(),
+            Self::Acos => v.acos(),
+            Self::Atan => v.atan(),
+            Self::Sinh => v.sinh(),
+            Self::Cosh => v.cosh(),
+            Self::Tanh => v.tanh(),
+            Self::Exp => v.exp(),
+            Self::Ln => v.ln(),
+            Self::Log10 => v.log10(),
+            Self::Sqrt => v.sqrt(),
+            Self::Abs => v.abs(),
+            Self::Sign => v.sign(),
+        }
+    }
+}
+
 impl Func2 {
     fn by_name(name: &str) -> Option<Self> {
         Some(match name {
@@ -154,6 +178,16 @@ impl Func2 {
 
     #[inline]
     fn apply(self, a: f64, b: f64) -> f64 {
+        match self {
+            Self::Min => a.min(b),
+            Self::Max => a.max(b),
+            Self::Atan2 => a.atan2(b),
+            Self::Pow => a.powf(b),
+        }
+    }
+
+    /// [`Self::apply`] over intervals.
+    fn apply_interval(self, a: Interval, b: Interval) -> Interval {
         match self {
             Self::Min => a.min(b),
             Self::Max => a.max(b),
@@ -734,6 +768,68 @@ impl Program {
     }
 }
 
+impl Program {
+    /// Encloses the expression's values over the box `x` ([`Interval`] arithmetic, rounded
+    /// outward), with `stack.len() >= depth`. The same instructions as [`Self::eval`].
+    fn eval_interval(&self, x: &[Interval], stack: &mut [Interval]) -> Interval {
+        let mut sp = 0usize;
+        for ins in &self.code {
+            let c = |v: f64| Interval::point(v);
+            match *ins {
+                Instr::Const(v) => {
+                    stack[sp] = c(v);
+                    sp += 1;
+                }
+                Instr::Var(i) => {
+                    stack[sp] = x[i as usize];
+                    sp += 1;
+                }
+                Instr::Call1Var(f, i) => {
+                    stack[sp] = f.apply_interval(x[i as usize]);
+                    sp += 1;
+                }
+                Instr::Neg => stack[sp - 1] = stack[sp - 1].neg(),
+                Instr::Square => stack[sp - 1] = stack[sp - 1].sqr(),
+                Instr::Powi(k) => stack[sp - 1] = stack[sp - 1].powi(k),
+                Instr::Call1(f) => stack[sp - 1] = f.apply_interval(stack[sp - 1]),
+                Instr::AddConst(v) => stack[sp - 1] = stack[sp - 1].add(c(v)),
+                Instr::MulConst(v) => stack[sp - 1] = stack[sp - 1].mul(c(v)),
+                Instr::SubConst(v) => stack[sp - 1] = stack[sp - 1].sub(c(v)),
+                Instr::ConstSub(v) => stack[sp - 1] = c(v).sub(stack[sp - 1]),
+                Instr::DivConst(v) => stack[sp - 1] = stack[sp - 1].div(c(v)),
+                Instr::ConstDiv(v) => stack[sp - 1] = c(v).div(stack[sp - 1]),
+                Instr::Add
+                | Instr::Sub
+                | Instr::Mul
+                | Instr::Div
+                | Instr::Powf
+                | Instr::Call2(_) => {
+                    let r = stack[sp - 1];
+                    let l = stack[sp - 2];
+                    sp -= 1;
+                    stack[sp - 1] = match *ins {
+                        Instr::Add => l.add(r),
+                        Instr::Sub => l.sub(r),
+                        Instr::Mul => l.mul(r),
+                        Instr::Div => l.div(r),
+                        Instr::Powf => l.powf(r),
+                        Instr::Call2(f) => f.apply_interval(l, r),
+                        _ => Interval::ENTIRE,
+                    };
+                }
+            }
+        }
+        stack[0]
+    }
+
+    /// Whether the program reads x_j.
+    fn reads(&self, j: usize) -> bool {
+        self.code
+            .iter()
+            .any(|ins| matches!(*ins, Instr::Var(i) | Instr::Call1Var(_, i) if i as usize == j))
+    }
+}
+
 #[cold]
 fn unreachable_binary() -> f64 {
     f64::NAN
@@ -934,6 +1030,23 @@ impl Jacobian {
     /// n: the Jacobian is n×n.
     pub fn dim(&self) -> usize {
         self.n
+    }
+
+    /// Row-major n×n enclosures of the entries over the box `x` (one interval per component),
+    /// rounded outward: every J(x) with x in the box lies entrywise in `out`.
+    pub fn eval_interval(&self, x: &[Interval], out: &mut [Interval]) {
+        let mut stack = vec![Interval::point(0.0); self.depth.max(1)];
+        for (o, p) in out.iter_mut().zip(&self.entries) {
+            *o = p.eval_interval(x, &mut stack);
+        }
+    }
+
+    /// For each x_j, whether some entry depends on it (splitting the box along the others
+    /// cannot tighten an enclosure).
+    pub fn reads(&self) -> Vec<bool> {
+        (0..self.n)
+            .map(|j| self.entries.iter().any(|p| p.reads(j)))
+            .collect()
     }
 }
 

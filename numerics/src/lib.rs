@@ -4,7 +4,7 @@
 //! simulation and the result files. Every run mode (one process or a process network) computes
 //! with exactly this code.
 //!
-//! Module dependencies run one way: `rng`, `expr`, `graph` → `spectra` → `scenario` →
+//! Module dependencies run one way: `rng`, `interval` → `expr`, `graph` → `rho` → `spectra` → `scenario` →
 //! `conditions`, `clock` → `agent` → `results` → `simulate`.
 
 #![warn(missing_docs)]
@@ -14,8 +14,10 @@ pub mod clock;
 pub mod conditions;
 pub mod expr;
 pub mod graph;
+pub mod interval;
 pub mod links;
 pub mod results;
+pub mod rho;
 pub mod rng;
 pub mod scenario;
 pub mod simulate;
