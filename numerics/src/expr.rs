@@ -89,6 +89,30 @@ enum Func2 {
     Pow,
 }
 
+/// The one table of the functions of one argument, for doubles and for intervals alike (both
+/// have a method of each name); `$sign` is sign(v).
+macro_rules! func1_dispatch {
+    ($f:expr, $v:expr, $sign:expr) => {
+        match $f {
+            Func1::Sin => $v.sin(),
+            Func1::Cos => $v.cos(),
+            Func1::Tan => $v.tan(),
+            Func1::Asin => $v.asin(),
+            Func1::Acos => $v.acos(),
+            Func1::Atan => $v.atan(),
+            Func1::Sinh => $v.sinh(),
+            Func1::Cosh => $v.cosh(),
+            Func1::Tanh => $v.tanh(),
+            Func1::Exp => $v.exp(),
+            Func1::Ln => $v.ln(),
+            Func1::Log10 => $v.log10(),
+            Func1::Sqrt => $v.sqrt(),
+            Func1::Abs => $v.abs(),
+            Func1::Sign => $sign,
+        }
+    };
+}
+
 impl Func1 {
     fn by_name(name: &str) -> Option<Self> {
         Some(match name {
@@ -113,55 +137,12 @@ impl Func1 {
 
     #[inline]
     fn apply(self, v: f64) -> f64 {
-        match self {
-            Self::Sin => v.sin(),
-            Self::Cos => v.cos(),
-            Self::Tan => v.tan(),
-            Self::Asin => v.asin(),
-            Self::Acos => v.acos(),
-            Self::Atan => v.atan(),
-            Self::Sinh => v.sinh(),
-            Self::Cosh => v.cosh(),
-            Self::Tanh => v.tanh(),
-            Self::Exp => v.exp(),
-            Self::Ln => v.ln(),
-            Self::Log10 => v.log10(),
-            Self::Sqrt => v.sqrt(),
-            Self::Abs => v.abs(),
-            // sign(0) = 0, so that d|x|/dx is 0 at the kink.
-            Self::Sign => {
-                if v > 0.0 {
-                    1.0
-                } else if v < 0.0 {
-                    -1.0
-                } else {
-                    v
-                }
-            }
-        }
+        func1_dispatch!(self, v, crate::interval::sign(v))
     }
-}
 
-impl Func1 {
     /// [`Self::apply`] over an interval.
     fn apply_interval(self, v: Interval) -> Interval {
-        match self {
-            Self::Sin => v.sin(),
-            Self::Cos => v.cos(),
-            Self::Tan => v.tan(),
-            Self::Asin => v.asin(),
-            Self::Acos => v.acos(),
-            Self::Atan => v.atan(),
-            Self::Sinh => v.sinh(),
-            Self::Cosh => v.cosh(),
-            Self::Tanh => v.tanh(),
-            Self::Exp => v.exp(),
-            Self::Ln => v.ln(),
-            Self::Log10 => v.log10(),
-            Self::Sqrt => v.sqrt(),
-            Self::Abs => v.abs(),
-            Self::Sign => v.sign(),
-        }
+        func1_dispatch!(self, v, v.sign())
     }
 }
 
@@ -691,6 +672,71 @@ enum Instr {
     Call1Var(Func1, u32),
 }
 
+/// What the stack machine computes with: doubles, or intervals for ρ's proven bound.
+trait Scalar:
+    Copy
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+    + std::ops::Neg<Output = Self>
+{
+    fn konst(v: f64) -> Self;
+    fn square(self) -> Self;
+    fn powi(self, k: i32) -> Self;
+    fn powf(self, y: Self) -> Self;
+    fn call1(f: Func1, v: Self) -> Self;
+    fn call2(f: Func2, a: Self, b: Self) -> Self;
+}
+
+impl Scalar for f64 {
+    #[inline]
+    fn konst(v: f64) -> Self {
+        v
+    }
+    #[inline]
+    fn square(self) -> Self {
+        self * self
+    }
+    #[inline]
+    fn powi(self, k: i32) -> Self {
+        f64::powi(self, k)
+    }
+    #[inline]
+    fn powf(self, y: Self) -> Self {
+        f64::powf(self, y)
+    }
+    #[inline]
+    fn call1(f: Func1, v: Self) -> Self {
+        f.apply(v)
+    }
+    #[inline]
+    fn call2(f: Func2, a: Self, b: Self) -> Self {
+        f.apply(a, b)
+    }
+}
+
+impl Scalar for Interval {
+    fn konst(v: f64) -> Self {
+        Interval::point(v)
+    }
+    fn square(self) -> Self {
+        self.sqr()
+    }
+    fn powi(self, k: i32) -> Self {
+        Interval::powi(self, k)
+    }
+    fn powf(self, y: Self) -> Self {
+        Interval::powf(self, y)
+    }
+    fn call1(f: Func1, v: Self) -> Self {
+        f.apply_interval(v)
+    }
+    fn call2(f: Func2, a: Self, b: Self) -> Self {
+        f.apply_interval(a, b)
+    }
+}
+
 /// A compiled scalar expression: a postfix program for a small value stack.
 #[derive(Debug, Clone, PartialEq)]
 struct Program {
@@ -718,11 +764,24 @@ impl Program {
         if let [Instr::Const(v)] = self.code.as_slice() {
             return *v;
         }
+        self.run(x, stack)
+    }
+
+    /// Encloses the expression's values over the box `x` ([`Interval`] arithmetic, rounded
+    /// outward), with `stack.len() >= depth`.
+    fn eval_interval(&self, x: &[Interval], stack: &mut [Interval]) -> Interval {
+        self.run(x, stack)
+    }
+
+    /// The stack machine, over doubles (the hot path: the same IEEE operations as written out)
+    /// or over intervals.
+    #[inline]
+    fn run<V: Scalar>(&self, x: &[V], stack: &mut [V]) -> V {
         let mut sp = 0usize;
         for ins in &self.code {
             match *ins {
                 Instr::Const(v) => {
-                    stack[sp] = v;
+                    stack[sp] = V::konst(v);
                     sp += 1;
                 }
                 Instr::Var(i) => {
@@ -730,19 +789,19 @@ impl Program {
                     sp += 1;
                 }
                 Instr::Neg => stack[sp - 1] = -stack[sp - 1],
-                Instr::Square => stack[sp - 1] *= stack[sp - 1],
+                Instr::Square => stack[sp - 1] = stack[sp - 1].square(),
                 Instr::Powi(k) => stack[sp - 1] = stack[sp - 1].powi(k),
-                Instr::Call1(f) => stack[sp - 1] = f.apply(stack[sp - 1]),
+                Instr::Call1(f) => stack[sp - 1] = V::call1(f, stack[sp - 1]),
                 Instr::Call1Var(f, i) => {
-                    stack[sp] = f.apply(x[i as usize]);
+                    stack[sp] = V::call1(f, x[i as usize]);
                     sp += 1;
                 }
-                Instr::AddConst(c) => stack[sp - 1] += c,
-                Instr::MulConst(c) => stack[sp - 1] *= c,
-                Instr::SubConst(c) => stack[sp - 1] -= c,
-                Instr::ConstSub(c) => stack[sp - 1] = c - stack[sp - 1],
-                Instr::DivConst(c) => stack[sp - 1] /= c,
-                Instr::ConstDiv(c) => stack[sp - 1] = c / stack[sp - 1],
+                Instr::AddConst(c) => stack[sp - 1] = stack[sp - 1] + V::konst(c),
+                Instr::MulConst(c) => stack[sp - 1] = stack[sp - 1] * V::konst(c),
+                Instr::SubConst(c) => stack[sp - 1] = stack[sp - 1] - V::konst(c),
+                Instr::ConstSub(c) => stack[sp - 1] = V::konst(c) - stack[sp - 1],
+                Instr::DivConst(c) => stack[sp - 1] = stack[sp - 1] / V::konst(c),
+                Instr::ConstDiv(c) => stack[sp - 1] = V::konst(c) / stack[sp - 1],
                 Instr::Add
                 | Instr::Sub
                 | Instr::Mul
@@ -758,63 +817,8 @@ impl Program {
                         Instr::Mul => l * r,
                         Instr::Div => l / r,
                         Instr::Powf => l.powf(r),
-                        Instr::Call2(f) => f.apply(l, r),
-                        _ => unreachable_binary(),
-                    };
-                }
-            }
-        }
-        stack[0]
-    }
-}
-
-impl Program {
-    /// Encloses the expression's values over the box `x` ([`Interval`] arithmetic, rounded
-    /// outward), with `stack.len() >= depth`. The same instructions as [`Self::eval`].
-    fn eval_interval(&self, x: &[Interval], stack: &mut [Interval]) -> Interval {
-        let mut sp = 0usize;
-        for ins in &self.code {
-            let c = |v: f64| Interval::point(v);
-            match *ins {
-                Instr::Const(v) => {
-                    stack[sp] = c(v);
-                    sp += 1;
-                }
-                Instr::Var(i) => {
-                    stack[sp] = x[i as usize];
-                    sp += 1;
-                }
-                Instr::Call1Var(f, i) => {
-                    stack[sp] = f.apply_interval(x[i as usize]);
-                    sp += 1;
-                }
-                Instr::Neg => stack[sp - 1] = stack[sp - 1].neg(),
-                Instr::Square => stack[sp - 1] = stack[sp - 1].sqr(),
-                Instr::Powi(k) => stack[sp - 1] = stack[sp - 1].powi(k),
-                Instr::Call1(f) => stack[sp - 1] = f.apply_interval(stack[sp - 1]),
-                Instr::AddConst(v) => stack[sp - 1] = stack[sp - 1].add(c(v)),
-                Instr::MulConst(v) => stack[sp - 1] = stack[sp - 1].mul(c(v)),
-                Instr::SubConst(v) => stack[sp - 1] = stack[sp - 1].sub(c(v)),
-                Instr::ConstSub(v) => stack[sp - 1] = c(v).sub(stack[sp - 1]),
-                Instr::DivConst(v) => stack[sp - 1] = stack[sp - 1].div(c(v)),
-                Instr::ConstDiv(v) => stack[sp - 1] = c(v).div(stack[sp - 1]),
-                Instr::Add
-                | Instr::Sub
-                | Instr::Mul
-                | Instr::Div
-                | Instr::Powf
-                | Instr::Call2(_) => {
-                    let r = stack[sp - 1];
-                    let l = stack[sp - 2];
-                    sp -= 1;
-                    stack[sp - 1] = match *ins {
-                        Instr::Add => l.add(r),
-                        Instr::Sub => l.sub(r),
-                        Instr::Mul => l.mul(r),
-                        Instr::Div => l.div(r),
-                        Instr::Powf => l.powf(r),
-                        Instr::Call2(f) => f.apply_interval(l, r),
-                        _ => Interval::ENTIRE,
+                        Instr::Call2(f) => V::call2(f, l, r),
+                        _ => V::konst(unreachable_binary()),
                     };
                 }
             }

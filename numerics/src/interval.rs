@@ -16,6 +16,18 @@
 
 use std::f64::consts::{FRAC_PI_2, PI};
 
+/// sign(v): −1, 1, or v itself at ±0 (and NaN), so that d|x|/dx is 0 at the kink.
+#[inline]
+pub(crate) fn sign(v: f64) -> f64 {
+    if v > 0.0 {
+        1.0
+    } else if v < 0.0 {
+        -1.0
+    } else {
+        v
+    }
+}
+
 /// Ulps each end of a libm result is widened by.
 pub const LIBM_ULPS: u32 = 4;
 
@@ -151,66 +163,6 @@ impl Interval {
         (Self::new(self.lo, c), Self::new(c, self.hi))
     }
 
-    /// −x.
-    pub fn neg(self) -> Self {
-        Self::new(-self.hi, -self.lo)
-    }
-
-    /// x + y.
-    pub fn add(self, y: Self) -> Self {
-        Self::new(add_down(self.lo, y.lo), add_up(self.hi, y.hi))
-    }
-
-    /// x − y.
-    pub fn sub(self, y: Self) -> Self {
-        self.add(y.neg())
-    }
-
-    /// x · y.
-    pub fn mul(self, y: Self) -> Self {
-        if self == Self::point(0.0) || y == Self::point(0.0) {
-            return Self::point(0.0);
-        }
-        let ends = [
-            (self.lo, y.lo),
-            (self.lo, y.hi),
-            (self.hi, y.lo),
-            (self.hi, y.hi),
-        ];
-        if ends.iter().any(|(a, b)| (a * b).is_nan()) {
-            // 0·∞: an unbounded operand meets one containing 0.
-            return Self::ENTIRE;
-        }
-        let lo = ends
-            .iter()
-            .map(|&(a, b)| mul_down(a, b))
-            .fold(f64::INFINITY, f64::min);
-        let hi = ends
-            .iter()
-            .map(|&(a, b)| mul_up(a, b))
-            .fold(f64::NEG_INFINITY, f64::max);
-        Self::new(lo, hi)
-    }
-
-    /// x / y; the whole line when y contains 0.
-    pub fn div(self, y: Self) -> Self {
-        if y.contains_zero() {
-            return Self::ENTIRE;
-        }
-        let q = [
-            self.lo / y.lo,
-            self.lo / y.hi,
-            self.hi / y.lo,
-            self.hi / y.hi,
-        ];
-        if q.iter().any(|v| v.is_nan()) {
-            return Self::ENTIRE;
-        }
-        let lo = q.iter().copied().fold(f64::INFINITY, f64::min);
-        let hi = q.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        Self::new(down(lo), up(hi))
-    }
-
     /// x², tighter than x·x when x contains 0.
     pub fn sqr(self) -> Self {
         self.powi(2)
@@ -222,11 +174,11 @@ impl Interval {
             return Self::point(1.0);
         }
         if k < 0 {
-            return Self::point(1.0).div(self.powi(-k));
+            return Self::point(1.0) / self.powi(-k);
         }
         let k = k.unsigned_abs();
         let (mig, mag) = (self.mig(), self.mag());
-        if k % 2 == 0 {
+        if k.is_multiple_of(2) {
             Self::new(pow_down(mig, k), pow_up(mag, k))
         } else {
             // Odd powers are increasing: the ends' powers, with the sign of each end.
@@ -354,16 +306,7 @@ impl Interval {
 
     /// sign x (−1, 0 or 1; non-decreasing).
     pub fn sign(self) -> Self {
-        let s = |v: f64| {
-            if v > 0.0 {
-                1.0
-            } else if v < 0.0 {
-                -1.0
-            } else {
-                0.0
-            }
-        };
-        Self::new(s(self.lo), s(self.hi))
+        Self::new(sign(self.lo), sign(self.hi))
     }
 
     /// min(x, y).
@@ -379,7 +322,7 @@ impl Interval {
     /// atan2(self, x) = the angle of (x, self): atan(self/x) when x > 0, else [−π, π].
     pub fn atan2(self, x: Self) -> Self {
         if x.lo > 0.0 {
-            return self.div(x).atan();
+            return (self / x).atan();
         }
         Self::new(down(-PI), up(PI))
     }
@@ -391,7 +334,7 @@ impl Interval {
             return self.powi(y.lo as i32);
         }
         if self.lo > 0.0 {
-            return y.mul(self.ln()).exp();
+            return (y * self.ln()).exp();
         }
         if y.lo == y.hi && y.lo > 0.0 && self.lo >= 0.0 {
             let p = y.lo;
@@ -401,6 +344,86 @@ impl Interval {
             );
         }
         Self::ENTIRE
+    }
+}
+
+impl std::ops::Neg for Interval {
+    type Output = Self;
+
+    /// −x.
+    fn neg(self) -> Self {
+        Self::new(-self.hi, -self.lo)
+    }
+}
+
+impl std::ops::Add for Interval {
+    type Output = Self;
+
+    /// x + y.
+    fn add(self, y: Self) -> Self {
+        Self::new(add_down(self.lo, y.lo), add_up(self.hi, y.hi))
+    }
+}
+
+impl std::ops::Sub for Interval {
+    type Output = Self;
+
+    /// x − y.
+    fn sub(self, y: Self) -> Self {
+        self + (-y)
+    }
+}
+
+impl std::ops::Mul for Interval {
+    type Output = Self;
+
+    /// x · y.
+    fn mul(self, y: Self) -> Self {
+        if self == Self::point(0.0) || y == Self::point(0.0) {
+            return Self::point(0.0);
+        }
+        let ends = [
+            (self.lo, y.lo),
+            (self.lo, y.hi),
+            (self.hi, y.lo),
+            (self.hi, y.hi),
+        ];
+        if ends.iter().any(|(a, b)| (a * b).is_nan()) {
+            // 0·∞: an unbounded operand meets one containing 0.
+            return Self::ENTIRE;
+        }
+        let lo = ends
+            .iter()
+            .map(|&(a, b)| mul_down(a, b))
+            .fold(f64::INFINITY, f64::min);
+        let hi = ends
+            .iter()
+            .map(|&(a, b)| mul_up(a, b))
+            .fold(f64::NEG_INFINITY, f64::max);
+        Self::new(lo, hi)
+    }
+}
+
+impl std::ops::Div for Interval {
+    type Output = Self;
+
+    /// x / y; the whole line when y contains 0.
+    fn div(self, y: Self) -> Self {
+        if y.contains_zero() {
+            return Self::ENTIRE;
+        }
+        let q = [
+            self.lo / y.lo,
+            self.lo / y.hi,
+            self.hi / y.lo,
+            self.hi / y.hi,
+        ];
+        if q.iter().any(|v| v.is_nan()) {
+            return Self::ENTIRE;
+        }
+        let lo = q.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = q.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        Self::new(down(lo), up(hi))
     }
 }
 
@@ -510,39 +533,36 @@ mod tests {
         assert_eq!(Interval::new(-1.0, 2.0).sqr().lo, 0.0);
         assert_eq!(Interval::new(0.0, 1.0).ln(), Interval::ENTIRE);
         assert_eq!(
-            Interval::point(1.0).div(Interval::new(-1.0, 1.0)),
+            Interval::point(1.0) / Interval::new(-1.0, 1.0),
             Interval::ENTIRE
         );
     }
 
     #[test]
     fn arithmetic_rounds_outward() {
-        let third = Interval::point(1.0).div(Interval::point(3.0));
+        let third = Interval::point(1.0) / Interval::point(3.0);
         assert!(third.lo < third.hi && contains(third, 1.0 / 3.0));
         // 0.1 + 0.2 (the doubles) is 0.3000000000000000166…, between the doubles 0.3 and
         // 0.30000000000000004; 1 + 2⁻⁶⁰ is above 1 and below its successor.
-        let s = Interval::point(0.1).add(Interval::point(0.2));
+        let s = Interval::point(0.1) + Interval::point(0.2);
         assert_eq!((s.lo, s.hi), (0.3, 0.30000000000000004));
-        let s = Interval::point(1.0).add(Interval::point(2f64.powi(-60)));
+        let s = Interval::point(1.0) + Interval::point(2f64.powi(-60));
         assert_eq!((s.lo, s.hi), (1.0, 1.0f64.next_up()));
         // Exact sums stay points: no spurious subnormal ends around 0.
         assert_eq!(
-            Interval::point(0.0).add(Interval::point(0.0)),
+            Interval::point(0.0) + Interval::point(0.0),
             Interval::point(0.0)
         );
         assert_eq!(
-            Interval::point(0.5).add(Interval::point(0.25)),
+            Interval::point(0.5) + Interval::point(0.25),
             Interval::point(0.75)
         );
-        let p = Interval::new(-2.0, 3.0).mul(Interval::new(-5.0, 1.0));
+        let p = Interval::new(-2.0, 3.0) * Interval::new(-5.0, 1.0);
         assert!(p.lo <= -15.0 && p.hi >= 10.0 && p.lo > -15.1 && p.hi < 10.1);
         assert_eq!(
-            Interval::ENTIRE.mul(Interval::point(0.0)),
+            Interval::ENTIRE * Interval::point(0.0),
             Interval::point(0.0)
         );
-        assert_eq!(
-            Interval::ENTIRE.mul(Interval::new(0.0, 1.0)),
-            Interval::ENTIRE
-        );
+        assert_eq!(Interval::ENTIRE * Interval::new(0.0, 1.0), Interval::ENTIRE);
     }
 }

@@ -218,6 +218,12 @@ fn conditions_of_the_paper_example() {
     }
     let k1 = get("3a");
     assert!(!k1.holds);
+    let proof = k1.proof.as_ref().unwrap();
+    assert_eq!(proof.verdict, "fails (proven)");
+    assert!(proof.decided && k1.status() == "FAILS (proven)");
+    let rho = &s.spectra.rho;
+    let upper = rho.upper.unwrap();
+    assert!(rho.lower <= 4.0 && (4.0..=4.01).contains(&upper), "{rho:?}");
     assert!(
         (s.spectra.rho.value - 4.0).abs() < 1e-6,
         "rho = {}",

@@ -97,11 +97,7 @@ fn sigma_min_lower(u: &[f64], n: usize) -> f64 {
     for i in 0..n {
         for j in 0..n {
             let e = dot_points((0..n).map(|k| (u[k * n + i], u[k * n + j])));
-            let e = if i == j {
-                e.sub(Interval::point(1.0))
-            } else {
-                e
-            };
+            let e = if i == j { e - Interval::point(1.0) } else { e };
             g[i * n + j] = e.mag();
         }
     }
@@ -178,11 +174,11 @@ pub(super) fn lower_at(jac: &Jacobian, x: &[f64]) -> f64 {
     power_norm(&c, n, &mut v, &mut w, 200);
     let jv_sq = (0..n).fold(Interval::point(0.0), |s, r| {
         let row = dot_interval((0..n).map(|k| (j[r * n + k], v[k])));
-        s.add(Interval::point(row.mig()).sqr())
+        s + Interval::point(row.mig()).sqr()
     });
-    let v_sq = v.iter().fold(Interval::point(0.0), |s, &x| {
-        s.add(Interval::point(x).sqr())
-    });
+    let v_sq = v
+        .iter()
+        .fold(Interval::point(0.0), |s, &x| s + Interval::point(x).sqr());
     let num = jv_sq.sqrt().lo;
     let den = v_sq.sqrt().hi;
     if den > 0.0 {

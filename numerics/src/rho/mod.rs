@@ -94,3 +94,74 @@ pub fn estimate_rho(dynamics: &Dynamics, lo: &[f64], hi: &[f64]) -> Result<RhoEs
         box_hi: hi.to_vec(),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rho_of(f: &[String], lo: f64, hi: f64) -> RhoEstimate {
+        let d = Dynamics::compile(f).unwrap();
+        let n = f.len();
+        estimate_rho(&d, &vec![lo; n], &vec![hi; n]).unwrap()
+    }
+
+    fn strings(f: &[&str]) -> Vec<String> {
+        f.iter().map(|s| s.to_string()).collect()
+    }
+
+    #[test]
+    fn paper_dynamics_bounds_enclose_4() {
+        let r = rho_of(
+            &strings(&["0.5*sin(x2)", "0.2*cos(x3)", "2*sin(2*x1)"]),
+            -10.0,
+            10.0,
+        );
+        let upper = r.upper.unwrap();
+        assert!(r.lower <= 4.0 && (4.0..=4.01).contains(&upper), "{r:?}");
+        assert!(r.lower >= 4.0 * (1.0 - 1e-12), "{r:?}");
+        assert_eq!(r.value, 4.0);
+    }
+
+    /// f_i = x_i/2 + sin(x_{i+1}), cyclic: J = I/2 + diag(cos x_{i+1})·P. ‖J‖₂ ≤ 1/2 + 1, with
+    /// equality at x = 0 where J = I/2 + P is normal with eigenvalue 3/2 at the vector of ones.
+    #[test]
+    fn a_known_rho_at_n_16() {
+        let n = 16;
+        let f: Vec<String> = (0..n)
+            .map(|i| format!("0.5*x{} + sin(x{})", i + 1, (i + 1) % n + 1))
+            .collect();
+        let r = rho_of(&f, -1.0, 1.0);
+        let upper = r.upper.unwrap();
+        assert!(r.lower <= 1.5 && 1.5 <= upper, "{r:?}");
+        assert!(upper <= 1.5 * (1.0 + 1e-12), "{r:?}");
+        assert!(r.lower >= 1.5 * (1.0 - 1e-3), "{r:?}");
+    }
+
+    /// J = [[cos x1, −sin x2], [sin x1, cos x2]]: ‖J‖₂² = 1 + |sin(x1 − x2)|, so ρ = √2 on a
+    /// box reaching x1 − x2 = π/2; the entries' magnitudes alone give 2, bisection gets within 3 %
+    /// (1.447 in the budget of 2000 boxes).
+    #[test]
+    fn bisection_sees_through_cancellation() {
+        let r = rho_of(
+            &strings(&["sin(x1) + cos(x2)", "sin(x2) - cos(x1)"]),
+            -2.0,
+            2.0,
+        );
+        let upper = r.upper.unwrap();
+        let s2 = 2f64.sqrt();
+        assert!(r.lower <= s2 && s2 <= upper, "{r:?}");
+        assert!(upper <= 1.46, "{r:?}");
+        assert!(r.lower >= s2 * (1.0 - 1e-6), "{r:?}");
+    }
+
+    #[test]
+    fn leaving_the_domain_gives_no_finite_bound() {
+        let r = rho_of(&strings(&["ln(x1)"]), -1.0, 1.0);
+        assert_eq!(r.upper, None, "{r:?}");
+        let r = rho_of(&strings(&["2*x2 - x1", "3*x1"]), -1.0, 1.0);
+        assert!(r.exact);
+        let upper = r.upper.unwrap();
+        assert!(r.lower <= r.value && r.value <= upper, "{r:?}");
+        assert!(upper <= r.value * (1.0 + 1e-12), "{r:?}");
+    }
+}
