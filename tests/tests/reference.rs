@@ -28,6 +28,12 @@ fn reference(dir: &Path) -> serde_json::Value {
 
 /// Compares metrics.csv with the reference at the checkpoints.
 fn compare(dir: &Path, rel: f64) {
+    compare_listing(dir, rel, false);
+}
+
+/// [`compare`], printing the relative error of every quantity at every checkpoint when `list`;
+/// then T⁻ is listed but not asserted (see the undisturbed variants).
+fn compare_listing(dir: &Path, rel: f64, list: bool) {
     let refs = reference(dir);
     let rows = metrics(dir);
     let t_minus = summary(dir)["t_minus"].as_f64().unwrap();
@@ -60,6 +66,16 @@ fn compare(dir: &Path, rel: f64) {
                     "{name} at t = {key}: ours {ours:e}, reference {theirs:e}"
                 );
                 continue;
+            }
+            if list {
+                println!(
+                    "{}: {name} at t = {key}: relative error {:.1e}",
+                    dir.display(),
+                    err / theirs.abs()
+                );
+                if key == "T-" {
+                    continue;
+                }
             }
             let tol = if key == "T-" {
                 // E ≈ 2e-11 there: double-precision cancellation in ŷ1 − s·ŷj (values ~10)
@@ -120,6 +136,48 @@ fn asymptotic_baseline_agrees_with_an_independent_solver() {
         String::from_utf8_lossy(&out.stderr)
     );
     compare(&out_dir, 1e-7);
+}
+
+/// The variants without the disturbance observer's stiffness (σ = 0, prescribed and asymptotic):
+/// the stability bound alone gives steps several times longer than the paper example's, and the
+/// accuracy with them. Measured with default settings (worst over E_yhat, E_y, observer error and
+/// max ‖u‖ at the checkpoints but T⁻): σ = 0 2.5e-6, asymptotic σ = 0 4.9e-6, against 7.4e-9 for
+/// the paper example and 2.1e-8 for the asymptotic baseline with σ. The bound guards today's
+/// level until a tolerance-driven step (issue 15, part 1) tightens it to the paper's; run with
+/// `--nocapture` for the list of errors. T⁻ is listed, not asserted: without the disturbance
+/// observer, max ‖u‖ there is c(T⁻) ≈ 10¹¹ times a cancellation-limited difference (measured
+/// 28 % apart from the reference, E_yhat 7.5e-3).
+#[test]
+fn undisturbed_variants_agree_with_an_independent_solver() {
+    let dir = tempdir("reference-sigma0");
+    for (name, kind) in [("prescribed", "prescribed"), ("asymptotic", "asymptotic")] {
+        let scenario = dir.join(format!("{name}.toml"));
+        std::fs::write(
+            &scenario,
+            ptbc_numerics::scenario::PAPER_EXAMPLE
+                .replace(r#"kind = "prescribed""#, &format!(r#"kind = "{kind}""#)),
+        )
+        .unwrap();
+        let out_dir = dir.join(name);
+        let out = ptbc(
+            &[
+                "simulate",
+                &scenario.to_string_lossy(),
+                "--out",
+                &out_dir.to_string_lossy(),
+                "--no-disturbance",
+                "--no-plots",
+                "--quiet",
+            ],
+            Duration::from_secs(120),
+        );
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        compare_listing(&out_dir, 1e-5, true);
+    }
 }
 
 /// The reference's own tests (tools/test_reference.py): its link model against an exact solution
