@@ -4,8 +4,8 @@
 //! simulation and the result files. Every run mode (one process or a process network) computes
 //! with exactly this code.
 //!
-//! Module dependencies run one way: `rng`, `interval` → `expr`, `graph` → `rho` → `spectra` → `scenario` →
-//! `conditions`, `clock` → `agent` → `results` → `simulate`.
+//! Module dependencies run one way: `rng`, `interval` → `expr`, `graph` → `rho` → `spectra` →
+//! `scenario` → `conditions`, `clock` → `agent` → `results` → `simulate`.
 
 #![warn(missing_docs)]
 
