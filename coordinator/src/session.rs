@@ -1,13 +1,15 @@
 //! One run of the coordinator from its arguments to its summary: the scenario (handed over by
 //! `ptbc run`, or loaded for a coordinator started by hand), the run's services, admission,
-//! the run phase ([`crate::drive`]) and the result files' summary.
+//! the run phase (module `drive`) and the result files' summary.
 
 use crate::admission::{self, Admission};
 use crate::args::Args;
 use crate::clock_feed::{ClockFeed, Pace};
 use crate::clock_window::ClockWindow;
 use crate::collection::Collector;
+use crate::control::ControlReader;
 use crate::peer_watch::PeerWatch;
+use crate::readers::MetricsOut;
 use crate::stop::Stop;
 use crate::{run_info, say};
 use anyhow::{Context, anyhow};
@@ -15,9 +17,8 @@ use ptbc_numerics::results::{Execution, ResultWriter, Status};
 use ptbc_numerics::{Clock, Scenario, TelemetryLayout};
 use ptbc_runtime::bootstrap::{self, ResolvedScenario};
 use ptbc_runtime::ipc::{
-    self, ClockPublisher, ConfigServer, ControlSubscriber, Counter, Doorbell, MetricsPublisher,
-    PortCounts, RunId, SleepBoard, SpinAdapt, TelemetrySubscriber, Topology, WaitStrategy,
-    WakeListener,
+    self, ClockPublisher, ConfigServer, ControlSubscriber, Counter, Doorbell, PortCounts, RunError,
+    RunId, SleepBoard, SpinAdapt, TelemetrySubscriber, Topology, WaitStrategy, WakeListener,
 };
 use std::io::Read;
 use std::process::ExitCode;
@@ -36,13 +37,17 @@ pub struct Plan {
 impl Plan {
     /// Setup errors (bad input, limits) exit 2.
     pub fn new(args: &Args) -> anyhow::Result<Self> {
-        let run: RunId = args.run_id.parse().map_err(|e| anyhow!("--run-id: {e}"))?;
-        let strategy = args.wait.strategy();
+        let run: RunId = args
+            .process
+            .run_id
+            .parse()
+            .map_err(|e| anyhow!("--run-id: {e}"))?;
+        let strategy = args.process.wait.strategy();
         let scenario = load_scenario(args)?;
-        if scenario.n_agents() != args.agents as usize {
+        if scenario.n_agents() != args.process.agents as usize {
             anyhow::bail!(
                 "--agents {} does not match the scenario's network.agents = {}",
-                args.agents,
+                args.process.agents,
                 scenario.n_agents()
             );
         }
@@ -59,6 +64,67 @@ impl Plan {
     }
 }
 
+/// A failure of the run that is not bad input: exit 1, not 2.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct RunFailure(pub String);
+
+/// Exit code of an error that ended the coordinator before a summary: 1 for a failure of the
+/// run (the result files cannot be written, the start-up timed out, the machine has no iceoryx2
+/// node or root for this user), 2 for bad input.
+pub fn exit_code_for(e: &anyhow::Error) -> u8 {
+    let failure = e.chain().any(|c| {
+        c.downcast_ref::<RunFailure>().is_some()
+            || c.downcast_ref::<ptbc_numerics::results::ResultsError>()
+                .is_some()
+            || c.downcast_ref::<RunError>().is_some()
+    });
+    if failure { 1 } else { 2 }
+}
+
+/// Who started this coordinator, and its state, for a start-up that timed out: ", and ptbc
+/// run (pid P), which starts the agents, is stopped (SIGSTOP)" or nothing.
+fn launcher_state(args: &Args) -> String {
+    if !args.launched {
+        return String::new();
+    }
+    let parent = std::os::unix::process::parent_id();
+    match ptbc_runtime::procfs::state(parent) {
+        Some('T') | Some('t') => format!(
+            "; ptbc run (pid {parent}), which hands over the scenario and starts the agents, is \
+             stopped (SIGSTOP)"
+        ),
+        _ => String::new(),
+    }
+}
+
+/// Stdin to its end, within the start-up limit: a launcher that is stopped (or gone without
+/// closing the pipe) must not hold the coordinator forever.
+fn read_stdin_within(args: &Args) -> anyhow::Result<Vec<u8>> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::Builder::new()
+        .name("stdin".into())
+        .spawn(move || {
+            let mut bytes = Vec::new();
+            let read = std::io::stdin()
+                .lock()
+                .read_to_end(&mut bytes)
+                .map(|_| bytes);
+            let _ = tx.send(read);
+        })
+        .context("--resolved-stdin: starting the reader of stdin")?;
+    let limit = Duration::from_secs_f64(args.startup_timeout.max(0.1));
+    match rx.recv_timeout(limit) {
+        Ok(read) => read.context("--resolved-stdin: reading the resolved scenario from stdin"),
+        Err(_) => Err(RunFailure(format!(
+            "the scenario did not arrive on stdin within {} s (--startup-timeout){}",
+            args.startup_timeout,
+            launcher_state(args)
+        ))
+        .into()),
+    }
+}
+
 /// The scenario `ptbc run` resolved (on stdin), or the one the command line names.
 fn load_scenario(args: &Args) -> anyhow::Result<Scenario> {
     if !args.resolved_stdin {
@@ -68,11 +134,7 @@ fn load_scenario(args: &Args) -> anyhow::Result<Scenario> {
             &args.disturb,
         )?);
     }
-    let mut bytes = Vec::new();
-    std::io::stdin()
-        .lock()
-        .read_to_end(&mut bytes)
-        .context("--resolved-stdin: reading the resolved scenario from stdin")?;
+    let bytes = read_stdin_within(args)?;
     let resolved = ResolvedScenario::decode(&bytes)
         .context("--resolved-stdin: stdin does not hold a scenario resolved by `ptbc run`")?;
     Ok(resolved.scenario()?)
@@ -88,7 +150,7 @@ fn doorbell(board: &Arc<SleepBoard>, slot: usize, which: Counter) -> anyhow::Res
 pub struct Session<'a> {
     pub(crate) plan: &'a Plan,
     pub(crate) admission: Admission,
-    pub(crate) control: ControlSubscriber,
+    pub(crate) control: ControlReader,
     pub(crate) listener: WakeListener,
     /// The publication counters that spare empty receives, and one flag per waiter (agents
     /// 0..N−1, this coordinator at N): wake only who is blocking.
@@ -109,7 +171,7 @@ struct Ports {
     server: ConfigServer,
     control: ControlSubscriber,
     listener: WakeListener,
-    metrics: MetricsPublisher,
+    metrics: MetricsOut,
 }
 
 impl Ports {
@@ -118,6 +180,7 @@ impl Ports {
         plan: &Plan,
         telemetry_len: usize,
         max_reply: usize,
+        readers: u32,
     ) -> anyhow::Result<Self> {
         let topo = &plan.topo;
         let n = topo.n_agents() as usize;
@@ -143,7 +206,7 @@ impl Ports {
             )?,
             control: ControlSubscriber::create(node, topo)?,
             listener: WakeListener::for_coordinator(node, topo)?,
-            metrics: MetricsPublisher::create(node, topo)?,
+            metrics: MetricsOut::create(node, topo, plan.run, readers)?,
         })
     }
 }
@@ -156,7 +219,7 @@ impl<'a> Session<'a> {
         let replies = admission::encode_bootstraps(scenario, topo, args.stall_timeout_ms())?;
         let max_reply = replies.iter().map(Vec::len).max().unwrap_or(0);
         let telemetry_len = TelemetryLayout::of(scenario).len();
-        let ports = Ports::create(node, plan, telemetry_len, max_reply)
+        let ports = Ports::create(node, plan, telemetry_len, max_reply, args.wait_for_readers)
             .context("creating the coordinator's services")?;
         let writer = ResultWriter::create(&args.out, scenario, &plan.clock)?;
         // Outside readers (examples/python/live_metrics.py) find the run id here while it runs.
@@ -167,7 +230,7 @@ impl<'a> Session<'a> {
         Ok(Self {
             plan,
             admission: Admission::new(ports.server, replies),
-            control: ports.control,
+            control: ControlReader::new(ports.control, n),
             listener: ports.listener,
             board: ports.board.clone(),
             adapt: SpinAdapt::for_processes(n + 1),
@@ -197,11 +260,27 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let node = ipc::create_node(plan.run, ipc::COORDINATOR_NODE)?;
     let mut session = Session::open(&plan, &node, args)?;
     let start = Instant::now();
-    let admitted = session.admission.admit(
-        &mut session.control,
-        &mut session.watch,
-        args.startup_timeout,
-    );
+    let admitted = session
+        .admission
+        .admit(
+            &mut session.control,
+            &mut session.watch,
+            args.startup_timeout,
+        )
+        .map_err(|stop| match stop {
+            // Agents that never came: say whether the launcher, which starts them, is stopped.
+            Stop::Failed(why) if session.watch.pids.iter().all(|&p| p == 0) => {
+                Stop::Failed(format!("{why}{}", launcher_state(args)))
+            }
+            other => other,
+        });
+    let admitted = admitted.and_then(|()| {
+        let deadline = start + Duration::from_secs_f64(args.startup_timeout.max(0.1));
+        session
+            .collector
+            .metrics
+            .wait_for_readers(&session.watch, deadline, args.startup_timeout)
+    });
     let startup_s = admitted.is_ok().then(|| launched.elapsed().as_secs_f64());
     let phase = Instant::now();
     let outcome = admitted.and_then(|()| session.drive());
@@ -210,7 +289,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         startup_s,
         run_phase_s: startup_s.map(|_| phase.elapsed().as_secs_f64()),
     };
-    finish(&mut session, outcome, timing)
+    finish(&mut session, outcome, timing, args.launched)
 }
 
 struct Timing {
@@ -219,11 +298,21 @@ struct Timing {
     run_phase_s: Option<f64>,
 }
 
+/// Why the run failed: to `ptbc run` on the line protocol (it reports it), or to stderr.
+pub fn tell_failure(launched: bool, reason: &str) {
+    if launched {
+        say(&format!("failed {}", reason.replace('\n', " ")));
+    } else {
+        bootstrap::eprint_line(&format!("ptbc-coordinator: {reason}"));
+    }
+}
+
 /// Stops the agents after a failure, writes summary.json, and says `done` to the launcher.
 fn finish(
     session: &mut Session<'_>,
     outcome: Result<(), Stop>,
     timing: Timing,
+    launched: bool,
 ) -> anyhow::Result<ExitCode> {
     let plan = session.plan;
     let (scenario, clock) = (&plan.scenario, &plan.clock);
@@ -235,6 +324,8 @@ fn finish(
             ExitCode::from((128 + sig).clamp(0, 255) as u8),
         ),
         Err(Stop::Failed(why)) => (Status::Failed, Some(why.clone()), ExitCode::from(1)),
+        // Not a signal: the run did not complete, so `ptbc run` exits 1 as for a failure.
+        Err(Stop::Requested(why)) => (Status::Interrupted, Some(why.clone()), ExitCode::from(1)),
     };
     let stopped_at_unix_s = outcome.is_err().then(|| {
         SystemTime::now()
@@ -248,7 +339,7 @@ fn finish(
         .collector
         .take_writer()
         .ok_or_else(|| anyhow!("result writer missing"))?;
-    let summary = writer.finish(
+    let written = writer.finish(
         scenario,
         clock,
         status,
@@ -265,9 +356,26 @@ fn finish(
             exchange_rounds: Some(session.points.rounds()),
             stopped_at_unix_s,
         },
-    )?;
-    if let Some(r) = &reason {
-        bootstrap::eprint_line(&format!("ptbc-coordinator: {r}"));
+    );
+    let summary = match written {
+        Ok(s) => s,
+        Err(e) => {
+            // The launcher tries the summary again and says whether it could write it.
+            let why = match reason {
+                Some(r) if launched => r,
+                Some(r) => format!("{r}; summary.json not written: {e}"),
+                None => e.to_string(),
+            };
+            return Err(RunFailure(why).into());
+        }
+    };
+    // A write that failed at the end fails a run that was otherwise complete.
+    let code = match (summary.status, code) {
+        (Status::Failed, c) if c == ExitCode::SUCCESS => ExitCode::from(1),
+        (_, c) => c,
+    };
+    if let Some(r) = &summary.reason {
+        tell_failure(launched, r);
     }
     say(&format!(
         "done {}",

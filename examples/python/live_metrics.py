@@ -13,6 +13,10 @@ Usage (see README.md next to this file):
     ptbc run --out results/live &
     python3 examples/python/live_metrics.py results/live --agent 3
 
+With ``ptbc run --wait-for-readers 1`` the run waits for this reader before its first grid
+point and never overwrites a sample it has not read: with ``--every 0`` it prints every row of
+metrics.csv (``--exact``: bit for bit).
+
 RUN is the results directory of the run (the coordinator writes DIR/run.json with the run id
 as soon as its services exist) or the run id itself (16 hex digits; then the total number of
 grid points is unknown and the script ends when the coordinator leaves).
@@ -30,6 +34,7 @@ import json
 import math
 import os
 import re
+import stat
 import sys
 import time
 
@@ -118,9 +123,12 @@ def telemetry_service(agent_index):
 class RunInfo:
     """What the reader needs to know about the run (from DIR/run.json, or the id alone)."""
 
-    def __init__(self, run_id, grid_points=None, n=None, m=None, agents=None):
+    def __init__(self, run_id, grid_points=None, n=None, m=None, agents=None, root=None):
         self.run_id = run_id
         self.prefix = f"ptbc_{run_id}_"
+        # The run's iceoryx2 root (a folder per user); run.json has it, else the same rule
+        # ptbc uses (runtime/src/ipc/root.rs) gives it.
+        self.root = root if root else default_iceoryx2_root()
         self.grid_points = grid_points
         self.n = n
         self.m = m
@@ -149,18 +157,49 @@ def read_run_info(target):
         n=telemetry.get("n"),
         m=telemetry.get("m"),
         agents=info.get("agents"),
+        root=info.get("iceoryx2_root"),
     )
 
 
-def run_config(info):
-    """The iceoryx2 config of the run: default values with the run's prefix.
+# Longest event-socket name in the root (ptbc_<16 hex>_, a u128 in decimal, .event) and the
+# room a Unix socket path has.
+LONGEST_SOCKET_NAME = 22 + 39 + 6
+SOCKET_PATH_MAX = 107
 
-    iceoryx2 0.10's Python binding exposes `Config.global_cfg.prefix` as a writable property
-    (upstream example examples/python/domains): the same namespace the Rust processes get from
-    `cfg.global.prefix = FileName::new(b"ptbc_<id>_")`.
+
+def default_iceoryx2_root():
+    """This user's iceoryx2 root as ptbc chooses it: $XDG_RUNTIME_DIR/iceoryx2/ when that is a
+    private folder of this user (and short enough for socket paths), else /tmp/iceoryx2-<uid>/."""
+    uid = os.geteuid()
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    if xdg and os.path.isabs(xdg):
+        try:
+            st = os.lstat(xdg)
+        except OSError:
+            st = None
+        root = os.path.join(xdg, "iceoryx2") + "/"
+        private = (
+            st is not None
+            and stat.S_ISDIR(st.st_mode)
+            and st.st_uid == uid
+            and st.st_mode & 0o077 == 0
+        )
+        if private and len(os.fsencode(root)) + LONGEST_SOCKET_NAME <= SOCKET_PATH_MAX:
+            return root
+    return f"/tmp/iceoryx2-{uid}/"
+
+
+def run_config(info):
+    """The iceoryx2 config of the run: default values with the run's prefix and root.
+
+    iceoryx2 0.10's Python binding exposes `Config.global_cfg.prefix` and `.root_path` as
+    writable properties (upstream example examples/python/domains): the same namespace the Rust
+    processes get from `cfg.global.prefix = FileName::new(b"ptbc_<id>_")` and
+    `cfg.global.set_root_path(...)`.
     """
     cfg = iox2.config.default()
     cfg.global_cfg.prefix = iox2.FileName.new(info.prefix)
+    cfg.global_cfg.root_path = iox2.Path.new(info.root)
     return cfg
 
 
@@ -312,8 +351,8 @@ class LiveReader:
         sample.delete()
         del sample
         seq = header.seq
-        # The run does not wait for outside readers: the first number seen is the start. A
-        # slow reader loses samples by design (the run never waits for it); they are counted.
+        # Unless started with --wait-for-readers, the run does not wait for outside readers:
+        # the first number seen is the start, and a slow reader loses samples (counted).
         if self.first_seq is None:
             self.first_seq = seq
         elif seq != self.next_seq:
@@ -359,18 +398,19 @@ class LiveReader:
         gc.collect()
 
 
-def metrics_line(seq, m, telemetry):
+def metrics_line(seq, m, telemetry, exact=False):
+    f = repr if exact else fmt
     line = (
-        f"seq={seq} step={m.step} t={m.t!r} E_y={fmt(m.e_y)} E_yhat={fmt(m.e_yhat)} "
-        f"obs_err={fmt(m.observer_error)} dist_err={fmt(m.disturbance_error)} "
-        f"u_max={fmt(m.control_max)}"
+        f"seq={seq} step={m.step} t={m.t!r} E_y={f(m.e_y)} E_yhat={f(m.e_yhat)} "
+        f"obs_err={f(m.observer_error)} dist_err={f(m.disturbance_error)} "
+        f"u_max={f(m.control_max)}"
     )
     if telemetry is not None:
         line += " | " + telemetry.describe()
     return line
 
 
-def follow(reader, every, out):
+def follow(reader, every, out, exact=False):
     """Prints the stream until the run ends; returns True when the final point was seen."""
     info = reader.info
     final_step = info.grid_points - 1 if info.grid_points else None
@@ -398,7 +438,7 @@ def follow(reader, every, out):
         now = time.monotonic()
         if final or reader.received == 1 or now - last_print >= every:
             reader.drain_telemetry()
-            print(metrics_line(seq, m, reader.latest_telemetry), file=out, flush=True)
+            print(metrics_line(seq, m, reader.latest_telemetry, exact), file=out, flush=True)
             last_print = now
         if final:
             return True
@@ -424,6 +464,12 @@ def main(argv=None):
         default=0.1,
         metavar="SECONDS",
         help="at most one line per SECONDS (default 0.1); 0 prints every sample received",
+    )
+    parser.add_argument(
+        "--exact",
+        action="store_true",
+        help="print the values as exact doubles (repr: shortest text that reads back bit for "
+        "bit, as in metrics.csv) instead of 6 digits",
     )
     parser.add_argument(
         "--timeout",
@@ -462,7 +508,7 @@ def main(argv=None):
     code = 1
     try:
         reader = LiveReader(info, cfg, args.agent)
-        if follow(reader, max(args.every, 0.0), sys.stdout):
+        if follow(reader, max(args.every, 0.0), sys.stdout, args.exact):
             outcome, code = "final grid point reached", 0
         elif info.grid_points is None:
             # Given only the run id, the reader cannot tell a finished run from a failed one.

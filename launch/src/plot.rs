@@ -25,8 +25,10 @@ pub mod figures;
 pub mod render;
 mod text;
 
+use crate::stdout::outln;
 use anyhow::{Context, Result, anyhow};
 use figures::PerAgent;
+use ptbc_numerics::results::write_atomic;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -50,11 +52,11 @@ pub struct PlotReport {
 pub fn write_figure(fig: &render::Figure, dir: &Path, stem: &str) -> Result<Vec<PathBuf>> {
     let t = Instant::now();
     let png = dir.join(format!("{stem}.png"));
-    std::fs::write(&png, render::png(fig)?)
-        .with_context(|| format!("writing {}", png.display()))?;
+    // Complete or absent, also on a full disk.
+    write_atomic(&png, &render::png(fig)?).with_context(|| format!("writing {}", png.display()))?;
     let t_png = t.elapsed();
     let svg = dir.join(format!("{stem}.svg"));
-    std::fs::write(&svg, render::svg(fig)?)
+    write_atomic(&svg, render::svg(fig)?.as_bytes())
         .with_context(|| format!("writing {}", svg.display()))?;
     tracing::debug!(
         "{stem}: png {:.1} ms, svg {:.1} ms",
@@ -145,12 +147,21 @@ pub fn plot_dir(dir: &Path) -> Result<PlotReport> {
 }
 
 /// After `ptbc simulate` / `ptbc run`: draws what the run wrote; a plotting problem is reported
-/// but never changes the run's outcome.
-pub fn after_run(dir: &Path) {
+/// but never changes the run's outcome. After a run that `failed`, figures are drawn as far as
+/// its files allow, and what cannot be drawn is only logged (the run's error says what
+/// happened, once).
+pub fn after_run(dir: &Path, failed: bool) {
+    let warn = |msg: String| {
+        if failed {
+            tracing::info!("{msg}");
+        } else {
+            tracing::warn!("{msg}");
+        }
+    };
     match plot_dir(dir) {
         Ok(r) => {
             for s in &r.skipped {
-                tracing::warn!("figure not drawn: {s}");
+                warn(format!("figure not drawn: {s}"));
             }
             tracing::info!(
                 "{} figures in {} ({:.0} ms)",
@@ -159,7 +170,7 @@ pub fn after_run(dir: &Path) {
                 r.elapsed.as_secs_f64() * 1e3
             );
         }
-        Err(e) => tracing::warn!("plots not written: {e:#}"),
+        Err(e) => warn(format!("plots not written: {e:#}")),
     }
 }
 
@@ -179,6 +190,9 @@ pub fn plot_command(args: PlotArgs, quiet: bool) -> crate::error::CliResult {
     };
     if dir.exists() && !dir.is_dir() {
         return bad("not a directory (give the results directory of a run)");
+    }
+    if dir.join("sweep.json").is_file() {
+        return plot_sweep(dir, quiet);
     }
     let compare = dir.join("compare.json").is_file();
     let runs: Vec<PathBuf> = if compare {
@@ -220,10 +234,10 @@ pub fn plot_command(args: PlotArgs, quiet: bool) -> crate::error::CliResult {
         } else {
             dir.join("plots").display().to_string()
         };
-        println!("{} figures (PNG and SVG) in {at}", files.len() / 2);
+        outln!("{} figures (PNG and SVG) in {at}", files.len() / 2);
     } else {
         for f in &files {
-            println!("{}", f.display());
+            outln!("{}", f.display());
         }
     }
     Ok(if files.is_empty() {
@@ -247,4 +261,22 @@ fn not_plottable(dir: &Path) -> Option<String> {
         return None;
     };
     Some(format!("{}: {why}", dir.display()))
+}
+
+/// `ptbc plot DIR` of a `ptbc sweep` directory: its figures from sweep.json, sweep.csv and
+/// sweep_series.csv.
+fn plot_sweep(dir: &Path, quiet: bool) -> crate::error::CliResult {
+    let files = crate::sweep::figures::draw(dir)?;
+    if quiet {
+        outln!(
+            "{} figures (PNG and SVG) in {}",
+            files.len() / 2,
+            dir.join("plots").display()
+        );
+    } else {
+        for f in &files {
+            outln!("{}", f.display());
+        }
+    }
+    Ok(std::process::ExitCode::SUCCESS)
 }

@@ -74,8 +74,45 @@ pub fn run_with_deadline(cmd: &mut Command, timeout: Duration) -> Output {
     }
 }
 
-/// A fresh, empty directory for one test.
-pub fn tempdir(name: &str) -> PathBuf {
+/// A fresh, empty directory for one test under `$TMPDIR/ptbc-tests/`, removed when the test
+/// passes (dropped outside a panic) and kept for diagnosis when it fails, so repeated runs do
+/// not fill /tmp. Derefs to its path.
+#[derive(Debug)]
+pub struct TempDir(PathBuf);
+
+impl std::ops::Deref for TempDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl TempDir {
+    /// The path, no longer removed by this guard (its owner removes it).
+    pub fn keep(self) -> PathBuf {
+        let dir = self.0.clone();
+        std::mem::forget(self);
+        dir
+    }
+}
+
+impl AsRef<Path> for TempDir {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            eprintln!("kept for diagnosis: {}", self.0.display());
+        } else {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
+pub fn tempdir(name: &str) -> TempDir {
     static COUNTER: AtomicUsize = AtomicUsize::new(0);
     let dir = std::env::temp_dir().join("ptbc-tests").join(format!(
         "{name}-{}-{}",
@@ -84,7 +121,7 @@ pub fn tempdir(name: &str) -> PathBuf {
     ));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("create temp dir");
-    dir
+    TempDir(dir)
 }
 
 pub fn summary(dir: &Path) -> serde_json::Value {
@@ -148,12 +185,19 @@ pub fn assert_same_file(a: &Path, b: &Path, name: &str) {
     }
 }
 
-/// Everything under /dev/shm and /tmp/iceoryx2 that belongs to run `run_id`.
+/// This user's iceoryx2 root (the one `ptbc run` uses in the tests' environment).
+pub fn iceoryx2_root() -> PathBuf {
+    ptbc_runtime::ipc::iceoryx2_root()
+        .unwrap_or_else(|e| panic!("{e}"))
+        .to_owned()
+}
+
+/// Everything under /dev/shm and this user's iceoryx2 root that belongs to run `run_id`.
 pub fn leftovers(run_id: &str) -> Vec<PathBuf> {
     let prefix = format!("ptbc_{run_id}_");
     let mut found = Vec::new();
-    for root in ["/dev/shm", "/tmp/iceoryx2"] {
-        walk(Path::new(root), &prefix, &mut found);
+    for root in [PathBuf::from("/dev/shm"), iceoryx2_root()] {
+        walk(&root, &prefix, &mut found);
     }
     found
 }

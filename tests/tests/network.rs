@@ -8,7 +8,8 @@ use std::time::Duration;
 
 const TIMEOUT: Duration = Duration::from_secs(240);
 
-fn run_and_simulate(name: &str, extra: &[&str]) -> (PathBuf, PathBuf, serde_json::Value) {
+/// Also the scratch directory's guard: the paths live as long as it does.
+fn run_and_simulate(name: &str, extra: &[&str]) -> (PathBuf, PathBuf, serde_json::Value, TempDir) {
     let dir = tempdir(name);
     let net = dir.join("run");
     let sim = dir.join("simulate");
@@ -43,7 +44,7 @@ fn run_and_simulate(name: &str, extra: &[&str]) -> (PathBuf, PathBuf, serde_json
     assert_eq!(s["status"], "completed", "{s}");
     assert_eq!(s["execution"]["mode"], "run");
     assert_nothing_left(&s);
-    (net, sim, s)
+    (net, sim, s, dir)
 }
 
 fn distinct_pids(s: &serde_json::Value, n: usize) {
@@ -68,7 +69,7 @@ fn e_yhat_t_minus(s: &serde_json::Value) -> f64 {
 
 #[test]
 fn paper_example_over_ten_processes_equals_simulate() {
-    let (_, _, s) = run_and_simulate("paper", &[]);
+    let (_, _, s, _dir) = run_and_simulate("paper", &[]);
     distinct_pids(&s, 10);
     assert!(
         e_yhat_t_minus(&s) <= 1e-9,
@@ -89,7 +90,7 @@ fn asymptotic_baseline_equals_simulate() {
     let text = ptbc_numerics::scenario::PAPER_EXAMPLE
         .replace(r#"kind = "prescribed""#, r#"kind = "asymptotic""#);
     let path = write(&dir, "asym.toml", &text);
-    let (_, _, s) = run_and_simulate("asym", &[&path]);
+    let (_, _, s, _dir) = run_and_simulate("asym", &[&path]);
     assert_eq!(s["protocol"], "asymptotic");
     // Far from consensus at T without the time-varying gain (docs/model.md §9).
     assert!(e_yhat_t_minus(&s) > 1e-3, "{}", e_yhat_t_minus(&s));
@@ -97,7 +98,7 @@ fn asymptotic_baseline_equals_simulate() {
 
 #[test]
 fn without_disturbance_equals_simulate() {
-    let (net, _, s) = run_and_simulate("sigma0", &["--no-disturbance"]);
+    let (net, _, s, _dir) = run_and_simulate("sigma0", &["--no-disturbance"]);
     assert!(e_yhat_t_minus(&s) <= 1e-9);
     assert!(
         metrics(&net).iter().all(|r| r[4] == 0.0),
@@ -107,7 +108,7 @@ fn without_disturbance_equals_simulate() {
 
 #[test]
 fn disturbance_injected_at_agent_3_is_estimated_before_t() {
-    let (net, _, s) = run_and_simulate(
+    let (net, _, s, _dir) = run_and_simulate(
         "disturb3",
         &["--no-disturbance", "--disturb", "3@1.0=4,-3,2,1"],
     );
@@ -164,7 +165,7 @@ fn disturbance_injected_at_agent_3_is_estimated_before_t() {
 fn fifty_agents_on_a_random_balanced_signed_graph() {
     let dir = tempdir("n50-scenario");
     let path = write(&dir, "n50.toml", &random_balanced_scenario(50, 7, 3.2));
-    let (_, _, s) = run_and_simulate("n50", &[&path]);
+    let (_, _, s, _dir) = run_and_simulate("n50", &[&path]);
     distinct_pids(&s, 50);
     assert!(
         e_yhat_t_minus(&s) <= 1e-9,
@@ -193,12 +194,12 @@ fn two_runs_at_once_do_not_see_each_other() {
         .collect();
     let ids: Vec<&str> = results
         .iter()
-        .map(|(_, _, s)| s["execution"]["run_id"].as_str().unwrap())
+        .map(|(_, _, s, _)| s["execution"]["run_id"].as_str().unwrap())
         .collect();
     assert_ne!(ids[0], ids[1]);
     assert_eq!(results[0].2["agents"], 10);
     assert_eq!(results[1].2["agents"], 12);
-    for (_, _, s) in &results {
+    for (_, _, s, _) in &results {
         assert!(e_yhat_t_minus(s) <= 1e-9);
     }
 }
@@ -233,4 +234,97 @@ fn a_paced_run_takes_simulated_time_in_wall_time_and_writes_the_same_files() {
         "--pace 1 over 2 simulated seconds took {phase} s of run phase"
     );
     assert_nothing_left(&s);
+}
+
+/// The run id in `out/run.json`, once the coordinator has written it.
+fn wait_for_run_id(out: &Path) -> ptbc_runtime::ipc::RunId {
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    loop {
+        if let Ok(text) = std::fs::read_to_string(out.join("run.json"))
+            && let Ok(info) = serde_json::from_str::<serde_json::Value>(&text)
+            && let Some(id) = info["run_id"].as_str()
+        {
+            return id.parse().expect("run id in run.json");
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no run.json in {} within 60 s",
+            out.display()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// `--wait-for-readers 1` with a reader that attaches and never reads: the run holds back
+/// once the reader's buffer is full, and fails after --progress-timeout naming the reader,
+/// instead of hanging or overwriting its samples.
+#[test]
+fn a_reader_waited_for_that_never_reads_fails_the_run_by_the_progress_timeout() {
+    use ptbc_runtime::ipc::{self, MetricsSubscriber, PeerState, Topology};
+    let dir = tempdir("reader-never-reads");
+    let out = dir.join("run");
+    let out_s = out.to_string_lossy().to_string();
+    let started = std::time::Instant::now();
+    let run = std::thread::spawn(move || {
+        ptbc(
+            &[
+                "run",
+                "--out",
+                &out_s,
+                "--quiet",
+                "--wait-for-readers",
+                "1",
+                "--progress-timeout",
+                "1",
+            ],
+            TIMEOUT,
+        )
+    });
+    let id = wait_for_run_id(&out);
+    let name = "test-reader-that-never-reads";
+    let node = ipc::create_node(id, name).expect("reader node");
+    let topo = Topology::ring(2, 2).expect("topology");
+    let sub = MetricsSubscriber::create(&node, &topo).expect("metrics subscriber");
+    // Leaves once the coordinator has: the launcher then removes everything of the run.
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    while ipc::list_nodes(id).is_ok_and(|nodes| {
+        nodes
+            .iter()
+            .any(|n| n.name == ipc::COORDINATOR_NODE && n.state == PeerState::Alive)
+    }) {
+        assert!(std::time::Instant::now() < deadline, "the run did not end");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    drop(sub);
+    drop(node);
+    let result = run.join().expect("ptbc run thread");
+    let stderr = String::from_utf8_lossy(&result.stderr).into_owned();
+    assert_eq!(result.status.code(), Some(1), "{stderr}");
+    let s = summary(&out);
+    assert_eq!(s["status"], "failed", "{s}");
+    let reason = s["reason"].as_str().unwrap_or_default();
+    for part in [
+        "--wait-for-readers: a metrics reader read nothing for",
+        "its buffer of 64 samples is full",
+        &format!("node {name} (pid {})", std::process::id()),
+        "(--progress-timeout)",
+    ] {
+        assert!(reason.contains(part), "no {part:?} in {reason:?}");
+        assert!(stderr.contains(part), "no {part:?} in stderr {stderr:?}");
+    }
+    // The run held back: rows past the reader's 64 samples only as far as the clock window
+    // (16) had gone.
+    let rows = metrics(&out);
+    assert!(
+        (64..=64 + 16 + 2).contains(&rows.len()),
+        "{} rows written",
+        rows.len()
+    );
+    assert!(
+        started.elapsed() < Duration::from_secs(60),
+        "failing took {:?}",
+        started.elapsed()
+    );
+    assert_nothing_left(&s);
+    let _ = std::fs::remove_dir_all(&dir);
 }

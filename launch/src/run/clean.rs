@@ -1,6 +1,8 @@
-//! `ptbc clean`: what dead runs left in /dev/shm and the iceoryx2 root.
+//! `ptbc clean`: what dead runs left in /dev/shm and this user's iceoryx2 root (the one
+//! `ptbc run` uses in the same environment: see `ipc::iceoryx2_root`).
 
 use crate::error::BadInput;
+use crate::stdout::outln;
 use anyhow::{Context, Result, anyhow};
 use ptbc_runtime::ipc;
 use std::process::ExitCode;
@@ -29,29 +31,33 @@ pub fn clean(args: CleanArgs, quiet: bool) -> Result<ExitCode> {
         .into());
     }
     let grace = Duration::from_secs_f64(args.grace);
-    let runs = ipc::list_runs().context("listing ptbc runs under /dev/shm and /tmp/iceoryx2")?;
+    let root = ipc::iceoryx2_root()?.display().to_string();
+    let runs =
+        ipc::list_runs().with_context(|| format!("listing ptbc runs under /dev/shm and {root}"))?;
     let stale = ipc::list_stale_runs(grace).context("inspecting ptbc runs")?;
     let mut removed = Vec::new();
     if args.dry_run {
         for &run in &stale {
             let planned = ipc::list_run_resources(run).map_err(|e| anyhow!(e))?;
-            println!(
+            outln!(
                 "run {run}: would remove {} files and {} folders",
                 planned.files.len(),
                 planned.dirs.len()
             );
             if !quiet {
                 for f in planned.files.iter().chain(&planned.dirs) {
-                    println!("  {}", f.display());
+                    outln!("  {}", f.display());
                 }
             }
         }
     } else {
         removed = ipc::clean_stale(grace).context("removing stale runs")?;
         for (run, report) in &removed {
-            println!(
+            outln!(
                 "run {run}: removed {} files and {} folders ({} dead nodes cleaned up)",
-                report.removed_files, report.removed_dirs, report.dead_nodes_cleaned
+                report.removed_files,
+                report.removed_dirs,
+                report.dead_nodes_cleaned
             );
         }
     }
@@ -59,14 +65,14 @@ pub fn clean(args: CleanArgs, quiet: bool) -> Result<ExitCode> {
         for run in &runs {
             let done = stale.contains(run) || removed.iter().any(|(r, _)| r == run);
             if !done {
-                println!(
+                outln!(
                     "run {run}: live or younger than {} s, left alone",
                     args.grace
                 );
             }
         }
         if runs.is_empty() {
-            println!("nothing to clean");
+            outln!("nothing to clean (in /dev/shm and {root})");
         }
     }
     Ok(ExitCode::SUCCESS)

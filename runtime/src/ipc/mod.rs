@@ -3,14 +3,18 @@
 //! This module owns everything that crosses a process boundary at run time: the per-run
 //! iceoryx2 namespace, the wire types, the services and their limits, the wake-up events, the
 //! wait strategy, the start-up handshake, peer liveness, removal of leftovers in `/dev/shm` and
-//! `/tmp/iceoryx2`, and the file-descriptor budget. Nothing outside this module should touch
-//! iceoryx2 directly, so that the layout described here stays the single source of truth.
+//! the user's iceoryx2 root ([`iceoryx2_root`]), and the file-descriptor budget. Nothing outside
+//! this module should touch iceoryx2 directly, so that the layout described here stays the
+//! single source of truth.
 //!
 //! # Run namespace
 //!
 //! Every run has a random [`RunId`]; all iceoryx2 files of the run start with the prefix
 //! `ptbc_<16 hex digits>_` (see [`RunId::prefix`]), so concurrent runs never see each other.
-//! Service and node names below are *inside* that namespace.
+//! Service and node names below are *inside* that namespace. The files outside `/dev/shm` go
+//! into the iceoryx2 root of the user ([`iceoryx2_root`]: `$XDG_RUNTIME_DIR/iceoryx2/` or
+//! `/tmp/iceoryx2-<uid>/`), so runs of different users share no folder, and every file of a
+//! run is its user's alone (mode 0600, the global management segment included).
 //!
 //! # Nodes
 //!
@@ -35,8 +39,8 @@
 //! | `agent/<i>/xhat`      | pub/sub | agent i                     | agents listing i as neighbour (+X) | slice of `f64` (type name `f64`, 8, 8), length n  | `ptbc::XhatHeader`, 24, 8                        | pub 1, sub deg_in(i)+X, nodes deg_in(i)+1+X, buffer 4     |
 //! | `agent/<i>/telemetry` | pub/sub | agent i                     | coordinator (+X)                | slice of `f64` (type name `f64`, 8, 8), length m     | `ptbc::TelemetryHeader`, 24, 8                   | pub 1, sub 1+X, nodes 2+X, buffer W+2                     |
 //! | `metrics`             | pub/sub | coordinator                 | outside readers (up to 1+X)     | `ptbc::MetricsSample`, 56, 8 (fixed size)            | `ptbc::SeqHeader`, 8, 8                          | pub 1, sub 1+X, nodes 2+X, buffer 64, lossy by contract   |
-//! | `control`             | pub/sub | agents, outside tools (X)   | coordinator (+X)                | `ptbc::ControlMsg`, 24, 8 (fixed size)               | `ptbc::SeqHeader`, 8, 8                          | pub N+X, sub 1+X, nodes N+1+2X, buffer 8                  |
-//! | `config`              | req/resp| agents (client) send `ptbc::Hello`, 16, 8 | coordinator (server) answers | response: slice of `u8` (`u8`, 1, 1): bincode config or UTF-8 reason | request header none; response header `ptbc::ConfigReplyHeader`, 8, 4 | servers 1, clients N+X+8, nodes N+1+X+8 (agents keep their client for the run; 8 for late callers), 2 active requests/client |
+//! | `control`             | pub/sub | agents, outside tools (X)   | coordinator (+X)                | `ptbc::ControlMsg`, 24, 8 (fixed size)               | `ptbc::SeqHeader`, 8, 8                          | pub N+X+8, sub 1+X, nodes N+1+2X+8, buffer 8 (8 for late `config` callers, who open it first) |
+//! | `config`              | req/resp| agents (client) send `ptbc::Hello`, 32, 8 | coordinator (server) answers | response: slice of `u8` (`u8`, 1, 1): bincode config or UTF-8 reason | request header none; response header `ptbc::ConfigReplyHeader`, 8, 4 | servers 1, clients N+X+8, nodes N+1+X+8 (agents keep their client for the run; 8 for late callers), 2 active requests/client |
 //! | `agent/<i>/wake`      | event   | coordinator, neighbours of i (+X) | agent i                    | event ids: 0 data, 1 notifier dead, 2 notifier dropped |                                               | notifiers deg(i)+1+X, listeners 1, nodes deg(i)+2+X       |
 //! | `coordinator/wake`    | event   | all agents (+X)             | coordinator                     | event ids as above                                   |                                                  | notifiers N+X, listeners 1, nodes N+1+X                   |
 //!
@@ -50,12 +54,14 @@
 //!    subscribers, the `clock` publisher and its wake listener, then prints `ready <run>`;
 //!    only then does `ptbc run` spawn the agents (so their connect timeout covers the
 //!    handshake alone, not the coordinator's set-up).
-//! 2. Agent i creates its node and asks for its configuration on `config`
-//!    ([`request_config_checked`]); the coordinator answers with the bincode of the agent's
-//!    config, encoded once per agent ([`encode_config`]), or a rejection
-//!    ([`ConfigServer::poll`]).
-//! 3. Agent i creates all its ports (subscribers first), then publishes `ControlKind::Ready` on
-//!    `control` and notifies `coordinator/wake`.
+//! 2. Agent i creates its node, opens its `config` client ([`ConfigRequest::open`]) and its
+//!    `control` publisher, and asks for its configuration with a [`Hello`] that carries the
+//!    publisher's id ([`ConfigRequest::ask`]); the coordinator answers with the bincode of the
+//!    agent's config, encoded once per agent ([`encode_config`]), or a rejection
+//!    ([`ConfigServer::poll`]), and from then on takes `Ready` and `Abort` of agent i only from
+//!    that publisher ([`ControlSubscriber::admit`]).
+//! 3. Agent i creates all its other ports (subscribers first), then publishes
+//!    `ControlKind::Ready` on `control` and notifies `coordinator/wake`.
 //! 4. The coordinator waits until all N agents are ready (checking meanwhile that the admitted
 //!    ones are alive) and only then publishes step 0. Because every subscriber exists before
 //!    the first sample of any stream is sent, no sample needs history (history does not
@@ -77,7 +83,8 @@
 //! |--------------------------------|-------------|---------------------------------------------------------------------|
 //! | agent killed / crashed         | coordinator | its node is `Dead` in [`list_nodes`] (matched by name and pid)       |
 //! | agent stopped / hung           | coordinator | no grid point for `--progress-timeout`; `/proc` state `T` names it   |
-//! | agent gives up (non-finite, …) | coordinator | `ControlKind::Abort` with step and code (quantity, component, NaN/±inf) |
+//! | agent gives up (non-finite, …) | coordinator | `ControlKind::Abort` with step and code (quantity, component, NaN/±inf), from the agent's own publisher |
+//! | outside process on `control`   | coordinator | a `Ready`/`Abort` not from the named agent's admitted publisher is forged: logged and ignored; a `Stop` ends the run as `interrupted`, recorded as unverified |
 //! | coordinator killed             | agents      | [`peer_state`] of `ptbc-coordinator` is `Dead` or gone               |
 //! | coordinator stopped / hung     | `ptbc run`, agents | launcher: `/proc` state `T` and no output for the progress timeout; agents: no progress for their stall timeout |
 //! | launcher killed                | coordinator | parent-death signal (SIGTERM): stops in order, then removes the run's files itself |
@@ -91,6 +98,7 @@ mod fds;
 mod handshake;
 mod liveness;
 mod messages;
+mod root;
 mod run;
 mod sleepers;
 mod streams;
@@ -106,8 +114,8 @@ pub use fds::{
     FdLimit, FdLimitError, PortCounts, UNLIMITED, ensure_fd_limit, estimate_fds, open_fd_count,
 };
 pub use handshake::{
-    Admitted, ConfigLease, ConfigServer, GIVE_UP_CHECK, HandshakeError, RejectReason,
-    encode_config, request_config_checked, request_config_with,
+    Admitted, ConfigLease, ConfigRequest, ConfigServer, GIVE_UP_CHECK, HandshakeError,
+    RejectReason, encode_config, request_config_with,
 };
 pub use liveness::{
     DeadNodeCleanup, LivenessError, NodeInfo, PeerState, cleanup_dead_nodes, list_nodes, peer_state,
@@ -116,6 +124,7 @@ pub use messages::{
     ClockKind, ClockSample, ConfigReplyHeader, ControlKind, ControlMsg, Hello, MetricsSample,
     SeqHeader, TelemetryHeader, XhatHeader,
 };
+pub use root::{RootError, iceoryx2_root};
 pub use run::{
     COORDINATOR_NODE, Node, RunError, RunId, RunIdParseError, agent_node_name, create_node,
     init_iceoryx2_logging, run_config,
@@ -125,8 +134,8 @@ pub use sleepers::{
 };
 pub use streams::{
     ClockPublisher, ClockSubscriber, ControlPublisher, ControlSubscriber, MetricsPublisher,
-    MetricsSubscriber, ReceivedControl, StreamError, TelemetryPublisher, TelemetrySubscriber,
-    XhatPublisher, XhatSubscriber, service_names,
+    MetricsReader, MetricsSubscriber, ReceivedControl, StreamError, TelemetryPublisher,
+    TelemetrySubscriber, XhatPublisher, XhatSubscriber, service_names,
 };
 pub use topology::{Topology, TopologyError};
 pub use wait::{

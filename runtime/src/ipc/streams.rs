@@ -4,7 +4,8 @@
 //! subscriber checks it and reports a missing or repeated number as [`StreamError::Gap`]. The
 //! services run with safe overflow, so a publisher never blocks on a slow reader; an overflow
 //! shows up at the reader as a gap instead of going unnoticed. Only `metrics` is lossy by
-//! contract: its reader counts lost samples ([`MetricsSubscriber::lost`]) instead of failing.
+//! contract: its reader counts lost samples ([`MetricsSubscriber::lost`]) instead of failing,
+//! unless the coordinator holds it back for its readers ([`MetricsPublisher::holding_for_readers`]).
 //!
 //! Connection failures are not tolerated either: iceoryx2 0.10's default degradation handler
 //! only *warns* when a publisher cannot connect to a subscriber (e.g. out of file descriptors)
@@ -16,6 +17,7 @@ use std::fmt::Debug;
 
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::port::{DegradationAction, LoanError, ReceiveError, SendError};
 use iceoryx2::prelude::{
     AllocationStrategy, BackpressureStrategy, IceoryxSend, PortFactory, ServiceName, ZeroCopySend,
@@ -28,7 +30,7 @@ use super::messages::{
 };
 use super::run::Node;
 use super::sleepers::Doorbell;
-use super::topology::{PubSubLimits, Topology};
+use super::topology::{PubSubLimits, Topology, control_limits};
 
 /// Names of the services inside a run's namespace.
 pub mod service_names {
@@ -220,12 +222,27 @@ struct FixedPub<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> {
 
 impl<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> FixedPub<T> {
     fn new(node: &Node, service: &str, limits: PubSubLimits) -> Result<Self, StreamError> {
+        Self::with_pool(node, service, limits, None)
+    }
+
+    /// `pool`: at most this many samples out at once (sent and not yet released by every
+    /// reader), so a loan fails instead of the oldest unread sample being overwritten.
+    fn with_pool(
+        node: &Node,
+        service: &str,
+        limits: PubSubLimits,
+        pool: Option<usize>,
+    ) -> Result<Self, StreamError> {
         let factory = open_fixed::<T>(node, service, limits)?;
-        let port = factory
+        let mut builder = factory
             .publisher_builder()
             .max_loaned_samples(2)
             .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .set_degradation_handler(degrade_and_fail)
+            .set_degradation_handler(degrade_and_fail);
+        if let Some(pool) = pool {
+            builder = builder.override_sample_preallocation(move |_| pool);
+        }
+        let port = builder
             .create()
             .map_err(|e| port_err(service, "publisher", e))?;
         Ok(Self {
@@ -366,16 +383,93 @@ impl ClockSubscriber {
 // ---------------------------------------------------------------------------------------------
 // metrics
 
-/// Coordinator side of `metrics`: never slows down, whatever the readers do.
-pub struct MetricsPublisher(FixedPub<MetricsSample>);
+/// Coordinator side of `metrics`. Lossy by default: it never slows down, whatever the readers
+/// do. Held for readers ([`MetricsPublisher::holding_for_readers`], `--wait-for-readers`), it
+/// never overwrites a sample a reader has not taken: its pool holds exactly one reader buffer of
+/// samples (a sample goes back to the pool once every reader has released it), so while the
+/// slowest reader's buffer is full the next loan fails and [`MetricsPublisher::try_publish`]
+/// says "not yet" instead of iceoryx2 dropping that reader's oldest sample.
+pub struct MetricsPublisher {
+    port: FixedPub<MetricsSample>,
+    /// Each reader's buffer when held for readers.
+    held_buffer: Option<usize>,
+}
+
+/// One subscriber of `metrics`, as the publisher sees it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MetricsReader {
+    /// iceoryx2's id of the reader's node (decimal, as [`super::NodeInfo::id`]).
+    pub node_id: String,
+    /// Samples its buffer holds.
+    pub buffer: usize,
+}
 
 impl MetricsPublisher {
     pub fn create(node: &Node, topology: &Topology) -> Result<Self, StreamError> {
-        FixedPub::new(node, service_names::METRICS, topology.metrics_limits()).map(Self)
+        let port = FixedPub::new(node, service_names::METRICS, topology.metrics_limits())?;
+        Ok(Self {
+            port,
+            held_buffer: None,
+        })
     }
 
+    /// A publisher that holds back instead of overwriting (see the type).
+    pub fn holding_for_readers(node: &Node, topology: &Topology) -> Result<Self, StreamError> {
+        let limits = topology.metrics_limits();
+        let port = FixedPub::with_pool(node, service_names::METRICS, limits, Some(limits.buffer))?;
+        Ok(Self {
+            port,
+            held_buffer: Some(limits.buffer),
+        })
+    }
+
+    /// Sends `sample`; the number of readers it reached.
     pub fn publish(&mut self, sample: &MetricsSample) -> Result<usize, StreamError> {
-        self.0.publish(*sample)
+        self.port.publish(*sample)
+    }
+
+    /// Sends `sample` if no reader's buffer is full: `Ok(false)` means try again later (only
+    /// when held for readers; otherwise the same as [`Self::publish`]).
+    pub fn try_publish(&mut self, sample: &MetricsSample) -> Result<bool, StreamError> {
+        let full = |r: &Result<usize, StreamError>| {
+            matches!(
+                r,
+                Err(StreamError::Loan {
+                    source: LoanError::OutOfMemory,
+                    ..
+                })
+            )
+        };
+        let mut sent = self.port.publish(*sample);
+        if self.held_buffer.is_some() && full(&sent) {
+            // A reader that left holds its samples until the connections are brought up to
+            // date (iceoryx2 does that on a send, which a failed loan never reaches).
+            let _ = self.port.port.update_connections();
+            sent = self.port.publish(*sample);
+            if full(&sent) {
+                return Ok(false);
+            }
+        }
+        sent.map(|_| true)
+    }
+
+    /// The buffer a reader needs so that holding back protects it: a smaller one would still
+    /// overflow. `None` unless held for readers.
+    pub fn held_buffer(&self) -> Option<usize> {
+        self.held_buffer
+    }
+
+    /// The subscribers attached now.
+    pub fn readers(&self) -> Vec<MetricsReader> {
+        let mut out = Vec::new();
+        self.port.factory.dynamic_config().list_subscribers(|s| {
+            out.push(MetricsReader {
+                node_id: s.node_id.value().to_string(),
+                buffer: s.buffer_size,
+            });
+            iceoryx2::prelude::CallbackProgression::Continue
+        });
+        out
     }
 }
 
@@ -429,10 +523,30 @@ pub struct ControlPublisher {
 impl ControlPublisher {
     /// `agent` is the sender's id, `u32::MAX` for an outside tool.
     pub fn create(node: &Node, topology: &Topology, agent: u32) -> Result<Self, StreamError> {
+        Self::for_run(node, topology.n_agents(), topology.extra_readers(), agent)
+    }
+
+    /// [`ControlPublisher::create`] for a run of `n_agents` agents and `extra` spare slots,
+    /// before the topology is known (an agent puts [`ControlPublisher::id`] into its hello).
+    pub fn for_run(
+        node: &Node,
+        n_agents: u32,
+        extra: u32,
+        agent: u32,
+    ) -> Result<Self, StreamError> {
         Ok(Self {
-            port: FixedPub::new(node, service_names::CONTROL, topology.control_limits())?,
+            port: FixedPub::new(
+                node,
+                service_names::CONTROL,
+                control_limits(n_agents, extra),
+            )?,
             agent,
         })
+    }
+
+    /// The publisher's iceoryx2 id, as every sample it sends carries it.
+    pub fn id(&self) -> u128 {
+        self.port.port.id().value()
     }
 
     pub fn send(&mut self, kind: ControlKind, step: u64, code: u32) -> Result<usize, StreamError> {
@@ -449,40 +563,54 @@ impl ControlPublisher {
 /// A control message as received by the coordinator.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ReceivedControl {
-    pub kind: ControlKind,
+    /// The decoded kind; `Err(raw)` for a kind this build does not know.
+    pub kind: Result<ControlKind, u32>,
     pub msg: ControlMsg,
+    /// The sample came from the publisher admitted for the agent it names
+    /// ([`ControlSubscriber::admit`]). Only then are its agent and pid more than claims.
+    pub verified: bool,
 }
 
-/// Coordinator side of `control`. Several publishers share the service, so sequence numbers are
-/// checked per publisher.
+/// Coordinator side of `control`. Several publishers share the service: each agent's own,
+/// made known by [`ControlSubscriber::admit`], and any an outside tool opens. Sequence numbers
+/// are checked for the agents' publishers only; what others send is never an error of the run.
 pub struct ControlSubscriber {
     port: FixedSub<ControlMsg>,
-    seqs: HashMap<iceoryx2::identifiers::UniquePublisherId, SeqTracker>,
+    /// Admitted publisher id → its agent, and the sequence of each.
+    agents: HashMap<u128, (u32, SeqTracker)>,
 }
 
 impl ControlSubscriber {
     pub fn create(node: &Node, topology: &Topology) -> Result<Self, StreamError> {
         Ok(Self {
             port: FixedSub::new(node, service_names::CONTROL, topology.control_limits())?,
-            seqs: HashMap::new(),
+            agents: HashMap::new(),
         })
     }
 
-    /// The next control message. `Ok(Some(Err(msg)))` is a message of a kind this build does
-    /// not know (sequence already checked), so the caller can log it and go on.
-    pub fn try_next(&mut self) -> Result<Option<Result<ReceivedControl, ControlMsg>>, StreamError> {
+    /// From now on, messages from `publisher` that name `agent` are that agent's.
+    pub fn admit(&mut self, agent: u32, publisher: u128) {
+        self.agents
+            .insert(publisher, (agent, SeqTracker::default()));
+    }
+
+    /// The next control message, if one is pending.
+    pub fn try_next(&mut self) -> Result<Option<ReceivedControl>, StreamError> {
         let Some((seq, publisher, msg)) = self.port.next_raw()? else {
             return Ok(None);
         };
-        self.seqs
-            .entry(publisher)
-            .or_default()
-            .check(&self.port.service, seq)?;
-        Ok(Some(
-            msg.kind()
-                .map(|kind| ReceivedControl { kind, msg })
-                .map_err(|_| msg),
-        ))
+        let verified = match self.agents.get_mut(&publisher.value()) {
+            Some((agent, seqs)) if *agent == msg.agent => {
+                seqs.check(&self.port.service, seq)?;
+                true
+            }
+            _ => false,
+        };
+        Ok(Some(ReceivedControl {
+            kind: msg.kind(),
+            msg,
+            verified,
+        }))
     }
 }
 

@@ -140,19 +140,20 @@ fn agent_thread(
     }
 }
 
-/// The coordinator's wait for every agent's `Ready` (agent, pid), in agent order.
+/// The coordinator's wait for every agent's `Ready` (agent, pid, from the admitted publisher),
+/// in agent order.
 fn wait_ready(
     control: &mut ControlSubscriber,
     listener: &WakeListener,
     strategy: WaitStrategy,
     n: u32,
-) -> Result<Vec<(u32, u32)>, RingError> {
-    let mut ready: Vec<Option<u32>> = vec![None; n as usize];
+) -> Result<Vec<(u32, u32, bool)>, RingError> {
+    let mut ready: Vec<Option<(u32, bool)>> = vec![None; n as usize];
     strategy.wait(listener, WAIT, || {
         while let Some(msg) = control.try_next()? {
-            let Ok(msg) = msg else { continue };
-            match (msg.kind, ready.get_mut(msg.msg.agent as usize)) {
-                (ControlKind::Ready, Some(slot)) => *slot = Some(msg.msg.pid),
+            let Ok(kind) = msg.kind else { continue };
+            match (kind, ready.get_mut(msg.msg.agent as usize)) {
+                (ControlKind::Ready, Some(slot)) => *slot = Some((msg.msg.pid, msg.verified)),
                 (kind, _) => {
                     return Err(RingError::Protocol(format!(
                         "{kind:?} from agent {} during start-up",
@@ -163,7 +164,10 @@ fn wait_ready(
         }
         Ok(ready.iter().all(Option::is_some).then_some(()))
     })?;
-    Ok((0u32..).zip(ready.into_iter().flatten()).collect())
+    Ok((0u32..)
+        .zip(ready.into_iter().flatten())
+        .map(|(agent, (pid, verified))| (agent, pid, verified))
+        .collect())
 }
 
 struct RingStats {
@@ -378,6 +382,69 @@ fn gap_is_reported() -> TestResult {
     Ok(())
 }
 
+/// Held for readers, `metrics` refuses a sample while a reader's buffer is full (instead of
+/// dropping its oldest), and takes it again once the reader has read one.
+#[test]
+fn metrics_held_for_readers_never_overwrite() -> TestResult {
+    let _g = serial();
+    let run = RunId::random();
+    let topo = Topology::ring(2, 2)?;
+    {
+        let node = create_node(run, COORDINATOR_NODE)?;
+        let mut publ = MetricsPublisher::holding_for_readers(&node, &topo)?;
+        let buffer = publ.held_buffer().ok_or("held buffer")?;
+        let mut sub = MetricsSubscriber::create(&node, &topo)?;
+        assert_eq!(publ.readers().len(), 1);
+        assert_eq!(publ.readers()[0].buffer, buffer);
+        let sample = |step| MetricsSample {
+            step,
+            ..MetricsSample::default()
+        };
+        for step in 0..buffer as u64 {
+            assert!(publ.try_publish(&sample(step))?, "sample {step} refused");
+        }
+        // Full: refused, again and again, and nothing is lost.
+        for _ in 0..3 {
+            assert!(!publ.try_publish(&sample(buffer as u64))?);
+        }
+        assert_eq!(sub.try_next()?.map(|m| m.step), Some(0));
+        assert!(publ.try_publish(&sample(buffer as u64))?);
+        assert!(!publ.try_publish(&sample(buffer as u64 + 1))?);
+        for step in 1..=buffer as u64 {
+            assert_eq!(sub.try_next()?.map(|m| m.step), Some(step));
+        }
+        assert_eq!(sub.lost(), 0);
+        assert!(sub.try_next()?.is_none());
+        // A reader that leaves with a full buffer gives its samples back.
+        for step in 0..buffer as u64 {
+            assert!(publ.try_publish(&sample(step))?);
+        }
+        assert!(!publ.try_publish(&sample(0))?);
+        drop(sub);
+        assert!(
+            publ.try_publish(&sample(0))?,
+            "a departed reader still holds samples"
+        );
+        assert!(publ.readers().is_empty());
+
+        // Not held: the same publisher kind never refuses, and the reader loses samples.
+        let run2 = RunId::random();
+        let node2 = create_node(run2, COORDINATOR_NODE)?;
+        let mut lossy = MetricsPublisher::create(&node2, &topo)?;
+        let mut sub2 = MetricsSubscriber::create(&node2, &topo)?;
+        for step in 0..2 * buffer as u64 {
+            assert!(lossy.try_publish(&sample(step))?);
+        }
+        // The oldest half was overwritten.
+        assert_eq!(sub2.try_next()?.map(|m| m.step), Some(buffer as u64));
+        assert_eq!(lossy.held_buffer(), None);
+        drop((sub2, lossy, node2));
+        remove_run_resources(run2)?;
+    }
+    remove_run_resources(run)?;
+    Ok(())
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct AgentConfig {
     name: String,
@@ -416,6 +483,7 @@ fn config_handshake() -> TestResult {
         run_id: run.as_u64(),
         agent: 1,
         pid,
+        control_publisher: [0; 2],
     });
     let replies = (0..n)
         .map(|a| encode_config(a, &make(a)))
@@ -440,7 +508,14 @@ fn config_handshake() -> TestResult {
     serve_until(&mut server, &|| good.is_finished())?;
     let got = good.join().map_err(|_| "client panicked")??;
     assert_eq!(got, make(1));
-    assert_eq!(server.admitted(), vec![Admitted { agent: 1, pid }]);
+    assert_eq!(
+        server.admitted(),
+        vec![Admitted {
+            agent: 1,
+            pid,
+            control_publisher: 0
+        }]
+    );
 
     let cases = [
         (
@@ -448,6 +523,7 @@ fn config_handshake() -> TestResult {
                 run_id: run.as_u64() ^ 1,
                 agent: 0,
                 pid,
+                control_publisher: [0; 2],
             },
             RejectReason::WrongRunId,
             "belongs to run",
@@ -457,6 +533,18 @@ fn config_handshake() -> TestResult {
                 run_id: run.as_u64(),
                 agent: 1,
                 pid: pid + 1,
+                control_publisher: [0; 2],
+            },
+            RejectReason::AgentIdTaken,
+            "already taken",
+        ),
+        (
+            // The same pid with another control publisher is not the admitted agent.
+            Hello {
+                run_id: run.as_u64(),
+                agent: 1,
+                pid,
+                control_publisher: [1, 0],
             },
             RejectReason::AgentIdTaken,
             "already taken",
@@ -466,6 +554,7 @@ fn config_handshake() -> TestResult {
                 run_id: run.as_u64(),
                 agent: 3,
                 pid,
+                control_publisher: [0; 2],
             },
             RejectReason::AgentIdOutOfRange,
             "out of range",
@@ -475,6 +564,7 @@ fn config_handshake() -> TestResult {
                 run_id: run.as_u64(),
                 agent: 2,
                 pid: 7,
+                control_publisher: [0; 2],
             },
             RejectReason::Other,
             "switched off",
@@ -493,11 +583,12 @@ fn config_handshake() -> TestResult {
             other => panic!("expected rejection {want_reason:?}, got {other:?}"),
         }
     }
-    // The same agent and pid again (a lost answer) is served again.
+    // The same agent, pid and publisher again (a lost answer) is served again.
     let again = client(Hello {
         run_id: run.as_u64(),
         agent: 1,
         pid,
+        control_publisher: [0; 2],
     });
     serve_until(&mut server, &|| again.is_finished())?;
     assert_eq!(again.join().map_err(|_| "client panicked")??, make(1));
@@ -508,6 +599,7 @@ fn config_handshake() -> TestResult {
         run_id: run.as_u64(),
         agent: 0,
         pid,
+        control_publisher: [0; 2],
     })
     .join()
     .map_err(|_| "client panicked")?;
@@ -519,6 +611,48 @@ fn config_handshake() -> TestResult {
         "{lonely:?}"
     );
     drop(node);
+    remove_run_resources(run)?;
+    Ok(())
+}
+
+/// Issue 12.5: a control message counts as an agent's only when it comes from the publisher
+/// admitted for that agent; whatever else arrives (another publisher naming the agent, one
+/// naming an agent never admitted) is delivered unverified and is never an error.
+#[test]
+fn control_messages_are_verified_by_their_publisher() -> TestResult {
+    let _g = serial();
+    let run = RunId::random();
+    let topo = Topology::ring(2, 4)?;
+    let node = create_node(run, COORDINATOR_NODE)?;
+    let mut control = ControlSubscriber::create(&node, &topo)?;
+    let agent_node = create_node(run, &agent_node_name(0))?;
+    let mut agent = ControlPublisher::for_run(&agent_node, 2, topo.extra_readers(), 0)?;
+    let tool_node = create_node(run, "forger")?;
+    let mut forger = ControlPublisher::create(&tool_node, &topo, 0)?;
+    let mut other = ControlPublisher::create(&tool_node, &topo, 1)?;
+    control.admit(0, agent.id());
+    let mut next = || -> Result<(Result<ControlKind, u32>, u32, bool), StreamError> {
+        let m = control
+            .try_next()?
+            .ok_or_else(|| StreamError::ServiceName {
+                service: "nothing received".into(),
+            })?;
+        Ok((m.kind, m.msg.agent, m.verified))
+    };
+    agent.send(ControlKind::Ready, 0, 0)?;
+    assert_eq!(next()?, (Ok(ControlKind::Ready), 0, true));
+    forger.send(ControlKind::Abort, 5, 9)?;
+    assert_eq!(next()?, (Ok(ControlKind::Abort), 0, false));
+    // Agent 1 was never admitted: nobody is verified as agent 1.
+    other.send(ControlKind::Ready, 0, 0)?;
+    assert_eq!(next()?, (Ok(ControlKind::Ready), 1, false));
+    forger.send(ControlKind::Stop, 5, 0)?;
+    assert_eq!(next()?, (Ok(ControlKind::Stop), 0, false));
+    agent.send(ControlKind::Abort, 7, 3)?;
+    assert_eq!(next()?, (Ok(ControlKind::Abort), 0, true));
+    assert_ne!(agent.id(), forger.id());
+    drop((agent, forger, other, control));
+    drop((agent_node, tool_node, node));
     remove_run_resources(run)?;
     Ok(())
 }
@@ -595,6 +729,55 @@ fn cleanup_and_stale_runs() -> TestResult {
     println!("remove_run_resources({live}): {report:?}, left: {left:?}");
     assert!(left.is_empty());
     assert!(!list_runs()?.contains(&live));
+    Ok(())
+}
+
+/// Issue 12.6: every file of a run is its user's alone, the global management segment (made
+/// 0666 by iceoryx2) included, and the run's folder files are in this user's own root.
+#[test]
+fn every_file_of_a_run_is_private_to_its_user() -> TestResult {
+    use std::os::unix::fs::MetadataExt;
+    let _g = serial();
+    let run = RunId::random();
+    let node = small_run(run)?;
+    let _agent = create_node(run, &agent_node_name(0))?;
+    let known = run::global_mgmt_files(run);
+    assert_eq!(known.len(), 1, "{known:?}");
+    assert!(
+        known[0]
+            .to_string_lossy()
+            .contains("_node.0_10_0.global_mgmt"),
+        "{known:?}"
+    );
+    let files = list_run_files(run)?;
+    let root = iceoryx2_root()?;
+    assert!(files.iter().any(|f| f.starts_with(root)), "{files:?}");
+    for f in &files {
+        let meta = std::fs::symlink_metadata(f)?;
+        assert_eq!(
+            meta.uid(),
+            rustix::process::geteuid().as_raw(),
+            "{}",
+            f.display()
+        );
+        assert_eq!(
+            meta.mode() & 0o077,
+            0,
+            "{} has mode {:o}",
+            f.display(),
+            meta.mode()
+        );
+    }
+    let root_mode = std::fs::metadata(root)?.mode();
+    assert_eq!(
+        root_mode & 0o077,
+        0,
+        "{} has mode {root_mode:o}",
+        root.display()
+    );
+    drop(node);
+    drop(_agent);
+    remove_run_resources(run)?;
     Ok(())
 }
 
@@ -679,11 +862,12 @@ fn child_agent_main() -> TestResult {
     };
     let run: RunId = run.parse()?;
     let node = create_node(run, &agent_node_name(0))?;
-    let (cfg, _lease): (AgentConfig, _) =
-        request_config_checked(&node, run, 1, 1, 0, WAIT, || None)?;
+    let request = ConfigRequest::open(&node, 1, 1, 0)?;
+    let mut control = ControlPublisher::for_run(&node, 1, 1, 0)?;
+    let hello = Hello::new(run.as_u64(), 0, control.id());
+    let (cfg, _lease): (AgentConfig, _) = request.ask(hello, WAIT, || None)?;
     let topo = cfg.topology;
     let coordinator = Waker::to_coordinator(&node, &topo)?;
-    let mut control = ControlPublisher::create(&node, &topo, 0)?;
     control.send(ControlKind::Ready, 0, 0)?;
     coordinator.wake()?;
     // Wait to be killed.
@@ -726,15 +910,17 @@ fn child_process_agent() -> TestResult {
             server.poll(|_| Ok(&reply))?;
             thread::sleep(Duration::from_millis(1));
         }
+        let admitted = server.admitted();
         assert_eq!(
-            server.admitted(),
-            vec![Admitted {
-                agent: 0,
-                pid: child_pid
-            }]
+            admitted
+                .iter()
+                .map(|a| (a.agent, a.pid))
+                .collect::<Vec<_>>(),
+            vec![(0, child_pid)]
         );
+        control.admit(0, admitted[0].control_publisher);
         let ready = wait_ready(&mut control, &listener, WaitStrategy::Block, 1)?;
-        assert_eq!(ready, vec![(0, child_pid)]);
+        assert_eq!(ready, vec![(0, child_pid, true)]);
         assert_eq!(
             peer_state(run, &agent_node_name(0))?,
             Some(PeerState::Alive)
@@ -763,6 +949,36 @@ fn child_process_agent() -> TestResult {
     println!("notifier-dead event {:?} after the cleanup", t0.elapsed());
 
     drop((server, control, listener, node));
+    remove_run_resources(run)?;
+    Ok(())
+}
+
+#[test]
+fn a_wait_shorter_than_a_microsecond_returns() -> TestResult {
+    // iceoryx2 truncates timeouts to whole microseconds and a zero socket timeout blocks
+    // forever: a paced coordinator whose next point was due in a few hundred nanoseconds
+    // blocked until an agent gave up. Each of these must come back at once.
+    let _g = serial();
+    let run = RunId::random();
+    let topo = Topology::ring(1, 4)?;
+    let (tx, rx) = mpsc::channel();
+    let waiter = thread::spawn(move || -> Result<(), String> {
+        let node = create_node(run, COORDINATOR_NODE).map_err(|e| e.to_string())?;
+        let listener = WakeListener::for_coordinator(&node, &topo).map_err(|e| e.to_string())?;
+        for nanos in [0, 1, 500, 999, 1000, 1001] {
+            let r = listener.block(Duration::from_nanos(nanos));
+            let _ = tx.send((nanos, r.is_ok()));
+        }
+        Ok(())
+    });
+    for _ in 0..6 {
+        // A wait that blocks forever never reports; the others report at once.
+        let (nanos, ok) = rx.recv_timeout(Duration::from_secs(10)).map_err(|_| {
+            "a wait of about a microsecond did not return within 10 s (it blocks until an event)"
+        })?;
+        assert!(ok, "block({nanos} ns) failed");
+    }
+    waiter.join().map_err(|_| "waiter panicked")??;
     remove_run_resources(run)?;
     Ok(())
 }
