@@ -12,6 +12,7 @@
 //! loop of every agent: a general evaluator cost ~37 ns per component here, the compiled program
 //! a few ns plus the cost of the functions it calls.
 
+use crate::interval::Interval;
 use std::fmt;
 use thiserror::Error;
 
@@ -88,6 +89,30 @@ enum Func2 {
     Pow,
 }
 
+/// The one table of the functions of one argument, for doubles and for intervals alike (both
+/// have a method of each name); `$sign` is sign(v).
+macro_rules! func1_dispatch {
+    ($f:expr, $v:expr, $sign:expr) => {
+        match $f {
+            Func1::Sin => $v.sin(),
+            Func1::Cos => $v.cos(),
+            Func1::Tan => $v.tan(),
+            Func1::Asin => $v.asin(),
+            Func1::Acos => $v.acos(),
+            Func1::Atan => $v.atan(),
+            Func1::Sinh => $v.sinh(),
+            Func1::Cosh => $v.cosh(),
+            Func1::Tanh => $v.tanh(),
+            Func1::Exp => $v.exp(),
+            Func1::Ln => $v.ln(),
+            Func1::Log10 => $v.log10(),
+            Func1::Sqrt => $v.sqrt(),
+            Func1::Abs => $v.abs(),
+            Func1::Sign => $sign,
+        }
+    };
+}
+
 impl Func1 {
     fn by_name(name: &str) -> Option<Self> {
         Some(match name {
@@ -112,32 +137,12 @@ impl Func1 {
 
     #[inline]
     fn apply(self, v: f64) -> f64 {
-        match self {
-            Self::Sin => v.sin(),
-            Self::Cos => v.cos(),
-            Self::Tan => v.tan(),
-            Self::Asin => v.asin(),
-            Self::Acos => v.acos(),
-            Self::Atan => v.atan(),
-            Self::Sinh => v.sinh(),
-            Self::Cosh => v.cosh(),
-            Self::Tanh => v.tanh(),
-            Self::Exp => v.exp(),
-            Self::Ln => v.ln(),
-            Self::Log10 => v.log10(),
-            Self::Sqrt => v.sqrt(),
-            Self::Abs => v.abs(),
-            // sign(0) = 0, so that d|x|/dx is 0 at the kink.
-            Self::Sign => {
-                if v > 0.0 {
-                    1.0
-                } else if v < 0.0 {
-                    -1.0
-                } else {
-                    v
-                }
-            }
-        }
+        func1_dispatch!(self, v, crate::interval::sign(v))
+    }
+
+    /// [`Self::apply`] over an interval.
+    fn apply_interval(self, v: Interval) -> Interval {
+        func1_dispatch!(self, v, v.sign())
     }
 }
 
@@ -154,6 +159,16 @@ impl Func2 {
 
     #[inline]
     fn apply(self, a: f64, b: f64) -> f64 {
+        match self {
+            Self::Min => a.min(b),
+            Self::Max => a.max(b),
+            Self::Atan2 => a.atan2(b),
+            Self::Pow => a.powf(b),
+        }
+    }
+
+    /// [`Self::apply`] over intervals.
+    fn apply_interval(self, a: Interval, b: Interval) -> Interval {
         match self {
             Self::Min => a.min(b),
             Self::Max => a.max(b),
@@ -657,6 +672,71 @@ enum Instr {
     Call1Var(Func1, u32),
 }
 
+/// What the stack machine computes with: doubles, or intervals for ρ's proven bound.
+trait Scalar:
+    Copy
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+    + std::ops::Neg<Output = Self>
+{
+    fn konst(v: f64) -> Self;
+    fn square(self) -> Self;
+    fn powi(self, k: i32) -> Self;
+    fn powf(self, y: Self) -> Self;
+    fn call1(f: Func1, v: Self) -> Self;
+    fn call2(f: Func2, a: Self, b: Self) -> Self;
+}
+
+impl Scalar for f64 {
+    #[inline]
+    fn konst(v: f64) -> Self {
+        v
+    }
+    #[inline]
+    fn square(self) -> Self {
+        self * self
+    }
+    #[inline]
+    fn powi(self, k: i32) -> Self {
+        f64::powi(self, k)
+    }
+    #[inline]
+    fn powf(self, y: Self) -> Self {
+        f64::powf(self, y)
+    }
+    #[inline]
+    fn call1(f: Func1, v: Self) -> Self {
+        f.apply(v)
+    }
+    #[inline]
+    fn call2(f: Func2, a: Self, b: Self) -> Self {
+        f.apply(a, b)
+    }
+}
+
+impl Scalar for Interval {
+    fn konst(v: f64) -> Self {
+        Interval::point(v)
+    }
+    fn square(self) -> Self {
+        self.sqr()
+    }
+    fn powi(self, k: i32) -> Self {
+        Interval::powi(self, k)
+    }
+    fn powf(self, y: Self) -> Self {
+        Interval::powf(self, y)
+    }
+    fn call1(f: Func1, v: Self) -> Self {
+        f.apply_interval(v)
+    }
+    fn call2(f: Func2, a: Self, b: Self) -> Self {
+        f.apply_interval(a, b)
+    }
+}
+
 /// A compiled scalar expression: a postfix program for a small value stack.
 #[derive(Debug, Clone, PartialEq)]
 struct Program {
@@ -684,11 +764,24 @@ impl Program {
         if let [Instr::Const(v)] = self.code.as_slice() {
             return *v;
         }
+        self.run(x, stack)
+    }
+
+    /// Encloses the expression's values over the box `x` ([`Interval`] arithmetic, rounded
+    /// outward), with `stack.len() >= depth`.
+    fn eval_interval(&self, x: &[Interval], stack: &mut [Interval]) -> Interval {
+        self.run(x, stack)
+    }
+
+    /// The stack machine, over doubles (the hot path: the same IEEE operations as written out)
+    /// or over intervals.
+    #[inline]
+    fn run<V: Scalar>(&self, x: &[V], stack: &mut [V]) -> V {
         let mut sp = 0usize;
         for ins in &self.code {
             match *ins {
                 Instr::Const(v) => {
-                    stack[sp] = v;
+                    stack[sp] = V::konst(v);
                     sp += 1;
                 }
                 Instr::Var(i) => {
@@ -696,19 +789,19 @@ impl Program {
                     sp += 1;
                 }
                 Instr::Neg => stack[sp - 1] = -stack[sp - 1],
-                Instr::Square => stack[sp - 1] *= stack[sp - 1],
+                Instr::Square => stack[sp - 1] = stack[sp - 1].square(),
                 Instr::Powi(k) => stack[sp - 1] = stack[sp - 1].powi(k),
-                Instr::Call1(f) => stack[sp - 1] = f.apply(stack[sp - 1]),
+                Instr::Call1(f) => stack[sp - 1] = V::call1(f, stack[sp - 1]),
                 Instr::Call1Var(f, i) => {
-                    stack[sp] = f.apply(x[i as usize]);
+                    stack[sp] = V::call1(f, x[i as usize]);
                     sp += 1;
                 }
-                Instr::AddConst(c) => stack[sp - 1] += c,
-                Instr::MulConst(c) => stack[sp - 1] *= c,
-                Instr::SubConst(c) => stack[sp - 1] -= c,
-                Instr::ConstSub(c) => stack[sp - 1] = c - stack[sp - 1],
-                Instr::DivConst(c) => stack[sp - 1] /= c,
-                Instr::ConstDiv(c) => stack[sp - 1] = c / stack[sp - 1],
+                Instr::AddConst(c) => stack[sp - 1] = stack[sp - 1] + V::konst(c),
+                Instr::MulConst(c) => stack[sp - 1] = stack[sp - 1] * V::konst(c),
+                Instr::SubConst(c) => stack[sp - 1] = stack[sp - 1] - V::konst(c),
+                Instr::ConstSub(c) => stack[sp - 1] = V::konst(c) - stack[sp - 1],
+                Instr::DivConst(c) => stack[sp - 1] = stack[sp - 1] / V::konst(c),
+                Instr::ConstDiv(c) => stack[sp - 1] = V::konst(c) / stack[sp - 1],
                 Instr::Add
                 | Instr::Sub
                 | Instr::Mul
@@ -724,13 +817,20 @@ impl Program {
                         Instr::Mul => l * r,
                         Instr::Div => l / r,
                         Instr::Powf => l.powf(r),
-                        Instr::Call2(f) => f.apply(l, r),
-                        _ => unreachable_binary(),
+                        Instr::Call2(f) => V::call2(f, l, r),
+                        _ => V::konst(unreachable_binary()),
                     };
                 }
             }
         }
         stack[0]
+    }
+
+    /// Whether the program reads x_j.
+    fn reads(&self, j: usize) -> bool {
+        self.code
+            .iter()
+            .any(|ins| matches!(*ins, Instr::Var(i) | Instr::Call1Var(_, i) if i as usize == j))
     }
 }
 
@@ -934,6 +1034,23 @@ impl Jacobian {
     /// n: the Jacobian is n×n.
     pub fn dim(&self) -> usize {
         self.n
+    }
+
+    /// Row-major n×n enclosures of the entries over the box `x` (one interval per component),
+    /// rounded outward: every J(x) with x in the box lies entrywise in `out`.
+    pub fn eval_interval(&self, x: &[Interval], out: &mut [Interval]) {
+        let mut stack = vec![Interval::point(0.0); self.depth.max(1)];
+        for (o, p) in out.iter_mut().zip(&self.entries) {
+            *o = p.eval_interval(x, &mut stack);
+        }
+    }
+
+    /// For each x_j, whether some entry depends on it (splitting the box along the others
+    /// cannot tighten an enclosure).
+    pub fn reads(&self) -> Vec<bool> {
+        (0..self.n)
+            .map(|j| self.entries.iter().any(|p| p.reads(j)))
+            .collect()
     }
 }
 

@@ -4,9 +4,9 @@
 //! simulation and the result files. Every run mode (one process or a process network) computes
 //! with exactly this code.
 //!
-//! Module dependencies run one way: `rng`, `expr`, `graph` → `spectra` → `scenario` →
-//! `conditions`, `clock` → `agent` → `link_report` → `results` → `simulate` (`links` is
-//! plain settings, used from `scenario` on).
+//! Module dependencies run one way: `rng`, `interval` → `expr`, `graph` → `rho` → `spectra` →
+//! `scenario` → `conditions`, `clock` → `agent` → `link_report` → `results` → `simulate`
+//! (`links` is plain settings, used from `scenario` on).
 
 #![warn(missing_docs)]
 
@@ -15,9 +15,11 @@ pub mod clock;
 pub mod conditions;
 pub mod expr;
 pub mod graph;
+pub mod interval;
 pub mod link_report;
 pub mod links;
 pub mod results;
+pub mod rho;
 pub mod rng;
 pub mod scenario;
 pub mod simulate;
