@@ -4,7 +4,7 @@
 //! of `ptbc simulate`. Results: DIR/sweep.csv (one row per run, in combination order, written
 //! as runs finish), DIR/sweep.json (arguments, base scenario, min/median/max per metric,
 //! failures with reasons) and figures in DIR/plots/. No per-run files unless --keep-runs
-//! (DIR/runs/<row>/ as `ptbc simulate` writes it). Ctrl-C keeps the finished rows; `--resume`
+//! (`DIR/runs/<row>/` as `ptbc simulate` writes it). Ctrl-C keeps the finished rows; `--resume`
 //! runs only the rows a directory lacks.
 
 mod exec;
@@ -23,6 +23,8 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use table::RowRecord;
 
+// The field docs are the --help text, written as a user reads it (`<file stem>`, `edges[0]`).
+#[allow(rustdoc::invalid_html_tags, rustdoc::broken_intra_doc_links)]
 #[derive(Debug, clap::Args)]
 pub struct SweepArgs {
     /// Scenario file (TOML). Default: the paper's Example 1.
@@ -167,7 +169,7 @@ pub fn sweep_as(args: SweepArgs, quiet: bool, flag: &str) -> CliResult {
         }
     }
     if flag == "--vary" {
-        let text = variants_table(&keys[0], &rows, &out);
+        let text = variants_table(&keys[0], &rows, &out, !args.no_plots);
         write_atomic(&out.join("variants.txt"), text.as_bytes())?;
         if args.json {
             outln!(
@@ -214,7 +216,7 @@ fn write_rows(
 }
 
 /// `ptbc compare --vary`: E(T−), max E after T and max ‖u‖ of every variant.
-fn variants_table(key: &str, rows: &[RowRecord], out: &Path) -> String {
+fn variants_table(key: &str, rows: &[RowRecord], out: &Path, plots: bool) -> String {
     use std::fmt::Write as _;
     let num = |v: Option<f64>| v.map_or_else(|| "–".to_string(), |x| format!("{x:.4e}"));
     let width = rows
@@ -244,8 +246,9 @@ fn variants_table(key: &str, rows: &[RowRecord], out: &Path) -> String {
     }
     let _ = writeln!(
         o,
-        "  (max E after T: of E on ŷ; results in {}: sweep.csv, sweep.json, variants.txt, plots/sweep.png)",
-        out.display()
+        "  (max E after T: of E on ŷ; results in {}: sweep.csv, sweep.json, variants.txt{})",
+        out.display(),
+        if plots { ", plots/sweep.png" } else { "" }
     );
     o
 }
