@@ -43,7 +43,7 @@ impl Plan {
             .parse()
             .map_err(|e| anyhow!("--run-id: {e}"))?;
         let strategy = args.process.wait.strategy();
-        let scenario = load_scenario(args)?;
+        let (scenario, clock) = load_scenario(args)?;
         if scenario.n_agents() != args.process.agents as usize {
             anyhow::bail!(
                 "--agents {} does not match the scenario's network.agents = {}",
@@ -51,7 +51,6 @@ impl Plan {
                 scenario.n_agents()
             );
         }
-        let clock = Clock::new(&scenario)?;
         let topo = bootstrap::topology(&scenario, args.window.max(2))?;
         ipc::ensure_fd_limit(ipc::estimate_fds(&PortCounts::coordinator(&topo)))?;
         Ok(Self {
@@ -125,19 +124,19 @@ fn read_stdin_within(args: &Args) -> anyhow::Result<Vec<u8>> {
     }
 }
 
-/// The scenario `ptbc run` resolved (on stdin), or the one the command line names.
-fn load_scenario(args: &Args) -> anyhow::Result<Scenario> {
+/// The scenario `ptbc run` resolved (on stdin) with the clock it walked, or the one the command
+/// line names and its clock.
+fn load_scenario(args: &Args) -> anyhow::Result<(Scenario, Clock)> {
     if !args.resolved_stdin {
-        return Ok(bootstrap::load_scenario(
-            args.scenario.as_deref(),
-            args.no_disturbance,
-            &args.disturb,
-        )?);
+        let scenario =
+            bootstrap::load_scenario(args.scenario.as_deref(), args.no_disturbance, &args.disturb)?;
+        let clock = Clock::new(&scenario)?;
+        return Ok((scenario, clock));
     }
     let bytes = read_stdin_within(args)?;
     let resolved = ResolvedScenario::decode(&bytes)
         .context("--resolved-stdin: stdin does not hold a scenario resolved by `ptbc run`")?;
-    Ok(resolved.scenario()?)
+    Ok(resolved.scenario_and_clock()?)
 }
 
 /// A [`Doorbell`] of the sleep board.

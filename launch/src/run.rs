@@ -80,7 +80,7 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
         out,
         exes,
     } = prepare(&net)?;
-    let resolved = ResolvedScenario::of(&scenario).encode()?;
+    let resolved = ResolvedScenario::of(&scenario, &clock).encode()?;
     let run = RunId::random();
     let n = scenario.n_agents();
     tracing::info!(%run, agents = n, steps = clock.steps(), out = %out.display(), "starting the network");

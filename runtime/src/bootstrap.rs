@@ -4,7 +4,7 @@
 
 use crate::ipc::{self, Topology};
 use ptbc_numerics::agent::{AgentConfig, StepError};
-use ptbc_numerics::clock::{ClockEntry, StepKind};
+use ptbc_numerics::clock::{Clock, ClockCount, ClockEntry, ClockError, StepKind};
 use ptbc_numerics::scenario::{
     DisturbanceOverride, Scenario, ScenarioError, ScenarioFile, apply_disturbance_overrides,
     read_file,
@@ -69,6 +69,9 @@ pub struct ResolvedScenario {
     /// [`Scenario::resolved_toml`].
     pub toml: String,
     pub spectra: Spectra,
+    /// What the launcher's walk over the clock's grid found: the coordinator builds the same
+    /// clock without walking it again.
+    pub clock: ClockCount,
 }
 
 /// A [`ResolvedScenario`] that cannot be read back.
@@ -80,16 +83,21 @@ pub enum HandOverError {
     Decode(#[from] bincode::error::DecodeError),
     #[error("the resolved scenario has {0} trailing bytes")]
     Trailing(usize),
+    #[error(transparent)]
+    Scenario(#[from] ScenarioError),
+    #[error("the clock of the resolved scenario: {0}")]
+    Clock(#[from] ClockError),
 }
 
 impl ResolvedScenario {
     /// Where the coordinator's messages say the scenario came from.
     pub const ORIGIN: &str = "<the scenario resolved by ptbc run>";
 
-    pub fn of(scenario: &Scenario) -> Self {
+    pub fn of(scenario: &Scenario, clock: &Clock) -> Self {
         Self {
             toml: scenario.resolved_toml(),
             spectra: scenario.spectra.clone(),
+            clock: clock.count(),
         }
     }
 
@@ -109,9 +117,12 @@ impl ResolvedScenario {
         }
     }
 
-    /// The scenario again, without re-drawing or re-estimating anything.
-    pub fn scenario(self) -> Result<Scenario, ScenarioError> {
-        Scenario::from_resolved_toml(&self.toml, Self::ORIGIN, self.spectra)
+    /// The scenario again, without re-drawing or re-estimating anything, and its clock without
+    /// walking the grid again.
+    pub fn scenario_and_clock(self) -> Result<(Scenario, Clock), HandOverError> {
+        let scenario = Scenario::from_resolved_toml(&self.toml, Self::ORIGIN, self.spectra)?;
+        let clock = Clock::with_count(&scenario, self.clock)?;
+        Ok((scenario, clock))
     }
 }
 
@@ -447,13 +458,17 @@ mod tests {
     #[test]
     fn resolved_scenario_round_trips() {
         let s = Scenario::paper_example().unwrap();
-        let bytes = ResolvedScenario::of(&s).encode().unwrap();
-        let again = ResolvedScenario::decode(&bytes)
+        let clock = Clock::new(&s).unwrap();
+        let bytes = ResolvedScenario::of(&s, &clock).encode().unwrap();
+        let (again, clock_again) = ResolvedScenario::decode(&bytes)
             .unwrap()
-            .scenario()
+            .scenario_and_clock()
             .unwrap();
         assert_eq!(again.resolved_toml(), s.resolved_toml());
         assert_eq!(again.agents, s.agents);
+        // The clock handed over is the one a walk of the scenario finds, point for point.
+        assert_eq!(clock_again.count(), Clock::new(&again).unwrap().count());
+        assert!(clock_again.cursor().eq(clock.cursor()));
         let mut longer = bytes.clone();
         longer.push(0);
         assert!(matches!(

@@ -28,21 +28,24 @@ use crate::scenario::Scenario;
 use cursor::Ticks;
 use grid::Ramp;
 use plan::{Plan, Stiffness, check_budget};
+use serde::{Deserialize, Serialize};
 
 /// The schedule of a run: its plan and its size, the grid itself computed as a cursor walks it.
 #[derive(Debug, Clone)]
 pub struct Clock {
     plan: Plan,
-    count: Count,
+    count: ClockCount,
     /// A of the fastest-mode bound Λ = A·c + B.
     pub stiffness_a: f64,
     /// B of the fastest-mode bound Λ = A·c + B.
     pub stiffness_b: f64,
 }
 
-/// What a walk over the grid finds.
-#[derive(Debug, Clone, Copy)]
-struct Count {
+/// What a walk over the grid finds: its size, steps, T− and T. A process that builds the clock
+/// of the same scenario again (the coordinator, from `ptbc run`'s hand-over) takes it instead of
+/// walking the grid a second time ([`Clock::with_count`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ClockCount {
     len: usize,
     steps: usize,
     t_minus: usize,
@@ -55,17 +58,36 @@ impl Clock {
     /// exceed `solver.max_steps`, the plan of its segments, and one walk over the grid that
     /// counts it and checks every step.
     pub fn new(scenario: &Scenario) -> Result<Self, ClockError> {
+        Self::build(scenario, None)
+    }
+
+    /// The clock of `scenario` with the walk's result `count` taken from an earlier
+    /// [`Clock::new`] of the very same scenario (the budget check and the plan are made again;
+    /// only the walk is skipped).
+    pub fn with_count(scenario: &Scenario, count: ClockCount) -> Result<Self, ClockError> {
+        Self::build(scenario, Some(count))
+    }
+
+    fn build(scenario: &Scenario, known: Option<ClockCount>) -> Result<Self, ClockError> {
         let stiffness = Stiffness::of(scenario);
         let ramp = Ramp::of(scenario);
         check_budget(scenario, stiffness, ramp.z_stab)?;
         let plan = Plan::new(scenario, stiffness, ramp);
-        let count = count(&plan)?;
+        let count = match known {
+            Some(c) => c,
+            None => count(&plan)?,
+        };
         Ok(Self {
             plan,
             count,
             stiffness_a: stiffness.a,
             stiffness_b: stiffness.b,
         })
+    }
+
+    /// What the walk over the grid found, for [`Clock::with_count`].
+    pub fn count(&self) -> ClockCount {
+        self.count
     }
 
     /// A walk over the grid from its first point, in memory independent of its length.
@@ -109,9 +131,9 @@ impl Clock {
 /// between two link instants one ulp apart in t can be empty: their remaining times r round to
 /// the same double (docs/model.md §8), so the step integrates nothing, which is exact to r's
 /// resolution.
-fn count(plan: &Plan) -> Result<Count, ClockError> {
+fn count(plan: &Plan) -> Result<ClockCount, ClockError> {
     let mut ticks = Ticks::new(plan);
-    let mut c = Count {
+    let mut c = ClockCount {
         len: 0,
         steps: 0,
         t_minus: 0,
