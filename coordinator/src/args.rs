@@ -33,6 +33,9 @@ pub struct Args {
     pub resolved_stdin: bool,
     #[arg(long)]
     pub out: PathBuf,
+    /// Also record the run as OUT/run.mcap.
+    #[arg(long)]
+    pub mcap: bool,
     /// Grid points the clock runs ahead of the slowest agent.
     #[arg(long, default_value_t = bootstrap::DEFAULT_WINDOW)]
     pub window: u32,

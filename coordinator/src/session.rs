@@ -221,7 +221,14 @@ impl<'a> Session<'a> {
         let telemetry_len = TelemetryLayout::of(scenario).len();
         let ports = Ports::create(node, plan, telemetry_len, max_reply, args.wait_for_readers)
             .context("creating the coordinator's services")?;
-        let writer = ResultWriter::create(&args.out, scenario, &plan.clock)?;
+        let mut writer = ResultWriter::create(&args.out, scenario, &plan.clock)?;
+        ptbc_record::mcap_file::remove_stale(&args.out);
+        if args.mcap {
+            writer.add_sink(Box::new(
+                ptbc_record::McapRecorder::create(&args.out, scenario)
+                    .context("creating the MCAP recording")?,
+            ));
+        }
         // Outside readers (examples/python/live_metrics.py) find the run id here while it runs.
         run_info::write(&args.out, plan.run, scenario, &plan.clock)?;
         say(&format!("ready {}", plan.run));

@@ -42,6 +42,10 @@ pub struct RunArgs {
     /// Replace the results in the results directory even when they are of another scenario.
     #[arg(long)]
     pub force: bool,
+    /// Also record the run as DIR/run.mcap (metrics, clock, each agent; JSON with JSON Schema,
+    /// for Foxglove and PlotJuggler). The result files are unchanged.
+    #[arg(long)]
+    pub mcap: bool,
 }
 
 #[derive(Debug, Args)]

@@ -304,7 +304,7 @@ fn compare_protocols(args: RunArgs, quiet: bool) -> CliResult {
     for (kind, s, clock) in &scenarios {
         let dir = out.join(kind.as_str());
         tracing::info!(protocol = kind.as_str(), out = %dir.display(), steps = clock.steps(), "simulating");
-        let result = crate::simulate::run_in_process(s, clock, &dir, tty, !args.no_plots);
+        let result = crate::simulate::run_in_process(s, clock, &dir, tty, &args);
         let summary = result.with_context(|| format!("{} run of {name}", kind.as_str()))?;
         statuses.push(summary.status);
         if summary.status != Status::Completed {

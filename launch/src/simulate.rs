@@ -6,8 +6,7 @@ use crate::error::{BadInput, CliResult, EXIT_FAILED};
 use crate::report;
 use crate::stdout::{out, outln};
 use anyhow::{Context, anyhow};
-use ptbc_numerics::simulate::SimulateError;
-use ptbc_numerics::{Clock, Scenario, Status, Summary};
+use ptbc_numerics::{Clock, PointSink, Scenario, Status, Summary};
 use ptbc_runtime::signals;
 use std::io::IsTerminal;
 use std::path::Path;
@@ -26,7 +25,7 @@ pub fn simulate(args: RunArgs, quiet: bool) -> CliResult {
     );
     signals::install();
     let tty = std::io::stderr().is_terminal() && !quiet && !args.json;
-    let result = run_in_process(&scenario, &clock, &out, tty, !args.no_plots);
+    let result = run_in_process(&scenario, &clock, &out, tty, &args);
     let summary = result.with_context(|| format!("simulation of {}", scenario.name))?;
     if args.json {
         outln!(
@@ -49,27 +48,37 @@ pub fn simulate(args: RunArgs, quiet: bool) -> CliResult {
     })
 }
 
-/// Simulates `scenario` into `dir` (a progress bar on a terminal, stopping at SIGINT/SIGTERM),
-/// then draws its figures when `plots` is set, whatever the outcome: they show what was written.
+/// Simulates `scenario` into `dir` (a progress bar on a terminal, stopping at SIGINT/SIGTERM,
+/// DIR/run.mcap with `--mcap`), then draws its figures unless `--no-plots`, whatever the
+/// outcome: they show what was written.
 pub fn run_in_process(
     scenario: &Scenario,
     clock: &Clock,
     dir: &Path,
     tty: bool,
-    plots: bool,
-) -> Result<Summary, SimulateError> {
+    args: &RunArgs,
+) -> anyhow::Result<Summary> {
+    let mut sinks: Vec<Box<dyn PointSink>> = Vec::new();
+    ptbc_record::mcap_file::remove_stale(dir);
+    if args.mcap {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let recorder = ptbc_record::McapRecorder::create(dir, scenario)
+            .context("creating the MCAP recording")?;
+        sinks.push(Box::new(recorder));
+    }
     let mut bar = report::Progress::new(tty, clock.len());
-    let result = ptbc_numerics::simulate::simulate(
+    let result = ptbc_numerics::simulate::simulate_recorded(
         scenario,
         clock,
         dir,
         |p| bar.update(p.point, p.t),
         || signals::received().is_some(),
+        sinks,
     );
     bar.finish();
-    if plots {
+    if !args.no_plots {
         let failed = !matches!(&result, Ok(s) if s.status == Status::Completed);
         crate::plot::after_run(dir, failed);
     }
-    result
+    Ok(result?)
 }

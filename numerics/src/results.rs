@@ -348,6 +348,19 @@ impl Accumulator {
     }
 }
 
+/// A consumer of every grid point besides the CSV files (in ptbc-record: the MCAP recording and
+/// the live Foxglove view). It is handed exactly the points and metrics rows the result files
+/// get, in order, on the caller's thread, and the summary at the end; so every run mode feeds
+/// it the same way. It must not block for long (hand work to a thread of its own), and its
+/// failures are its own: it never fails the run nor changes a result file.
+pub trait PointSink: Send {
+    /// Grid point `entry` with its metrics row and every agent's telemetry (agent order, back
+    /// to back); `recorded` when trajectory.csv gets the point too.
+    fn point(&mut self, entry: &ClockEntry, recorded: bool, telemetry: &[f64], row: &MetricsRow);
+    /// The run's summary, as written to summary.json; the sink finishes its output.
+    fn finish(self: Box<Self>, summary: &Summary);
+}
+
 /// Streams the result files of one run.
 pub struct ResultWriter {
     dir: PathBuf,
@@ -365,6 +378,8 @@ pub struct ResultWriter {
     thread: Option<JoinHandle<Result<(), ResultsError>>>,
     /// A write failed: the files hold fewer rows than were pushed.
     broken: bool,
+    /// Who else gets every point ([`PointSink`]).
+    sinks: Vec<Box<dyn PointSink>>,
 }
 
 enum Row {
@@ -496,6 +511,7 @@ impl ResultWriter {
             jobs: Some(jobs),
             thread: Some(thread),
             broken: false,
+            sinks: Vec::new(),
         })
     }
 
@@ -558,6 +574,11 @@ impl ResultWriter {
         joined
     }
 
+    /// Hands every following grid point and the summary to `sink` as well.
+    pub fn add_sink(&mut self, sink: Box<dyn PointSink>) {
+        self.sinks.push(sink);
+    }
+
     /// The results directory.
     pub fn dir(&self) -> &Path {
         &self.dir
@@ -587,6 +608,9 @@ impl ResultWriter {
             })?;
         }
         self.acc.add(k, &row, self.t_minus_index, self.t_star_index);
+        for sink in &mut self.sinks {
+            sink.point(entry, recorded, telemetry, &row);
+        }
         Ok(row)
     }
 
@@ -630,6 +654,9 @@ impl ResultWriter {
         };
         let summary = summary_of(acc, scenario, clock, end);
         write_summary(&self.dir, &summary)?;
+        for sink in std::mem::take(&mut self.sinks) {
+            sink.finish(&summary);
+        }
         Ok(summary)
     }
 }

@@ -4,7 +4,9 @@
 
 use crate::agent::{AgentConfig, AgentConfigError, AgentStepper, StepError};
 use crate::clock::{Clock, ClockEntry};
-use crate::results::{Execution, MetricsRow, ResultWriter, ResultsError, Status, Summary};
+use crate::results::{
+    Execution, MetricsRow, PointSink, ResultWriter, ResultsError, Status, Summary,
+};
 use crate::scenario::Scenario;
 use std::path::Path;
 use std::time::Instant;
@@ -147,7 +149,32 @@ pub fn simulate(
     progress: impl FnMut(Progress),
     interrupted: impl Fn() -> bool,
 ) -> Result<Summary, SimulateError> {
-    simulate_with(scenario, clock, out, progress, interrupted, |_| {})
+    simulate_recorded(scenario, clock, out, progress, interrupted, Vec::new())
+}
+
+/// [`simulate`], handing every grid point to `sinks` as well (the MCAP recording).
+pub fn simulate_recorded(
+    scenario: &Scenario,
+    clock: &Clock,
+    out: &Path,
+    progress: impl FnMut(Progress),
+    interrupted: impl Fn() -> bool,
+    sinks: Vec<Box<dyn PointSink>>,
+) -> Result<Summary, SimulateError> {
+    let start = Instant::now();
+    let mut writer = ResultWriter::create(out, scenario, clock)?;
+    for sink in sinks {
+        writer.add_sink(sink);
+    }
+    simulate_into(
+        start,
+        writer,
+        scenario,
+        clock,
+        progress,
+        interrupted,
+        |_| {},
+    )
 }
 
 /// [`simulate`], handing every metrics row to `on_row` as well.
@@ -157,10 +184,31 @@ pub fn simulate_with(
     out: &Path,
     progress: impl FnMut(Progress),
     interrupted: impl Fn() -> bool,
-    mut on_row: impl FnMut(&MetricsRow),
+    on_row: impl FnMut(&MetricsRow),
 ) -> Result<Summary, SimulateError> {
     let start = Instant::now();
-    let mut writer = ResultWriter::create(out, scenario, clock)?;
+    let writer = ResultWriter::create(out, scenario, clock)?;
+    simulate_into(
+        start,
+        writer,
+        scenario,
+        clock,
+        progress,
+        interrupted,
+        on_row,
+    )
+}
+
+/// The simulation itself, into a result writer already created.
+fn simulate_into(
+    start: Instant,
+    mut writer: ResultWriter,
+    scenario: &Scenario,
+    clock: &Clock,
+    progress: impl FnMut(Progress),
+    interrupted: impl Fn() -> bool,
+    mut on_row: impl FnMut(&MetricsRow),
+) -> Result<Summary, SimulateError> {
     let net = Network::new(scenario)?;
     let outcome = walk(
         net,

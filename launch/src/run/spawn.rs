@@ -104,6 +104,9 @@ pub fn spawn_coordinator(
     if let Some(pace) = net.pace {
         cmd.arg("--pace").arg(pace.to_string());
     }
+    if net.run.mcap {
+        cmd.arg("--mcap");
+    }
     if net.wait_for_readers > 0 {
         cmd.arg("--wait-for-readers")
             .arg(net.wait_for_readers.to_string());
