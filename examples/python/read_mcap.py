@@ -6,9 +6,10 @@ agent per recorded point with the values of trajectory.csv, the attachments and 
 
   read_mcap.py DIR                 a finished run: the file must be whole (summary section, chunk
                                    and message indexes, statistics; CRCs checked)
-  read_mcap.py DIR --killed        a run killed mid-way: the file has no summary or footer; the
-                                   records up to the last whole chunk are read by streaming, and
-                                   must be the first rows of metrics.csv
+  read_mcap.py DIR --killed        a run killed mid-way: the file has no summary or footer, and
+                                   the chunk open at the kill still has the writer's placeholder
+                                   length; the records before it (whole chunks, CRCs checked) are
+                                   read by streaming, and must be the first rows of metrics.csv
   read_mcap.py DIR --same-as DIR2  also: the /metrics and /agents/* payloads equal DIR2's byte for
                                    byte (a `ptbc run` against its `ptbc simulate`)
 
@@ -79,10 +80,10 @@ def messages_streamed(path):
     with open(path, "rb") as f:
         reader = NonSeekingReader(f, validate_crcs=True)
         try:
-            for sc, ch, m in reader.iter_messages():
+            for sc, ch, m in reader.iter_messages(log_time_order=False):
                 out.append((ch.topic, sc, ch, m))
                 channels[ch.topic] = (ch, sc)
-        except Exception as e:  # the end of a killed file: a record cut short
+        except Exception as e:  # the end of a killed file: the open chunk, or a record cut short
             truncated = f"{type(e).__name__}: {e}"
     return out, channels, truncated
 
