@@ -36,6 +36,9 @@ pub struct Args {
     /// Also record the run as OUT/run.mcap.
     #[arg(long)]
     pub mcap: bool,
+    /// Serve the run's channels live over the Foxglove WebSocket protocol on ADDR.
+    #[arg(long, value_name = "ADDR")]
+    pub foxglove: Option<std::net::SocketAddr>,
     /// Grid points the clock runs ahead of the slowest agent.
     #[arg(long, default_value_t = bootstrap::DEFAULT_WINDOW)]
     pub window: u32,

@@ -229,6 +229,11 @@ impl<'a> Session<'a> {
                     .context("creating the MCAP recording")?,
             ));
         }
+        if let Some(addr) = args.foxglove {
+            let server = ptbc_record::LiveServer::start(addr, scenario)?;
+            tracing::info!(addr = %server.addr(), "Foxglove WebSocket server listening");
+            writer.add_sink(Box::new(server));
+        }
         // Outside readers (examples/python/live_metrics.py) find the run id here while it runs.
         run_info::write(&args.out, plan.run, scenario, &plan.clock)?;
         say(&format!("ready {}", plan.run));

@@ -70,6 +70,12 @@ pub struct NetArgs {
     /// has read nothing for --progress-timeout. Results unchanged; 0 (default): nobody waited for.
     #[arg(long, value_name = "K", default_value_t = 0, value_parser = ptbc_runtime::bootstrap::parse_wait_for_readers)]
     pub wait_for_readers: u32,
+    /// Serve the run's channels (those of --mcap) live over the Foxglove WebSocket protocol on
+    /// ADDR (default 127.0.0.1:8765) while it runs; open ws://ADDR in Foxglove. With --pace a
+    /// person can watch. A slow or absent viewer never slows the run (what does not fit its
+    /// queue is dropped and counted); the server stops with the run. Results unchanged.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = ptbc_record::live::DEFAULT_ADDR)]
+    pub foxglove: Option<std::net::SocketAddr>,
     /// Seconds for the coordinator to get ready and for all agents to connect and report
     /// ready; a run that is not going by then fails.
     #[arg(long, default_value_t = ptbc_runtime::bootstrap::DEFAULT_STARTUP_TIMEOUT.as_secs_f64())]

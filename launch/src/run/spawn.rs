@@ -107,6 +107,9 @@ pub fn spawn_coordinator(
     if net.run.mcap {
         cmd.arg("--mcap");
     }
+    if let Some(addr) = net.foxglove {
+        cmd.arg("--foxglove").arg(addr.to_string());
+    }
     if net.wait_for_readers > 0 {
         cmd.arg("--wait-for-readers")
             .arg(net.wait_for_readers.to_string());
