@@ -15,12 +15,12 @@ use crate::RecordError;
 use crate::channels::{Channels, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use crate::mcap_file::Point;
 use ptbc_numerics::{ClockEntry, MetricsRow, PointSink, Scenario, Summary};
-use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use tungstenite::handshake::server::{ErrorResponse, Request, Response};
 use tungstenite::{Message, WebSocket};
 
@@ -39,6 +39,9 @@ const POLL: Duration = Duration::from_millis(20);
 const READ_POLL: Duration = Duration::from_millis(10);
 /// A viewer that does not take a frame for this long is dropped.
 const WRITE_TIMEOUT: Duration = Duration::from_secs(2);
+/// At the end of the run, how long the viewers have to take what is queued for them before
+/// their connections are shut: the run's end never waits longer for a viewer.
+const END_GRACE: Duration = Duration::from_secs(1);
 
 enum Job {
     Point(Point),
@@ -179,11 +182,18 @@ fn hello_texts(scenario: &Scenario) -> Arc<[String; 2]> {
     Arc::new([info.to_string(), advertise.to_string()])
 }
 
+/// A viewer's queue, its thread, and its socket (to shut it at the end).
+struct Viewer {
+    queue: SyncSender<Arc<Outgoing>>,
+    thread: JoinHandle<()>,
+    socket: TcpStream,
+}
+
 struct Distributor {
     listener: TcpListener,
     channels: Channels,
     hello: Arc<[String; 2]>,
-    viewers: Vec<(SyncSender<Arc<Outgoing>>, JoinHandle<()>)>,
+    viewers: Vec<Viewer>,
     losses: Arc<Losses>,
 }
 
@@ -197,15 +207,40 @@ impl Distributor {
                 Err(RecvTimeoutError::Timeout) => {}
             }
         }
-        // Every viewer drains its queue and closes; then the threads end.
-        for (queue, thread) in std::mem::take(&mut self.viewers) {
+        // Every viewer drains its queue and closes, within END_GRACE; one that is slower is
+        // cut off.
+        let viewers = std::mem::take(&mut self.viewers);
+        let deadline = Instant::now() + END_GRACE;
+        let mut ending = Vec::with_capacity(viewers.len());
+        for Viewer {
+            queue,
+            thread,
+            socket,
+        } in viewers
+        {
             drop(queue);
+            ending.push((thread, socket));
+        }
+        while Instant::now() < deadline && ending.iter().any(|(t, _)| !t.is_finished()) {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        for (thread, socket) in ending {
+            if !thread.is_finished() {
+                let _ = socket.shutdown(Shutdown::Both);
+            }
             let _ = thread.join();
         }
     }
 
     fn accept(&mut self) {
         while let Ok((stream, peer)) = self.listener.accept() {
+            let socket = match stream.try_clone() {
+                Ok(s) => s,
+                Err(e) => {
+                    tracing::warn!(%peer, "foxglove viewer refused: {e}");
+                    continue;
+                }
+            };
             let (queue, rx) = sync_channel(CLIENT_QUEUE);
             let hello = self.hello.clone();
             let spawned = std::thread::Builder::new()
@@ -216,7 +251,11 @@ impl Distributor {
                     }
                 });
             match spawned {
-                Ok(thread) => self.viewers.push((queue, thread)),
+                Ok(thread) => self.viewers.push(Viewer {
+                    queue,
+                    thread,
+                    socket,
+                }),
                 Err(e) => tracing::warn!(%peer, "foxglove viewer refused: {e}"),
             }
         }
@@ -240,9 +279,9 @@ impl Distributor {
             },
         );
         let losses = &self.losses;
-        self.viewers.retain(|(queue, _)| {
+        self.viewers.retain(|v| {
             for m in &out {
-                match queue.try_send(m.clone()) {
+                match v.queue.try_send(m.clone()) {
                     Ok(()) => {}
                     Err(TrySendError::Full(_)) => {
                         losses.messages.fetch_add(1, Ordering::Relaxed);

@@ -127,3 +127,147 @@ fn a_run_killed_mid_way_leaves_a_recording_readable_up_to_its_last_whole_chunk()
     );
     net.assert_nothing_left();
 }
+
+/// A port nobody listens on now.
+fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind 127.0.0.1:0");
+    l.local_addr().expect("local address").port()
+}
+
+#[test]
+fn a_foxglove_viewer_of_a_paced_run_gets_the_metrics_while_it_goes_and_the_last_row() {
+    let dir = tempdir("foxglove-live");
+    let addr = format!("127.0.0.1:{}", free_port());
+    let out = dir.join("out");
+    // About 5 s: 10 simulated seconds at 2 per wall second.
+    let extra = ["--pace", "2", "--no-plots", "--foxglove", &addr];
+    let mut net = Net::start(&paper(), &out, &extra).owning(dir);
+    net.discover(10);
+    let client = run_with_deadline(
+        Command::new(python::interpreter())
+            .arg(
+                Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/python/foxglove_client.py"),
+            )
+            .args(["--addr", &addr, "--summary", "--timeout", "60"])
+            .stdin(Stdio::null()),
+        TIMEOUT,
+    );
+    let stderr = String::from_utf8_lossy(&client.stderr);
+    assert!(client.status.success(), "foxglove_client.py: {stderr}");
+    let r: serde_json::Value = serde_json::from_slice(&client.stdout).expect("client JSON");
+    let end = net.finish();
+    end.assert_code(Some(0), "the paced run with --foxglove must complete");
+    let rows = metrics(&net.out);
+    let got = r["messages"].as_u64().unwrap_or(0);
+    // It connects while the coordinator starts, so it misses at most the first few points.
+    assert!(
+        got > rows.len() as u64 / 2,
+        "{got} of {} samples: {r}",
+        rows.len()
+    );
+    let (first, last) = (
+        r["first_unix_s"].as_f64().unwrap(),
+        r["last_unix_s"].as_f64().unwrap(),
+    );
+    assert!(
+        last - first > 2.0,
+        "samples did not come while the run went: {r}"
+    );
+    let sample: serde_json::Value =
+        serde_json::from_str(r["last"].as_str().expect("a last sample")).expect("sample JSON");
+    let want = rows.last().expect("metrics rows");
+    let names = [
+        "t",
+        "E_yhat",
+        "E_y",
+        "observer_error",
+        "disturbance_error",
+        "control_max",
+    ];
+    for (name, v) in names.iter().zip(want) {
+        let got = sample[name].as_f64().expect("a number");
+        assert_eq!(
+            got.to_bits(),
+            v.to_bits(),
+            "{name}: {got} vs metrics.csv {v}"
+        );
+    }
+    assert_eq!(sample["k"].as_u64(), Some(rows.len() as u64 - 1));
+    net.assert_nothing_left();
+}
+
+#[test]
+fn results_are_the_same_with_a_foxglove_server_and_without() {
+    let dir = tempdir("foxglove-same");
+    let addr = format!("127.0.0.1:{}", free_port());
+    let (with, without) = (dir.join("with"), dir.join("without"));
+    ptbc_in("run", &with, &["--foxglove", &addr, "--mcap"]);
+    ptbc_in("run", &without, &[]);
+    for f in ["metrics.csv", "trajectory.csv"] {
+        assert_same_file(&without, &with, f);
+    }
+}
+
+/// Connects to the live server as a viewer that subscribes to every channel and then never
+/// reads: the WebSocket handshake and one masked text frame by hand.
+fn stalled_viewer(addr: &str) -> std::net::TcpStream {
+    use std::io::{Read, Write};
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    let mut s = loop {
+        match std::net::TcpStream::connect(addr) {
+            Ok(s) => break s,
+            Err(e) if std::time::Instant::now() < deadline => {
+                let _ = e;
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            Err(e) => panic!("connecting to {addr}: {e}"),
+        }
+    };
+    let req = format!(
+        "GET / HTTP/1.1\r\nHost: {addr}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\
+         Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\
+         Sec-WebSocket-Protocol: foxglove.websocket.v1\r\n\r\n"
+    );
+    s.write_all(req.as_bytes()).unwrap();
+    let mut head = Vec::new();
+    let mut b = [0u8; 1];
+    while !head.ends_with(b"\r\n\r\n") {
+        s.read_exact(&mut b).unwrap();
+        head.push(b[0]);
+    }
+    assert!(
+        head.starts_with(b"HTTP/1.1 101"),
+        "{}",
+        String::from_utf8_lossy(&head)
+    );
+    let subs: Vec<String> = (1..=13)
+        .map(|c| format!(r#"{{"id":{c},"channelId":{c}}}"#))
+        .collect();
+    let text = format!(
+        r#"{{"op":"subscribe","subscriptions":[{}]}}"#,
+        subs.join(",")
+    );
+    // FIN + text; masked with key 0, so the payload goes as it is.
+    let mut frame = vec![0x81u8, 0x80 | 126];
+    frame.extend_from_slice(&(text.len() as u16).to_be_bytes());
+    frame.extend_from_slice(&[0, 0, 0, 0]);
+    frame.extend_from_slice(text.as_bytes());
+    s.write_all(&frame).unwrap();
+    s
+}
+
+#[test]
+fn a_viewer_that_stops_reading_does_not_stop_the_run() {
+    let dir = tempdir("foxglove-stalled");
+    let addr = format!("127.0.0.1:{}", free_port());
+    let out = dir.join("out");
+    let extra = ["--no-plots", "--foxglove", &addr];
+    let mut net = Net::start(&paper(), &out, &extra).owning(dir);
+    let _viewer = stalled_viewer(&addr);
+    net.discover(10);
+    let end = net.finish();
+    end.assert_code(Some(0), "the run must complete with a stalled viewer");
+    let s = net.summary();
+    assert_eq!(s["status"], "completed", "{s}");
+    net.assert_nothing_left();
+}
