@@ -3,8 +3,8 @@
 //! as JSON text, each message as a binary `0x01` frame: subscription id u32 LE, log time u64 LE
 //! in ns, the JSON payload) to any number of viewers (Foxglove, or a script).
 //!
-//! A slow or absent viewer never slows the run: the run's thread only offers each point to a
-//! bounded queue ([`QUEUE`] points) and counts what does not fit; a distributor thread encodes
+//! A slow or absent viewer never slows the run: the run's thread only offers batches of points
+//! to a bounded queue ([`QUEUE`] batches) and counts what does not fit; a distributor thread encodes
 //! each point once and offers its messages to every viewer's own bounded queue
 //! ([`CLIENT_QUEUE`]), counting what a viewer that lags behind misses; each viewer has a thread
 //! that writes to it (with a write timeout, after which it is dropped). The server ends with the
@@ -29,8 +29,12 @@ pub const SUBPROTOCOL: &str = "foxglove.websocket.v1";
 /// Where `--foxglove` listens when no address is given.
 pub const DEFAULT_ADDR: &str = "127.0.0.1:8765";
 
-/// Points the run's thread may have handed over and the distributor not yet taken.
-const QUEUE: usize = 4096;
+/// Batches the run's thread may have handed over and the distributor not yet taken.
+const QUEUE: usize = 64;
+/// A batch goes to the distributor at this many points or after [`BATCH_AGE`]: handing over
+/// point by point would wake its thread for every point, on the run's critical path.
+const BATCH: usize = 64;
+const BATCH_AGE: Duration = Duration::from_millis(20);
 /// Messages waiting for one viewer.
 const CLIENT_QUEUE: usize = 16 * 1024;
 /// How long the distributor waits for a point before it looks for new viewers.
@@ -44,7 +48,7 @@ const WRITE_TIMEOUT: Duration = Duration::from_secs(2);
 const END_GRACE: Duration = Duration::from_secs(1);
 
 enum Job {
-    Point(Point),
+    Points(Vec<Point>),
     End,
 }
 
@@ -68,6 +72,8 @@ struct Losses {
 pub struct LiveServer {
     addr: SocketAddr,
     jobs: Option<SyncSender<Job>>,
+    batch: Vec<Point>,
+    last_sent: Instant,
     losses: Arc<Losses>,
     thread: Option<JoinHandle<()>>,
 }
@@ -99,6 +105,8 @@ impl LiveServer {
         Ok(Self {
             addr,
             jobs: Some(jobs),
+            batch: Vec::with_capacity(BATCH),
+            last_sent: Instant::now(),
             losses,
             thread: Some(thread),
         })
@@ -109,7 +117,23 @@ impl LiveServer {
         self.addr
     }
 
+    /// Offers the batch to the distributor; what does not fit is dropped and counted.
+    fn send_batch(&mut self) {
+        self.last_sent = Instant::now();
+        let Some(jobs) = &self.jobs else { return };
+        if self.batch.is_empty() {
+            return;
+        }
+        let points = std::mem::replace(&mut self.batch, Vec::with_capacity(BATCH));
+        if let Err(TrySendError::Full(Job::Points(p))) = jobs.try_send(Job::Points(points)) {
+            self.losses
+                .points
+                .fetch_add(p.len() as u64, Ordering::Relaxed);
+        }
+    }
+
     fn end(&mut self) {
+        self.send_batch();
         if let Some(jobs) = self.jobs.take() {
             let _ = jobs.send(Job::End);
         }
@@ -131,14 +155,16 @@ impl LiveServer {
 
 impl PointSink for LiveServer {
     fn point(&mut self, entry: &ClockEntry, recorded: bool, telemetry: &[f64], row: &MetricsRow) {
-        let Some(jobs) = &self.jobs else { return };
-        let p = Point {
+        if self.jobs.is_none() {
+            return;
+        }
+        self.batch.push(Point {
             entry: *entry,
             row: *row,
             telemetry: recorded.then(|| telemetry.to_vec()),
-        };
-        if let Err(TrySendError::Full(_)) = jobs.try_send(Job::Point(p)) {
-            self.losses.points.fetch_add(1, Ordering::Relaxed);
+        });
+        if self.batch.len() >= BATCH || self.last_sent.elapsed() >= BATCH_AGE {
+            self.send_batch();
         }
     }
 
@@ -202,7 +228,7 @@ impl Distributor {
         loop {
             self.accept();
             match jobs.recv_timeout(POLL) {
-                Ok(Job::Point(p)) => self.offer(&p),
+                Ok(Job::Points(points)) => points.iter().for_each(|p| self.offer(p)),
                 Ok(Job::End) | Err(RecvTimeoutError::Disconnected) => break,
                 Err(RecvTimeoutError::Timeout) => {}
             }
