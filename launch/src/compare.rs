@@ -226,6 +226,13 @@ pub fn compare(args: CompareArgs, quiet: bool) -> CliResult {
         return compare_protocols(args.run, quiet);
     };
     let run = args.run;
+    if run.mcap {
+        // The variants run in process without result files of their own (sweep.csv holds them).
+        return Err(BadInput(
+            "--mcap: not with --vary (it records the two protocols' runs)".into(),
+        )
+        .into());
+    }
     if !run.scenario.disturb.is_empty() || run.scenario.no_disturbance {
         return Err(BadInput(
             "--vary: not with --disturb or --no-disturbance (vary disturbance.* keys instead)"

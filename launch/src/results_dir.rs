@@ -9,8 +9,9 @@ use anyhow::Result;
 use std::path::Path;
 
 /// The files ptbc writes into a results directory, in any mode.
-const MANIFEST: [&str; 9] = [
+const MANIFEST: [&str; 10] = [
     "metrics.csv",
+    "run.mcap",
     "trajectory.csv",
     "initial_conditions.json",
     "scenario.toml",

@@ -59,7 +59,6 @@ pub fn run_in_process(
     args: &RunArgs,
 ) -> anyhow::Result<Summary> {
     let mut sinks: Vec<Box<dyn PointSink>> = Vec::new();
-    ptbc_record::mcap_file::remove_stale(dir);
     if args.mcap {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let recorder = ptbc_record::McapRecorder::create(dir, scenario)
