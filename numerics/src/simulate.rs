@@ -161,20 +161,11 @@ pub fn simulate_recorded(
     interrupted: impl Fn() -> bool,
     sinks: Vec<Box<dyn PointSink>>,
 ) -> Result<Summary, SimulateError> {
-    let start = Instant::now();
-    let mut writer = ResultWriter::create(out, scenario, clock)?;
-    for sink in sinks {
-        writer.add_sink(sink);
-    }
-    simulate_into(
-        start,
-        writer,
-        scenario,
-        clock,
-        progress,
-        interrupted,
-        |_| {},
-    )
+    let hooks = Hooks {
+        sinks,
+        on_row: |_: &MetricsRow| {},
+    };
+    simulate_hooked(scenario, clock, out, progress, interrupted, hooks)
 }
 
 /// [`simulate`], handing every metrics row to `on_row` as well.
@@ -186,29 +177,33 @@ pub fn simulate_with(
     interrupted: impl Fn() -> bool,
     on_row: impl FnMut(&MetricsRow),
 ) -> Result<Summary, SimulateError> {
-    let start = Instant::now();
-    let writer = ResultWriter::create(out, scenario, clock)?;
-    simulate_into(
-        start,
-        writer,
-        scenario,
-        clock,
-        progress,
-        interrupted,
+    let hooks = Hooks {
+        sinks: Vec::new(),
         on_row,
-    )
+    };
+    simulate_hooked(scenario, clock, out, progress, interrupted, hooks)
 }
 
-/// The simulation itself, into a result writer already created.
-fn simulate_into(
-    start: Instant,
-    mut writer: ResultWriter,
+/// Who gets the grid points besides the result files.
+struct Hooks<F> {
+    sinks: Vec<Box<dyn PointSink>>,
+    on_row: F,
+}
+
+fn simulate_hooked(
     scenario: &Scenario,
     clock: &Clock,
+    out: &Path,
     progress: impl FnMut(Progress),
     interrupted: impl Fn() -> bool,
-    mut on_row: impl FnMut(&MetricsRow),
+    hooks: Hooks<impl FnMut(&MetricsRow)>,
 ) -> Result<Summary, SimulateError> {
+    let start = Instant::now();
+    let mut writer = ResultWriter::create(out, scenario, clock)?;
+    let Hooks { sinks, mut on_row } = hooks;
+    for sink in sinks {
+        writer.add_sink(sink);
+    }
     let net = Network::new(scenario)?;
     let outcome = walk(
         net,
