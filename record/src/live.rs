@@ -4,9 +4,9 @@
 //! in ns, the JSON payload) to any number of viewers (Foxglove, or a script).
 //!
 //! A slow or absent viewer never slows the run: the run's thread only offers batches of points
-//! to a bounded queue ([`QUEUE`] batches) and counts what does not fit; a distributor thread encodes
+//! to a bounded queue (64 batches) and counts what does not fit; a distributor thread encodes
 //! each point once and offers its messages to every viewer's own bounded queue
-//! ([`CLIENT_QUEUE`]), counting what a viewer that lags behind misses; each viewer has a thread
+//! (16 384 messages), counting what a viewer that lags behind misses; each viewer has a thread
 //! that writes to it (with a write timeout, after which it is dropped). The server ends with the
 //! run: [`PointSink::finish`] hands over the rest, every viewer gets what was queued for it and
 //! a close frame, and the threads are joined.

@@ -4,11 +4,12 @@
 //!
 //! Memory stays bounded for any N: the caller's thread hands over batches through a bounded
 //! queue (it waits when the disk is slower than the run, as the CSV writer does: the recording
-//! holds every point), and the MCAP writer keeps one chunk (at most [`CHUNK`] bytes) plus one
-//! index entry per chunk. The chunk is closed and the file flushed at least every
-//! [`FLUSH_EVERY`], so a run killed mid-way leaves a file whose records up to the last closed
-//! chunk are whole and CRC-checked (a streaming reader reads them; the summary section and the
-//! footer, written at the end, are missing then).
+//! holds every point), and the MCAP writer streams each chunk (512 KiB) to the file, keeping the
+//! message index of the open chunk and one index entry per chunk. The chunk is closed and the
+//! file flushed at least every 100 ms, so a run killed mid-way leaves a file whose records up to
+//! the chunk open at the kill are whole and CRC-checked (a streaming reader reads them; the open
+//! chunk still has the writer's placeholder length, and the summary section and the footer,
+//! written at the end, are missing).
 
 use crate::RecordError;
 use crate::channels::Channels;
