@@ -107,6 +107,12 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
         // launcher was stopped) gets no agents.
         ended = launched.coordinator.try_wait().ok().flatten();
     }
+    if let (None, Some(addr), false) = (ended, net.foxglove, quiet) {
+        // The coordinator listens once it is ready: tell the person where to point Foxglove.
+        eprintln!(
+            "ptbc run: live view on ws://{addr} (Foxglove: Open connection, Foxglove WebSocket)"
+        );
+    }
     if ended.is_none() && sup.launcher_signal.is_none() {
         spawn::spawn_agents(&mut launched, &exes.agent, run, n, pgid, &net).await?;
     }

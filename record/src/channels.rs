@@ -152,6 +152,29 @@ impl Channels {
         }
     }
 
+    /// The message of a link event on [`LINKS`] (the hook for networked links: nothing calls it
+    /// until the run has links; then the sinks pass their events here): `emit(channel, log
+    /// time, JSON)`. `from`, `to` are 1-based agents, `event` a word such as `lost`, `delayed`.
+    pub fn encode_link_event(
+        &mut self,
+        t: f64,
+        (from, to): (usize, usize),
+        event: &str,
+        value: Option<f64>,
+        mut emit: impl FnMut(ChannelIndex, u64, &[u8]),
+    ) {
+        let l = &mut self.line;
+        l.clear();
+        l.push_str("{\"t\":");
+        push_number(l, t);
+        l.push_str(&format!(",\"from\":{from},\"to\":{to},\"event\":"));
+        l.push_str(&serde_json::Value::from(event).to_string());
+        push_key(l, "value");
+        push_number(l, value.unwrap_or(f64::NAN));
+        l.push('}');
+        emit(LINKS, self.log_time(t), self.line.as_bytes());
+    }
+
     fn metrics_json(&mut self, k: u64, row: &MetricsRow) {
         let l = &mut self.line;
         l.clear();
@@ -275,6 +298,23 @@ mod tests {
             let v: serde_json::Value = serde_json::from_str(s).unwrap();
             assert_eq!(v["type"], "object");
         }
+    }
+
+    #[test]
+    fn a_link_event_is_json_on_the_links_channel() {
+        let scenario =
+            Scenario::from_toml_str(ptbc_numerics::scenario::PAPER_EXAMPLE, "paper").unwrap();
+        let mut c = Channels::of(&scenario);
+        let mut got = Vec::new();
+        c.encode_link_event(0.5, (1, 2), "lost", None, |ch, time, data| {
+            got.push((ch, time, String::from_utf8(data.to_vec()).unwrap()));
+        });
+        assert_eq!(got.len(), 1);
+        assert_eq!((got[0].0, got[0].1), (LINKS, 500_000_000));
+        let v: serde_json::Value = serde_json::from_str(&got[0].2).unwrap();
+        assert_eq!(v["event"], "lost");
+        assert!(v["value"].is_null());
+        assert_eq!(c.list()[LINKS].topic, LINKS_TOPIC);
     }
 
     #[test]
