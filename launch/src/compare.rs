@@ -226,6 +226,13 @@ pub fn compare(args: CompareArgs, quiet: bool) -> CliResult {
         return compare_protocols(args.run, quiet);
     };
     let run = args.run;
+    if run.mcap {
+        // The variants run in process without result files of their own (sweep.csv holds them).
+        return Err(BadInput(
+            "--mcap: not with --vary (it records the two protocols' runs)".into(),
+        )
+        .into());
+    }
     if !run.scenario.disturb.is_empty() || run.scenario.no_disturbance {
         return Err(BadInput(
             "--vary: not with --disturb or --no-disturbance (vary disturbance.* keys instead)"
@@ -304,7 +311,7 @@ fn compare_protocols(args: RunArgs, quiet: bool) -> CliResult {
     for (kind, s, clock) in &scenarios {
         let dir = out.join(kind.as_str());
         tracing::info!(protocol = kind.as_str(), out = %dir.display(), steps = clock.steps(), "simulating");
-        let result = crate::simulate::run_in_process(s, clock, &dir, tty, !args.no_plots);
+        let result = crate::simulate::run_in_process(s, clock, &dir, tty, &args);
         let summary = result.with_context(|| format!("{} run of {name}", kind.as_str()))?;
         statuses.push(summary.status);
         if summary.status != Status::Completed {

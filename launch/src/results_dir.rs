@@ -9,9 +9,10 @@ use anyhow::Result;
 use std::path::Path;
 
 /// The files ptbc writes into a results directory, in any mode.
-const MANIFEST: [&str; 10] = [
+const MANIFEST: [&str; 11] = [
     "metrics.csv",
     "links.csv",
+    "run.mcap",
     "trajectory.csv",
     "initial_conditions.json",
     "scenario.toml",

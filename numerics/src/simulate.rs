@@ -4,7 +4,9 @@
 
 use crate::agent::{AgentConfig, AgentConfigError, AgentStepper, StepError};
 use crate::clock::{Clock, ClockEntry};
-use crate::results::{Execution, MetricsRow, ResultWriter, ResultsError, Status, Summary};
+use crate::results::{
+    Execution, MetricsRow, PointSink, ResultWriter, ResultsError, Status, Summary,
+};
 use crate::scenario::Scenario;
 use std::path::Path;
 use std::time::Instant;
@@ -179,7 +181,23 @@ pub fn simulate(
     progress: impl FnMut(Progress),
     interrupted: impl Fn() -> bool,
 ) -> Result<Summary, SimulateError> {
-    simulate_with(scenario, clock, out, progress, interrupted, |_| {})
+    simulate_recorded(scenario, clock, out, progress, interrupted, Vec::new())
+}
+
+/// [`simulate`], handing every grid point to `sinks` as well (the MCAP recording).
+pub fn simulate_recorded(
+    scenario: &Scenario,
+    clock: &Clock,
+    out: &Path,
+    progress: impl FnMut(Progress),
+    interrupted: impl Fn() -> bool,
+    sinks: Vec<Box<dyn PointSink>>,
+) -> Result<Summary, SimulateError> {
+    let hooks = Hooks {
+        sinks,
+        on_row: |_: &MetricsRow| {},
+    };
+    simulate_hooked(scenario, clock, out, progress, interrupted, hooks)
 }
 
 /// [`simulate`], handing every metrics row to `on_row` as well.
@@ -189,10 +207,35 @@ pub fn simulate_with(
     out: &Path,
     progress: impl FnMut(Progress),
     interrupted: impl Fn() -> bool,
-    mut on_row: impl FnMut(&MetricsRow),
+    on_row: impl FnMut(&MetricsRow),
+) -> Result<Summary, SimulateError> {
+    let hooks = Hooks {
+        sinks: Vec::new(),
+        on_row,
+    };
+    simulate_hooked(scenario, clock, out, progress, interrupted, hooks)
+}
+
+/// Who gets the grid points besides the result files.
+struct Hooks<F> {
+    sinks: Vec<Box<dyn PointSink>>,
+    on_row: F,
+}
+
+fn simulate_hooked(
+    scenario: &Scenario,
+    clock: &Clock,
+    out: &Path,
+    progress: impl FnMut(Progress),
+    interrupted: impl Fn() -> bool,
+    hooks: Hooks<impl FnMut(&MetricsRow)>,
 ) -> Result<Summary, SimulateError> {
     let start = Instant::now();
     let mut writer = ResultWriter::create(out, scenario, clock)?;
+    let Hooks { sinks, mut on_row } = hooks;
+    for sink in sinks {
+        writer.add_sink(sink);
+    }
     let net = Network::new(scenario)?;
     let outcome = walk(
         net,
