@@ -3,16 +3,12 @@
 use clap::Parser;
 use ptbc_runtime::process_args::RunProcessArgs;
 
+const AFTER_HELP: &str = "Example:\n  ptbc-agent --run-id 0123456789abcdef --agent 3 --agents 10";
+
+/// One agent process of a ptbc network (started by `ptbc run`; can be started by hand to join a run)
 #[derive(Debug, Parser)]
-#[command(
-    name = "ptbc-agent",
-    version,
-    about = "One agent process of a ptbc network (started by `ptbc run`; can be started by hand to join a run)",
-    after_help = "Example:\n  ptbc-agent --run-id 0123456789abcdef --agent 3 --agents 10"
-)]
+#[command(version, after_help = AFTER_HELP)]
 pub struct Args {
-    #[command(flatten)]
-    pub process: RunProcessArgs,
     /// This agent's number, 1-based as in the scenario.
     #[arg(long)]
     pub agent: u32,
@@ -27,4 +23,7 @@ pub struct Args {
     /// value), which the coordinator is told of and names in full, is not printed again here.
     #[arg(long, hide = true)]
     pub launched: bool,
+    /// The arguments every process of a run takes.
+    #[command(flatten)]
+    pub process: RunProcessArgs,
 }

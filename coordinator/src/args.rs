@@ -6,13 +6,12 @@ use ptbc_runtime::bootstrap;
 use ptbc_runtime::process_args::RunProcessArgs;
 use std::path::PathBuf;
 
+const AFTER_HELP: &str =
+    "Example:\n  ptbc-coordinator --run-id 0123456789abcdef --agents 10 --out results/run";
+
+/// Coordinator process of a ptbc network (started by `ptbc run`)
 #[derive(Debug, Parser)]
-#[command(
-    name = "ptbc-coordinator",
-    version,
-    about = "Coordinator process of a ptbc network (started by `ptbc run`)",
-    after_help = "Example:\n  ptbc-coordinator --run-id 0123456789abcdef --agents 10 --out results/run"
-)]
+#[command(version, after_help = AFTER_HELP)]
 pub struct Args {
     #[command(flatten)]
     pub process: RunProcessArgs,

@@ -167,8 +167,8 @@ pub fn summary_text(s: &Summary, out: &Path, quiet: bool) -> String {
                 .as_ref()
                 .map(|r| format!(" ({r})"))
                 .unwrap_or_default(),
-            opt(s.e_yhat_t_minus),
-            opt(s.e_y_t_minus),
+            opt(s.consensus.e_yhat_t_minus),
+            opt(s.consensus.e_y_t_minus),
             out.display()
         );
     }
@@ -188,29 +188,29 @@ pub fn summary_text(s: &Summary, out: &Path, quiet: bool) -> String {
         "  {} agents, protocol {}, scheme {} (order {}), {} steps, {:.3} s wall ({})",
         s.agents, s.protocol, s.scheme, s.scheme_order, s.steps, s.wall_time_s, s.execution.mode
     );
-    let _ = writeln!(o, "  E_y(0)              = {}", opt(s.e_y0));
+    let _ = writeln!(o, "  E_y(0)              = {}", opt(s.consensus.e_y0));
     let _ = writeln!(
         o,
         "  E_yhat(T-), E_y(T-) = {}, {}   (T- = {})",
-        opt(s.e_yhat_t_minus),
-        opt(s.e_y_t_minus),
+        opt(s.consensus.e_yhat_t_minus),
+        opt(s.consensus.e_y_t_minus),
         s.t_minus
     );
     let _ = writeln!(
         o,
         "  max after T         = E_yhat {}, E_y {}",
-        opt(s.e_yhat_max_after_t),
-        opt(s.e_y_max_after_t)
+        opt(s.consensus.e_yhat_max_after_t),
+        opt(s.consensus.e_y_max_after_t)
     );
     let _ = writeln!(
         o,
         "  E_y < 1e-3·E_y(0)   {}",
-        below_text(s, s.first_below_1e3, s.stays_below_1e3_from)
+        below_text(s, s.consensus.first_below_1e3, s.stays_below_1e3_from)
     );
     let _ = writeln!(
         o,
         "  E_y < 1e-6·E_y(0)   {}",
-        below_text(s, s.first_below_1e6, s.stays_below_1e6_from)
+        below_text(s, s.consensus.first_below_1e6, s.stays_below_1e6_from)
     );
     let _ = writeln!(o, "  max ‖u‖             = {}", opt(s.control_max));
     let failing: Vec<&str> = s

@@ -237,9 +237,9 @@ fn variants_table(key: &str, rows: &[RowRecord], out: &Path, plots: bool) -> Str
             o,
             "  {:<width$}  {:>11}  {:>11}  {:>13}  {:>11}  {}",
             r.values[0],
-            num(m.e_yhat_t_minus),
-            num(m.e_y_t_minus),
-            num(m.e_yhat_max_after_t),
+            num(m.consensus.e_yhat_t_minus),
+            num(m.consensus.e_y_t_minus),
+            num(m.consensus.e_yhat_max_after_t),
             num(m.control_max),
             r.status
         );

@@ -256,20 +256,9 @@ pub struct Summary {
     pub t_prescribed: f64,
     /// Time of T−, the last point before t0 + T (asymptotic: the first at or after it).
     pub t_minus: f64,
-    /// E_y(t0).
-    pub e_y0: Option<f64>,
-    /// E_ŷ at T−.
-    pub e_yhat_t_minus: Option<f64>,
-    /// E_y at T−.
-    pub e_y_t_minus: Option<f64>,
-    /// Largest E_ŷ from t0 + T on.
-    pub e_yhat_max_after_t: Option<f64>,
-    /// Largest E_y from t0 + T on.
-    pub e_y_max_after_t: Option<f64>,
-    /// First time with E_y < 1e-3·E_y(t0).
-    pub first_below_1e3: Option<f64>,
-    /// First time with E_y < 1e-6·E_y(t0).
-    pub first_below_1e6: Option<f64>,
+    /// The consensus error at t0, T− and after T (flattened into the JSON object).
+    #[serde(flatten)]
+    pub consensus: ConsensusMetrics,
     /// Time from which E_y stays below 1e-3·E_y(t0) up to t_end (completed runs only).
     pub stays_below_1e3_from: Option<f64>,
     /// Time from which E_y stays below 1e-6·E_y(t0) up to t_end (completed runs only).
@@ -295,6 +284,26 @@ pub struct Summary {
     pub links: Option<LinkReport>,
 }
 
+/// What a run says of its consensus error E at t0, at T− and after T: the numbers summary.json
+/// and a sweep's row share.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct ConsensusMetrics {
+    /// E_y(t0).
+    pub e_y0: Option<f64>,
+    /// E_ŷ at T−.
+    pub e_yhat_t_minus: Option<f64>,
+    /// E_y at T−.
+    pub e_y_t_minus: Option<f64>,
+    /// Largest E_ŷ from t0 + T on.
+    pub e_yhat_max_after_t: Option<f64>,
+    /// Largest E_y from t0 + T on.
+    pub e_y_max_after_t: Option<f64>,
+    /// First time with E_y < 1e-3·E_y(t0).
+    pub first_below_1e3: Option<f64>,
+    /// First time with E_y < 1e-6·E_y(t0).
+    pub first_below_1e6: Option<f64>,
+}
+
 /// Thresholds relative to E_y(0) for the first-below / stays-below times.
 const THRESHOLDS: [f64; 2] = [1e-3, 1e-6];
 
@@ -315,6 +324,19 @@ struct Accumulator {
 }
 
 impl Accumulator {
+    /// The consensus numbers so far.
+    fn consensus(&self) -> ConsensusMetrics {
+        ConsensusMetrics {
+            e_y0: self.e_y0,
+            e_yhat_t_minus: self.e_yhat_t_minus,
+            e_y_t_minus: self.e_y_t_minus,
+            e_yhat_max_after_t: self.e_yhat_max_after,
+            e_y_max_after_t: self.e_y_max_after,
+            first_below_1e3: self.first_below[0],
+            first_below_1e6: self.first_below[1],
+        }
+    }
+
     /// Takes in grid point `k` (T− and T at `t_minus_index`, `t_star_index`).
     fn add(&mut self, k: usize, row: &MetricsRow, t_minus_index: usize, t_star_index: usize) {
         let a = self;
@@ -723,13 +745,7 @@ fn summary_of(a: &Accumulator, scenario: &Scenario, clock: &Clock, end: RunEnd) 
         wall_time_s,
         t_prescribed: scenario.protocol.t_star(),
         t_minus: clock.t_minus(),
-        e_y0: a.e_y0,
-        e_yhat_t_minus: a.e_yhat_t_minus,
-        e_y_t_minus: a.e_y_t_minus,
-        e_yhat_max_after_t: a.e_yhat_max_after,
-        e_y_max_after_t: a.e_y_max_after,
-        first_below_1e3: a.first_below[0],
-        first_below_1e6: a.first_below[1],
+        consensus: a.consensus(),
         stays_below_1e3_from: if complete { a.stays_candidate[0] } else { None },
         stays_below_1e6_from: if complete { a.stays_candidate[1] } else { None },
         control_max: a.control_max,

@@ -191,6 +191,11 @@ mod tests {
         assert_eq!(bare.status, Status::Completed);
         assert_eq!(kept.metrics, bare.metrics);
         assert_eq!(rows, clock.len());
-        assert!(bare.metrics.e_yhat_t_minus.is_some_and(|e| e < 1e-9));
+        assert!(
+            bare.metrics
+                .consensus
+                .e_yhat_t_minus
+                .is_some_and(|e| e < 1e-9)
+        );
     }
 }

@@ -310,6 +310,15 @@ fn lin_line(t: &[f64], v: &[f64], label: &str, color: RGBColor, width: f64) -> L
     }
 }
 
+/// The log axis of the consensus error E(t), over `range` (log10 values).
+pub fn e_log_axis(range: (f64, f64)) -> Axis {
+    Axis {
+        scale: Scale::Log,
+        range,
+        desc: "E(t) [output units], log".into(),
+    }
+}
+
 pub fn t_axis(range: (f64, f64)) -> Axis {
     Axis {
         scale: Scale::Linear,
@@ -925,11 +934,7 @@ fn time_to_go_panel(info: &RunInfo, m: &Metrics) -> Option<Panel> {
                 human(info.t_star - m.t[*pre.last().unwrap_or(&0)], 2)
             ),
         },
-        y: Axis {
-            scale: Scale::Log,
-            range: yr,
-            desc: "E(t) [output units], log".into(),
-        },
+        y: e_log_axis(yr),
         lines,
         legend: true,
         notes: vec![note],

@@ -173,11 +173,7 @@ fn one_key(s: &Sweep) -> Figure {
     let overlay = Panel {
         caption: Some(format!("E(t) on ŷ of every value of {key}")),
         x: pf::t_axis((tlo, thi)),
-        y: Axis {
-            scale: Scale::Log,
-            range: yr,
-            desc: "E(t) [output units], log".into(),
-        },
+        y: pf::e_log_axis(yr),
         lines,
         legend: true,
         notes: if s.series.is_empty() {
@@ -236,7 +232,11 @@ fn one_key(s: &Sweep) -> Figure {
         }
     };
     let row2 = vec![
-        against("E(T−)", |r| r.metrics.e_yhat_t_minus, "E(T−) on ŷ"),
+        against(
+            "E(T−)",
+            |r| r.metrics.consensus.e_yhat_t_minus,
+            "E(T−) on ŷ",
+        ),
         against("max ‖u‖", |r| r.metrics.control_max, "max ‖u‖"),
     ];
     Figure {
@@ -340,13 +340,13 @@ fn seeds(s: &Sweep) -> Figure {
     let done: Vec<&RowRecord> = s.rows.iter().filter(|r| r.status == "completed").collect();
     let e: Vec<f64> = done
         .iter()
-        .filter_map(|r| r.metrics.e_yhat_t_minus)
+        .filter_map(|r| r.metrics.consensus.e_yhat_t_minus)
         .filter(|v| *v > 0.0 && v.is_finite())
         .map(f64::log10)
         .collect();
     let first: Vec<f64> = done
         .iter()
-        .filter_map(|r| r.metrics.first_below_1e6)
+        .filter_map(|r| r.metrics.consensus.first_below_1e6)
         .collect();
     let never = done.len() - first.len();
     let mut stars: Vec<f64> = done.iter().map(|r| r.t_star).collect();
@@ -354,11 +354,16 @@ fn seeds(s: &Sweep) -> Figure {
     stars.dedup();
     let late = done
         .iter()
-        .filter(|r| r.metrics.first_below_1e6.is_none_or(|t| t > r.t_star))
+        .filter(|r| {
+            r.metrics
+                .consensus
+                .first_below_1e6
+                .is_none_or(|t| t > r.t_star)
+        })
         .count();
     let emax = done
         .iter()
-        .filter_map(|r| r.metrics.e_yhat_t_minus)
+        .filter_map(|r| r.metrics.consensus.e_yhat_t_minus)
         .fold(f64::NEG_INFINITY, f64::max);
     let p1 = histogram_panel(
         "E(T−) on ŷ of every run".into(),
@@ -414,7 +419,7 @@ fn heatmap(s: &Sweep) -> Figure {
     let logs: Vec<f64> = s
         .rows
         .iter()
-        .filter_map(|r| r.metrics.e_yhat_t_minus)
+        .filter_map(|r| r.metrics.consensus.e_yhat_t_minus)
         .filter(|v| *v > 0.0 && v.is_finite())
         .map(f64::log10)
         .collect();
@@ -437,6 +442,7 @@ fn heatmap(s: &Sweep) -> Figure {
         };
         let color = match r
             .metrics
+            .consensus
             .e_yhat_t_minus
             .filter(|v| *v > 0.0 && v.is_finite())
         {

@@ -3,7 +3,7 @@
 //! aggregates of DIR/sweep.json.
 
 use anyhow::{Context, Result, anyhow};
-use ptbc_numerics::results::{RunMetrics, push_f64};
+use ptbc_numerics::results::{ConsensusMetrics, RunMetrics, push_f64};
 use serde_json::{Value, json};
 use std::path::Path;
 
@@ -38,16 +38,16 @@ pub struct RowRecord {
 impl RowRecord {
     /// The metric columns, in [`METRICS`] order.
     pub fn metric_values(&self) -> [Option<f64>; 8] {
-        let m = &self.metrics;
+        let c = &self.metrics.consensus;
         [
-            m.e_y0,
-            m.e_yhat_t_minus,
-            m.e_y_t_minus,
-            m.first_below_1e3,
-            m.first_below_1e6,
-            m.e_yhat_max_after_t,
-            m.e_y_max_after_t,
-            m.control_max,
+            c.e_y0,
+            c.e_yhat_t_minus,
+            c.e_y_t_minus,
+            c.first_below_1e3,
+            c.first_below_1e6,
+            c.e_yhat_max_after_t,
+            c.e_y_max_after_t,
+            self.metrics.control_max,
         ]
     }
 }
@@ -148,13 +148,15 @@ pub fn parse_line(text: &str, n_keys: usize) -> Option<RowRecord> {
         status: f[n_keys + 3].clone(),
         metrics: RunMetrics {
             points: 0,
-            e_y0: m[0],
-            e_yhat_t_minus: m[1],
-            e_y_t_minus: m[2],
-            first_below_1e3: m[3],
-            first_below_1e6: m[4],
-            e_yhat_max_after_t: m[5],
-            e_y_max_after_t: m[6],
+            consensus: ConsensusMetrics {
+                e_y0: m[0],
+                e_yhat_t_minus: m[1],
+                e_y_t_minus: m[2],
+                first_below_1e3: m[3],
+                first_below_1e6: m[4],
+                e_yhat_max_after_t: m[5],
+                e_y_max_after_t: m[6],
+            },
             control_max: m[7],
         },
         steps: f[rest].parse().ok()?,
@@ -232,9 +234,12 @@ mod tests {
             t_star: 3.0,
             status: "failed".into(),
             metrics: RunMetrics {
-                e_y0: Some(151.86230813746013),
-                e_yhat_t_minus: Some(1.9760193481488386e-11),
-                first_below_1e6: None,
+                consensus: ConsensusMetrics {
+                    e_y0: Some(151.86230813746013),
+                    e_yhat_t_minus: Some(1.9760193481488386e-11),
+                    first_below_1e6: None,
+                    ..Default::default()
+                },
                 ..Default::default()
             },
             steps: 9678,

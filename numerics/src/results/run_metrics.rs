@@ -2,7 +2,7 @@
 //! the same accumulation over the metrics rows as summary.json's, so every number equals the
 //! one `ptbc simulate` of the same scenario writes, bit for bit.
 
-use super::{Accumulator, MetricsRow, Summary};
+use super::{Accumulator, ConsensusMetrics, MetricsRow, Summary};
 use crate::clock::Clock;
 use serde::{Deserialize, Serialize};
 
@@ -11,20 +11,9 @@ use serde::{Deserialize, Serialize};
 pub struct RunMetrics {
     /// Grid points computed.
     pub points: usize,
-    /// E_y(t0).
-    pub e_y0: Option<f64>,
-    /// E_ŷ at T−.
-    pub e_yhat_t_minus: Option<f64>,
-    /// E_y at T−.
-    pub e_y_t_minus: Option<f64>,
-    /// Largest E_ŷ from t0 + T on.
-    pub e_yhat_max_after_t: Option<f64>,
-    /// Largest E_y from t0 + T on.
-    pub e_y_max_after_t: Option<f64>,
-    /// First time with E_y < 1e-3·E_y(t0).
-    pub first_below_1e3: Option<f64>,
-    /// First time with E_y < 1e-6·E_y(t0).
-    pub first_below_1e6: Option<f64>,
+    /// The consensus error at t0, T− and after T (flattened into the JSON object).
+    #[serde(flatten)]
+    pub consensus: ConsensusMetrics,
     /// Largest max_i ‖u_i‖.
     pub control_max: Option<f64>,
 }
@@ -34,13 +23,7 @@ impl RunMetrics {
     pub fn of_summary(s: &Summary) -> Self {
         Self {
             points: s.grid_points_done,
-            e_y0: s.e_y0,
-            e_yhat_t_minus: s.e_yhat_t_minus,
-            e_y_t_minus: s.e_y_t_minus,
-            e_yhat_max_after_t: s.e_yhat_max_after_t,
-            e_y_max_after_t: s.e_y_max_after_t,
-            first_below_1e3: s.first_below_1e3,
-            first_below_1e6: s.first_below_1e6,
+            consensus: s.consensus,
             control_max: s.control_max,
         }
     }
@@ -74,13 +57,7 @@ impl MetricsAccumulator {
         let a = &self.acc;
         RunMetrics {
             points: a.points,
-            e_y0: a.e_y0,
-            e_yhat_t_minus: a.e_yhat_t_minus,
-            e_y_t_minus: a.e_y_t_minus,
-            e_yhat_max_after_t: a.e_yhat_max_after,
-            e_y_max_after_t: a.e_y_max_after,
-            first_below_1e3: a.first_below[0],
-            first_below_1e6: a.first_below[1],
+            consensus: a.consensus(),
             control_max: a.control_max,
         }
     }
