@@ -2,7 +2,8 @@
 """Reads DIR/run.mcap of a ptbc run (`ptbc simulate|run|compare --mcap`) with the `mcap` package and
 checks it against the run's CSV files: the channels and schemas as README "Recordings" documents
 them, one /metrics message per row of metrics.csv with every value equal exactly, one message per
-agent per recorded point with the values of trajectory.csv, the attachments and the metadata.
+agent per recorded point with the values of trajectory.csv, the /links events against links.csv
+(sent, lost, delivered per directed link), the attachments and the metadata.
 
   read_mcap.py DIR                 a finished run: the file must be whole (summary section, chunk
                                    and message indexes, statistics; CRCs checked)
@@ -10,7 +11,7 @@ agent per recorded point with the values of trajectory.csv, the attachments and 
                                    the chunk open at the kill still has the writer's placeholder
                                    length; the records before it (whole chunks, CRCs checked) are
                                    read by streaming, and must be the first rows of metrics.csv
-  read_mcap.py DIR --same-as DIR2  also: the /metrics and /agents/* payloads equal DIR2's byte for
+  read_mcap.py DIR --same-as DIR2  also: the /metrics, /links and /agents/* payloads equal DIR2's byte for
                                    byte (a `ptbc run` against its `ptbc simulate`)
 
 Prints one line of JSON with what it found; exits 1 naming the first difference.
@@ -143,8 +144,30 @@ def check_agents(msgs, header, rows, agents, whole):
     return sum(len(d) for d in per_agent.values())
 
 
+def check_links(msgs, links_csv):
+    """/links against links.csv (the run's counts per directed link); the number of events."""
+    events = [json.loads(m.data) for t, _, _, m in msgs if t == "/links"]
+    if not links_csv.exists():
+        if events:
+            fail(f"/links: {len(events)} events, but the run has no links.csv")
+        return 0
+    header, rows = read_csv(links_csv)
+    col = {name: i for i, name in enumerate(header)}
+    count = {}
+    for e in events:
+        key = (e["from"], e["to"], e["event"])
+        count[key] = count.get(key, 0) + 1
+    for row in rows:
+        link = (int(row[col["sender"]]), int(row[col["receiver"]]))
+        for event, column in [("sent", "sent"), ("lost", "dropped"), ("delivered", "delivered")]:
+            got, want = count.get((*link, event), 0), int(row[col[column]])
+            if got != want:
+                fail(f"/links {link[0]}->{link[1]}: {got} '{event}' events, links.csv {column} = {want}")
+    return len(events)
+
+
 def payloads(msgs):
-    return [(t, bytes(m.data)) for t, _, _, m in msgs if t == "/metrics" or t.startswith("/agents/")]
+    return [(t, bytes(m.data)) for t, _, _, m in msgs if t in ("/metrics", "/links") or t.startswith("/agents/")]
 
 
 def main():
@@ -186,10 +209,12 @@ def main():
     report["metrics_messages"] = check_metrics(msgs, m_rows, not a.killed)
     report["metrics_rows"] = len(m_rows)
     report["agent_messages"] = check_agents(msgs, t_header, t_rows, agents, not a.killed)
+    if not a.killed:
+        report["link_messages"] = check_links(msgs, a.dir / "links.csv")
     if a.same_as is not None:
         other, *_ = messages_whole(a.same_as / "run.mcap")
         if payloads(msgs) != payloads(other):
-            fail(f"/metrics or /agents payloads differ from {a.same_as / 'run.mcap'}")
+            fail(f"/metrics, /links or /agents payloads differ from {a.same_as / 'run.mcap'}")
         report["same_payloads_as"] = str(a.same_as)
     print(json.dumps(report))
 

@@ -16,6 +16,7 @@ pub mod conditions;
 pub mod expr;
 pub mod graph;
 pub mod interval;
+pub mod link_events;
 pub mod link_report;
 pub mod links;
 pub mod results;

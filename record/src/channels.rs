@@ -10,6 +10,7 @@
 //! paper example: t0 = 0) the log time is the simulated time itself; a negative t0 is shifted to
 //! log time 0, since MCAP times are unsigned. Every message also holds `t` exactly.
 
+use ptbc_numerics::link_events::{LinkEvent, LinkEventCursor};
 use ptbc_numerics::{ClockEntry, MetricsRow, Scenario, StepKind, TelemetryLayout};
 
 /// Schema encoding of every channel.
@@ -20,7 +21,8 @@ pub const MESSAGE_ENCODING: &str = "json";
 pub const METRICS_TOPIC: &str = "/metrics";
 /// Topic of the clock (t, c, g), one message per grid point.
 pub const CLOCK_TOPIC: &str = "/clock";
-/// Topic of the link events: declared now, filled once the scenario has networked links.
+/// Topic of the link events: every sample sent, lost and delivered, every edge switched on or
+/// off (none for a scenario without networked links).
 pub const LINKS_TOPIC: &str = "/links";
 
 /// Topic of agent `i` (1-based, as in the scenario file), one message per recorded point.
@@ -34,7 +36,7 @@ const CLOCK_SCHEMA: &str = r#"{"title":"ptbc.Clock","description":"The lock-step
 
 const AGENT_SCHEMA: &str = r#"{"title":"ptbc.Agent","description":"One agent at a recorded point, the columns of trajectory.csv: output y, its estimate yhat, state x, estimate xhat, control u, disturbance w = K*d and its estimate what","type":"object","properties":{"t":{"type":"number"},"agent":{"type":"integer"},"group":{"type":"integer","enum":[1,2]},"y":{"type":"array","items":{"type":["number","null"]}},"yhat":{"type":"array","items":{"type":["number","null"]}},"x":{"type":"array","items":{"type":["number","null"]}},"xhat":{"type":"array","items":{"type":["number","null"]}},"u":{"type":"array","items":{"type":["number","null"]}},"w":{"type":"array","items":{"type":["number","null"]}},"what":{"type":"array","items":{"type":["number","null"]}}},"required":["t","agent","group","y","yhat","x","xhat","u","w","what"]}"#;
 
-const LINK_SCHEMA: &str = r#"{"title":"ptbc.LinkEvent","description":"An event of a networked link (loss, delay, reconnection); no messages until ptbc runs networked links","type":"object","properties":{"t":{"type":"number"},"from":{"type":"integer"},"to":{"type":"integer"},"event":{"type":"string"},"value":{"type":["number","null"]}},"required":["t","from","to","event"]}"#;
+const LINK_SCHEMA: &str = r#"{"title":"ptbc.LinkEvent","description":"An event on the directed link from agent `from` to agent `to` (1-based): a sample k sent, lost or delivered (value: its age on arrival, s), or the edge switched on or off","type":"object","properties":{"t":{"type":"number"},"from":{"type":"integer"},"to":{"type":"integer"},"event":{"type":"string","enum":["sent","lost","delivered","on","off"]},"k":{"type":["integer","null"]},"value":{"type":["number","null"]}},"required":["t","from","to","event"]}"#;
 
 /// One channel: topic and schema.
 #[derive(Debug, Clone)]
@@ -60,6 +62,9 @@ pub struct Channels {
     /// Subtracted from t before it becomes a log time.
     offset: f64,
     line: String,
+    /// The link model's events as the grid goes (`None` without networked links).
+    links: Option<LinkEventCursor>,
+    events: Vec<LinkEvent>,
 }
 
 const METRICS: ChannelIndex = 0;
@@ -104,6 +109,10 @@ impl Channels {
                 .collect(),
             offset: log_time_offset(scenario.protocol.t0),
             line: String::with_capacity(1024),
+            links: scenario
+                .has_links()
+                .then(|| LinkEventCursor::new(scenario.links.clone())),
+            events: Vec::new(),
         }
     }
 
@@ -127,8 +136,9 @@ impl Channels {
         }
     }
 
-    /// The messages of one grid point, in channel order: metrics, clock, and each agent's when
-    /// the point is `recorded`; `emit(channel, log time, JSON)`.
+    /// The messages of one grid point, in channel order: metrics, clock, the link events since
+    /// the previous point, and each agent's when the point is `recorded`; `emit(channel, log
+    /// time, JSON)`.
     pub fn encode_point(
         &mut self,
         entry: &ClockEntry,
@@ -141,6 +151,15 @@ impl Channels {
         emit(METRICS, log_time, self.line.as_bytes());
         self.clock_json(entry);
         emit(CLOCK, log_time, self.line.as_bytes());
+        if let Some(links) = &mut self.links {
+            let mut events = std::mem::take(&mut self.events);
+            events.clear();
+            links.advance_to(entry.t, &mut events);
+            for e in &events {
+                self.encode_link_event(e, &mut emit);
+            }
+            self.events = events;
+        }
         if let Some(telemetry) = telemetry {
             let len = self.layout.len();
             for i in 0..self.groups.len() {
@@ -152,27 +171,32 @@ impl Channels {
         }
     }
 
-    /// The message of a link event on [`LINKS`] (the hook for networked links: nothing calls it
-    /// until the run has links; then the sinks pass their events here): `emit(channel, log
-    /// time, JSON)`. `from`, `to` are 1-based agents, `event` a word such as `lost`, `delayed`.
+    /// The message of a link event on [`LINKS`]: `emit(channel, log time, JSON)` with 1-based
+    /// agents, the event's word, the sample index `k` and, for `delivered`, its age as `value`.
     pub fn encode_link_event(
         &mut self,
-        t: f64,
-        (from, to): (usize, usize),
-        event: &str,
-        value: Option<f64>,
+        e: &LinkEvent,
         mut emit: impl FnMut(ChannelIndex, u64, &[u8]),
     ) {
         let l = &mut self.line;
         l.clear();
         l.push_str("{\"t\":");
-        push_number(l, t);
-        l.push_str(&format!(",\"from\":{from},\"to\":{to},\"event\":"));
-        l.push_str(&serde_json::Value::from(event).to_string());
+        push_number(l, e.t);
+        l.push_str(&format!(
+            ",\"from\":{},\"to\":{},\"event\":\"{}\"",
+            e.sender + 1,
+            e.receiver + 1,
+            e.kind.as_str()
+        ));
+        l.push_str(",\"k\":");
+        match e.sample {
+            Some(k) => l.push_str(&k.to_string()),
+            None => l.push_str("null"),
+        }
         push_key(l, "value");
-        push_number(l, value.unwrap_or(f64::NAN));
+        push_number(l, e.age.unwrap_or(f64::NAN));
         l.push('}');
-        emit(LINKS, self.log_time(t), self.line.as_bytes());
+        emit(LINKS, self.log_time(e.t), self.line.as_bytes());
     }
 
     fn metrics_json(&mut self, k: u64, row: &MetricsRow) {
@@ -300,21 +324,67 @@ mod tests {
         }
     }
 
+    const ROW: MetricsRow = MetricsRow {
+        t: 0.0,
+        e_yhat: 0.0,
+        e_y: 0.0,
+        observer_error: 0.0,
+        disturbance_error: 0.0,
+        control_max: 0.0,
+    };
+
     #[test]
-    fn a_link_event_is_json_on_the_links_channel() {
+    fn the_link_events_of_a_lossy_run_are_on_the_links_channel() {
+        let text = format!(
+            "{}\n[links]\nsample_period = 0.5\nloss = 0.3\n",
+            ptbc_numerics::scenario::PAPER_EXAMPLE
+        );
+        let scenario = Scenario::from_toml_str(&text, "lossy").unwrap();
+        let clock = ptbc_numerics::Clock::new(&scenario).unwrap();
+        let mut c = Channels::of(&scenario);
+        let mut links = Vec::new();
+        let mut last_point_time = 0;
+        for point in clock.cursor() {
+            c.encode_point(&point.entry, &ROW, None, |ch, time, data| {
+                if ch == LINKS {
+                    // At the point's own time: the clock lands on every link instant.
+                    assert_eq!(time, last_point_time);
+                    let v: serde_json::Value = serde_json::from_slice(data).unwrap();
+                    links.push(v);
+                } else {
+                    last_point_time = time;
+                }
+            });
+        }
+        let report = ptbc_numerics::link_report::LinkReport::new(&scenario, scenario.solver.t_end);
+        let count = |from: usize, to: usize, event: &str| {
+            links
+                .iter()
+                .filter(|v| v["from"] == from && v["to"] == to && v["event"] == event)
+                .count() as u64
+        };
+        assert!(!report.links.is_empty());
+        for r in &report.links {
+            let (f, t) = (r.sender, r.receiver);
+            assert_eq!(count(f, t, "sent"), r.counts.sent, "{f}→{t}");
+            assert_eq!(count(f, t, "lost"), r.counts.dropped, "{f}→{t}");
+            assert_eq!(count(f, t, "delivered"), r.counts.delivered, "{f}→{t}");
+        }
+        assert!(report.links.iter().any(|r| r.counts.dropped > 0));
+        let lost = links.iter().find(|v| v["event"] == "lost").unwrap();
+        assert!(lost["k"].is_u64() && lost["value"].is_null());
+        assert_eq!(c.list()[LINKS].topic, LINKS_TOPIC);
+    }
+
+    #[test]
+    fn a_run_without_links_has_no_link_events() {
         let scenario =
             Scenario::from_toml_str(ptbc_numerics::scenario::PAPER_EXAMPLE, "paper").unwrap();
+        let clock = ptbc_numerics::Clock::new(&scenario).unwrap();
         let mut c = Channels::of(&scenario);
-        let mut got = Vec::new();
-        c.encode_link_event(0.5, (1, 2), "lost", None, |ch, time, data| {
-            got.push((ch, time, String::from_utf8(data.to_vec()).unwrap()));
-        });
-        assert_eq!(got.len(), 1);
-        assert_eq!((got[0].0, got[0].1), (LINKS, 500_000_000));
-        let v: serde_json::Value = serde_json::from_str(&got[0].2).unwrap();
-        assert_eq!(v["event"], "lost");
-        assert!(v["value"].is_null());
-        assert_eq!(c.list()[LINKS].topic, LINKS_TOPIC);
+        for point in clock.cursor().take(100) {
+            c.encode_point(&point.entry, &ROW, None, |ch, _, _| assert_ne!(ch, LINKS));
+        }
     }
 
     #[test]

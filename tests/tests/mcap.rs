@@ -96,6 +96,39 @@ fn run_mcap_of_the_paper_example_in_every_mode_equals_the_csv_files() {
 }
 
 #[test]
+fn the_links_channel_holds_every_link_event_of_a_networked_run_in_both_modes() {
+    let dir = tempdir("mcap-links");
+    let paper = std::fs::read_to_string(paper()).unwrap();
+    let text = format!(
+        "{paper}\n[links]\nsample_period = 1e-2\nloss = 0.25\n\
+         [[links.edges]]\nbetween = [1, 5]\ndelay = 3e-2\n\
+         [[links.edges]]\nbetween = [2, 3]\nactive = [[0.0, 1.0], [1.5, inf]]\n"
+    )
+    .replace("t_end = 10.0", "t_end = 5.0");
+    let scenario = dir.join("lossy.toml");
+    std::fs::write(&scenario, text).unwrap();
+    let (sim, run) = (dir.join("simulate"), dir.join("run"));
+    for (mode, out) in [("simulate", &sim), ("run", &run)] {
+        let (s, o) = (scenario.to_string_lossy(), out.to_string_lossy());
+        ptbc_ok(
+            &[mode, &s, "--out", &o, "--quiet", "--no-plots", "--mcap"],
+            TIMEOUT,
+        );
+    }
+    // read_mcap.py checks the sent / lost / delivered events of every directed link against
+    // links.csv, and --same-as the /links payloads of the run against those of the simulate.
+    let r = read_mcap(&run, &["--same-as", &sim.to_string_lossy()]);
+    let s = read_mcap(&sim, &[]);
+    assert_eq!(r["link_messages"], s["link_messages"], "{r}");
+    // 28 directed links sampled every 10 ms for 5 s: 501 samples sent per link, each also lost
+    // or delivered (a quarter lost); the edge 2–3 switches off at 1.0 and on at 1.5.
+    let links = s["link_messages"].as_u64().unwrap();
+    assert!(links > 28 * 2 * 500, "{s}");
+    // And the paper example without [links] has none (checked by read_mcap.py: no links.csv).
+    assert_same_file(&sim, &run, "metrics.csv");
+}
+
+#[test]
 fn compare_records_both_protocols() {
     let dir = tempdir("mcap-compare");
     let out = dir.join("out");
