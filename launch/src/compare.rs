@@ -290,6 +290,10 @@ fn compare_protocols(args: RunArgs, quiet: bool) -> CliResult {
     for kind in [ProtocolKind::Prescribed, ProtocolKind::Asymptotic] {
         let mut f = file.clone();
         f.protocol.kind = kind;
+        if kind == ProtocolKind::Asymptotic {
+            // The baseline has no window to repeat (protocol.after_T).
+            f.protocol.after_t = None;
+        }
         let s = Scenario::from_file(f).map_err(|kind| ScenarioError {
             origin: origin.clone(),
             kind,

@@ -27,8 +27,11 @@ use thiserror::Error;
 mod rows;
 mod run_metrics;
 mod salvage;
+mod windows;
 pub use run_metrics::{MetricsAccumulator, RunMetrics};
 pub use salvage::{salvage_summary, trim_to_complete_rows, write_atomic};
+pub use windows::{WINDOW_TOLERANCE, WindowEnd};
+use windows::WindowEnds;
 
 /// The header line of metrics.csv.
 pub const METRICS_HEADER: &str = "t,E_yhat,E_y,observer_error,disturbance_error,control_max";
@@ -293,6 +296,9 @@ pub struct Summary {
     /// links.csv.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub links: Option<LinkReport>,
+    /// With `protocol.after_T = "repeat"`: every window end the run reached, in order.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub windows: Option<Vec<WindowEnd>>,
 }
 
 /// Thresholds relative to E_y(0) for the first-below / stays-below times.
@@ -312,15 +318,25 @@ struct Accumulator {
     last_t: Option<f64>,
     last_disturbance_error: Option<f64>,
     points: usize,
+    windows: WindowEnds,
 }
 
 impl Accumulator {
+    /// For the rows of a run over `clock` (its window ends, if it repeats windows).
+    fn for_clock(window_ends: &[usize]) -> Self {
+        Self {
+            windows: WindowEnds::at(window_ends),
+            ..Self::default()
+        }
+    }
+
     /// Takes in grid point `k` (T− and T at `t_minus_index`, `t_star_index`).
     fn add(&mut self, k: usize, row: &MetricsRow, t_minus_index: usize, t_star_index: usize) {
         let a = self;
         a.points += 1;
         a.last_t = Some(row.t);
         a.last_disturbance_error = Some(row.disturbance_error);
+        a.windows.add(k, row);
         if k == 0 {
             a.e_y0 = Some(row.e_y);
         }
@@ -511,7 +527,7 @@ impl ResultWriter {
             t_minus_index: clock.t_minus_index(),
             t_star_index: clock.t_star_index(),
             signs,
-            acc: Accumulator::default(),
+            acc: Accumulator::for_clock(clock.window_ends()),
             batch: Vec::with_capacity(BATCH),
             batch_values: 0,
             jobs: Some(jobs),
@@ -646,8 +662,11 @@ impl ResultWriter {
         };
         let disk;
         let acc = if self.broken {
-            disk =
-                salvage::accumulate_metrics_file(&self.dir, self.t_minus_index, self.t_star_index)?;
+            disk = salvage::accumulate_metrics_file(
+                &self.dir,
+                (self.t_minus_index, self.t_star_index),
+                &self.acc.windows,
+            )?;
             &disk
         } else {
             &self.acc
@@ -738,6 +757,10 @@ fn summary_of(a: &Accumulator, scenario: &Scenario, clock: &Clock, end: RunEnd) 
         conditions: conds,
         spectra: scenario.spectra.clone(),
         execution,
+        windows: scenario.protocol.repeats().then(|| {
+            a.windows
+                .report(a.e_y0, |k| scenario.protocol.window_end(k))
+        }),
         notes,
         links,
     }

@@ -231,11 +231,27 @@ pub struct RunInfo {
     pub switches: Vec<f64>,
     /// Every sufficient condition of Theorem 1 that fails, in words (summary.json).
     pub failing_conditions: Vec<String>,
+    /// `protocol.after_T = "repeat"` (scenario.toml): a new window starts at every t0 + kT.
+    pub repeats: bool,
 }
 
 impl RunInfo {
     pub fn prescribed(&self) -> bool {
         self.protocol != "asymptotic"
+    }
+
+    /// The ends t0 + kT of the prescribed-time windows up to t_end: t0 + T alone unless the
+    /// windows repeat.
+    pub fn window_ends(&self) -> Vec<f64> {
+        let mut ends = vec![self.t_star];
+        if let (true, Some(t_end)) = (self.repeats && self.t_prescribed > 0.0, self.t_end) {
+            ends.extend(
+                (2u64..)
+                    .map(|k| self.t0 + k as f64 * self.t_prescribed)
+                    .take_while(|&t| t <= t_end),
+            );
+        }
+        ends
     }
 }
 
@@ -281,6 +297,9 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
             onsets: onsets(f),
             switches: switches(f),
             failing_conditions,
+            repeats: f.protocol.kind == ptbc_numerics::scenario::ProtocolKind::Prescribed
+                && f.protocol.after_t.as_deref()
+                    == Some(ptbc_numerics::scenario::AfterT::Repeat.as_str()),
         },
         None => {
             let t_star = s_f64("t_prescribed").ok_or_else(|| {
@@ -302,6 +321,7 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
                 onsets: Vec::new(),
                 switches: Vec::new(),
                 failing_conditions,
+                repeats: false,
             }
         }
     };

@@ -156,19 +156,30 @@ pub fn log_range(lines: &[Line]) -> (f64, f64) {
     (a, b)
 }
 
-/// A vertical dashed line at T across `y`.
+/// A vertical dashed line at T across `y`; with repeated windows, one at every window end.
 pub fn t_marker(info: &RunInfo, y: (f64, f64)) -> Line {
-    let label = if info.prescribed() {
-        format!("prescribed time T = {} s", t_text(info.t_star))
-    } else {
+    let ends = info.window_ends();
+    let label = if !info.prescribed() {
         format!("T = {} s (not used by this protocol)", t_text(info.t_star))
+    } else if let [first, second, .., last] = ends.as_slice() {
+        let listed = if ends.len() <= 4 {
+            ends.iter().map(|&t| t_text(t)).collect::<Vec<_>>().join(", ")
+        } else {
+            format!("{}, {}, …, {}", t_text(*first), t_text(*second), t_text(*last))
+        };
+        format!(
+            "window ends t0 + kT = {listed} s (T = {} s, repeated)",
+            t_text(info.t_prescribed)
+        )
+    } else {
+        format!("prescribed time T = {} s", t_text(info.t_star))
     };
     Line {
         label: Some(label),
         color: GREY,
         width: 1.3,
         dashed: true,
-        segs: vec![vec![(info.t_star, y.0), (info.t_star, y.1)]],
+        segs: ends.iter().map(|&t| vec![(t, y.0), (t, y.1)]).collect(),
     }
 }
 
@@ -532,7 +543,11 @@ fn agent_panels(
             let y = linear_range(&lines);
             lines.extend(onset_markers(info, y, trange, k == 0));
             lines.extend(switch_markers(info, y, trange, k == 0));
-            if info.t_star >= trange.0 && info.t_star <= trange.1 {
+            if info
+                .window_ends()
+                .iter()
+                .any(|&t| t >= trange.0 && t <= trange.1)
+            {
                 let mut marker = t_marker(info, y);
                 if k != 0 {
                     marker.label = None;

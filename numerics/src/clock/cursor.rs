@@ -6,11 +6,13 @@ use super::grid::{Point, SegmentGrid};
 use super::plan::{Gains, Plan, RecordRule};
 use std::iter::FusedIterator;
 
-/// A grid point with whether it lies in the segment before T.
+/// A grid point with whether it lies in a segment before T (a prescribed-time window), and the
+/// index of its segment.
 #[derive(Debug, Clone, Copy)]
 struct Tagged {
     p: Point,
     pre_t: bool,
+    seg: usize,
 }
 
 /// The points of every segment, in order.
@@ -19,6 +21,8 @@ struct Points {
     /// The segments still to come, last first.
     rest: Vec<SegmentGrid>,
     current: Option<SegmentGrid>,
+    /// Index of `current`.
+    seg: usize,
     unsorted_at: Option<f64>,
 }
 
@@ -30,10 +34,15 @@ impl Iterator for Points {
             if let Some(g) = &mut self.current {
                 if let Some(p) = g.next() {
                     let pre_t = g.is_pre_t();
-                    return Some(Tagged { p, pre_t });
+                    return Some(Tagged {
+                        p,
+                        pre_t,
+                        seg: self.seg,
+                    });
                 }
                 self.unsorted_at = self.unsorted_at.or(g.unsorted_at());
                 self.current = None;
+                self.seg += 1;
             }
             self.current = Some(self.rest.pop()?);
         }
@@ -63,7 +72,8 @@ pub(super) struct Ticks {
     ahead: Option<Tagged>,
     started: bool,
     k: u64,
-    prev_pre_t: bool,
+    /// The segment of the previous point.
+    prev_seg: Option<usize>,
     /// Asymptotic protocol: the point at T has been passed.
     t_star_seen: bool,
     /// The next multiple of the record interval due.
@@ -85,12 +95,13 @@ impl Ticks {
                     .map(SegmentGrid::new)
                     .collect(),
                 current: None,
+                seg: 0,
                 unsorted_at: None,
             },
             ahead: None,
             started: false,
             k: 0,
-            prev_pre_t: false,
+            prev_seg: None,
             t_star_seen: false,
             next_multiple: 0,
         }
@@ -113,14 +124,18 @@ impl Ticks {
         let k = self.k;
         let entry = self.entry(k, cur, next);
         let (t_minus, t_star) = self.marks(cur, next);
+        // Every window's T− and start, as T− and T (repeated windows, docs/model.md §3).
+        let window_bound =
+            entry.kind == StepKind::Jump || self.prev_seg.is_some_and(|s| s != cur.seg);
         let recorded = self.recorded(cur.p.t)
             || k == 0
             || next.is_none()
             || t_minus
             || t_star
+            || window_bound
             || self.record.marks.contains(&cur.p.t);
         self.k += 1;
-        self.prev_pre_t = cur.pre_t;
+        self.prev_seg = Some(cur.seg);
         Some(Tick {
             entry,
             recorded,
@@ -135,7 +150,7 @@ impl Ticks {
         let pt = cur.p;
         let (kind, h, c) = match next {
             None => (StepKind::Final, 0.0, [g.c(pt.r); 3]),
-            Some(n) if cur.pre_t && !n.pre_t => (StepKind::Jump, 0.0, [g.c(pt.r); 3]),
+            Some(n) if cur.pre_t && n.seg != cur.seg => (StepKind::Jump, 0.0, [g.c(pt.r); 3]),
             Some(n) => match (pt.r, n.p.r) {
                 (Some(r0), Some(r1)) => {
                     let h = r0 - r1;
@@ -159,12 +174,14 @@ impl Ticks {
         }
     }
 
-    /// Is `cur` T−, and is it T?
+    /// Is `cur` T−, and is it T? (With repeated windows: those of the first window.)
     fn marks(&mut self, cur: Tagged, next: Option<Tagged>) -> (bool, bool) {
         match self.asymptotic_t_star {
             None => {
-                let t_minus = cur.pre_t && next.is_none_or(|n| !n.pre_t);
-                let t_star = (!cur.pre_t && self.prev_pre_t) || (t_minus && next.is_none());
+                // The prescribed protocol's first segment is the (first) window before T.
+                let t_minus = cur.seg == 0 && next.is_none_or(|n| n.seg != 0);
+                let t_star =
+                    (cur.seg == 1 && self.prev_seg == Some(0)) || (t_minus && next.is_none());
                 (t_minus, t_star)
             }
             Some(t_star) => {

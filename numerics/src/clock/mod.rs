@@ -20,6 +20,7 @@ mod grid;
 mod plan;
 #[cfg(test)]
 mod tests;
+mod windows;
 
 pub use cursor::ClockCursor;
 pub use entry::{ClockEntry, ClockError, GridPoint, StepKind};
@@ -35,6 +36,9 @@ use serde::{Deserialize, Serialize};
 pub struct Clock {
     plan: Plan,
     count: ClockCount,
+    /// With repeated windows, the index of every window's T− (the points whose entry is a
+    /// jump), in order; empty otherwise.
+    window_ends: Vec<usize>,
     /// A of the fastest-mode bound Λ = A·c + B.
     pub stiffness_a: f64,
     /// B of the fastest-mode bound Λ = A·c + B.
@@ -73,13 +77,16 @@ impl Clock {
         let ramp = Ramp::of(scenario);
         check_budget(scenario, stiffness, ramp.z_stab)?;
         let plan = Plan::new(scenario, stiffness, ramp);
-        let count = match known {
-            Some(c) => c,
-            None => count(&plan)?,
+        // Repeated windows need the walk for their ends (a list too long for the hand-over).
+        let repeats = scenario.protocol.repeats();
+        let (count, window_ends) = match known {
+            Some(c) if !repeats => (c, Vec::new()),
+            _ => count(&plan, repeats)?,
         };
         Ok(Self {
             plan,
             count,
+            window_ends,
             stiffness_a: stiffness.a,
             stiffness_b: stiffness.b,
         })
@@ -124,14 +131,20 @@ impl Clock {
     pub fn t_star_index(&self) -> usize {
         self.count.t_star
     }
+
+    /// With `protocol.after_T = "repeat"`, the index of every window's T− the run reaches, in
+    /// order (the first is [`Self::t_minus_index`]); empty for every other protocol.
+    pub fn window_ends(&self) -> &[usize] {
+        &self.window_ends
+    }
 }
 
 /// Walks the plan's grid once: its size, its T− and T, and a refusal of any step that is
 /// negative or not finite, or empty between two points at the same time. Before T a step
 /// between two link instants one ulp apart in t can be empty: their remaining times r round to
 /// the same double (docs/model.md §8), so the step integrates nothing, which is exact to r's
-/// resolution.
-fn count(plan: &Plan) -> Result<ClockCount, ClockError> {
+/// resolution. With `windows`, also the index of every jump (each window's T−).
+fn count(plan: &Plan, windows: bool) -> Result<(ClockCount, Vec<usize>), ClockError> {
     let mut ticks = Ticks::new(plan);
     let mut c = ClockCount {
         len: 0,
@@ -141,6 +154,7 @@ fn count(plan: &Plan) -> Result<ClockCount, ClockError> {
         t_minus_time: f64::NAN,
     };
     let mut empty_from: Option<f64> = None;
+    let mut window_ends = Vec::new();
     while let Some(tick) = ticks.next() {
         let e = &tick.entry;
         if empty_from.take().is_some_and(|t| t == e.t) {
@@ -168,6 +182,9 @@ fn count(plan: &Plan) -> Result<ClockCount, ClockError> {
         if tick.t_star {
             c.t_star = c.len;
         }
+        if windows && e.kind == StepKind::Jump {
+            window_ends.push(c.len);
+        }
         c.len += 1;
     }
     if let Some(t) = ticks.unsorted_at() {
@@ -176,5 +193,5 @@ fn count(plan: &Plan) -> Result<ClockCount, ClockError> {
             why: "the grid's points came out of order".into(),
         });
     }
-    Ok(c)
+    Ok((c, window_ends))
 }

@@ -58,6 +58,11 @@ pub(super) fn check_budget(
     let eps = pre_t_gap(p, s);
     let lambda_max;
     let estimate = match p.kind {
+        ProtocolKind::Prescribed if p.repeats() => {
+            let (estimate, lambda) = super::windows::repeat_estimate(scenario, st, z_stab);
+            lambda_max = lambda;
+            estimate
+        }
         ProtocolKind::Prescribed => {
             let pre_end = t_end.min(t_star);
             let tau_end = if t_end >= t_star - eps {
@@ -163,6 +168,10 @@ impl Plan {
         // Every instant the link model needs, moved out of (T⁻, t0 + T) already (§10.3).
         let links = scenario.links.instants();
         let (segments, asymptotic_t_star) = match p.kind {
+            ProtocolKind::Prescribed if p.repeats() => (
+                super::windows::repeat_segments(scenario, st, ramp, &onsets, &links),
+                None,
+            ),
             ProtocolKind::Prescribed => (
                 prescribed_segments(scenario, st, ramp, &onsets, &links),
                 None,
@@ -198,7 +207,7 @@ fn post_t(t: f64) -> Point {
 }
 
 /// Checkpoints and onsets that `keep` selects, as points made by `point`.
-fn inserts(
+pub(super) fn inserts(
     checkpoints: &[f64],
     onsets: &[f64],
     keep: impl Fn(f64) -> bool,
@@ -215,7 +224,7 @@ fn inserts(
 
 /// The link instants strictly inside (from, to), as points made by `point`: the segment's bounds
 /// are points of the grid already.
-fn link_points(links: &[f64], from: f64, to: f64, point: impl Fn(f64) -> Point) -> Vec<Point> {
+pub(super) fn link_points(links: &[f64], from: f64, to: f64, point: impl Fn(f64) -> Point) -> Vec<Point> {
     links
         .iter()
         .copied()

@@ -8,7 +8,7 @@
 //! rows that are on disk.
 
 use super::RunEnd;
-use super::{Accumulator, ResultsError, Summary, io_err};
+use super::{Accumulator, ResultsError, Summary, WindowEnds, io_err};
 use crate::clock::Clock;
 use crate::scenario::Scenario;
 use std::fs::{File, OpenOptions};
@@ -67,14 +67,18 @@ fn end_of_last_line(file: &mut File, len: u64) -> std::io::Result<u64> {
 
 /// The summary's running figures from `dir/metrics.csv` (cut back to its last row that is
 /// complete and well-formed first).
+/// `windows`: where the clock's window ends lie (its rows are not used).
 pub(super) fn accumulate_metrics_file(
     dir: &Path,
-    t_minus_index: usize,
-    t_star_index: usize,
+    (t_minus_index, t_star_index): (usize, usize),
+    windows: &WindowEnds,
 ) -> Result<Accumulator, ResultsError> {
     let path = dir.join("metrics.csv");
     trim_to_complete_rows(&path)?;
-    let mut acc = Accumulator::default();
+    let mut acc = Accumulator {
+        windows: windows.restarted(),
+        ..Accumulator::default()
+    };
     let file = match File::open(&path) {
         Ok(f) => f,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(acc),
@@ -138,7 +142,11 @@ pub fn salvage_summary(
     end: RunEnd,
 ) -> Result<Summary, ResultsError> {
     trim_to_complete_rows(&dir.join("trajectory.csv"))?;
-    let acc = accumulate_metrics_file(dir, clock.t_minus_index(), clock.t_star_index())?;
+    let acc = accumulate_metrics_file(
+        dir,
+        (clock.t_minus_index(), clock.t_star_index()),
+        &WindowEnds::at(clock.window_ends()),
+    )?;
     Ok(super::summary_of(&acc, scenario, clock, end))
 }
 
@@ -185,7 +193,7 @@ mod tests {
             format!("{header}\n0,1,2,3,4,5\n0.5,1,1,3,4,6\n0.7,1,x,3,4,5\n0.8,1,2,3,4,5\n1.0,1,2"),
         )
         .unwrap();
-        let acc = accumulate_metrics_file(&dir, 1, 1).unwrap();
+        let acc = accumulate_metrics_file(&dir, (1, 1), &WindowEnds::default()).unwrap();
         assert_eq!(acc.points, 2);
         assert_eq!(acc.e_y0, Some(2.0));
         assert_eq!(acc.e_y_t_minus, Some(1.0));

@@ -3,8 +3,9 @@
 
 use super::checks::{agent_index, check_finite, vector};
 use super::error::{ScenarioErrorKind, invalid};
-use super::file::{DisturbanceSection, ProtocolKind};
+use super::file::DisturbanceSection;
 use super::model::{AgentSetup, Protocol, Solver, pre_t_gap};
+use super::solver::skipped_message;
 
 /// Applies `disturbance.agents` to the agents; `given_d0[i]` names the `initial.agents` entry
 /// that already gave agent i's d0, and `l` is the exosystem dimension.
@@ -81,15 +82,12 @@ fn check_onset(
             ),
         ));
     }
-    if protocol.kind == ProtocolKind::Prescribed {
-        let eps = pre_t_gap(protocol, solver);
-        let t_star = protocol.t_star();
-        if onset > t_star - eps && onset < t_star {
-            return Err(invalid(
-                field,
-                format!("{onset} falls in the last ε = {eps:e} s before T, which the clock skips"),
-            ));
-        }
+    let eps = pre_t_gap(protocol, solver);
+    if let Some(gap) = protocol.skipped_gap(onset, eps) {
+        return Err(invalid(
+            field,
+            skipped_message(onset, eps, gap.1, protocol),
+        ));
     }
     Ok(())
 }

@@ -229,6 +229,33 @@ pub struct ProtocolSection {
     pub k2: f64,
     /// The consensus gain α.
     pub alpha: f64,
+    /// What the protocol does after t0 + T (key `after_T`): `hold_k1` (default) or `repeat`,
+    /// validated into [`AfterT`]. Kept as the text given so that an unknown value is reported
+    /// in one line naming the key.
+    #[serde(rename = "after_T", default, skip_serializing_if = "Option::is_none")]
+    pub after_t: Option<String>,
+}
+
+/// What the prescribed-time protocol does after t0 + T (docs/model.md §3).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum AfterT {
+    /// μ = 1 from t0 + T on: c = k1 for the rest of the run (the paper's protocol).
+    #[default]
+    HoldK1,
+    /// A new window of length T starts at every t0 + kT: μ restarts from 1 and the clock its
+    /// τ-keyed grid.
+    Repeat,
+}
+
+impl AfterT {
+    /// The name in scenario files (`hold_k1`, `repeat`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AfterT::HoldK1 => "hold_k1",
+            AfterT::Repeat => "repeat",
+        }
+    }
 }
 
 /// `[initial]`.

@@ -34,7 +34,7 @@ mod validate;
 
 pub use error::{ScenarioError, ScenarioErrorKind};
 pub use file::{
-    DisturbanceAgent, DisturbanceSection, DynamicsAgent, DynamicsSection, EdgeSpec,
+    AfterT, DisturbanceAgent, DisturbanceSection, DynamicsAgent, DynamicsSection, EdgeSpec,
     ExosystemSection, InitialAgent, InitialSection, LinkAgent, LinkEdge, LinksSection,
     NetworkSection, ProtocolKind, ProtocolSection, ScenarioFile, Scheme, SolverSection,
 };

@@ -1,6 +1,6 @@
 //! The validated scenario: the types the rest of the system computes with, every value checked.
 
-use super::file::{ProtocolKind, ScenarioFile, Scheme};
+use super::file::{AfterT, ProtocolKind, ScenarioFile, Scheme};
 use crate::expr::Dynamics;
 use crate::graph::SignedGraph;
 use crate::links::LinkModel;
@@ -25,12 +25,47 @@ pub struct Protocol {
     pub k2: f64,
     /// The consensus gain, > 0.
     pub alpha: f64,
+    /// After t0 + T: hold c = k1, or repeat the window (prescribed protocol only).
+    #[serde(default)]
+    pub after_t: AfterT,
 }
 
 impl Protocol {
     /// t0 + T, where μ becomes singular.
     pub fn t_star(&self) -> f64 {
         self.t0 + self.t_prescribed
+    }
+
+    /// Does a new prescribed-time window start at every t0 + kT?
+    pub fn repeats(&self) -> bool {
+        self.kind == ProtocolKind::Prescribed && self.after_t == AfterT::Repeat
+    }
+
+    /// t0 + kT, the end of window k (from 1) and the start of window k + 1: one multiplication
+    /// and one addition, never a sum of windows.
+    pub fn window_end(&self, k: u64) -> f64 {
+        self.t0 + k as f64 * self.t_prescribed
+    }
+
+    /// The interval (t0 + kT − ε, t0 + kT) the clock carries the state across without
+    /// integrating it, if `t` lies in one up to `t_end`: with `hold_k1` only the one before T,
+    /// with `repeat` the one before every window end.
+    pub fn skipped_gap(&self, t: f64, eps: f64) -> Option<(f64, f64)> {
+        if self.kind != ProtocolKind::Prescribed {
+            return None;
+        }
+        let k = if self.repeats() {
+            ((t - self.t0) / self.t_prescribed).ceil().max(1.0) as u64
+        } else {
+            1
+        };
+        // The window end just above t, and the one below in case of rounding in the division.
+        [k, k.saturating_sub(1).max(1), k + 1]
+            .into_iter()
+            .filter(|&k| k == 1 || self.repeats())
+            .map(|k| self.window_end(k))
+            .find(|&end| t > end - eps && t < end)
+            .map(|end| (end - eps, end))
     }
 }
 

@@ -2,7 +2,7 @@
 
 use super::checks::check_finite;
 use super::error::{ScenarioErrorKind, invalid};
-use super::file::{ProtocolKind, ProtocolSection, default_tau_max};
+use super::file::{AfterT, ProtocolKind, ProtocolSection, default_tau_max};
 use super::model::Protocol;
 
 /// The protocol of `[protocol]`: T > 0, h > 2, k1 > 0, α > 0, k2 ≥ 0 (Theorem 1), and a T the
@@ -51,6 +51,7 @@ pub(super) fn validate_protocol(
         ));
     }
     check_t_resolvable(p, tau_max)?;
+    let after_t = after_t(p)?;
     Ok(Protocol {
         kind: p.kind,
         t_prescribed: p.t_prescribed,
@@ -59,7 +60,34 @@ pub(super) fn validate_protocol(
         k1: p.k1,
         k2: p.k2,
         alpha: p.alpha,
+        after_t,
     })
+}
+
+/// `protocol.after_T`: `hold_k1` (also when absent) or `repeat`, the latter only for the
+/// prescribed protocol.
+fn after_t(p: &ProtocolSection) -> Result<AfterT, ScenarioErrorKind> {
+    let after_t = match p.after_t.as_deref() {
+        None => AfterT::HoldK1,
+        Some(v) if v == AfterT::HoldK1.as_str() => AfterT::HoldK1,
+        Some(v) if v == AfterT::Repeat.as_str() => AfterT::Repeat,
+        Some(v) => {
+            return Err(invalid(
+                "protocol.after_T",
+                format!("{v:?} is not one of \"hold_k1\" (μ = 1 after T), \"repeat\" (a new window of length T at every t0 + kT)"),
+            ));
+        }
+    };
+    if after_t == AfterT::Repeat && p.kind != ProtocolKind::Prescribed {
+        return Err(invalid(
+            "protocol.after_T",
+            format!(
+                "\"repeat\" needs kind = \"prescribed\": the {} protocol has no prescribed-time window to repeat",
+                p.kind.as_str()
+            ),
+        ));
+    }
+    Ok(after_t)
 }
 
 /// Below this the last gap before T, ε = T·e^(−τ_max), loses double precision: near T the

@@ -31,6 +31,15 @@ pub(super) fn validate_solver(
         ));
     }
     check_tau_max(s, p)?;
+    // A repeated window that the run ends inside its skipped last ε would have no end.
+    if p.repeats()
+        && let Some((_, end)) = p.skipped_gap(s.t_end, gap(s, p))
+    {
+        return Err(invalid(
+            "solver.t_end",
+            skipped_message(s.t_end, gap(s, p), end, p),
+        ));
+    }
     check_steps(s)?;
     if s.record_interval <= 0.0 {
         return Err(invalid(
@@ -83,15 +92,21 @@ fn check_tau_max(s: &SolverSection, p: &Protocol) -> Result<(), ScenarioErrorKin
     }
     let eps = gap(s, p);
     let t_star = p.t_star();
+    // Repeated windows end up to the one after t_end: ε must stay resolvable at the last.
+    let t_far = if p.repeats() {
+        t_star.abs().max(s.t_end.abs() + p.t_prescribed)
+    } else {
+        t_star.abs()
+    };
     if p.kind == ProtocolKind::Prescribed
-        && !(t_star - eps < t_star && eps > 64.0 * f64::EPSILON * t_star.abs().max(p.t_prescribed))
+        && !(t_star - eps < t_star && eps > 64.0 * f64::EPSILON * t_far.max(p.t_prescribed))
     {
         return Err(invalid(
             "solver.tau_max",
             format!(
                 "{}: T − ε = T − {eps:e} is too close to T for double precision; use at most {:.0}",
                 s.tau_max,
-                (p.t_prescribed / (64.0 * f64::EPSILON * t_star.abs().max(p.t_prescribed)))
+                (p.t_prescribed / (64.0 * f64::EPSILON * t_far.max(p.t_prescribed)))
                     .ln()
                     .floor()
             ),
@@ -150,7 +165,6 @@ fn check_steps(s: &SolverSection) -> Result<(), ScenarioErrorKind> {
 /// duplicates.
 fn checkpoints(s: &SolverSection, p: &Protocol) -> Result<Vec<f64>, ScenarioErrorKind> {
     let eps = gap(s, p);
-    let t_star = p.t_star();
     let mut checkpoints = Vec::with_capacity(s.checkpoints.len());
     for (k, &t) in s.checkpoints.iter().enumerate() {
         let field = format!("solver.checkpoints[{k}]");
@@ -164,15 +178,24 @@ fn checkpoints(s: &SolverSection, p: &Protocol) -> Result<Vec<f64>, ScenarioErro
                 ),
             ));
         }
-        if p.kind == ProtocolKind::Prescribed && t > t_star - eps && t < t_star {
-            return Err(invalid(
-                field,
-                format!("{t} falls in the last ε = {eps:e} s before T, which the clock skips"),
-            ));
+        if let Some(gap) = p.skipped_gap(t, eps) {
+            return Err(invalid(field, skipped_message(t, eps, gap.1, p)));
         }
         checkpoints.push(t);
     }
     checkpoints.sort_by(f64::total_cmp);
     checkpoints.dedup();
     Ok(checkpoints)
+}
+
+/// Why an instant at `t` in the skipped interval before `end` (a window end) is refused.
+pub(super) fn skipped_message(t: f64, eps: f64, end: f64, p: &Protocol) -> String {
+    if p.repeats() {
+        format!(
+            "{t} falls in the last ε = {eps:e} s before the window end t0 + kT = {end}, which the \
+             clock skips (protocol.after_T = \"repeat\")"
+        )
+    } else {
+        format!("{t} falls in the last ε = {eps:e} s before T, which the clock skips")
+    }
 }

@@ -38,6 +38,16 @@ pub(super) fn validate(
         &protocol,
         &solver,
     )?;
+    if protocol.repeats() && !links.is_continuous() {
+        // The link model moves instants out of the one skipped interval before T only
+        // (docs/model.md §10.3); repeated windows would need it before every window end.
+        return Err(invalid(
+            "protocol.after_T",
+            "\"repeat\" cannot be combined with sampled, delayed, lossy or switching links \
+             ([links], docs/model.md §10): the link model knows only the one interval before T \
+             that the clock skips; use after_T = \"hold_k1\" or continuous links",
+        ));
+    }
     let dims = Dims {
         n_agents: file.network.agents,
         n: c.ncols(),
