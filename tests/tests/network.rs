@@ -96,6 +96,36 @@ fn asymptotic_baseline_equals_simulate() {
     assert!(e_yhat_t_minus(&s) > 1e-3, "{}", e_yhat_t_minus(&s));
 }
 
+/// Issue 15 part 4: repeated prescribed-time windows to t = 10 (ends at 3, 6, 9), each
+/// reaching consensus at its end, and the network writes what simulate writes, bit for bit.
+#[test]
+fn repeated_windows_equal_simulate_and_reach_consensus_at_every_window_end() {
+    let dir = tempdir("repeat-scenario");
+    let text = ptbc_numerics::scenario::PAPER_EXAMPLE
+        .replace("alpha = 2.97", "alpha = 2.97\nafter_T = \"repeat\"");
+    assert!(text.contains("after_T"), "the example's protocol section changed");
+    let path = write(&dir, "repeat.toml", &text);
+    let (net, _, s, _dir) = run_and_simulate("repeat", &[&path]);
+    let e_y0 = s["e_y0"].as_f64().unwrap();
+    let windows = s["windows"].as_array().unwrap();
+    let ends: Vec<f64> = windows.iter().map(|w| w["t_k"].as_f64().unwrap()).collect();
+    assert_eq!(ends, [3.0, 6.0, 9.0], "{s}");
+    for w in windows {
+        let e = w["e_yhat"].as_f64().unwrap();
+        assert!(e <= 1e-6 * e_y0, "window {w}: E_yhat(t_k-) = {e}");
+        assert_eq!(w["e_yhat_below_1e6"], true, "{w}");
+    }
+    // Every window's T− and start are recorded, as T− and T are.
+    let traj = std::fs::read_to_string(net.join("trajectory.csv")).unwrap();
+    for w in windows {
+        let t_minus = w["t_minus"].as_f64().unwrap();
+        assert!(
+            traj.lines().any(|l| l.split(',').next().and_then(|t| t.parse().ok()) == Some(t_minus)),
+            "T− of {w} not in trajectory.csv"
+        );
+    }
+}
+
 #[test]
 fn without_disturbance_equals_simulate() {
     let (net, _, s, _dir) = run_and_simulate("sigma0", &["--no-disturbance"]);

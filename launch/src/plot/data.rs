@@ -233,6 +233,8 @@ pub struct RunInfo {
     pub failing_conditions: Vec<String>,
     /// `protocol.after_T = "repeat"` (scenario.toml): a new window starts at every t0 + kT.
     pub repeats: bool,
+    /// E_ŷ at every window end's T− (summary.json `windows`), in order.
+    pub window_e_yhat: Vec<f64>,
 }
 
 impl RunInfo {
@@ -283,6 +285,14 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
         })
         .map(|c| c.iter().filter_map(|c| c.failure()).collect())
         .unwrap_or_default();
+    let window_e_yhat = summary
+        .as_ref()
+        .and_then(|s| s.get("windows"))
+        .and_then(|w| {
+            serde_json::from_value::<Vec<ptbc_numerics::results::WindowEnd>>(w.clone()).ok()
+        })
+        .map(|w| w.iter().map(|w| w.e_yhat).collect())
+        .unwrap_or_default();
     let info = match &file {
         Some(f) => RunInfo {
             name: f.name.clone(),
@@ -300,6 +310,7 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
             repeats: f.protocol.kind == ptbc_numerics::scenario::ProtocolKind::Prescribed
                 && f.protocol.after_t.as_deref()
                     == Some(ptbc_numerics::scenario::AfterT::Repeat.as_str()),
+            window_e_yhat,
         },
         None => {
             let t_star = s_f64("t_prescribed").ok_or_else(|| {
@@ -322,6 +333,7 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
                 switches: Vec::new(),
                 failing_conditions,
                 repeats: false,
+                window_e_yhat,
             }
         }
     };

@@ -69,8 +69,13 @@ pub fn group_label(traj: &Trajectory, g: u8) -> String {
 
 pub fn protocol_text(info: &RunInfo) -> String {
     if info.prescribed() {
+        let repeated = if info.repeats {
+            ", repeated at every t0 + kT (after_T = repeat)"
+        } else {
+            ""
+        };
         format!(
-            "prescribed-time protocol, T = {} s",
+            "prescribed-time protocol, T = {} s{repeated}",
             t_text(info.t_prescribed)
         )
     } else {
@@ -789,6 +794,13 @@ fn consensus_notes(info: &RunInfo, m: &Metrics) -> Vec<String> {
             format!("at T (t = {} s)", t_text(tm))
         };
         notes.push(format!("{at}: E = {}, E_y = {}", human(a, 2), human(b, 2)));
+    }
+    if let [_, _, ..] = info.window_e_yhat.as_slice() {
+        let each: Vec<String> = info.window_e_yhat.iter().map(|&e| human(e, 2)).collect();
+        notes.push(format!(
+            "E at every window's end t_k− (summary.json windows): {}",
+            each.join(", ")
+        ));
     }
     let after: Vec<usize> = (0..m.len()).filter(|&i| m.t[i] >= info.t_star).collect();
     if !after.is_empty() {
