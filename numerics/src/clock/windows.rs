@@ -113,3 +113,129 @@ pub(super) fn repeat_estimate(scenario: &Scenario, st: Stiffness, z_stab: f64) -
     let lambda_max = a * (p.k1 + p.k2 * p.h / eps) + b;
     (full + last + windows, lambda_max)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::{Clock, ClockEntry, StepKind};
+    use crate::scenario::{PAPER_EXAMPLE, Scenario, ScenarioFile, apply_disturbance_overrides};
+
+    fn paper(after_t: Option<&str>, t_end: f64) -> ScenarioFile {
+        let mut f: ScenarioFile = toml::from_str(PAPER_EXAMPLE).unwrap();
+        f.protocol.after_t = after_t.map(str::to_string);
+        f.solver.t_end = t_end;
+        f
+    }
+
+    fn entries(f: ScenarioFile) -> (Scenario, Clock, Vec<ClockEntry>) {
+        let s = Scenario::from_file(f).unwrap();
+        let c = Clock::new(&s).unwrap();
+        let e = c.cursor().map(|p| p.entry).collect();
+        (s, c, e)
+    }
+
+    /// Steps and gains of one window's entries, from its first point to its jump.
+    fn window(e: &[ClockEntry], from: usize, jump: usize) -> Vec<[u64; 4]> {
+        e[from..=jump]
+            .iter()
+            .map(|e| {
+                [
+                    e.h.to_bits(),
+                    e.c[0].to_bits(),
+                    e.c[1].to_bits(),
+                    e.g[2].to_bits(),
+                ]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn every_window_is_approached_on_the_grid_of_the_first() {
+        // Without the example's checkpoints (3.5 and 5 would be points of window 2 only).
+        let bare = |after_t| {
+            let mut f = paper(after_t, 10.0);
+            f.solver.checkpoints.clear();
+            f
+        };
+        let (s, c, e) = entries(bare(Some("repeat")));
+        let p = s.protocol;
+        let ends = c.window_ends().to_vec();
+        assert_eq!(ends.len(), 3);
+        assert_eq!(ends[0], c.t_minus_index());
+        assert_eq!(ends[0] + 1, c.t_star_index());
+        let jumps: Vec<usize> = (0..e.len())
+            .filter(|&i| e[i].kind == StepKind::Jump)
+            .collect();
+        assert_eq!(jumps, ends);
+        let eps = crate::scenario::pre_t_gap(&p, &s.solver);
+        for (k, &j) in (1u64..).zip(&ends) {
+            // T− lies ε before t0 + kT, and the next window starts exactly there with μ = 1.
+            let t_k = p.window_end(k);
+            assert!((t_k - e[j].t - eps).abs() < 1e-14, "window {k}: {}", e[j].t);
+            let start = &e[j + 1];
+            assert_eq!(start.t, t_k);
+            assert_eq!(start.c[0], p.k1 + p.k2 * p.h / p.t_prescribed);
+            assert!(e[j].c[0] > 1e10, "the gain blows up before the jump");
+        }
+        // The first window is hold_k1's pre-T grid, bit for bit.
+        let (_, held, h) = entries(bare(None));
+        assert_eq!(held.t_minus_index(), ends[0]);
+        assert_eq!(window(&e, 0, ends[0]), window(&h, 0, ends[0]));
+        // Windows 2 and 3 start alike (no start ramp: no transient starts there) and are the
+        // same grid in τ, so the same steps and gains, bit for bit.
+        let (w2, w3) = (
+            window(&e, ends[0] + 1, ends[1]),
+            window(&e, ends[1] + 1, ends[2]),
+        );
+        assert!(w2 == w3, "windows 2 and 3 differ");
+        // Near its end a later window steps as the first does: the last full steps are uniform in
+        // τ, so their lengths in t agree to the phase of the start ramp, within e^{Δτ} ≈ 1.004.
+        for &j in &ends[1..] {
+            let (first, later) = (e[ends[0] - 2].h, e[j - 2].h);
+            assert!((later / first - 1.0).abs() < 0.01, "{first:e} vs {later:e}");
+        }
+        // The partial last window ends at t_end with the last point.
+        let fin = e.last().unwrap();
+        assert_eq!((fin.kind, fin.t), (StepKind::Final, 10.0));
+    }
+
+    #[test]
+    fn a_run_ending_on_a_window_end_ends_on_the_point_after_the_jump() {
+        let (_, c, e) = entries(paper(Some("repeat"), 9.0));
+        assert_eq!(c.window_ends().len(), 3);
+        let fin = e.last().unwrap();
+        assert_eq!((fin.kind, fin.t), (StepKind::Final, 9.0));
+        assert_eq!(e[e.len() - 2].kind, StepKind::Jump);
+        // Ending before the second window's end: one window end.
+        let (_, c, _) = entries(paper(Some("repeat"), 5.0));
+        assert_eq!(c.window_ends().len(), 1);
+    }
+
+    #[test]
+    fn onsets_and_checkpoints_of_later_windows_are_grid_points() {
+        let mut f = paper(Some("repeat"), 10.0);
+        let late = ["3@4.5", "5@6.0"].map(|s| s.parse().unwrap());
+        apply_disturbance_overrides(&mut f, false, &late);
+        f.solver.checkpoints = vec![5.0, 7.25, 9.5];
+        let (_, c, e) = entries(f);
+        for t in [4.5, 5.0, 6.0, 7.25, 9.5] {
+            assert!(e.iter().any(|x| x.t == t), "{t} is not a grid point");
+        }
+        assert_eq!(c.window_ends().len(), 3);
+        // The clock of the same scenario from a hand-over count finds the same window ends.
+        let (s, _, _) = entries(paper(Some("repeat"), 10.0));
+        let again = Clock::with_count(&s, Clock::new(&s).unwrap().count()).unwrap();
+        assert_eq!(again.window_ends(), Clock::new(&s).unwrap().window_ends());
+    }
+
+    #[test]
+    fn the_step_budget_counts_every_window() {
+        let (s, c, _) = entries(paper(Some("repeat"), 10.0));
+        let mut f = s.resolved.clone();
+        f.solver.max_steps = c.steps() as u64 / 2;
+        let s = Scenario::from_file(f).unwrap();
+        assert!(matches!(
+            Clock::new(&s),
+            Err(super::super::ClockError::TooManySteps { .. })
+        ));
+    }
+}
