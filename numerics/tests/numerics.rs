@@ -316,3 +316,41 @@ fn a_late_disturbance_is_estimated_before_t() {
         .fold(0.0, f64::max);
     assert!(late < 1e-6, "{late:e}");
 }
+
+/// Issue 15 part 4: with `protocol.after_T = "repeat"` every window of length T ends in
+/// consensus, E_ŷ(t_k⁻) ≤ 1e-6·E_y(0) at t_k = 3, 6, 9; the state crosses each window end
+/// unchanged; the first window is the `hold_k1` run up to T−, bit for bit.
+#[test]
+fn repeated_windows_reach_consensus_at_every_window_end() {
+    let mut f = paper();
+    f.protocol.after_t = Some("repeat".into());
+    let r = run(f);
+    let held = run(paper());
+    let e_y0 = r.rows[0].e_y;
+    let ends = r.clock.window_ends();
+    assert_eq!(ends.len(), 3);
+    for (k, &j) in (1u64..).zip(ends) {
+        let (tm, start) = (&r.rows[j], &r.rows[j + 1]);
+        assert_eq!(start.t, r.scenario.protocol.window_end(k));
+        assert!(
+            tm.e_yhat <= 1e-6 * e_y0,
+            "window {k}: E_yhat(t_k-) = {:e}",
+            tm.e_yhat
+        );
+        assert!(tm.e_y <= 1e-6 * e_y0, "window {k}: E_y = {:e}", tm.e_y);
+        // The jump carries the state: the same E on both sides.
+        assert_eq!((tm.e_yhat, tm.e_y), (start.e_yhat, start.e_y));
+    }
+    let first = ends[0];
+    assert_eq!(held.clock.t_minus_index(), first);
+    for (a, b) in r.rows[..=first].iter().zip(&held.rows[..=first]) {
+        assert_eq!(
+            [a.t, a.e_yhat, a.e_y, a.control_max].map(f64::to_bits),
+            [b.t, b.e_yhat, b.e_y, b.control_max].map(f64::to_bits)
+        );
+    }
+    // Between window ends the error returns (the paper's f, docs/model.md §9), so the report
+    // at the ends is what shows the repeated consensus.
+    let mid = r.at(5.0);
+    assert!(mid.e_yhat > 1e-3, "{:e}", mid.e_yhat);
+}
