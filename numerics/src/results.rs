@@ -30,8 +30,8 @@ mod salvage;
 mod windows;
 pub use run_metrics::{MetricsAccumulator, RunMetrics};
 pub use salvage::{salvage_summary, trim_to_complete_rows, write_atomic};
-pub use windows::{WINDOW_TOLERANCE, WindowEnd};
 use windows::WindowEnds;
+pub use windows::{WINDOW_TOLERANCE, WindowEnd};
 
 /// The header line of metrics.csv.
 pub const METRICS_HEADER: &str = "t,E_yhat,E_y,observer_error,disturbance_error,control_max";

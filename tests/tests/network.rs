@@ -103,7 +103,10 @@ fn repeated_windows_equal_simulate_and_reach_consensus_at_every_window_end() {
     let dir = tempdir("repeat-scenario");
     let text = ptbc_numerics::scenario::PAPER_EXAMPLE
         .replace("alpha = 2.97", "alpha = 2.97\nafter_T = \"repeat\"");
-    assert!(text.contains("after_T"), "the example's protocol section changed");
+    assert!(
+        text.contains("after_T"),
+        "the example's protocol section changed"
+    );
     let path = write(&dir, "repeat.toml", &text);
     let (net, _, s, _dir) = run_and_simulate("repeat", &[&path]);
     let e_y0 = s["e_y0"].as_f64().unwrap();
@@ -120,7 +123,8 @@ fn repeated_windows_equal_simulate_and_reach_consensus_at_every_window_end() {
     for w in windows {
         let t_minus = w["t_minus"].as_f64().unwrap();
         assert!(
-            traj.lines().any(|l| l.split(',').next().and_then(|t| t.parse().ok()) == Some(t_minus)),
+            traj.lines()
+                .any(|l| l.split(',').next().and_then(|t| t.parse().ok()) == Some(t_minus)),
             "T− of {w} not in trajectory.csv"
         );
     }

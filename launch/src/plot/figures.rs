@@ -168,9 +168,17 @@ pub fn t_marker(info: &RunInfo, y: (f64, f64)) -> Line {
         format!("T = {} s (not used by this protocol)", t_text(info.t_star))
     } else if let [first, second, .., last] = ends.as_slice() {
         let listed = if ends.len() <= 4 {
-            ends.iter().map(|&t| t_text(t)).collect::<Vec<_>>().join(", ")
+            ends.iter()
+                .map(|&t| t_text(t))
+                .collect::<Vec<_>>()
+                .join(", ")
         } else {
-            format!("{}, {}, …, {}", t_text(*first), t_text(*second), t_text(*last))
+            format!(
+                "{}, {}, …, {}",
+                t_text(*first),
+                t_text(*second),
+                t_text(*last)
+            )
         };
         format!(
             "window ends t0 + kT = {listed} s (T = {} s, repeated)",

@@ -224,7 +224,12 @@ pub(super) fn inserts(
 
 /// The link instants strictly inside (from, to), as points made by `point`: the segment's bounds
 /// are points of the grid already.
-pub(super) fn link_points(links: &[f64], from: f64, to: f64, point: impl Fn(f64) -> Point) -> Vec<Point> {
+pub(super) fn link_points(
+    links: &[f64],
+    from: f64,
+    to: f64,
+    point: impl Fn(f64) -> Point,
+) -> Vec<Point> {
     links
         .iter()
         .copied()

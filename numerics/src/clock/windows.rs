@@ -103,9 +103,11 @@ pub(super) fn repeat_estimate(scenario: &Scenario, st: Stiffness, z_stab: f64) -
         };
         match s.dtau {
             Some(d) => tau_end / (d * s.step_scale),
-            None => (a * (p.k1 * (pre_end - start) + p.k2 * p.h * tau_end) + b * (pre_end - start))
-                .max(0.0)
-                / z_stab,
+            None => {
+                (a * (p.k1 * (pre_end - start) + p.k2 * p.h * tau_end) + b * (pre_end - start))
+                    .max(0.0)
+                    / z_stab
+            }
         }
     };
     let full = (windows - 1.0) * per_window(p.t0);

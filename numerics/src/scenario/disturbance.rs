@@ -84,10 +84,7 @@ fn check_onset(
     }
     let eps = pre_t_gap(protocol, solver);
     if let Some(gap) = protocol.skipped_gap(onset, eps) {
-        return Err(invalid(
-            field,
-            skipped_message(onset, eps, gap.1, protocol),
-        ));
+        return Err(invalid(field, skipped_message(onset, eps, gap.1, protocol)));
     }
     Ok(())
 }

@@ -74,7 +74,9 @@ fn after_t(p: &ProtocolSection) -> Result<AfterT, ScenarioErrorKind> {
         Some(v) => {
             return Err(invalid(
                 "protocol.after_T",
-                format!("{v:?} is not one of \"hold_k1\" (μ = 1 after T), \"repeat\" (a new window of length T at every t0 + kT)"),
+                format!(
+                    "{v:?} is not one of \"hold_k1\" (μ = 1 after T), \"repeat\" (a new window of length T at every t0 + kT)"
+                ),
             ));
         }
     };
