@@ -4,6 +4,7 @@
 
 use super::entry::ClockError;
 use super::grid::{Law, Point, Ramp, Segment};
+use super::windows::{Frame, repeat_segments, window};
 use crate::scenario::{ProtocolKind, Scenario, pre_t_gap};
 
 /// The bound Λ(t) = A·c(t) + B of the closed loop's fastest mode.
@@ -169,7 +170,13 @@ impl Plan {
         let links = scenario.links.instants();
         let (segments, asymptotic_t_star) = match p.kind {
             ProtocolKind::Prescribed if p.repeats() => (
-                super::windows::repeat_segments(scenario, st, ramp, &onsets, &links),
+                repeat_segments(Frame {
+                    scenario,
+                    st,
+                    ramp,
+                    onsets: &onsets,
+                    links: &links,
+                }),
                 None,
             ),
             ProtocolKind::Prescribed => (
@@ -248,41 +255,15 @@ fn prescribed_segments(
 ) -> Vec<Segment> {
     let p = &scenario.protocol;
     let s = &scenario.solver;
-    let (t0, t_end, t_star) = (p.t0, s.t_end, p.t_star());
-    let eps = pre_t_gap(p, s);
-    let pre_t = |t: f64| Point {
-        t,
-        r: Some(t_star - t),
-    };
-    let pre_end = if t_end >= t_star - eps {
-        Point {
-            t: t0 + p.t_prescribed * (1.0 - (-s.tau_max).exp()),
-            r: Some(eps),
-        }
-    } else {
-        pre_t(t_end)
-    };
-    let mut starts = vec![(pre_t(t0), true)];
-    starts.extend(
-        onsets
-            .iter()
-            .filter(|&&t| t < pre_end.t)
-            .map(|&t| (pre_t(t), true)),
-    );
-    let mut segments = vec![Segment {
-        law: Law::PreT {
-            a: st.a * p.k1 + st.b,
-            b: st.a * p.k2 * p.h,
-            t_prescribed: p.t_prescribed,
-            origin: pre_t(t0),
-            fixed_dtau: s.dtau.map(|d| d * s.step_scale),
-        },
+    let (t_end, t_star) = (s.t_end, p.t_star());
+    let frame = Frame {
+        scenario,
+        st,
         ramp,
-        starts,
-        end: pre_end,
-        inserts: inserts(&s.checkpoints, onsets, |t| t < pre_end.t, pre_t),
-        links: link_points(links, t0, pre_end.t, pre_t),
-    }];
+        onsets,
+        links,
+    };
+    let mut segments = vec![window(frame, 0).0];
     if t_end >= t_star {
         let law = Law::Linear {
             rate: st.a * p.k1 + st.b,

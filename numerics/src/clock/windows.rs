@@ -9,39 +9,90 @@ use super::grid::{Law, Point, Ramp, Segment};
 use super::plan::{Stiffness, inserts, link_points};
 use crate::scenario::{Scenario, pre_t_gap};
 
-/// The windows from t0 up to t_end, one segment each; a run that ends exactly on a window end
-/// gets that point alone as its last segment.
-pub(super) fn repeat_segments(
-    scenario: &Scenario,
-    st: Stiffness,
-    ramp: Ramp,
-    onsets: &[f64],
-    links: &[f64],
-) -> Vec<Segment> {
-    let p = &scenario.protocol;
-    let s = &scenario.solver;
-    let t_end = s.t_end;
+/// The run's time frame and what every segment of it is made from.
+#[derive(Clone, Copy)]
+pub(super) struct Frame<'a> {
+    pub scenario: &'a Scenario,
+    pub st: Stiffness,
+    pub ramp: Ramp,
+    /// Onsets after t0, sorted.
+    pub onsets: &'a [f64],
+    /// Link instants, already out of every skipped interval.
+    pub links: &'a [f64],
+}
+
+/// Window `k` (from 0) of the prescribed protocol, [t0 + kT, t0 + (k+1)T), as a segment: from
+/// its start to its T− (or to t_end, if that comes first), and whether it reaches its T−. Its
+/// points carry their remaining time to the window's own end. With `hold_k1` window 0 is the
+/// segment before T.
+pub(super) fn window(f: Frame<'_>, k: u64) -> (Segment, bool) {
+    let p = &f.scenario.protocol;
+    let s = &f.scenario.solver;
+    let (start_t, end_t) = (p.window_end(k), p.window_end(k + 1));
     let eps = pre_t_gap(p, s);
+    let pre_t = |t: f64| Point {
+        t,
+        r: Some(end_t - t),
+    };
+    let reaches_t_minus = s.t_end >= end_t - eps;
+    let end = if reaches_t_minus {
+        Point {
+            t: start_t + p.t_prescribed * (1.0 - (-s.tau_max).exp()),
+            r: Some(eps),
+        }
+    } else {
+        pre_t(s.t_end)
+    };
+    // Only the run's start and an onset start the stiff observer transient; at a later
+    // window's start the state goes on smoothly and only the gain falls back.
+    let mut starts = vec![(pre_t(start_t), k == 0 || f.onsets.contains(&start_t))];
+    starts.extend(
+        f.onsets
+            .iter()
+            .filter(|&&t| t > start_t && t < end.t)
+            .map(|&t| (pre_t(t), true)),
+    );
+    let inside = |t: f64| t > start_t && t < end.t;
+    let segment = Segment {
+        law: pre_t_law(f, pre_t(start_t)),
+        ramp: f.ramp,
+        starts,
+        end,
+        inserts: inserts(&s.checkpoints, f.onsets, inside, pre_t),
+        links: link_points(f.links, start_t, end.t, pre_t),
+    };
+    (segment, reaches_t_minus)
+}
+
+/// The law of a window whose first point is `origin`.
+fn pre_t_law(f: Frame<'_>, origin: Point) -> Law {
+    let p = &f.scenario.protocol;
+    let s = &f.scenario.solver;
+    Law::PreT {
+        a: f.st.a * p.k1 + f.st.b,
+        b: f.st.a * p.k2 * p.h,
+        t_prescribed: p.t_prescribed,
+        origin,
+        fixed_dtau: s.dtau.map(|d| d * s.step_scale),
+    }
+}
+
+/// The windows from t0 up to t_end, one segment each; a run that ends exactly on a window end
+/// gets the point after its jump alone as its last segment.
+pub(super) fn repeat_segments(f: Frame<'_>) -> Vec<Segment> {
+    let p = &f.scenario.protocol;
+    let t_end = f.scenario.solver.t_end;
     let mut segments = Vec::new();
     for k in 0u64.. {
-        let (start_t, end_t) = (p.window_end(k), p.window_end(k + 1));
-        let pre_t = |t: f64| Point {
-            t,
-            r: Some(end_t - t),
-        };
-        let start = pre_t(start_t);
-        let law = Law::PreT {
-            a: st.a * p.k1 + st.b,
-            b: st.a * p.k2 * p.h,
-            t_prescribed: p.t_prescribed,
-            origin: start,
-            fixed_dtau: s.dtau.map(|d| d * s.step_scale),
-        };
+        let start_t = p.window_end(k);
         if k > 0 && start_t >= t_end {
-            // The run ends where the last window ended: the point after its jump alone.
+            let start = Point {
+                t: start_t,
+                r: Some(p.window_end(k + 1) - start_t),
+            };
             segments.push(Segment {
-                law,
-                ramp,
+                law: pre_t_law(f, start),
+                ramp: f.ramp,
                 starts: Vec::new(),
                 end: start,
                 inserts: Vec::new(),
@@ -49,35 +100,10 @@ pub(super) fn repeat_segments(
             });
             break;
         }
-        let reaches_t_minus = t_end >= end_t - eps;
-        let end = if reaches_t_minus {
-            Point {
-                t: start_t + p.t_prescribed * (1.0 - (-s.tau_max).exp()),
-                r: Some(eps),
-            }
-        } else {
-            pre_t(t_end)
-        };
-        // Only the run's start and an onset start the stiff observer transient; at a later
-        // window's start the state goes on smoothly and only the gain falls back.
-        let mut starts = vec![(start, k == 0 || onsets.contains(&start_t))];
-        starts.extend(
-            onsets
-                .iter()
-                .filter(|&&t| t > start_t && t < end.t)
-                .map(|&t| (pre_t(t), true)),
-        );
-        let inside = |t: f64| t > start_t && t < end.t;
-        segments.push(Segment {
-            law,
-            ramp,
-            starts,
-            end,
-            inserts: inserts(&s.checkpoints, onsets, inside, pre_t),
-            links: link_points(links, start_t, end.t, pre_t),
-        });
+        let (segment, reaches_t_minus) = window(f, k);
+        segments.push(segment);
         // t_end before this window's end (or in its skipped last ε): no jump, no next window.
-        if !(reaches_t_minus && t_end >= end_t) {
+        if !(reaches_t_minus && t_end >= p.window_end(k + 1)) {
             break;
         }
     }

@@ -41,9 +41,12 @@ impl Protocol {
         self.kind == ProtocolKind::Prescribed && self.after_t == AfterT::Repeat
     }
 
-    /// t0 + kT, the end of window k (from 1) and the start of window k + 1: one multiplication
-    /// and one addition, never a sum of windows.
+    /// t0 + kT, the end of window k (from 1) and the start of window k + 1 (k = 0: t0 itself):
+    /// one multiplication and one addition, never a sum of windows.
     pub fn window_end(&self, k: u64) -> f64 {
+        if k == 0 {
+            return self.t0;
+        }
         self.t0 + k as f64 * self.t_prescribed
     }
 
