@@ -71,6 +71,9 @@ class Problem:
         self.l = self.Q.shape[0]
         p = s["protocol"]
         self.kind = p.get("kind", "prescribed")
+        if p.get("after_T", "hold_k1") != "hold_k1":
+            raise SystemExit(f"reference.py: protocol.after_T = {p['after_T']!r} is not "
+                             "implemented here (only \"hold_k1\", docs/model.md §3)")
         self.T, self.t0, self.h = p["T"], p.get("t0", 0.0), p["h"]
         self.k1, self.k2, self.alpha = p["k1"], p["k2"], p["alpha"]
         A = np.zeros((self.N, self.N))
