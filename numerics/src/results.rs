@@ -722,6 +722,11 @@ fn summary_of(a: &Accumulator, scenario: &Scenario, clock: &Clock, end: RunEnd) 
         }
     }
     notes.extend(conds.iter().filter_map(|c| c.failure_note()));
+    let window_ends = scenario.protocol.repeats().then(|| {
+        a.windows
+            .report(a.e_y0, |k| scenario.protocol.window_end(k))
+    });
+    notes.extend(window_ends.as_deref().and_then(windows::missed_note));
     // The link counts up to the last grid point on disk (t0 before the first).
     let links = scenario.has_links().then(|| {
         let t_last = a.last_t.unwrap_or(f64::NEG_INFINITY);
@@ -757,10 +762,7 @@ fn summary_of(a: &Accumulator, scenario: &Scenario, clock: &Clock, end: RunEnd) 
         conditions: conds,
         spectra: scenario.spectra.clone(),
         execution,
-        windows: scenario.protocol.repeats().then(|| {
-            a.windows
-                .report(a.e_y0, |k| scenario.protocol.window_end(k))
-        }),
+        windows: window_ends,
         notes,
         links,
     }

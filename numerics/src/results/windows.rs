@@ -71,3 +71,18 @@ impl WindowEnds {
             .collect()
     }
 }
+
+/// The summary's note when some window ends without consensus to [`WINDOW_TOLERANCE`].
+pub fn missed_note(windows: &[WindowEnd]) -> Option<String> {
+    let missed: Vec<String> = windows
+        .iter()
+        .filter(|w| !w.e_yhat_below_1e6)
+        .map(|w| w.k.to_string())
+        .collect();
+    (!missed.is_empty()).then(|| {
+        format!(
+            "E_yhat(t_k−) is above {WINDOW_TOLERANCE:e}·E_y(0) at the end of window k = {}",
+            missed.join(", ")
+        )
+    })
+}
