@@ -231,11 +231,29 @@ pub struct RunInfo {
     pub switches: Vec<f64>,
     /// Every sufficient condition of Theorem 1 that fails, in words (summary.json).
     pub failing_conditions: Vec<String>,
+    /// `protocol.after_T = "repeat"` (scenario.toml): a new window starts at every t0 + kT.
+    pub repeats: bool,
+    /// E_ŷ at every window end's T− (summary.json `windows`), in order.
+    pub window_e_yhat: Vec<f64>,
 }
 
 impl RunInfo {
     pub fn prescribed(&self) -> bool {
         self.protocol != "asymptotic"
+    }
+
+    /// The ends t0 + kT of the prescribed-time windows up to t_end: t0 + T alone unless the
+    /// windows repeat.
+    pub fn window_ends(&self) -> Vec<f64> {
+        let mut ends = vec![self.t_star];
+        if let (true, Some(t_end)) = (self.repeats && self.t_prescribed > 0.0, self.t_end) {
+            ends.extend(
+                (2u64..)
+                    .map(|k| self.t0 + k as f64 * self.t_prescribed)
+                    .take_while(|&t| t <= t_end),
+            );
+        }
+        ends
     }
 }
 
@@ -267,6 +285,14 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
         })
         .map(|c| c.iter().filter_map(|c| c.failure()).collect())
         .unwrap_or_default();
+    let window_e_yhat = summary
+        .as_ref()
+        .and_then(|s| s.get("windows"))
+        .and_then(|w| {
+            serde_json::from_value::<Vec<ptbc_numerics::results::WindowEnd>>(w.clone()).ok()
+        })
+        .map(|w| w.iter().map(|w| w.e_yhat).collect())
+        .unwrap_or_default();
     let info = match &file {
         Some(f) => RunInfo {
             name: f.name.clone(),
@@ -281,6 +307,10 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
             onsets: onsets(f),
             switches: switches(f),
             failing_conditions,
+            repeats: f.protocol.kind == ptbc_numerics::scenario::ProtocolKind::Prescribed
+                && f.protocol.after_t.as_deref()
+                    == Some(ptbc_numerics::scenario::AfterT::Repeat.as_str()),
+            window_e_yhat,
         },
         None => {
             let t_star = s_f64("t_prescribed").ok_or_else(|| {
@@ -302,6 +332,8 @@ pub fn read_info(dir: &Path) -> Result<RunInfo> {
                 onsets: Vec::new(),
                 switches: Vec::new(),
                 failing_conditions,
+                repeats: false,
+                window_e_yhat,
             }
         }
     };
