@@ -4,7 +4,9 @@
 
 It shares no code with ptbc: the right-hand side, the gains, the time transformation and the
 metrics are re-implemented here with NumPy, and integrated by SciPy's DOP853 (an 8th-order
-Dormand–Prince method with error control) at tight tolerances. Before T it integrates in
+Dormand–Prince method with error control) at tight tolerances, or with `--tight` by Radau (implicit,
+5th order) at rtol 1e-13, which holds its error control where DOP853's does not. Each output time
+is an end point of an integration, never an interpolated one. Before T it integrates in
 τ = ln(T / (T + t0 − t)), where (T + t0 − t)·c(t) stays bounded, up to τ_max; then it restarts
 at t0 + T with μ = 1, exactly as docs/model.md §8 prescribes.
 
@@ -195,10 +197,7 @@ def solve(p, times, rtol, atol, method="DOP853"):
         # Without the singular gain "T−" is simply t0 + T.
         as_float = [t0 + T if t == "T-" else t for t in times]
         ts = sorted(set(as_float))
-        sol = solve_ivp(f, (t0, max(ts)), z0, method=method, rtol=rtol, atol=atol, t_eval=ts)
-        if not sol.success:
-            raise SystemExit(f"reference.py: integration failed: {sol.message}")
-        at = {t: p.metrics(z, 1.0) for t, z in zip(sol.t, sol.y.T)}
+        at = {t: p.metrics(z, 1.0) for t, z in march(f, t0, ts, z0, rtol, atol, method)}
         return {
             ("T-" if t == "T-" else repr(t)): at[min(at, key=lambda k: abs(k - v))]
             for t, v in zip(times, as_float)
@@ -216,24 +215,17 @@ def solve(p, times, rtol, atol, method="DOP853"):
     pre = [t for t in times if t != "T-" and t < t0 + T]
     taus = sorted(math.log(T / (T + t0 - t)) for t in pre if t > t0)
     taus.append(p.tau_max)
-    sol = solve_ivp(f_tau, (0.0, p.tau_max), z0, method=method, rtol=rtol, atol=atol,
-                    t_eval=taus, dense_output=False)
-    if not sol.success:
-        raise SystemExit(f"reference.py: pre-T integration failed: {sol.message}")
-    for tau, z in zip(sol.t, sol.y.T):
+    zT = z0
+    for tau, z in march(f_tau, 0.0, taus, z0, rtol, atol, method):
         r = T * math.exp(-tau)
         key = "T-" if tau == p.tau_max else t0 + T - r
         out[key] = p.metrics(z, c_of_r(r))
-    zT = sol.y[:, -1]
+        zT = z
     post = sorted(t for t in times if t != "T-" and t >= t0 + T)
     if post:
         def f_post(t, z):
             return p.rhs_t(z, p.k1, p.g0 * p.k1)
-        sol = solve_ivp(f_post, (t0 + T, max(post)), zT, method=method, rtol=rtol, atol=atol,
-                        t_eval=post)
-        if not sol.success:
-            raise SystemExit(f"reference.py: post-T integration failed: {sol.message}")
-        for t, z in zip(sol.t, sol.y.T):
+        for t, z in march(f_post, t0 + T, post, zT, rtol, atol, method):
             out[t] = p.metrics(z, p.k1)
     # Map the grid's floating-point checkpoint times back onto the requested ones.
     result = {}
@@ -244,6 +236,21 @@ def solve(p, times, rtol, atol, method="DOP853"):
             key = min((k for k in out if k != "T-"), key=lambda k: abs(k - t))
             result[repr(t)] = out[key]
     return result
+
+
+def march(f, start, points, z, rtol, atol, method):
+    """(point, state) at each of the sorted `points`, integrating up to each one exactly and
+    restarting there: the dense-output interpolant between steps is not held to the tolerance,
+    and at rtol 1e-13 its error showed (1e-6 relative in E_yhat at t = 2.999)."""
+    a = start
+    for b in points:
+        if b > a:
+            sol = solve_ivp(f, (a, b), z, method=method, rtol=rtol, atol=atol)
+            if not sol.success:
+                raise SystemExit(f"reference.py: integration failed on [{a}, {b}]: {sol.message}")
+            z = sol.y[:, -1]
+            a = b
+        yield b, z
 
 
 MASK = (1 << 64) - 1
@@ -470,9 +477,17 @@ def main():
     ap.add_argument("--rtol", type=float, default=1e-12)
     ap.add_argument("--atol", type=float, default=1e-14)
     ap.add_argument("--method", default="DOP853",
-                    help="scipy solve_ivp method (DOP853, LSODA, Radau, ...); the accuracy "
-                         "tests use DOP853, LSODA is for timing comparisons")
+                    help="scipy solve_ivp method (DOP853, LSODA, Radau, ...); LSODA is for "
+                         "timing comparisons")
+    ap.add_argument("--tight", action="store_true",
+                    help="Radau at rtol 1e-13, atol 1e-18 (overrides --method, --rtol, --atol): "
+                         "the reference the accuracy-on-request tests hold a run to. Measured on "
+                         "the paper example without disturbance: it moves by at most 1.1e-11 "
+                         "relative (checkpoints but T-) against Radau at rtol 3e-14, where "
+                         "DOP853 at rtol 1e-13 moves by 1e-7; about a minute a scenario")
     a = ap.parse_args()
+    if a.tight:
+        a.method, a.rtol, a.atol = "Radau", 1e-13, 1e-18
     with open(f"{a.results}/scenario.toml", "rb") as fh:
         scenario = tomllib.load(fh)
     p = Problem(scenario)

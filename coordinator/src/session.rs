@@ -221,6 +221,8 @@ impl<'a> Session<'a> {
         let ports = Ports::create(node, plan, telemetry_len, max_reply, args.wait_for_readers)
             .context("creating the coordinator's services")?;
         let mut writer = ResultWriter::create(&args.out, scenario, &plan.clock)?;
+        // The error estimate's coarse pass, as `ptbc simulate` makes it, beside the run.
+        writer.add_coarse_pass(ptbc_numerics::simulate::coarse_pass(scenario));
         ptbc_record::mcap_file::remove_stale(&args.out);
         if args.mcap {
             writer.add_sink(Box::new(

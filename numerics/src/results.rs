@@ -24,9 +24,13 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
 use thiserror::Error;
 
+mod estimate;
 mod rows;
 mod run_metrics;
 mod salvage;
+pub use estimate::{
+    CoarsePass, CoarseResult, ErrorEstimate, Estimated, PointEstimate, Probe, Sample,
+};
 pub use run_metrics::{MetricsAccumulator, RunMetrics};
 pub use salvage::{salvage_summary, trim_to_complete_rows, write_atomic};
 
@@ -293,6 +297,11 @@ pub struct Summary {
     /// links.csv.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub links: Option<LinkReport>,
+    /// The estimated error of E_ŷ, E_y and the observer error at the checkpoints and T−, and
+    /// the run's overall estimated relative error (module `estimate`); absent when the run did
+    /// not complete or the coarse pass could not be made (a note says why).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error_estimate: Option<ErrorEstimate>,
 }
 
 /// Thresholds relative to E_y(0) for the first-below / stays-below times.
@@ -386,6 +395,11 @@ pub struct ResultWriter {
     broken: bool,
     /// Who else gets every point ([`PointSink`]).
     sinks: Vec<Box<dyn PointSink>>,
+    /// The points the error estimate is made at, and the run's samples there.
+    probe: Probe,
+    fine: Vec<estimate::FineSample>,
+    /// The coarse pass of the error estimate, once one was handed over.
+    coarse: Option<CoarsePass>,
 }
 
 enum Row {
@@ -518,6 +532,9 @@ impl ResultWriter {
             thread: Some(thread),
             broken: false,
             sinks: Vec::new(),
+            probe: Probe::new(&scenario.solver.checkpoints, clock),
+            fine: Vec::new(),
+            coarse: None,
         })
     }
 
@@ -580,6 +597,11 @@ impl ResultWriter {
         joined
     }
 
+    /// Takes the coarse pass the summary's error estimate compares the run with.
+    pub fn add_coarse_pass(&mut self, pass: CoarsePass) {
+        self.coarse = Some(pass);
+    }
+
     /// Hands every following grid point and the summary to `sink` as well.
     pub fn add_sink(&mut self, sink: Box<dyn PointSink>) {
         self.sinks.push(sink);
@@ -614,6 +636,16 @@ impl ResultWriter {
             })?;
         }
         self.acc.add(k, &row, self.t_minus_index, self.t_star_index);
+        if self.probe.wants(k, entry.t) {
+            let values = [row.e_yhat, row.e_y, row.observer_error];
+            let sample = self.probe.sample(k, entry.t, values);
+            self.fine.push(estimate::FineSample::new(
+                sample,
+                self.layout,
+                &self.signs,
+                telemetry,
+            ));
+        }
         for sink in &mut self.sinks {
             sink.point(entry, recorded, telemetry, &row);
         }
@@ -658,7 +690,19 @@ impl ResultWriter {
             wall_time_s,
             execution,
         };
-        let summary = summary_of(acc, scenario, clock, end);
+        let mut summary = summary_of(acc, scenario, clock, end);
+        if let Some(pass) = self.coarse.take() {
+            match pass.join(summary.status == Status::Completed) {
+                Ok(coarse) if summary.status == Status::Completed => {
+                    let order = scenario.solver.scheme.order();
+                    summary.error_estimate = Some(estimate::combine(&self.fine, &coarse, order));
+                }
+                Ok(_) => summary
+                    .notes
+                    .push("no error estimate: the run did not complete".into()),
+                Err(why) => summary.notes.push(format!("no error estimate: {why}")),
+            }
+        }
         if let Some(report) = &summary.links {
             let path = self.dir.join("links.csv");
             write_atomic(&path, report.csv().as_bytes()).map_err(io_err(&path))?;
@@ -740,6 +784,7 @@ fn summary_of(a: &Accumulator, scenario: &Scenario, clock: &Clock, end: RunEnd) 
         execution,
         notes,
         links,
+        error_estimate: None,
     }
 }
 

@@ -2,13 +2,17 @@
 //! estimates and link samples through memory in exactly the order the distributed runtime does,
 //! so its result files equal those of `ptbc run` bit for bit.
 
+use crate::agent::TelemetryLayout;
 use crate::agent::{AgentConfig, AgentConfigError, AgentStepper, StepError};
 use crate::clock::{Clock, ClockEntry};
 use crate::results::{
-    Execution, MetricsRow, PointSink, ResultWriter, ResultsError, Status, Summary,
+    CoarsePass, CoarseResult, Execution, MetricsRow, PointSink, Probe, ResultWriter, ResultsError,
+    Status, Summary, metrics_row,
 };
 use crate::scenario::Scenario;
 use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 use thiserror::Error;
 
@@ -232,6 +236,7 @@ fn simulate_hooked(
 ) -> Result<Summary, SimulateError> {
     let start = Instant::now();
     let mut writer = ResultWriter::create(out, scenario, clock)?;
+    writer.add_coarse_pass(coarse_pass(scenario));
     let Hooks { sinks, mut on_row } = hooks;
     for sink in sinks {
         writer.add_sink(sink);
@@ -260,6 +265,62 @@ fn simulate_hooked(
         },
     )?;
     Ok(summary)
+}
+
+/// The coarse pass of the run's error estimate (results module `estimate`), started on a thread
+/// of its own: the same scenario with `step_scale` doubled, walked by the in-process network,
+/// sampled at the checkpoints and T−. Unavailable when doubling the steps would leave the
+/// scheme's stability region.
+pub fn coarse_pass(scenario: &Scenario) -> CoarsePass {
+    let mut coarse = scenario.clone();
+    let s = &mut coarse.solver;
+    s.step_scale *= 2.0;
+    if s.step_scale * s.stability_fraction > 1.0 {
+        return CoarsePass::unavailable(format!(
+            "twice the step (step_scale {} × stability_fraction {} > 1) would leave the \
+             scheme's stability region",
+            s.step_scale, s.stability_fraction
+        ));
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let stopped = Arc::clone(&stop);
+    let thread = std::thread::Builder::new()
+        .name("ptbc-coarse".into())
+        .spawn(move || run_coarse(&coarse, &stopped));
+    match thread {
+        Ok(thread) => CoarsePass::new(stop, thread),
+        Err(e) => CoarsePass::unavailable(format!("its thread could not start: {e}")),
+    }
+}
+
+/// The coarse pass itself, given up once `stop` is set.
+fn run_coarse(scenario: &Scenario, stop: &AtomicBool) -> Result<CoarseResult, String> {
+    let clock = Clock::new(scenario).map_err(|e| format!("the coarse grid: {e}"))?;
+    let probe = Probe::new(&scenario.solver.checkpoints, &clock);
+    let layout = TelemetryLayout::of(scenario);
+    let signs = scenario.graph.signs();
+    let mut samples = Vec::new();
+    let net = Network::new(scenario).map_err(|e| e.to_string())?;
+    let outcome = walk(
+        net,
+        &clock,
+        |_| {},
+        || stop.load(Ordering::Relaxed),
+        |entry, _, telemetry| {
+            let k = entry.index as usize;
+            if probe.wants(k, entry.t) {
+                let row = metrics_row(entry.t, layout, signs, telemetry);
+                let values = [row.e_yhat, row.e_y, row.observer_error];
+                samples.push(probe.sample(k, entry.t, values));
+            }
+            Ok(())
+        },
+    );
+    outcome.map_err(|e| format!("the coarse pass: {e}"))?;
+    Ok(CoarseResult {
+        steps: clock.steps(),
+        samples,
+    })
 }
 
 /// How a run that stopped with `outcome` ended, for its summary.

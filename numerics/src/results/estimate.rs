@@ -1,0 +1,262 @@
+//! The error estimate every run reports in summary.json (docs/model.md §8, "Error estimate"):
+//! Richardson extrapolation against a second, coarse pass of the same scenario in the same
+//! process, on the grid of twice the step (`step_scale` × 2, so every derived step, the start
+//! ramp and any fixed `dtau`/`dt` double). For a scheme of order p the fine run's error is then
+//! about (coarse − fine)/(2^p − 1). The estimate is made at every checkpoint and at T− for
+//! E_ŷ, E_y and the observer error, and is never reported below the round-off floor of the
+//! quantity: the spacing of doubles of the values it is a difference of.
+//!
+//! This module owns the bookkeeping (which points, the fine values, the floors, the combination);
+//! the coarse pass itself runs the in-process network (`crate::simulate::coarse_pass`) on a thread
+//! of its own and hands its samples over through a [`CoarsePass`]. `ptbc simulate` and the
+//! coordinator of `ptbc run` start it from the same scenario, so both report the same numbers.
+
+use crate::agent::TelemetryLayout;
+use crate::clock::Clock;
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+
+/// The method, as summary.json names it.
+pub const METHOD: &str = "Richardson extrapolation: a second in-process pass on the grid of \
+twice the step (step_scale × 2); estimate = (coarse − fine)/(2^p − 1) for a scheme of order p, \
+at least the round-off floor";
+
+/// The quantities estimated, in the order of [`Sample::values`].
+const QUANTITIES: usize = 3;
+
+/// Which grid points the estimate is made at: every checkpoint and t_end (by time, which both
+/// grids contain exactly) and T− (by index, which differs between the grids).
+#[derive(Debug, Clone)]
+pub struct Probe {
+    checkpoints: Vec<f64>,
+    t_minus_index: usize,
+    last_index: usize,
+}
+
+impl Probe {
+    /// For a run over `clock` with these (sorted) checkpoints.
+    pub fn new(checkpoints: &[f64], clock: &Clock) -> Self {
+        Self {
+            checkpoints: checkpoints.to_vec(),
+            t_minus_index: clock.t_minus_index(),
+            last_index: clock.len().saturating_sub(1),
+        }
+    }
+
+    /// Whether grid point `k` at time `t` is one of the probe's points.
+    pub fn wants(&self, k: usize, t: f64) -> bool {
+        k == self.t_minus_index
+            || k == self.last_index
+            || self
+                .checkpoints
+                .binary_search_by(|c| c.total_cmp(&t))
+                .is_ok()
+    }
+
+    /// The sample of grid point `k` at `t` with metrics `values` (E_ŷ, E_y, observer error).
+    pub fn sample(&self, k: usize, t: f64, values: [f64; QUANTITIES]) -> Sample {
+        Sample {
+            t,
+            t_minus: k == self.t_minus_index,
+            values,
+        }
+    }
+}
+
+/// E_ŷ, E_y and the observer error at one probe point of one pass.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    /// Time of the point.
+    pub t: f64,
+    /// Whether it is T−.
+    pub t_minus: bool,
+    /// E_ŷ, E_y, observer error.
+    pub values: [f64; QUANTITIES],
+}
+
+/// A probe point of the run itself: its sample and the round-off floors of its values.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct FineSample {
+    sample: Sample,
+    floor: [f64; QUANTITIES],
+}
+
+impl FineSample {
+    /// The sample with the floors from every agent's telemetry: a difference of two vectors is
+    /// known to no better than ε(‖a‖ + ‖b‖), whatever the solver.
+    pub(super) fn new(
+        sample: Sample,
+        layout: TelemetryLayout,
+        signs: &[i8],
+        telemetry: &[f64],
+    ) -> Self {
+        let len = layout.len();
+        let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let rec = |i: usize| &telemetry[i * len..(i + 1) * len];
+        let (yhat1, y1) = (norm(layout.yhat(rec(0))), norm(layout.y(rec(0))));
+        let mut floor = [0.0; QUANTITIES];
+        for i in 0..signs.len() {
+            let (yhat, y) = (norm(layout.yhat(rec(i))), norm(layout.y(rec(i))));
+            if i > 0 {
+                floor[0] += yhat1 + yhat;
+                floor[1] += y1 + y;
+            }
+            floor[2] = floor[2].max(y + yhat);
+        }
+        Self {
+            sample,
+            floor: floor.map(|f| f * f64::EPSILON),
+        }
+    }
+}
+
+/// The coarse pass, running on a thread of its own.
+#[derive(Debug)]
+pub struct CoarsePass {
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<Result<CoarseResult, String>>>,
+}
+
+/// What the coarse pass found.
+#[derive(Debug, Clone)]
+pub struct CoarseResult {
+    /// Its integration steps.
+    pub steps: usize,
+    /// Its samples at the probe points, in grid order.
+    pub samples: Vec<Sample>,
+}
+
+impl CoarsePass {
+    /// A pass running on `thread`, which stops early (with an error) once `stop` is set.
+    pub fn new(stop: Arc<AtomicBool>, thread: JoinHandle<Result<CoarseResult, String>>) -> Self {
+        Self {
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    /// A pass that could not be made, for the reason `why`.
+    pub fn unavailable(why: String) -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let thread = std::thread::spawn(move || Err(why));
+        Self::new(stop, thread)
+    }
+
+    /// Waits for the pass (asking it to stop first unless `complete`).
+    pub(super) fn join(mut self, complete: bool) -> Result<CoarseResult, String> {
+        if !complete {
+            self.stop.store(true, Ordering::Relaxed);
+        }
+        match self.thread.take().map(JoinHandle::join) {
+            Some(Ok(r)) => r,
+            Some(Err(_)) => Err("the coarse pass panicked".into()),
+            None => Err("the coarse pass was not started".into()),
+        }
+    }
+}
+
+impl Drop for CoarsePass {
+    /// A pass whose run ended without a summary is not waited for.
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+/// One quantity at one point: its value in the run, the estimate of its error and the floor.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Estimated {
+    /// The run's value.
+    pub value: f64,
+    /// The estimated absolute error (≥ `round_off`).
+    pub error: f64,
+    /// The round-off floor: no double-precision run can know the value better.
+    pub round_off: f64,
+}
+
+/// The estimate at one checkpoint or at T−.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PointEstimate {
+    /// Time of the point.
+    pub t: f64,
+    /// `T-`, or `checkpoint` (a checkpoint or t_end).
+    pub at: String,
+    /// E_ŷ.
+    #[serde(rename = "E_yhat")]
+    pub e_yhat: Estimated,
+    /// E_y.
+    #[serde(rename = "E_y")]
+    pub e_y: Estimated,
+    /// max_i ‖y_i − ŷ_i‖.
+    pub observer_error: Estimated,
+    /// The largest error / |value| of the three.
+    pub relative: f64,
+}
+
+/// summary.json's `error_estimate`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ErrorEstimate {
+    /// How the estimate was made.
+    pub method: String,
+    /// The scheme's order p.
+    pub order: u32,
+    /// Integration steps of the coarse pass.
+    pub coarse_steps: usize,
+    /// The largest `relative` over the checkpoints and t_end (T− not included: there E ≈ 1e-11 is a
+    /// difference of values of order 10, and its relative error is round-off's).
+    pub overall_relative: Option<f64>,
+    /// At every checkpoint, at T− and at t_end, in time order.
+    pub points: Vec<PointEstimate>,
+}
+
+/// The estimate from the run's probe points `fine` and the coarse pass's result: every point
+/// both passes reached.
+pub(super) fn combine(fine: &[FineSample], coarse: &CoarseResult, order: u32) -> ErrorEstimate {
+    let factor = 2f64.powi(order as i32) - 1.0;
+    let mut points = Vec::with_capacity(fine.len());
+    for f in fine {
+        let Some(c) = coarse
+            .samples
+            .iter()
+            .find(|c| c.t_minus == f.sample.t_minus && (c.t_minus || c.t == f.sample.t))
+        else {
+            continue;
+        };
+        let q = |i: usize| {
+            let value = f.sample.values[i];
+            let round_off = f.floor[i];
+            Estimated {
+                value,
+                error: ((c.values[i] - value) / factor).abs().max(round_off),
+                round_off,
+            }
+        };
+        let (e_yhat, e_y, observer_error) = (q(0), q(1), q(2));
+        let relative = [e_yhat, e_y, observer_error]
+            .iter()
+            .filter(|e| e.value != 0.0)
+            .map(|e| e.error / e.value.abs())
+            .fold(0.0, f64::max);
+        points.push(PointEstimate {
+            t: f.sample.t,
+            at: if f.sample.t_minus { "T-" } else { "checkpoint" }.into(),
+            e_yhat,
+            e_y,
+            observer_error,
+            relative,
+        });
+    }
+    let overall_relative = points
+        .iter()
+        .filter(|p| p.at == "checkpoint")
+        .map(|p| p.relative)
+        .reduce(f64::max);
+    ErrorEstimate {
+        method: METHOD.into(),
+        order,
+        coarse_steps: coarse.steps,
+        overall_relative,
+        points,
+    }
+}
