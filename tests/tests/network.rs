@@ -43,6 +43,9 @@ fn run_and_simulate(name: &str, extra: &[&str]) -> (PathBuf, PathBuf, serde_json
     let s = summary(&net);
     assert_eq!(s["status"], "completed", "{s}");
     assert_eq!(s["execution"]["mode"], "run");
+    // The error estimate's coarse pass runs in the coordinator as in simulate: the same numbers.
+    assert!(s["error_estimate"].is_object(), "{s}");
+    assert_eq!(s["error_estimate"], summary(&sim)["error_estimate"]);
     assert_nothing_left(&s);
     (net, sim, s, dir)
 }

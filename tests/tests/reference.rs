@@ -193,3 +193,160 @@ fn the_reference_passes_its_own_tests() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// tools/reference.py --tight (Radau at rtol 1e-13, atol 1e-18): its own error, measured against
+/// Radau at rtol 3e-14 on the paper example without disturbance, is at most 1.1e-11 relative at
+/// the checkpoints but T⁻, far below the run's.
+fn tight_reference(dir: &Path) -> serde_json::Value {
+    let python = python::interpreter();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tools/reference.py");
+    let out = run_with_deadline(
+        Command::new(python).arg(script).arg(dir).arg("--tight"),
+        Duration::from_secs(900),
+    );
+    assert!(
+        out.status.success(),
+        "reference.py --tight failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("reference JSON")
+}
+
+/// Simulates the paper example with `kind`, `--no-disturbance` when `!disturbed`, and the extra
+/// solver line `solver` into a fresh directory.
+fn simulate_variant(name: &str, kind: &str, disturbed: bool, solver: &str) -> TempDir {
+    let dir = tempdir(name);
+    let scenario = dir.join("scenario.toml");
+    std::fs::write(
+        &scenario,
+        ptbc_numerics::scenario::PAPER_EXAMPLE
+            .replace(r#"kind = "prescribed""#, &format!(r#"kind = "{kind}""#))
+            .replace("scheme = \"rk4\"", &format!("scheme = \"rk4\"\n{solver}")),
+    )
+    .unwrap();
+    let out_dir = dir.join("out");
+    let mut args = vec![
+        "simulate".to_string(),
+        scenario.to_string_lossy().to_string(),
+        "--out".into(),
+        out_dir.to_string_lossy().to_string(),
+        "--no-plots".into(),
+        "--quiet".into(),
+    ];
+    if !disturbed {
+        args.push("--no-disturbance".into());
+    }
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let out = ptbc(&args, Duration::from_secs(120));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    dir
+}
+
+/// summary.json's error estimate against the error measured with the tight reference, listed
+/// (`--nocapture`): at every checkpoint and t_end the run agrees with the reference within
+/// `agree` relative (E_yhat, E_y, observer error), and wherever the measured error is above
+/// 1e-8 relative the estimate is within a factor 10 of it; at T⁻ the estimate is at least the
+/// round-off floor and not below a tenth of the measured error; the overall estimate is within
+/// a factor 10 of the worst measured error (or below 1e-7 when that is below 1e-8).
+fn check_estimate(out: &Path, agree: f64) {
+    let refs = tight_reference(out);
+    let s = summary(out);
+    let est = &s["error_estimate"];
+    assert_eq!(est["order"], 4, "{est}");
+    let mut worst: f64 = 0.0;
+    let points = est["points"].as_array().expect("error_estimate.points");
+    assert!(points.len() >= 9, "checkpoints, T- and t_end: {est}");
+    for p in points {
+        let t = p["t"].as_f64().unwrap();
+        let at_t_minus = p["at"] == "T-";
+        let r = if at_t_minus {
+            &refs["T-"]
+        } else {
+            refs.as_object()
+                .unwrap()
+                .iter()
+                .find(|(k, _)| k.parse::<f64>().ok() == Some(t))
+                .unwrap_or_else(|| panic!("no reference at t = {t}"))
+                .1
+        };
+        for q in ["E_yhat", "E_y", "observer_error"] {
+            let value = p[q]["value"].as_f64().unwrap();
+            let error = p[q]["error"].as_f64().unwrap();
+            let round_off = p[q]["round_off"].as_f64().unwrap();
+            let theirs = r[q].as_f64().unwrap();
+            let measured = (value - theirs).abs();
+            println!(
+                "{}: {q} at t = {t}{}: measured {:.1e}, estimated {:.1e} relative (ratio {:.2})",
+                out.display(),
+                if at_t_minus { " (T-)" } else { "" },
+                measured / theirs.abs(),
+                error / value.abs(),
+                error / measured
+            );
+            assert!(round_off > 0.0 && error >= round_off, "{q} at {t}: {p}");
+            if at_t_minus {
+                assert!(
+                    error >= measured / 10.0,
+                    "{q} at T-: estimated {error:e} below a tenth of the measured {measured:e}"
+                );
+                continue;
+            }
+            let rel = measured / theirs.abs();
+            worst = worst.max(rel);
+            assert!(
+                rel <= agree,
+                "{q} at t = {t}: ours {value:e}, reference {theirs:e}, relative error {rel:e}"
+            );
+            if rel > 1e-8 {
+                assert!(
+                    error >= measured / 10.0 && error <= measured * 10.0,
+                    "{q} at t = {t}: estimated {error:e}, measured {measured:e}"
+                );
+            }
+        }
+    }
+    let overall = est["overall_relative"].as_f64().unwrap();
+    println!(
+        "{}: overall estimated relative error {overall:.2e}, worst measured {worst:.2e}",
+        out.display()
+    );
+    if worst > 1e-8 {
+        assert!(overall >= worst / 10.0 && overall <= worst * 10.0);
+    } else {
+        assert!(overall <= 1e-7);
+    }
+}
+
+#[test]
+fn error_estimate_of_the_paper_example() {
+    let dir = simulate_variant("estimate-paper", "prescribed", true, "");
+    check_estimate(&dir.join("out"), 1e-7);
+}
+
+#[test]
+fn error_estimate_of_the_asymptotic_baseline() {
+    let dir = simulate_variant("estimate-asym", "asymptotic", true, "");
+    check_estimate(&dir.join("out"), 1e-7);
+}
+
+/// Without the disturbance observer the default steps are set by the consensus mode (its
+/// |λ·Δt| is 1.1 on the run's grid, 2.2 on the coarse one), where the coarse pass is not yet in
+/// RK4's asymptotic range: with default steps the estimate of E_y at t = 2.9 is 24 times below
+/// the measured 2.2e-8 (prescribed). At half the step (what a tolerance-driven step would pick)
+/// it holds.
+#[test]
+fn error_estimate_of_the_undisturbed_variants_at_half_step() {
+    for kind in ["prescribed", "asymptotic"] {
+        let dir = simulate_variant(
+            &format!("estimate-sigma0-{kind}"),
+            kind,
+            false,
+            "step_scale = 0.5",
+        );
+        check_estimate(&dir.join("out"), 1e-6);
+    }
+}

@@ -26,6 +26,13 @@ at least the round-off floor";
 /// The quantities estimated, in the order of [`Sample::values`].
 const QUANTITIES: usize = 3;
 
+/// The round-off floor of a difference a − b of two computed vectors, in units of
+/// ε(‖a‖ + ‖b‖): the values carry the rounding of every step before them, not just one. Measured
+/// at T− of the paper example (where E ≈ 1e-11 is such a difference of values of order 10),
+/// against tools/reference.py --tight: the observer error is off by 8 units, E_ŷ and E_y by
+/// less than 1.
+const ROUND_OFF_UNITS: f64 = 16.0;
+
 /// Which grid points the estimate is made at: every checkpoint and t_end (by time, which both
 /// grids contain exactly) and T− (by index, which differs between the grids).
 #[derive(Debug, Clone)]
@@ -84,8 +91,8 @@ pub(super) struct FineSample {
 }
 
 impl FineSample {
-    /// The sample with the floors from every agent's telemetry: a difference of two vectors is
-    /// known to no better than ε(‖a‖ + ‖b‖), whatever the solver.
+    /// The sample with the floors from every agent's telemetry: a difference of two computed
+    /// vectors is known to no better than a few ε(‖a‖ + ‖b‖), whatever the solver.
     pub(super) fn new(
         sample: Sample,
         layout: TelemetryLayout,
@@ -107,7 +114,7 @@ impl FineSample {
         }
         Self {
             sample,
-            floor: floor.map(|f| f * f64::EPSILON),
+            floor: floor.map(|f| f * ROUND_OFF_UNITS * f64::EPSILON),
         }
     }
 }
@@ -258,5 +265,56 @@ pub(super) fn combine(fine: &[FineSample], coarse: &CoarseResult, order: u32) ->
         coarse_steps: coarse.steps,
         overall_relative,
         points,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fine(t: f64, t_minus: bool, values: [f64; 3], floor: [f64; 3]) -> FineSample {
+        FineSample {
+            sample: Sample { t, t_minus, values },
+            floor,
+        }
+    }
+
+    /// (coarse − fine)/(2^p − 1) at the points both passes have, floored at round-off; the
+    /// overall figure leaves T− out.
+    #[test]
+    fn the_estimate_is_richardsons_floored_at_round_off() {
+        let fine = [
+            fine(1.0, false, [1.0, 2.0, 4.0], [1e-15; 3]),
+            fine(2.9, true, [1e-11, 2e-11, 1e-11], [1e-14; 3]),
+            fine(5.0, false, [1.0, 1.0, 1.0], [1e-15; 3]),
+        ];
+        let coarse = CoarseResult {
+            steps: 10,
+            samples: vec![
+                Sample {
+                    t: 1.0,
+                    t_minus: false,
+                    values: [1.0 + 15e-6, 2.0 - 30e-6, 4.0],
+                },
+                // T− lies elsewhere on the coarse grid.
+                Sample {
+                    t: 2.8,
+                    t_minus: true,
+                    values: [1.1e-11, 2e-11, 1e-11],
+                },
+            ],
+        };
+        let e = combine(&fine, &coarse, 4);
+        assert_eq!(e.points.len(), 2, "t = 5 is not on the coarse pass");
+        let p = &e.points[0];
+        assert!((p.e_yhat.error - 1e-6).abs() < 1e-15);
+        assert!((p.e_y.error - 2e-6).abs() < 1e-15);
+        assert_eq!(p.observer_error.error, 1e-15, "no difference: the floor");
+        assert!((p.relative - 1e-6).abs() < 1e-15);
+        let tm = &e.points[1];
+        assert_eq!(tm.at, "T-");
+        assert_eq!(tm.e_y.error, 1e-14);
+        assert!((tm.relative - 1e-12 / 15.0 / 1e-11).abs() < 1e-9);
+        assert_eq!(e.overall_relative, Some(p.relative));
     }
 }
