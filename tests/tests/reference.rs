@@ -12,15 +12,20 @@ use std::process::Command;
 use std::time::Duration;
 
 fn reference(dir: &Path) -> serde_json::Value {
+    reference_with(dir, &[], Duration::from_secs(300))
+}
+
+/// tools/reference.py on `dir` with the extra arguments `args`.
+fn reference_with(dir: &Path, args: &[&str], deadline: Duration) -> serde_json::Value {
     let python = python::interpreter();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tools/reference.py");
     let out = run_with_deadline(
-        Command::new(python).arg(script).arg(dir),
-        Duration::from_secs(300),
+        Command::new(python).arg(script).arg(dir).args(args),
+        deadline,
     );
     assert!(
         out.status.success(),
-        "reference.py failed: {}",
+        "reference.py {args:?} failed: {}",
         String::from_utf8_lossy(&out.stderr)
     );
     serde_json::from_slice(&out.stdout).expect("reference JSON")
@@ -198,18 +203,7 @@ fn the_reference_passes_its_own_tests() {
 /// Radau at rtol 3e-14 on the paper example without disturbance, is at most 1.1e-11 relative at
 /// the checkpoints but T⁻, far below the run's.
 fn tight_reference(dir: &Path) -> serde_json::Value {
-    let python = python::interpreter();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tools/reference.py");
-    let out = run_with_deadline(
-        Command::new(python).arg(script).arg(dir).arg("--tight"),
-        Duration::from_secs(900),
-    );
-    assert!(
-        out.status.success(),
-        "reference.py --tight failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("reference JSON")
+    reference_with(dir, &["--tight"], Duration::from_secs(900))
 }
 
 /// Simulates the paper example with `kind`, `--no-disturbance` when `!disturbed`, and the extra
