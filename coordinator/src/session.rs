@@ -221,8 +221,6 @@ impl<'a> Session<'a> {
         let ports = Ports::create(node, plan, telemetry_len, max_reply, args.wait_for_readers)
             .context("creating the coordinator's services")?;
         let mut writer = ResultWriter::create(&args.out, scenario, &plan.clock)?;
-        // The error estimate's coarse pass, as `ptbc simulate` makes it, beside the run.
-        writer.add_coarse_pass(ptbc_numerics::simulate::coarse_pass(scenario));
         ptbc_record::mcap_file::remove_stale(&args.out);
         if args.mcap {
             writer.add_sink(Box::new(
@@ -348,10 +346,14 @@ fn finish(
     if outcome.is_err() {
         session.feed.abort_agents();
     }
-    let writer = session
+    let mut writer = session
         .collector
         .take_writer()
         .ok_or_else(|| anyhow!("result writer missing"))?;
+    // The error estimate's coarse pass, as `ptbc simulate` makes it (so the same numbers), but
+    // after the agents are done: beside them it would take their cores and stall the lock-step
+    // (measured: 50 agents on 2 loaded cores, no progress for 4 s).
+    writer.add_coarse_pass(ptbc_numerics::simulate::coarse_pass(scenario));
     let written = writer.finish(
         scenario,
         clock,
