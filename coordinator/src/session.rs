@@ -346,10 +346,14 @@ fn finish(
     if outcome.is_err() {
         session.feed.abort_agents();
     }
-    let writer = session
+    let mut writer = session
         .collector
         .take_writer()
         .ok_or_else(|| anyhow!("result writer missing"))?;
+    // The error estimate's coarse pass, as `ptbc simulate` makes it (so the same numbers), but
+    // after the agents are done: beside them it would take their cores and stall the lock-step
+    // (measured: 50 agents on 2 loaded cores, no progress for 4 s).
+    writer.add_coarse_pass(ptbc_numerics::simulate::coarse_pass(scenario));
     let written = writer.finish(
         scenario,
         clock,
