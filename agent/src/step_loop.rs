@@ -140,6 +140,8 @@ impl<'n> StepLoop<'n> {
                 }
                 self.stepper.evaluate(&entry, stage)?;
                 if stage == 0 {
+                    // Before the telemetry, so the counts are there once the last point is.
+                    self.waiting.publish_tally();
                     self.network
                         .publish_telemetry(entry.index, self.stepper.telemetry())?;
                 }

@@ -133,6 +133,14 @@ impl Waiting {
         }
     }
 
+    /// The wait counts so far onto this agent's slot of the sleep board, where the coordinator
+    /// reads them for the summary.
+    pub fn publish_tally(&self) {
+        if let Some(board) = &self.board {
+            board.publish_tally(self.slot, &self.adapt.tally());
+        }
+    }
+
     /// The wait statistics, for the log.
     pub fn log_stats(&self, agent: u32) {
         let a = &self.adapt;

@@ -13,7 +13,7 @@ use crate::readers::MetricsOut;
 use crate::stop::Stop;
 use crate::{run_info, say};
 use anyhow::{Context, anyhow};
-use ptbc_numerics::results::{Execution, ResultWriter, Status};
+use ptbc_numerics::results::{Execution, ResultWriter, Status, WaitStats, WaitTally};
 use ptbc_numerics::{Clock, Scenario, TelemetryLayout};
 use ptbc_runtime::bootstrap::{self, ResolvedScenario};
 use ptbc_runtime::ipc::{
@@ -263,6 +263,21 @@ impl<'a> Session<'a> {
     }
 }
 
+impl Session<'_> {
+    /// The agents' wait counts (as they last published them on the sleep board) and this
+    /// coordinator's own.
+    fn wait_stats(&self) -> WaitStats {
+        let mut agents = WaitTally::default();
+        for i in 0..self.plan.topo.n_agents() as usize {
+            agents += self.board.tally(i);
+        }
+        WaitStats {
+            agents,
+            coordinator: self.adapt.tally(),
+        }
+    }
+}
+
 /// Runs the coordinator: setup errors return `Err` (exit 2); everything after the result files
 /// exist ends in a summary with a status.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
@@ -366,6 +381,7 @@ fn finish(
             run_phase_s: timing.run_phase_s,
             exchange_rounds: Some(session.points.rounds()),
             stopped_at_unix_s,
+            waits: Some(session.wait_stats()),
         },
     );
     let summary = match written {

@@ -5,6 +5,7 @@
 use crate::error::BadInput;
 use crate::stdout::outln;
 use anyhow::{Context, Result, anyhow};
+use ptbc_numerics::results::WaitStats;
 use ptbc_numerics::scenario::{EdgeSpec, NetworkSection, PAPER_EXAMPLE, ScenarioFile};
 use ptbc_numerics::simulate::{run_grid, simulate};
 use ptbc_numerics::{Clock, Scenario, StepKind};
@@ -46,8 +47,8 @@ pub struct BenchArgs {
     /// the other processes use while they wait.
     #[arg(long)]
     pub idle: bool,
-    /// Repetitions of each measurement (the median is reported).
-    #[arg(long, default_value_t = 3)]
+    /// Repetitions of each measurement (min, median and max are reported).
+    #[arg(long, default_value_t = 5)]
     pub repeat: usize,
     /// Wait strategies for the network runs (comma separated: block, spin-block, yield).
     #[arg(long, value_enum, default_value = "spin-block", value_delimiter = ',')]
@@ -85,6 +86,59 @@ struct NetFigure {
     rounds_per_s: f64,
     steps_per_s: f64,
     cpu_cores_used: f64,
+    /// The waits of the run as its summary counts them.
+    waits: Option<WaitStats>,
+}
+
+impl NetFigure {
+    /// Which regime the run was in: `polling` when most of the agents' waits that had to wait
+    /// were answered while polling, else `blocking`, with the counts.
+    fn regime(&self) -> String {
+        let Some(w) = &self.waits else {
+            return "regime unknown".into();
+        };
+        let a = &w.agents;
+        let share = a.polled_share();
+        format!(
+            "{} ({:.0} % of {} agent waits answered polling, {} blocked after polling, {} without; {} fallbacks)",
+            if share >= 0.5 { "polling" } else { "blocking" },
+            share * 100.0,
+            a.waits(),
+            a.polled_then_blocked,
+            a.blocked_unpolled,
+            a.fallbacks
+        )
+    }
+}
+
+/// min / median / max of one figure over the repeats.
+#[derive(Debug, Serialize)]
+struct Spread {
+    min: f64,
+    median: f64,
+    max: f64,
+}
+
+impl Spread {
+    fn of(mut v: Vec<f64>) -> Self {
+        v.sort_by(f64::total_cmp);
+        Self {
+            min: v.first().copied().unwrap_or(f64::NAN),
+            median: v.get(v.len() / 2).copied().unwrap_or(f64::NAN),
+            max: v.last().copied().unwrap_or(f64::NAN),
+        }
+    }
+}
+
+/// The repeats of one network size and wait strategy.
+#[derive(Debug, Serialize)]
+struct NetGroup {
+    agents: usize,
+    wait: String,
+    rounds_per_s: Spread,
+    startup_s: Spread,
+    /// Every run, in the order they ran.
+    runs: Vec<NetFigure>,
 }
 
 #[derive(Debug, Serialize)]
@@ -101,7 +155,7 @@ struct Report {
     machine: String,
     hogs: usize,
     micro: Micro,
-    network: Vec<NetFigure>,
+    network: Vec<NetGroup>,
     idle: Vec<IdleFigure>,
 }
 
@@ -413,7 +467,59 @@ fn network(n: usize, wait: WaitKind, t_end: f64, out: &Path) -> Result<NetFigure
         rounds_per_s: rounds as f64 / run_phase_s,
         steps_per_s: steps as f64 / run_phase_s,
         cpu_cores_used: cpu / wall_s,
+        waits: serde_json::from_value(e["waits"].clone()).ok(),
     })
+}
+
+fn print_run(f: &NetFigure) {
+    outln!(
+        "{:>5} {:>10} {:>8.2} {:>9.2} {:>9.2} {:>11.0} {:>9.0} {:>6.2}  {}",
+        f.agents,
+        f.wait,
+        f.wall_s,
+        f.startup_s,
+        f.run_phase_s,
+        f.rounds_per_s,
+        f.steps_per_s,
+        f.cpu_cores_used,
+        f.regime()
+    );
+}
+
+/// `repeat` runs of N agents with `wait`, each printed as it ends, then their spread.
+fn network_group(n: usize, wait: WaitKind, args: &BenchArgs) -> Result<NetGroup> {
+    let mut runs = Vec::with_capacity(args.repeat);
+    for _ in 0..args.repeat {
+        let f = network(n, wait, args.t_end, &args.out)?;
+        if !args.json {
+            print_run(&f);
+        }
+        runs.push(f);
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let group = NetGroup {
+        agents: n,
+        wait: wait.name().to_string(),
+        rounds_per_s: Spread::of(runs.iter().map(|r| r.rounds_per_s).collect()),
+        startup_s: Spread::of(runs.iter().map(|r| r.startup_s).collect()),
+        runs,
+    };
+    if !args.json {
+        let (r, s) = (&group.rounds_per_s, &group.startup_s);
+        outln!(
+            "{:>5} {:>10} rounds/s min {:.0} / median {:.0} / max {:.0}; start-up s {:.2} / {:.2} / {:.2} ({} runs)",
+            n,
+            group.wait,
+            r.min,
+            r.median,
+            r.max,
+            s.min,
+            s.median,
+            s.max,
+            group.runs.len()
+        );
+    }
+    Ok(group)
 }
 
 pub fn bench(args: BenchArgs) -> Result<ExitCode> {
@@ -435,7 +541,7 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
             micro.simulate_steps_per_s
         );
         outln!(
-            "{:>5} {:>10} {:>8} {:>9} {:>9} {:>11} {:>9} {:>6}",
+            "{:>5} {:>10} {:>8} {:>9} {:>9} {:>11} {:>9} {:>6}  regime",
             "N",
             "wait",
             "wall s",
@@ -454,27 +560,7 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
     }
     for &n in &args.agents.0 {
         for wait in &args.wait {
-            let runs: Vec<NetFigure> = (0..args.repeat)
-                .map(|_| network(n, *wait, args.t_end, &args.out))
-                .collect::<Result<_>>()?;
-            let mut runs = runs;
-            runs.sort_by(|a, b| a.rounds_per_s.total_cmp(&b.rounds_per_s));
-            let m = runs.swap_remove(runs.len() / 2);
-            if !args.json {
-                outln!(
-                    "{:>5} {:>10} {:>8.2} {:>9.2} {:>9.2} {:>11.0} {:>9.0} {:>6.2}",
-                    m.agents,
-                    m.wait,
-                    m.wall_s,
-                    m.startup_s,
-                    m.run_phase_s,
-                    m.rounds_per_s,
-                    m.steps_per_s,
-                    m.cpu_cores_used
-                );
-            }
-            figures.push(m);
-            std::thread::sleep(Duration::from_millis(100));
+            figures.push(network_group(n, *wait, &args)?);
         }
     }
     if args.idle {

@@ -222,6 +222,58 @@ pub struct Execution {
     /// the failure or saw the signal. Absent for a completed run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stopped_at_unix_s: Option<f64>,
+    /// How the processes waited for their data (process network only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub waits: Option<WaitStats>,
+}
+
+/// How the waits of a process-network run went: which regime (polling or blocking) the
+/// lock-step was in, from the waiters' own counts.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct WaitStats {
+    /// Summed over the agents.
+    pub agents: WaitTally,
+    /// The coordinator's own waits.
+    pub coordinator: WaitTally,
+}
+
+/// Counts of the waits that had to wait (the data was not there at the first look).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WaitTally {
+    /// Answered while polling.
+    pub polled_hits: u64,
+    /// Polled, then blocked.
+    pub polled_then_blocked: u64,
+    /// Blocked without polling (polling switched off, or `--wait block`).
+    pub blocked_unpolled: u64,
+    /// Times polling was switched off.
+    pub fallbacks: u64,
+}
+
+impl std::ops::AddAssign for WaitTally {
+    fn add_assign(&mut self, o: Self) {
+        self.polled_hits += o.polled_hits;
+        self.polled_then_blocked += o.polled_then_blocked;
+        self.blocked_unpolled += o.blocked_unpolled;
+        self.fallbacks += o.fallbacks;
+    }
+}
+
+impl WaitTally {
+    /// Waits that had to wait.
+    pub fn waits(&self) -> u64 {
+        self.polled_hits + self.polled_then_blocked + self.blocked_unpolled
+    }
+
+    /// Share of those answered while polling (0 without waits).
+    pub fn polled_share(&self) -> f64 {
+        let w = self.waits();
+        if w == 0 {
+            0.0
+        } else {
+            self.polled_hits as f64 / w as f64
+        }
+    }
 }
 
 /// summary.json.

@@ -17,9 +17,12 @@
 //! The data itself still travels on the iceoryx2 streams; a reader without a doorbell (an
 //! outside tool) just receives.
 //!
+//! Each slot also holds its owner's wait counts ([`WaitTally`]), written once per grid point, so
+//! the coordinator can say in the summary whether the lock-step polled or blocked.
+//!
 //! Slot layout (64 bytes, one cache line, written only by the slot's owner):
 //! offset 0 `u32` sleep flag, offset 8 `u64` [`Counter::Stream`], offset 16 `u64`
-//! [`Counter::Telemetry`].
+//! [`Counter::Telemetry`], offsets 24–48 `u64` the [`WaitTally`] fields in declaration order.
 
 use rustix::fs::{self, Mode};
 use rustix::io::Errno;
@@ -28,6 +31,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering, fence};
 
 use super::run::RunId;
+use ptbc_numerics::results::WaitTally;
 
 /// Flags are a cache line apart so waiters do not slow each other down.
 const SLOT_BYTES: usize = 64;
@@ -155,6 +159,11 @@ pub enum Counter {
     Stream = 1,
     /// Agent slots: telemetry samples sent.
     Telemetry = 2,
+    /// The slot owner's [`WaitTally`], field by field.
+    PolledHits = 3,
+    PolledThenBlocked = 4,
+    BlockedUnpolled = 5,
+    Fallbacks = 6,
 }
 
 impl SleepBoard {
@@ -174,6 +183,38 @@ impl SleepBoard {
                 .base
                 .add(i * SLOT_BYTES + 8 * which as usize)
                 .cast::<AtomicU64>()
+        }
+    }
+}
+
+impl SleepBoard {
+    /// Slot `i`'s owner: its wait counts so far. Relaxed: the counts are statistics, read at
+    /// the end of the run.
+    pub fn publish_tally(&self, i: usize, tally: &WaitTally) {
+        let fields = [
+            (Counter::PolledHits, tally.polled_hits),
+            (Counter::PolledThenBlocked, tally.polled_then_blocked),
+            (Counter::BlockedUnpolled, tally.blocked_unpolled),
+            (Counter::Fallbacks, tally.fallbacks),
+        ];
+        for (which, v) in fields {
+            if let Some(c) = self.counter(i, which) {
+                c.store(v, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// The wait counts slot `i`'s owner published last (zero before it published any).
+    pub fn tally(&self, i: usize) -> WaitTally {
+        let get = |which| {
+            self.counter(i, which)
+                .map_or(0, |c| c.load(Ordering::Relaxed))
+        };
+        WaitTally {
+            polled_hits: get(Counter::PolledHits),
+            polled_then_blocked: get(Counter::PolledThenBlocked),
+            blocked_unpolled: get(Counter::BlockedUnpolled),
+            fallbacks: get(Counter::Fallbacks),
         }
     }
 }
@@ -285,6 +326,19 @@ mod tests {
             "counters do not touch the flag"
         );
         assert!(Doorbell::new(b.clone(), 3, Counter::Stream).is_none());
+        let tally = WaitTally {
+            polled_hits: 7,
+            polled_then_blocked: 3,
+            blocked_unpolled: 2,
+            fallbacks: 1,
+        };
+        a.publish_tally(1, &tally);
+        assert_eq!(b.tally(1), tally);
+        assert_eq!(b.tally(0), WaitTally::default(), "slots are separate");
+        assert!(
+            reader.rung(0) && !reader.rung(1),
+            "tallies leave the counters alone"
+        );
         drop((ring, reader, other));
         let (a, b) = (Arc::into_inner(a).unwrap(), Arc::into_inner(b).unwrap());
         let path = format!("/dev/shm/{}sleepers", run.prefix());

@@ -9,6 +9,7 @@
 
 use std::time::{Duration, Instant};
 
+use ptbc_numerics::results::WaitTally;
 use std::sync::atomic::AtomicU32;
 
 use super::sleepers::{announce_awake, announce_sleep};
@@ -115,6 +116,8 @@ pub struct SpinAdapt {
     /// Waits answered while polling / waits that had to block, since creation.
     pub spin_hits: u64,
     pub blocked: u64,
+    /// Of `blocked`: those that did not poll first.
+    pub unpolled: u64,
     /// Times polling was switched off.
     pub fallbacks: u64,
     /// Polled waits that saw a long yield.
@@ -146,6 +149,7 @@ impl SpinAdapt {
             cap: Duration::ZERO,
             spin_hits: 0,
             blocked: 0,
+            unpolled: 0,
             fallbacks: 0,
             disturbed_waits: 0,
         }
@@ -205,6 +209,7 @@ impl SpinAdapt {
             };
         }
         if !polled {
+            self.unpolled += 1;
             return;
         }
         self.window += 1;
@@ -237,6 +242,16 @@ impl SpinAdapt {
             self.window = 0;
             self.hits = 0;
             self.disturbed = 0;
+        }
+    }
+
+    /// The counts so far, as the summary reports them.
+    pub fn tally(&self) -> WaitTally {
+        WaitTally {
+            polled_hits: self.spin_hits,
+            polled_then_blocked: self.blocked - self.unpolled,
+            blocked_unpolled: self.unpolled,
+            fallbacks: self.fallbacks,
         }
     }
 
