@@ -12,7 +12,7 @@ use anyhow::Context;
 use ptbc_numerics::agent::AgentStepper;
 use ptbc_numerics::clock::StepKind;
 use ptbc_runtime::bootstrap::{self, AgentBootstrap, abort_code};
-use ptbc_runtime::ipc::{self, ControlPublisher, RunId, SpinAdapt, WaitStrategy};
+use ptbc_runtime::ipc::{self, ControlPublisher, RegimeCell, RunId, SpinAdapt, WaitStrategy};
 use std::time::Duration;
 
 /// Everything agent i holds while running.
@@ -51,13 +51,17 @@ impl<'n> StepLoop<'n> {
             board,
             slots,
         } = Network::connect(node, run, &boot, control, stepper.layout().len())?;
+        // The coordinator's slot (the last) holds the run's wait regime.
+        let regime = board
+            .as_ref()
+            .and_then(|b| RegimeCell::new(b.clone(), slots - 1));
         let waiting = Waiting {
             listener,
             strategy,
             stall: Duration::from_millis(boot.stall_timeout_ms),
             board,
             slot: id as usize,
-            adapt: SpinAdapt::for_processes(slots),
+            adapt: SpinAdapt::for_processes(slots).with_regime(regime),
             coordinator: watch,
         };
         Ok(Self {

@@ -148,7 +148,7 @@ impl Waiting {
             agent,
             spin_hits = a.spin_hits,
             blocked = a.blocked,
-            fallbacks = a.fallbacks,
+            unpolled = a.unpolled,
             disturbed = a.disturbed_waits,
             typical_wait_us = a.typical_wait().as_micros() as u64,
             "waits"

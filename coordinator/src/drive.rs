@@ -58,6 +58,7 @@ impl Session<'_> {
         self.feed.publish_ahead(&mut self.points)?;
         while self.points.done() < total {
             check_signal()?;
+            self.update_regime();
             if self.collector.metrics.backed_up() {
                 self.release_metrics()?;
             }

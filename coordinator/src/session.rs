@@ -13,12 +13,13 @@ use crate::readers::MetricsOut;
 use crate::stop::Stop;
 use crate::{run_info, say};
 use anyhow::{Context, anyhow};
-use ptbc_numerics::results::{Execution, ResultWriter, Status, WaitStats, WaitTally};
+use ptbc_numerics::results::{Execution, RegimeStats, ResultWriter, Status, WaitStats, WaitTally};
 use ptbc_numerics::{Clock, Scenario, TelemetryLayout};
 use ptbc_runtime::bootstrap::{self, ResolvedScenario};
 use ptbc_runtime::ipc::{
-    self, ClockPublisher, ConfigServer, ControlSubscriber, Counter, Doorbell, PortCounts, RunError,
-    RunId, SleepBoard, SpinAdapt, TelemetrySubscriber, Topology, WaitStrategy, WakeListener,
+    self, ClockPublisher, ConfigServer, ControlSubscriber, Counter, Doorbell, PortCounts, Regime,
+    RegimeCell, RegimeChooser, RunError, RunId, SleepBoard, SpinAdapt, TelemetrySubscriber,
+    Topology, WaitStrategy, WakeListener,
 };
 use std::io::Read;
 use std::process::ExitCode;
@@ -155,6 +156,9 @@ pub struct Session<'a> {
     /// 0..N−1, this coordinator at N): wake only who is blocking.
     pub(crate) board: Arc<SleepBoard>,
     pub(crate) adapt: SpinAdapt,
+    /// The run's wait regime on the sleep board, for `spin-block`; chosen from the start of
+    /// the run phase on.
+    pub(crate) regime: Option<(RegimeCell, Option<RegimeChooser>)>,
     pub(crate) feed: ClockFeed<'a>,
     /// The grid points published and not yet written, walked from the clock's cursor.
     pub(crate) points: ClockWindow,
@@ -238,13 +242,17 @@ impl<'a> Session<'a> {
         say(&format!("ready {}", plan.run));
         tracing::info!(run = %plan.run, agents = n, points = plan.clock.len(), "coordinator ready");
         let progress_timeout = Duration::from_secs_f64(args.progress_timeout.max(0.1));
+        let regime = matches!(plan.strategy, WaitStrategy::SpinThenBlock { .. })
+            .then(|| RegimeCell::new(ports.board.clone(), n))
+            .flatten();
         Ok(Self {
             plan,
             admission: Admission::new(ports.server, replies),
             control: ControlReader::new(ports.control, n),
             listener: ports.listener,
             board: ports.board.clone(),
-            adapt: SpinAdapt::for_processes(n + 1),
+            adapt: SpinAdapt::for_processes(n + 1).with_regime(regime.clone()),
+            regime: regime.map(|cell| (cell, None)),
             feed: ClockFeed::new(
                 node,
                 topo,
@@ -266,14 +274,38 @@ impl<'a> Session<'a> {
 impl Session<'_> {
     /// The agents' wait counts (as they last published them on the sleep board) and this
     /// coordinator's own.
+    /// Lets the regime chooser see the rounds done so far, and publishes its new choice.
+    pub(crate) fn update_regime(&mut self) {
+        let Some((cell, chooser)) = &mut self.regime else {
+            return;
+        };
+        let now = Instant::now();
+        let chooser = chooser.get_or_insert_with(|| RegimeChooser::new(now));
+        if let Some(r) = chooser.update(now, self.points.rounds()) {
+            cell.set(r);
+            tracing::debug!(
+                regime = r.name(),
+                rounds = self.points.rounds(),
+                "wait regime"
+            );
+        }
+    }
+
     fn wait_stats(&self) -> WaitStats {
         let mut agents = WaitTally::default();
         for i in 0..self.plan.topo.n_agents() as usize {
             agents += self.board.tally(i);
         }
+        let regime = self.regime.as_ref().and_then(|(_, c)| c.as_ref());
         WaitStats {
             agents,
             coordinator: self.adapt.tally(),
+            regime: regime.map(|c| RegimeStats {
+                poll_s: c.time_in[Regime::Poll as usize].as_secs_f64(),
+                block_s: c.time_in[Regime::Block as usize].as_secs_f64(),
+                switches: c.switches,
+                last: c.current().name().into(),
+            }),
         }
     }
 }

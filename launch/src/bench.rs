@@ -91,22 +91,26 @@ struct NetFigure {
 }
 
 impl NetFigure {
-    /// Which regime the run was in: `polling` when most of the agents' waits that had to wait
-    /// were answered while polling, else `blocking`, with the counts.
+    /// Which regime the run was in: the coordinator's choice (time in each, for `spin-block`),
+    /// and the agents' waits that had to wait: answered while polling, blocked after polling,
+    /// blocked without.
     fn regime(&self) -> String {
         let Some(w) = &self.waits else {
             return "regime unknown".into();
         };
         let a = &w.agents;
-        let share = a.polled_share();
+        let chosen = w.regime.as_ref().map_or(String::new(), |r| {
+            format!(
+                "poll {:.2} s / block {:.2} s, {} switches, ended {}; ",
+                r.poll_s, r.block_s, r.switches, r.last
+            )
+        });
         format!(
-            "{} ({:.0} % of {} agent waits answered polling, {} blocked after polling, {} without; {} fallbacks)",
-            if share >= 0.5 { "polling" } else { "blocking" },
-            share * 100.0,
+            "{chosen}agent waits: {:.0} % of {} answered polling, {} blocked after polling, {} without",
+            a.polled_share() * 100.0,
             a.waits(),
             a.polled_then_blocked,
             a.blocked_unpolled,
-            a.fallbacks
         )
     }
 }

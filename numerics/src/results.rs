@@ -235,6 +235,22 @@ pub struct WaitStats {
     pub agents: WaitTally,
     /// The coordinator's own waits.
     pub coordinator: WaitTally,
+    /// The regime the coordinator chose (`spin-block` only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub regime: Option<RegimeStats>,
+}
+
+/// Time in each wait regime of a `spin-block` run, as the coordinator chose them.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RegimeStats {
+    /// Seconds in the polling regime.
+    pub poll_s: f64,
+    /// Seconds in the blocking regime.
+    pub block_s: f64,
+    /// Changes of regime, probes included.
+    pub switches: u64,
+    /// The regime at the end (`poll` or `block`).
+    pub last: String,
 }
 
 /// Counts of the waits that had to wait (the data was not there at the first look).
@@ -244,10 +260,10 @@ pub struct WaitTally {
     pub polled_hits: u64,
     /// Polled, then blocked.
     pub polled_then_blocked: u64,
-    /// Blocked without polling (polling switched off, or `--wait block`).
+    /// Blocked without polling (the blocking regime, or `--wait block`).
     pub blocked_unpolled: u64,
-    /// Times polling was switched off.
-    pub fallbacks: u64,
+    /// Polls cut short by a yield that took longer than a cooperating peer's turns.
+    pub long_yields: u64,
 }
 
 impl std::ops::AddAssign for WaitTally {
@@ -255,7 +271,7 @@ impl std::ops::AddAssign for WaitTally {
         self.polled_hits += o.polled_hits;
         self.polled_then_blocked += o.polled_then_blocked;
         self.blocked_unpolled += o.blocked_unpolled;
-        self.fallbacks += o.fallbacks;
+        self.long_yields += o.long_yields;
     }
 }
 

@@ -44,6 +44,11 @@
 //! | `agent/<i>/wake`      | event   | coordinator, neighbours of i (+X) | agent i                    | event ids: 0 data, 1 notifier dead, 2 notifier dropped |                                               | notifiers deg(i)+1+X, listeners 1, nodes deg(i)+2+X       |
 //! | `coordinator/wake`    | event   | all agents (+X)             | coordinator                     | event ids as above                                   |                                                  | notifiers N+X, listeners 1, nodes N+1+X                   |
 //!
+//! The sleep board (`/dev/shm/<prefix>sleepers`, [`SleepBoard`]) holds, per waiter, its sleep
+//! flag, its publication counters and its wait counts; the coordinator's slot also holds the
+//! run's wait regime, which the coordinator chooses for every `spin-block` waiter at once
+//! ([`RegimeChooser`]).
+//!
 //! Who wakes whom: the coordinator notifies `agent/<i>/wake` of every agent after publishing
 //! clock entries; agent i notifies `agent/<j>/wake` of every reader j of its estimate after
 //! publishing it, and `coordinator/wake` after publishing telemetry or a control message.
@@ -98,6 +103,7 @@ mod fds;
 mod handshake;
 mod liveness;
 mod messages;
+mod regime;
 mod root;
 mod run;
 mod sleepers;
@@ -124,6 +130,7 @@ pub use messages::{
     ClockKind, ClockSample, ConfigReplyHeader, ControlKind, ControlMsg, Hello, MetricsSample,
     SeqHeader, TelemetryHeader, XhatHeader,
 };
+pub use regime::{Regime, RegimeCell, RegimeChooser};
 pub use root::{RootError, iceoryx2_root};
 pub use run::{
     COORDINATOR_NODE, Node, RunError, RunId, RunIdParseError, agent_node_name, create_node,

@@ -22,7 +22,8 @@
 //!
 //! Slot layout (64 bytes, one cache line, written only by the slot's owner):
 //! offset 0 `u32` sleep flag, offset 8 `u64` [`Counter::Stream`], offset 16 `u64`
-//! [`Counter::Telemetry`], offsets 24–48 `u64` the [`WaitTally`] fields in declaration order.
+//! [`Counter::Telemetry`], offsets 24–48 `u64` the [`WaitTally`] fields in declaration order;
+//! the coordinator's slot: offset 56 `u64` the run's wait regime ([`super::RegimeCell`]).
 
 use rustix::fs::{self, Mode};
 use rustix::io::Errno;
@@ -163,7 +164,9 @@ pub enum Counter {
     PolledHits = 3,
     PolledThenBlocked = 4,
     BlockedUnpolled = 5,
-    Fallbacks = 6,
+    LongYields = 6,
+    /// The coordinator's slot: the run's wait regime ([`super::RegimeCell`]).
+    Regime = 7,
 }
 
 impl SleepBoard {
@@ -195,7 +198,7 @@ impl SleepBoard {
             (Counter::PolledHits, tally.polled_hits),
             (Counter::PolledThenBlocked, tally.polled_then_blocked),
             (Counter::BlockedUnpolled, tally.blocked_unpolled),
-            (Counter::Fallbacks, tally.fallbacks),
+            (Counter::LongYields, tally.long_yields),
         ];
         for (which, v) in fields {
             if let Some(c) = self.counter(i, which) {
@@ -214,7 +217,7 @@ impl SleepBoard {
             polled_hits: get(Counter::PolledHits),
             polled_then_blocked: get(Counter::PolledThenBlocked),
             blocked_unpolled: get(Counter::BlockedUnpolled),
-            fallbacks: get(Counter::Fallbacks),
+            long_yields: get(Counter::LongYields),
         }
     }
 }
@@ -330,7 +333,7 @@ mod tests {
             polled_hits: 7,
             polled_then_blocked: 3,
             blocked_unpolled: 2,
-            fallbacks: 1,
+            long_yields: 1,
         };
         a.publish_tally(1, &tally);
         assert_eq!(b.tally(1), tally);

@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 use ptbc_numerics::results::WaitTally;
 use std::sync::atomic::AtomicU32;
 
+use super::regime::{Regime, RegimeCell};
 use super::sleepers::{announce_awake, announce_sleep};
 use super::wake::{WakeError, WakeListener};
 
@@ -76,6 +77,9 @@ const TURN: Duration = Duration::from_micros(50);
 
 /// Adapts the polling phase of [`WaitStrategy::SpinThenBlock`] to what it buys.
 ///
+/// * **Regime.** Whether to poll at all is the run's choice, not the waiter's: with a
+///   [`RegimeCell`] attached, a wait in the blocking regime blocks at once (see
+///   [`super::RegimeChooser`] for why one waiter deciding alone made the regime a matter of chance).
 /// * **Budget.** Polling pays off when the data comes while polling; how long that takes grows
 ///   with the number of processes sharing the cores (at N = 50 on two cores a round takes
 ///   ~150 µs when everyone polls). So the budget follows the typical wait (an average over
@@ -83,29 +87,13 @@ const TURN: Duration = Duration::from_micros(50);
 ///   [`SpinAdapt::CAP_FACTOR`] times it. When the typical wait is longer than that cap (a slow
 ///   agent, a paced clock) the budget drops back to the configured spin, so idle waiting
 ///   costs little CPU.
-/// * **Fallback.** When other work loads the cores, a yield hands the core to a process that
-///   keeps it for a whole slice (`LONG_YIELD`); polling then only delays the peers, and
-///   blocking (whose wake-ups preempt such processes) is faster. A wait that sees a long
-///   yield blocks at once; once an eighth of a window of 32 polled waits saw one, or a window
-///   ends with fewer than a quarter answered while polling, polling is switched off for
-///   [`SpinAdapt::OFF_WAITS`] waits, doubling with every failed retry up to 512 times that; a
-///   retry fails at its first long yield. (Measured with two busy loops beside N = 10: fixed
-///   pauses left spin-block at 40 % of `block`, doubling at 80–90 %.) The first pause is short
-///   because a quiet machine with many processes also sees the odd burst of long yields (the
-///   coordinator's result writer, page-cache write-back), and every pause puts the whole
-///   lock-step into the slow blocking regime. In the first two windows only a quarter counts:
-///   page faults and cold caches at the start of a run look like contention.
+/// * **Long yields.** A yield longer than the long-yield bound handed the core to a process
+///   that kept it: that one wait blocks at once, so the peers get the core back.
 #[derive(Debug, Clone)]
 pub struct SpinAdapt {
     /// A yield longer than this counts as disturbed.
     long_yield: Duration,
-    window: u32,
-    hits: u32,
-    disturbed: u32,
-    off_for: u32,
-    backoff: u32,
-    /// Polled waits so far.
-    polled: u64,
+    regime: Option<RegimeCell>,
     /// The last wait ended in a timeout.
     timed_out: bool,
     /// Average time until the data came, over waits that had to wait (exponential, 1/16);
@@ -118,8 +106,6 @@ pub struct SpinAdapt {
     pub blocked: u64,
     /// Of `blocked`: those that did not poll first.
     pub unpolled: u64,
-    /// Times polling was switched off.
-    pub fallbacks: u64,
     /// Polled waits that saw a long yield.
     pub disturbed_waits: u64,
 }
@@ -138,31 +124,23 @@ impl SpinAdapt {
         let per_core = u32::try_from(processes.div_ceil(cores)).unwrap_or(u32::MAX);
         Self {
             long_yield: LONG_YIELD.max(TURN.saturating_mul(per_core)),
-            window: 0,
-            hits: 0,
-            disturbed: 0,
-            off_for: 0,
-            backoff: 0,
-            polled: 0,
+            regime: None,
             timed_out: false,
             typical: None,
             cap: Duration::ZERO,
             spin_hits: 0,
             blocked: 0,
             unpolled: 0,
-            fallbacks: 0,
             disturbed_waits: 0,
         }
     }
 
-    const WINDOW: u32 = 32;
-    /// Polling pauses for this many waits after a failed window, doubling up to
-    /// `OFF_WAITS << MAX_BACKOFF` while probes keep failing.
-    pub const OFF_WAITS: u32 = 64;
-    const MAX_BACKOFF: u32 = 9;
-    /// Polled waits before the first verdict: the first steps of a run see page faults and
-    /// cold caches in every process, which look like contention.
-    const WARM_UP: u64 = 2 * Self::WINDOW as u64;
+    /// Follows the run's regime: no polling while it says [`Regime::Block`].
+    pub fn with_regime(mut self, regime: Option<RegimeCell>) -> Self {
+        self.regime = regime;
+        self
+    }
+
     /// Largest budget, in multiples of the configured spin.
     pub const CAP_FACTOR: u32 = 16;
 
@@ -173,14 +151,17 @@ impl SpinAdapt {
         if self.timed_out {
             return Duration::ZERO;
         }
-        if self.off_for > 0 {
-            self.off_for -= 1;
+        if self
+            .regime
+            .as_ref()
+            .is_some_and(|r| r.get() == Regime::Block)
+        {
             return Duration::ZERO;
         }
         let cap = configured * Self::CAP_FACTOR;
         self.cap = cap;
         // Optimistic start (the full budget): starting low would see the slow, mostly
-        // blocking regime of a large N and switch polling off before it could pay.
+        // blocking regime of a large N.
         let typical = *self.typical.get_or_insert(cap / 4);
         if typical > cap {
             configured
@@ -198,6 +179,8 @@ impl SpinAdapt {
         } else {
             self.blocked += 1;
         }
+        self.unpolled += u64::from(!polled);
+        self.disturbed_waits += u64::from(disturbed);
         // Exponential average; one long wait (the start barrier, a stall) counts as twice the
         // cap, so only lasting long waits push the budget back to the configured spin.
         if let Some(typical) = self.typical.as_mut() {
@@ -208,41 +191,6 @@ impl SpinAdapt {
                 *typical - (*typical - waited) / 16
             };
         }
-        if !polled {
-            self.unpolled += 1;
-            return;
-        }
-        self.window += 1;
-        self.hits += u32::from(hit);
-        self.disturbed += u32::from(disturbed);
-        self.disturbed_waits += u64::from(disturbed);
-        // Contention shows within a few waits; each polled wait under it costs milliseconds.
-        // During the warm-up, page faults look like contention: only a clear majority counts.
-        // A retry after contention ends at the first long yield: under lasting contention
-        // every polled wait of a retry stalls the lock-step for a slice.
-        let contended = if self.backoff > 0 {
-            self.disturbed > 0
-        } else if self.polled > Self::WARM_UP {
-            self.disturbed * 8 >= Self::WINDOW
-        } else {
-            self.disturbed * 4 >= Self::WINDOW
-        };
-        self.polled += 1;
-        if contended || self.window >= Self::WINDOW {
-            let warm = self.polled > Self::WARM_UP;
-            if contended || (warm && self.hits * 4 < self.window) {
-                // Each failed probe doubles the pause: under lasting contention the probes
-                // themselves would otherwise be the main cost.
-                self.off_for = Self::OFF_WAITS << self.backoff;
-                self.backoff = (self.backoff + 1).min(Self::MAX_BACKOFF);
-                self.fallbacks += 1;
-            } else {
-                self.backoff = 0;
-            }
-            self.window = 0;
-            self.hits = 0;
-            self.disturbed = 0;
-        }
     }
 
     /// The counts so far, as the summary reports them.
@@ -251,7 +199,7 @@ impl SpinAdapt {
             polled_hits: self.spin_hits,
             polled_then_blocked: self.blocked - self.unpolled,
             blocked_unpolled: self.unpolled,
-            fallbacks: self.fallbacks,
+            long_yields: self.disturbed_waits,
         }
     }
 
@@ -411,62 +359,42 @@ mod tests {
     }
 
     #[test]
-    fn contention_switches_polling_off_with_growing_pauses_after_warm_up() {
-        let mut a = SpinAdapt::for_processes(11);
-        // Warm-up: a few disturbed waits per window give no verdict, a quarter does.
-        for k in 0..SpinAdapt::WARM_UP {
-            assert!(!a.budget(SPIN).is_zero());
-            a.record(true, true, 50 * US, k % 8 == 0);
-        }
-        assert_eq!(a.fallbacks, 0);
-        let mut b = SpinAdapt::for_processes(11);
-        for _ in 0..SpinAdapt::WINDOW / 4 {
-            b.budget(SPIN);
-            b.record(true, true, 50 * US, true);
-        }
-        assert_eq!(b.fallbacks, 1, "clear contention counts in the warm-up too");
-        let mut pauses = Vec::new();
-        for retry in 0..3 {
-            // Four disturbed waits in a window are enough; in a retry, one.
-            for _ in 0..if retry == 0 { 4 } else { 1 } {
-                assert!(!a.budget(SPIN).is_zero());
-                a.record(true, true, 50 * US, true);
-            }
-            let mut off = 0;
-            while a.budget(SPIN).is_zero() {
-                a.record(false, false, 50 * US, false);
-                off += 1;
-            }
-            pauses.push(off);
-        }
-        let o = SpinAdapt::OFF_WAITS;
-        assert_eq!(pauses, vec![o, 2 * o, 4 * o]);
-        // A good window resets the pause.
-        for _ in 0..SpinAdapt::WINDOW {
-            assert!(!a.budget(SPIN).is_zero());
-            a.record(true, true, 50 * US, false);
-        }
-        for _ in 0..4 {
-            a.budget(SPIN);
-            a.record(true, true, 50 * US, true);
-        }
-        let mut off = 0;
-        while a.budget(SPIN).is_zero() {
-            off += 1;
-        }
-        assert_eq!(off, o);
+    fn the_blocking_regime_switches_polling_off_for_every_waiter() {
+        let run = super::super::RunId::random();
+        let board = std::sync::Arc::new(super::super::SleepBoard::create(run, 3).unwrap());
+        let cell = RegimeCell::new(board.clone(), 2).unwrap();
+        let mut a = SpinAdapt::for_processes(3).with_regime(RegimeCell::new(board.clone(), 2));
+        let mut b = SpinAdapt::for_processes(3).with_regime(RegimeCell::new(board, 2));
+        assert!(!a.budget(SPIN).is_zero(), "a new board polls");
+        cell.set(Regime::Block);
+        assert!(a.budget(SPIN).is_zero() && b.budget(SPIN).is_zero());
+        a.record(false, false, 50 * US, false);
+        assert_eq!(a.tally().blocked_unpolled, 1);
+        cell.set(Regime::Poll);
+        assert!(!a.budget(SPIN).is_zero() && !b.budget(SPIN).is_zero());
+        assert!(
+            RegimeCell::new(
+                std::sync::Arc::new(
+                    super::super::SleepBoard::create(super::super::RunId::random(), 1).unwrap()
+                ),
+                1
+            )
+            .is_none()
+        );
     }
 
     #[test]
-    fn rare_hits_switch_polling_off_after_a_full_window() {
+    fn long_yields_are_counted_but_do_not_switch_polling_off() {
         let mut a = SpinAdapt::for_processes(3);
-        for _ in 0..SpinAdapt::WARM_UP + u64::from(SpinAdapt::WINDOW) {
-            if a.budget(SPIN).is_zero() {
-                break;
-            }
-            a.record(true, false, 5 * SPIN, false);
+        for _ in 0..1000 {
+            assert!(!a.budget(SPIN).is_zero());
+            a.record(true, false, 5 * SPIN, true);
         }
-        assert_eq!(a.fallbacks, 1);
+        let t = a.tally();
+        assert_eq!(
+            (t.polled_then_blocked, t.long_yields, t.polled_hits),
+            (1000, 1000, 0)
+        );
     }
 
     #[test]
