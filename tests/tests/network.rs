@@ -166,7 +166,10 @@ fn disturbance_injected_at_agent_3_is_estimated_before_t() {
 #[test]
 fn five_hundred_twelve_agents_complete_and_leave_nothing_behind() {
     let dir = tempdir("n512");
-    let path = write(&dir, "n512.toml", &random_balanced_scenario(512, 11, 0.05));
+    // The shared generator's checkpoints lie beyond this short run.
+    let text = random_balanced_scenario(512, 11, 0.05)
+        .replace("checkpoints = [1.0, 2.0, 2.9]", "checkpoints = []");
+    let path = write(&dir, "n512.toml", &text);
     let (net, sim) = (dir.join("run"), dir.join("simulate"));
     let (net_s, sim_s) = (net.to_string_lossy(), sim.to_string_lossy());
     // Start-up of 512 processes on a loaded machine can pass the default minute.
