@@ -229,6 +229,74 @@ pub struct Execution {
     /// the failure or saw the signal. Absent for a completed run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stopped_at_unix_s: Option<f64>,
+    /// How the processes waited for their data (process network only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub waits: Option<WaitStats>,
+}
+
+/// How the waits of a process-network run went: which regime (polling or blocking) the
+/// lock-step was in, from the waiters' own counts.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct WaitStats {
+    /// Summed over the agents.
+    pub agents: WaitTally,
+    /// The coordinator's own waits.
+    pub coordinator: WaitTally,
+    /// The regime the coordinator chose (`spin-block` only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub regime: Option<RegimeStats>,
+}
+
+/// Time in each wait regime of a `spin-block` run, as the coordinator chose them.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RegimeStats {
+    /// Seconds in the polling regime.
+    pub poll_s: f64,
+    /// Seconds in the blocking regime.
+    pub block_s: f64,
+    /// Changes of regime, probes included.
+    pub switches: u64,
+    /// The regime at the end (`poll` or `block`).
+    pub last: String,
+}
+
+/// Counts of the waits that had to wait (the data was not there at the first look).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WaitTally {
+    /// Answered while polling.
+    pub polled_hits: u64,
+    /// Polled, then blocked.
+    pub polled_then_blocked: u64,
+    /// Blocked without polling (the blocking regime, or `--wait block`).
+    pub blocked_unpolled: u64,
+    /// Polls cut short by a yield that took longer than a cooperating peer's turns.
+    pub long_yields: u64,
+}
+
+impl std::ops::AddAssign for WaitTally {
+    fn add_assign(&mut self, o: Self) {
+        self.polled_hits += o.polled_hits;
+        self.polled_then_blocked += o.polled_then_blocked;
+        self.blocked_unpolled += o.blocked_unpolled;
+        self.long_yields += o.long_yields;
+    }
+}
+
+impl WaitTally {
+    /// Waits that had to wait.
+    pub fn waits(&self) -> u64 {
+        self.polled_hits + self.polled_then_blocked + self.blocked_unpolled
+    }
+
+    /// Share of those answered while polling (0 without waits).
+    pub fn polled_share(&self) -> f64 {
+        let w = self.waits();
+        if w == 0 {
+            0.0
+        } else {
+            self.polled_hits as f64 / w as f64
+        }
+    }
 }
 
 /// summary.json.
