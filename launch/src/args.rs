@@ -80,6 +80,11 @@ pub struct NetArgs {
     /// ready; a run that is not going by then fails.
     #[arg(long, default_value_t = ptbc_runtime::bootstrap::DEFAULT_STARTUP_TIMEOUT.as_secs_f64())]
     pub startup_timeout: f64,
+    /// Run the agents on several hosts: a TOML hosts file (host names, Zenoh endpoints, agents
+    /// per host; README "Several hosts"). Each other host runs `ptbc host`; the shared secret
+    /// comes from $PTBC_HOST_SECRET or the file's `secret_file`. Results unchanged.
+    #[arg(long, value_name = "FILE")]
+    pub hosts: Option<PathBuf>,
 }
 
 pub fn load_scenario(args: &ScenarioArgs) -> Result<Scenario> {

@@ -71,6 +71,45 @@ pub enum Command {
         after_help = "Examples:\n  ptbc sweep --set protocol.T=0.5,1,2,3,5 --out results/T\n  ptbc sweep --seeds 1..1000 --jobs 2          # Monte Carlo over the initial values\n  ptbc sweep --set protocol.k1=1:5:5 --set protocol.alpha=2,3\n  ptbc sweep --set initial.x_range=[-20,20] --seeds 1..100\n  ptbc sweep ... --resume                      # after Ctrl-C: only the rows not done"
     )]
     Sweep(crate::sweep::SweepArgs),
+    /// Serve runs of `ptbc run --hosts` on this machine: start and bridge this host's agents
+    /// over Zenoh (runs `ptbc-host daemon`).
+    #[command(
+        after_help = "Examples:\n  PTBC_HOST_SECRET=... ptbc host --name B --listen tcp/0.0.0.0:7447\n  ptbc host --name B --secret-file /etc/ptbc.secret"
+    )]
+    Host(HostArgs),
+}
+
+/// The options of `ptbc host`, handed to `ptbc-host daemon` unchanged.
+#[derive(Debug, clap::Args)]
+pub struct HostArgs {
+    /// Zenoh endpoint to listen on (repeatable; default tcp/0.0.0.0:7447).
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// This host's name in hosts files (default: the machine's host name).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// File holding the shared secret (else $PTBC_HOST_SECRET).
+    #[arg(long)]
+    pub secret_file: Option<std::path::PathBuf>,
+}
+
+/// Replaces this process by `ptbc-host daemon`: the launcher itself does not link Zenoh.
+fn host(args: HostArgs) -> CliResult {
+    use std::os::unix::process::CommandExt;
+    let exe = crate::run::sibling("ptbc-host")?;
+    let mut cmd = std::process::Command::new(&exe);
+    cmd.arg("daemon");
+    for l in &args.listen {
+        cmd.arg("--listen").arg(l);
+    }
+    if let Some(n) = &args.name {
+        cmd.arg("--name").arg(n);
+    }
+    if let Some(f) = &args.secret_file {
+        cmd.arg("--secret-file").arg(f);
+    }
+    let e = cmd.exec();
+    Err(anyhow::anyhow!(e).context(format!("starting {}", exe.display())))
 }
 
 /// Runs the command; `typed_disturb` holds the --disturb values as typed, for messages.
@@ -104,5 +143,6 @@ fn run_command(cli: Cli) -> CliResult {
         Command::Plot(args) => crate::plot::plot_command(args, cli.quiet),
         Command::Compare(args) => crate::compare::compare(args, cli.quiet),
         Command::Sweep(args) => crate::sweep::sweep(args, cli.quiet),
+        Command::Host(args) => host(args),
     }
 }

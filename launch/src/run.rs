@@ -14,12 +14,14 @@ mod spawn;
 mod supervise;
 
 pub use clean::{CleanArgs, clean};
+pub use spawn::sibling;
 
 use crate::args::{NetArgs, Results, prepare_out_dir};
 use crate::error::BadInput;
 use anyhow::{Context, Result};
 use ptbc_numerics::{Clock, Scenario};
 use ptbc_runtime::bootstrap::{self, ResolvedScenario};
+use ptbc_runtime::hosts::Placement;
 use ptbc_runtime::ipc::{self, RunId};
 use spawn::Executables;
 use std::io::IsTerminal;
@@ -42,6 +44,8 @@ struct Prepared {
     clock: Clock,
     out: PathBuf,
     exes: Executables,
+    /// With `--hosts`: the placement and `ptbc-host`, whose `link` stands in for the remote agents.
+    hosts: Option<(Placement, PathBuf)>,
 }
 
 /// Reads, resolves and validates the scenario (bad input exits 2 before anything is spawned
@@ -59,6 +63,17 @@ fn prepare(net: &NetArgs) -> Result<Prepared> {
     let scenario = crate::phase::validate(file, origin)?;
     let clock = Clock::new(&scenario).map_err(|e| BadInput(e.to_string()))?;
     bootstrap::topology(&scenario, net.window).map_err(|e| BadInput(e.to_string()))?;
+    let hosts = match &net.hosts {
+        None => None,
+        Some(file) => {
+            let placement =
+                Placement::read(file, scenario.n_agents()).map_err(|e| BadInput(e.to_string()))?;
+            placement
+                .secret()
+                .map_err(|e| BadInput(format!("--hosts {}: {e}", file.display())))?;
+            Some((placement, sibling("ptbc-host")?))
+        }
+    };
     // This user's iceoryx2 folder, made or checked before anything is spawned or written: one
     // another user made is an error of the machine (exit 1) that says what to do.
     ipc::iceoryx2_root()?;
@@ -69,6 +84,7 @@ fn prepare(net: &NetArgs) -> Result<Prepared> {
         clock,
         out,
         exes,
+        hosts,
     })
 }
 
@@ -79,6 +95,7 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
         clock,
         out,
         exes,
+        hosts,
     } = prepare(&net)?;
     let resolved = ResolvedScenario::of(&scenario, &clock).encode()?;
     let run = RunId::random();
@@ -114,7 +131,18 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
         );
     }
     if ended.is_none() && sup.launcher_signal.is_none() {
-        spawn::spawn_agents(&mut launched, &exes.agent, run, n, pgid, &net).await?;
+        let ids: Vec<usize> = match &hosts {
+            None => (0..n).collect(),
+            Some((p, _)) => p.local_agents().iter().map(|&i| i as usize).collect(),
+        };
+        spawn::spawn_agents(&mut launched, &exes.agent, run, (n, &ids), pgid, &net).await?;
+        if let (Some((_, exe)), Some(file)) = (&hosts, &net.hosts)
+            && let Err(e) = spawn::spawn_link(&mut launched, exe, run, n, file, pgid, &net)
+        {
+            ending::terminate_all(&mut launched, pgid).await;
+            let _ = ending::cleanup(run);
+            return Err(e);
+        }
     }
     let agent_pids: Vec<u32> = launched.agents.iter().filter_map(|a| a.id()).collect();
     let tty = std::io::stderr().is_terminal() && !quiet && !args.json;
@@ -129,7 +157,8 @@ async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {
     let ended_at_unix_s = outcome::unix_now();
     sup.drain_lines().await;
 
-    let agents = ending::wait_for_agents(&mut launched).await;
+    let mut agents = ending::wait_for_agents(&mut launched).await;
+    ending::wait_for_link(&mut launched, &mut agents).await;
     ending::terminate_all(&mut launched, pgid).await;
     if let Err(e) = ending::cleanup(run) {
         tracing::warn!("cleaning up run {run}: {e}");

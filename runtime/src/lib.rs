@@ -4,6 +4,7 @@
 //! binaries build on it; the numerics crate never does.
 
 pub mod bootstrap;
+pub mod hosts;
 pub mod ipc;
 pub mod process_args;
 pub mod procfs;

@@ -55,21 +55,23 @@ pub async fn wait_for_agents(l: &mut Launched) -> AgentsEnded {
         killed: Vec::new(),
         failures: Vec::new(),
     };
+    let numbers = l.numbers.clone();
+    let number = |i: usize| numbers.get(i).copied().unwrap_or(i + 1);
     for (i, a) in l.agents.iter_mut().enumerate() {
         if let Some(pid) = a.id()
             && procfs::stat(pid).is_some_and(|s| s.is_stopped())
         {
             signal_process(pid, Signal::KILL);
-            ended.killed.push(i + 1);
+            ended.killed.push(number(i));
             ended.failures.push(format!(
                 "agent {} was stopped (SIGSTOP) and was killed",
-                i + 1
+                number(i)
             ));
         }
     }
     let deadline = tokio::time::Instant::now() + AGENT_GRACE;
     for (i, a) in l.agents.iter_mut().enumerate() {
-        if ended.killed.contains(&(i + 1)) {
+        if ended.killed.contains(&number(i)) {
             let _ = a.wait().await;
             continue;
         }
@@ -80,21 +82,48 @@ pub async fn wait_for_agents(l: &mut Launched) -> AgentsEnded {
                 if !s.success() {
                     ended
                         .failures
-                        .push(format!("agent {} exited with {}", i + 1, describe(s)));
+                        .push(format!("agent {} exited with {}", number(i), describe(s)));
                 }
             }
-            Ok(Err(e)) => ended.failures.push(format!("agent {}: {e}", i + 1)),
+            Ok(Err(e)) => ended.failures.push(format!("agent {}: {e}", number(i))),
             Err(_) => {
-                ended.killed.push(i + 1);
+                ended.killed.push(number(i));
                 ended.failures.push(format!(
                     "agent {} did not exit within {:?} and was killed",
-                    i + 1,
+                    number(i),
                     AGENT_GRACE
                 ));
             }
         }
     }
     ended
+}
+
+/// How long the link to the other hosts gets, after the local agents ended, to hear that the
+/// remote ones have (it gives up after three link timeouts itself).
+const LINK_GRACE: Duration = Duration::from_secs(8);
+
+/// Waits for `ptbc-host link` of a run with `--hosts`; its failure (already explained on
+/// stderr, naming the host) becomes one of the run's failures.
+pub async fn wait_for_link(l: &mut Launched, ended: &mut AgentsEnded) {
+    let Some(link) = l.link.as_mut() else {
+        return;
+    };
+    match tokio::time::timeout(LINK_GRACE, link.wait()).await {
+        Ok(Ok(s)) if s.success() => {}
+        Ok(Ok(s)) => ended.failures.push(format!(
+            "the link to the other hosts (ptbc-host) exited with {}",
+            describe(s)
+        )),
+        Ok(Err(e)) => ended.failures.push(format!("the link to the other hosts: {e}")),
+        Err(_) => {
+            let _ = link.start_kill();
+            let _ = link.wait().await;
+            ended.failures.push(format!(
+                "the link to the other hosts did not end within {LINK_GRACE:?} and was killed"
+            ));
+        }
+    }
 }
 
 pub fn describe(s: ExitStatus) -> String {

@@ -31,6 +31,10 @@ pub fn sibling(name: &str) -> Result<PathBuf> {
 pub struct Launched {
     pub coordinator: Child,
     pub agents: Vec<Child>,
+    /// The 1-based number of each agent in `agents`.
+    pub numbers: Vec<usize>,
+    /// The link to the other hosts (`ptbc-host link`) of a run with `--hosts`.
+    pub link: Option<Child>,
 }
 
 /// Makes a child die with the launcher: if `ptbc run` is killed (even with SIGKILL), the
@@ -131,6 +135,8 @@ pub fn spawn_coordinator(
     let launched = Launched {
         coordinator,
         agents: Vec::with_capacity(n),
+        numbers: Vec::with_capacity(n),
+        link: None,
     };
     let stdout = stdout.ok_or_else(|| anyhow!("coordinator stdout not captured"))?;
     let mut stdin = stdin.ok_or_else(|| anyhow!("coordinator stdin not captured"))?;
@@ -148,16 +154,17 @@ pub fn spawn_coordinator(
     })
 }
 
-/// Starts agents 1..=n in the coordinator's process group; on failure, ends the whole run.
+/// Starts the agents `ids` (0-based; all of 0..n without `--hosts`) of the run's n in the
+/// coordinator's process group; on failure, ends the whole run.
 pub async fn spawn_agents(
     l: &mut Launched,
     exe: &Path,
     run: RunId,
-    n: usize,
+    (n, ids): (usize, &[usize]),
     pgid: i32,
     net: &NetArgs,
 ) -> Result<()> {
-    for i in 0..n {
+    for &i in ids {
         let mut cmd = Command::new(exe);
         cmd.arg("--run-id")
             .arg(run.to_string())
@@ -178,7 +185,10 @@ pub async fn spawn_agents(
             .stderr(Stdio::inherit())
             .kill_on_drop(true);
         match cmd.spawn() {
-            Ok(child) => l.agents.push(child),
+            Ok(child) => {
+                l.agents.push(child);
+                l.numbers.push(i + 1);
+            }
             Err(e) => {
                 terminate_all(l, pgid).await;
                 let _ = super::ending::cleanup(run);
@@ -186,5 +196,40 @@ pub async fn spawn_agents(
             }
         }
     }
+    Ok(())
+}
+
+/// Starts `ptbc-host link` (the launcher's end of a run across hosts) in the run's process
+/// group; it stands in for the remote agents. The secret reaches it through the environment
+/// or the hosts file, never the command line.
+pub fn spawn_link(
+    l: &mut Launched,
+    exe: &Path,
+    run: RunId,
+    n: usize,
+    hosts: &Path,
+    pgid: i32,
+    net: &NetArgs,
+) -> Result<()> {
+    let mut cmd = Command::new(exe);
+    cmd.arg("link")
+        .arg("--run-id")
+        .arg(run.to_string())
+        .arg("--hosts")
+        .arg(hosts)
+        .arg("--agents")
+        .arg(n.to_string())
+        .arg("--startup-timeout")
+        .arg(net.startup_timeout.to_string())
+        .args(net.wait.to_args());
+    cmd.process_group(pgid)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .kill_on_drop(true);
+    let child = cmd
+        .spawn()
+        .with_context(|| format!("starting {}", exe.display()))?;
+    l.link = Some(child);
     Ok(())
 }

@@ -1,0 +1,390 @@
+//! A run over two hosts emulated on this machine (issue 14): each host is a network namespace
+//! (`ip netns`, joined by a veth pair with addresses the test picks) and, per process, a mount
+//! namespace with a private tmpfs on /dev/shm and /tmp (`unshare -m`), so the hosts share
+//! neither shared memory nor files. Host A runs `ptbc run --hosts` (coordinator, launcher and
+//! its agents), host B `ptbc host`. The results equal `ptbc simulate` bit for bit; a wrong
+//! secret is refused and the daemon keeps serving; a killed daemon or a link taken down fails
+//! the run within 10 s naming host B, and nothing is left in either namespace.
+//!
+//! Needs root and `ip`, `unshare`, `tc`; skipped (with a message) otherwise. Everything the test
+//! creates is removed by a guard, also when it fails.
+
+use ptbc_tests::*;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+const TIMEOUT: Duration = Duration::from_secs(240);
+const SECRET: &str = "s3cret-of-the-test-run";
+
+/// The tests share the machine's two cores; one pair of hosts at a time.
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn have(tool: &str) -> bool {
+    Command::new(tool)
+        .arg("-V")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok()
+        || Command::new(tool)
+            .arg("--version")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok()
+}
+
+/// Why the test cannot run here, if it cannot.
+fn unsupported() -> Option<String> {
+    if !rustix::process::geteuid().is_root() {
+        return Some("not root".into());
+    }
+    for tool in ["ip", "unshare", "tc", "nsenter"] {
+        if !have(tool) {
+            return Some(format!("no `{tool}`"));
+        }
+    }
+    None
+}
+
+macro_rules! skip_unless_supported {
+    () => {
+        if let Some(why) = unsupported() {
+            eprintln!("skipped: two emulated hosts need root, ip, unshare, tc and nsenter ({why})");
+            return;
+        }
+    };
+}
+
+fn sh(cmd: &str) -> Output {
+    Command::new("sh")
+        .arg("-c")
+        .arg(cmd)
+        .output()
+        .unwrap_or_else(|e| panic!("sh -c {cmd}: {e}"))
+}
+
+fn sh_ok(cmd: &str) {
+    let out = sh(cmd);
+    assert!(
+        out.status.success(),
+        "{cmd} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// Two network namespaces joined by a veth pair; removed (with every process in them) on drop.
+struct Hosts {
+    a: String,
+    b: String,
+    veth_a: String,
+    ip_a: String,
+    ip_b: String,
+    daemon: Option<Child>,
+    dir: PathBuf,
+}
+
+impl Hosts {
+    fn new() -> Self {
+        static COUNTER: AtomicUsize = AtomicUsize::new(0);
+        let k = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let tag = format!("{}{k}", std::process::id() % 100_000);
+        let octet = (std::process::id() as usize * 7 + k) % 250 + 1;
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("hosts-{tag}"));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("test dir");
+        let h = Self {
+            a: format!("ptbcA{tag}"),
+            b: format!("ptbcB{tag}"),
+            veth_a: format!("pva{tag}"),
+            ip_a: format!("10.213.{octet}.1"),
+            ip_b: format!("10.213.{octet}.2"),
+            daemon: None,
+            dir,
+        };
+        let vb = format!("pvb{tag}");
+        sh_ok(&format!("ip netns add {} && ip netns add {}", h.a, h.b));
+        sh_ok(&format!(
+            "ip link add {va} netns {a} type veth peer name {vb} netns {b} && \
+             ip -n {a} addr add {ipa}/24 dev {va} && ip -n {b} addr add {ipb}/24 dev {vb} && \
+             ip -n {a} link set {va} up && ip -n {b} link set {vb} up && \
+             ip -n {a} link set lo up && ip -n {b} link set lo up",
+            va = h.veth_a,
+            a = h.a,
+            b = h.b,
+            ipa = h.ip_a,
+            ipb = h.ip_b
+        ));
+        h
+    }
+
+    /// `cmd` as a process of host `ns`: its network namespace, a mount namespace of its own with
+    /// private /dev/shm and /tmp, and no XDG_RUNTIME_DIR (the iceoryx2 root then lies in /tmp).
+    fn command(&self, ns: &str, program: &Path, args: &[&str]) -> Command {
+        let mut c = Command::new("ip");
+        c.args(["netns", "exec", ns, "unshare", "-m", "--propagation", "private"])
+            .args([
+                "sh",
+                "-c",
+                "mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp && exec \"$@\"",
+                "sh",
+            ])
+            .arg(program)
+            .args(args)
+            .env_remove("XDG_RUNTIME_DIR")
+            .env("PTBC_HOST_SECRET", SECRET);
+        c
+    }
+
+    fn hosts_file(&self, agents_a: &str, agents_b: &str) -> PathBuf {
+        let path = self.dir.join("hosts.toml");
+        std::fs::write(
+            &path,
+            format!(
+                "[[host]]\nname = \"A\"\nlauncher = true\nagents = [{agents_a}]\n\n\
+                 [[host]]\nname = \"B\"\nendpoints = [\"tcp/{}:7447\"]\nagents = [{agents_b}]\n",
+                self.ip_b
+            ),
+        )
+        .expect("hosts file");
+        path
+    }
+
+    /// Starts `ptbc host` on B with `secret` and waits until it listens.
+    fn start_daemon(&mut self, secret: &str) {
+        let listen = format!("tcp/{}:7447", self.ip_b);
+        let mut cmd = self.command(
+            &self.b,
+            &bin("ptbc"),
+            &["host", "--name", "B", "--listen", &listen],
+        );
+        cmd.env("PTBC_HOST_SECRET", secret)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::from(
+                std::fs::File::create(self.dir.join("daemon.log")).expect("log"),
+            ));
+        self.daemon = Some(cmd.spawn().expect("spawn ptbc host"));
+        let log = self.dir.join("daemon.log");
+        net::wait_for("ptbc host to listen", Duration::from_secs(20), || {
+            std::fs::read_to_string(&log).is_ok_and(|s| s.contains("listening on"))
+        });
+    }
+
+    fn daemon_log(&self) -> String {
+        std::fs::read_to_string(self.dir.join("daemon.log")).unwrap_or_default()
+    }
+
+    /// `ptbc run --hosts` on A.
+    fn run(&self, scenario: Option<&Path>, hosts: &Path, out: &Path, secret: &str) -> Command {
+        let (hosts, out) = (hosts.to_string_lossy(), out.to_string_lossy());
+        let mut args = vec!["run", "--hosts", &hosts, "--out", &out, "--quiet"];
+        let s;
+        if let Some(p) = scenario {
+            s = p.to_string_lossy().into_owned();
+            args.insert(1, &s);
+        }
+        let mut c = self.command(&self.a, &bin("ptbc"), &args);
+        c.env("PTBC_HOST_SECRET", secret);
+        c
+    }
+
+    fn pids(&self, ns: &str) -> Vec<u32> {
+        let out = sh(&format!("ip netns pids {ns}"));
+        String::from_utf8_lossy(&out.stdout)
+            .split_whitespace()
+            .filter_map(|p| p.parse().ok())
+            .collect()
+    }
+
+    /// Only the daemon (if running) is left: no process in A, nothing but the daemon in B, and
+    /// no file of any run in the daemon's /dev/shm and /tmp.
+    fn assert_nothing_left(&mut self) {
+        let daemon = self.daemon.as_mut().and_then(|d| match d.try_wait() {
+            Ok(None) => Some(d.id()),
+            _ => None,
+        });
+        net::wait_for("host A to be empty", Duration::from_secs(10), || {
+            self.pids(&self.a).is_empty()
+        });
+        net::wait_for("host B to hold only its daemon", Duration::from_secs(10), || {
+            self.pids(&self.b).iter().all(|&p| Some(p) == daemon)
+        });
+        if let Some(pid) = daemon {
+            let out = sh(&format!(
+                "nsenter -t {pid} -m -- find /dev/shm /tmp -name 'ptbc_*'"
+            ));
+            let files = String::from_utf8_lossy(&out.stdout).into_owned();
+            assert!(files.trim().is_empty(), "host B kept files: {files}");
+        }
+    }
+
+    fn kill_daemon(&mut self) {
+        if let Some(mut d) = self.daemon.take() {
+            let _ = d.kill();
+            let _ = d.wait();
+        }
+    }
+}
+
+impl Drop for Hosts {
+    fn drop(&mut self) {
+        self.kill_daemon();
+        for ns in [&self.a, &self.b] {
+            for pid in self.pids(ns) {
+                let _ = sh(&format!("kill -9 {pid}"));
+            }
+        }
+        let _ = sh(&format!("ip netns del {}; ip netns del {}", self.a, self.b));
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        } else {
+            eprintln!("kept for diagnosis: {}", self.dir.display());
+        }
+    }
+}
+
+fn simulate(scenario: Option<&Path>, out: &Path) {
+    let out_s = out.to_string_lossy().into_owned();
+    let mut args = vec!["simulate", "--out", &out_s, "--quiet"];
+    let s;
+    if let Some(p) = scenario {
+        s = p.to_string_lossy().into_owned();
+        args.insert(1, &s);
+    }
+    ptbc_ok(&args, TIMEOUT);
+}
+
+fn output_text(out: &Output) -> String {
+    format!(
+        "status {:?}\nstdout: {}\nstderr: {}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+/// Runs the split and checks it equals `ptbc simulate`; returns grid points per wall second.
+fn split_equals_simulate(h: &mut Hosts, name: &str, scenario: Option<&Path>, hosts: &Path) -> f64 {
+    let (net_dir, sim_dir) = (h.dir.join(format!("{name}-run")), h.dir.join(format!("{name}-sim")));
+    let start = Instant::now();
+    let out = run_with_deadline(&mut h.run(scenario, hosts, &net_dir, SECRET), TIMEOUT);
+    let wall = start.elapsed().as_secs_f64();
+    assert!(out.status.success(), "{name}: ptbc run --hosts failed: {}\ndaemon: {}", output_text(&out), h.daemon_log());
+    simulate(scenario, &sim_dir);
+    for f in ["metrics.csv", "trajectory.csv"] {
+        assert_same_file(&net_dir, &sim_dir, f);
+    }
+    let s = summary(&net_dir);
+    assert_eq!(s["status"], "completed", "{s}");
+    h.assert_nothing_left();
+    let rows = metrics(&net_dir).len() as f64;
+    let rate = rows / wall;
+    eprintln!("{name}: {rows} grid points in {wall:.2} s over two hosts: {rate:.0} rounds/s");
+    rate
+}
+
+#[test]
+fn split_over_two_hosts_equals_simulate_and_a_wrong_secret_is_refused() {
+    skip_unless_supported!();
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let mut h = Hosts::new();
+    h.start_daemon(SECRET);
+    let hosts = h.hosts_file("\"1-5\"", "\"6-10\"");
+
+    // A launcher without the secret is refused; the daemon keeps serving.
+    let bad = h.dir.join("bad");
+    let out = run_with_deadline(&mut h.run(None, &hosts, &bad, "not-the-secret"), TIMEOUT);
+    assert!(!out.status.success(), "a wrong secret was accepted: {}", output_text(&out));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("host B") && err.contains("secret"), "{err}");
+    assert!(h.daemon_log().contains("refused a run request: wrong or missing shared secret"));
+    h.assert_nothing_left();
+
+    // The paper example, agents 1-5 on A and 6-10 on B.
+    split_equals_simulate(&mut h, "paper", None, &hosts);
+
+    // With 1 ms more delay each way on the link: the same files.
+    sh_ok(&format!("ip netns exec {} tc qdisc add dev {} root netem delay 1ms", h.a, h.veth_a));
+    split_equals_simulate(&mut h, "paper-delay", None, &hosts);
+    sh_ok(&format!("ip netns exec {} tc qdisc del dev {} root", h.a, h.veth_a));
+
+    // N = 50, agents 1-25 on A and 26-50 on B.
+    let scenario = h.dir.join("n50.toml");
+    std::fs::write(&scenario, random_balanced_scenario(50, 14, 0.5)).expect("scenario");
+    let hosts50 = h.hosts_file("\"1-25\"", "\"26-50\"");
+    split_equals_simulate(&mut h, "n50", Some(&scenario), &hosts50);
+}
+
+/// Starts the paper example split over A and B, waits until it is going, does `fault`, and
+/// checks the run fails within 10 s naming host B with nothing left.
+fn fault_fails_the_run_naming_host_b(fault: impl FnOnce(&mut Hosts)) -> Hosts {
+    let mut h = Hosts::new();
+    h.start_daemon(SECRET);
+    let hosts = h.hosts_file("\"1-5\"", "\"6-10\"");
+    let out_dir = h.dir.join("fault");
+    let mut run = h.run(None, &hosts, &out_dir, SECRET);
+    // Slow enough to be mid-run when the fault comes.
+    run.args(["--pace", "1"]);
+    run.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
+    let mut child = run.spawn().expect("spawn ptbc run");
+    let log = h.dir.join("daemon.log");
+    net::wait_for("the run to go on host B", Duration::from_secs(60), || {
+        std::fs::read_to_string(&log).is_ok_and(|s| s.contains("agents started"))
+    });
+    std::thread::sleep(Duration::from_millis(1500));
+    let at = Instant::now();
+    fault(&mut h);
+    let out = loop {
+        if child.try_wait().expect("try_wait").is_some() {
+            break child.wait_with_output().expect("output");
+        }
+        if at.elapsed() > Duration::from_secs(20) {
+            let _ = child.kill();
+            panic!("ptbc run did not end within 20 s of the fault: {}", output_text(&child.wait_with_output().expect("output")));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let took = at.elapsed();
+    assert!(!out.status.success(), "the run did not fail: {}", output_text(&out));
+    assert!(took < Duration::from_secs(10), "the run took {took:?} to fail: {}", output_text(&out));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("host B"), "the failure does not name host B: {err}");
+    let s = summary(&out_dir);
+    assert_eq!(s["status"], "failed", "{s}");
+    assert!(metrics(&out_dir).len() > 10, "the rows before the fault were not flushed");
+    h
+}
+
+#[test]
+fn a_killed_host_daemon_fails_the_run_naming_the_host() {
+    skip_unless_supported!();
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let mut h = fault_fails_the_run_naming_host_b(|h| h.kill_daemon());
+    h.assert_nothing_left();
+    // A new daemon serves the next run.
+    h.start_daemon(SECRET);
+    let hosts = h.hosts_file("\"1-5\"", "\"6-10\"");
+    split_equals_simulate(&mut h, "after-kill", None, &hosts);
+}
+
+#[test]
+fn a_link_taken_down_fails_the_run_naming_the_host() {
+    skip_unless_supported!();
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let mut h = fault_fails_the_run_naming_host_b(|h| {
+        sh_ok(&format!("ip -n {} link set {} down", h.a, h.veth_a));
+    });
+    // The daemon notices the silent launcher, ends its agents and survives.
+    let log = h.dir.join("daemon.log");
+    net::wait_for("host B to give the run up", Duration::from_secs(15), || {
+        std::fs::read_to_string(&log).is_ok_and(|s| s.contains("failed here"))
+    });
+    h.assert_nothing_left();
+    sh_ok(&format!("ip -n {} link set {} up", h.a, h.veth_a));
+    let hosts = h.hosts_file("\"1-5\"", "\"6-10\"");
+    split_equals_simulate(&mut h, "after-link-down", None, &hosts);
+}
