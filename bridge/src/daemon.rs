@@ -33,7 +33,11 @@ pub fn serve(args: DaemonArgs) -> anyhow::Result<()> {
     // Leftovers of runs whose processes all died (a daemon killed mid-run) go first.
     match ipc::clean_stale(Duration::ZERO) {
         Ok(cleaned) if !cleaned.is_empty() => {
-            eprintln!("ptbc host {}: removed the files of {} dead run(s)", args.name, cleaned.len());
+            eprintln!(
+                "ptbc host {}: removed the files of {} dead run(s)",
+                args.name,
+                cleaned.len()
+            );
         }
         Ok(_) => {}
         Err(e) => tracing::warn!("cleaning dead runs: {e}"),
@@ -60,7 +64,10 @@ pub fn serve(args: DaemonArgs) -> anyhow::Result<()> {
         {
             let _ = w.join();
         }
-        let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+        let bytes = query
+            .payload()
+            .map(|p| p.to_bytes().into_owned())
+            .unwrap_or_default();
         let reply: StartReply = match wire::decode::<StartRequest>(&bytes) {
             Err(e) => Err(e),
             Ok(req) => accept(&args, &session, req, &current, &mut worker),
@@ -68,7 +75,10 @@ pub fn serve(args: DaemonArgs) -> anyhow::Result<()> {
         if let Err(why) = &reply {
             eprintln!("ptbc host {}: refused a run request: {why}", args.name);
         }
-        if let Err(e) = query.reply(query.key_expr().clone(), wire::encode(&reply)).wait() {
+        if let Err(e) = query
+            .reply(query.key_expr().clone(), wire::encode(&reply))
+            .wait()
+        {
             tracing::warn!("answering a start request: {e}");
         }
     }
@@ -93,7 +103,10 @@ fn accept(
     if req.host != args.name {
         return Err(format!("this is host {}, not {}", args.name, req.host));
     }
-    if let Some(run) = *current.lock().map_err(|_| "internal lock poisoned".to_string())? {
+    if let Some(run) = *current
+        .lock()
+        .map_err(|_| "internal lock poisoned".to_string())?
+    {
         return Err(format!("busy with run {run}"));
     }
     let run = RunId::from_u64(req.run);

@@ -52,13 +52,19 @@ struct Ports {
 
 impl HostRun {
     /// Sets up run `req` on this host (named `me`) and starts its agents.
-    pub fn start(session: &Session, req: &StartRequest, me: &str, agent_exe: &Path) -> Result<Self, Fail> {
+    pub fn start(
+        session: &Session,
+        req: &StartRequest,
+        me: &str,
+        agent_exe: &Path,
+    ) -> Result<Self, Fail> {
         let run = RunId::from_u64(req.run);
         let my_index = req
             .host_names
             .iter()
             .position(|h| h == me)
-            .ok_or_else(|| format!("this host ({me}) is not in the run's hosts file"))? as u32;
+            .ok_or_else(|| format!("this host ({me}) is not in the run's hosts file"))?
+            as u32;
         let here = |i: u32| req.host_of.get(i as usize) == Some(&my_index);
         let mut boots = Vec::new();
         for (agent, bytes) in &req.boots {
@@ -142,7 +148,11 @@ impl HostRun {
             let mut moved = self.admit()?;
             moved |= self.ports.relay.pump_out()?;
             moved |= self.pump_telemetry()?;
-            let timeout = if moved { Duration::ZERO } else { pace.timeout() };
+            let timeout = if moved {
+                Duration::ZERO
+            } else {
+                pace.timeout()
+            };
             while let Some((key, body)) = self.ports.inbox.next(timeout)? {
                 moved = true;
                 if key.ends_with("/launcher") {
@@ -158,7 +168,10 @@ impl HostRun {
             }
             if last_beat.elapsed() >= HEARTBEAT {
                 last_beat = Instant::now();
-                self.ports.out.send(Body::Heartbeat).map_err(|e| e.to_string())?;
+                self.ports
+                    .out
+                    .send(Body::Heartbeat)
+                    .map_err(|e| e.to_string())?;
                 if launcher_seen.elapsed() > self.link_timeout {
                     return Err(format!(
                         "lost the launcher: no message for {:.1} s",
@@ -196,7 +209,9 @@ impl HostRun {
                 continue;
             }
             let body = match msg.kind {
-                Ok(ControlKind::Ready) => Body::Ready { agent: msg.msg.agent },
+                Ok(ControlKind::Ready) => Body::Ready {
+                    agent: msg.msg.agent,
+                },
                 Ok(ControlKind::Abort) => Body::Abort {
                     agent: msg.msg.agent,
                     step: msg.msg.step,
@@ -233,13 +248,30 @@ impl HostRun {
             return Ok(false);
         };
         match body {
-            Body::Clock { step, kind, t, h, c, g } if tail == "clock" => {
+            Body::Clock {
+                step,
+                kind,
+                t,
+                h,
+                c,
+                g,
+            } if tail == "clock" => {
                 let sample = wire::clock_sample(step, kind, t, h, c, g);
                 self.publish_clock(&sample)?;
-                Ok(matches!(sample.kind(), Ok(ClockKind::Final | ClockKind::Abort)))
+                Ok(matches!(
+                    sample.kind(),
+                    Ok(ClockKind::Final | ClockKind::Abort)
+                ))
             }
-            Body::Xhat { step, stage, values } => {
-                let Some(j) = tail.strip_prefix("xhat/").and_then(|s| s.parse::<u32>().ok()) else {
+            Body::Xhat {
+                step,
+                stage,
+                values,
+            } => {
+                let Some(j) = tail
+                    .strip_prefix("xhat/")
+                    .and_then(|s| s.parse::<u32>().ok())
+                else {
                     return Ok(false);
                 };
                 if self.agents.iter().any(|(a, _)| *a == j) {
@@ -248,7 +280,13 @@ impl HostRun {
                 self.ports
                     .relay
                     .deliver_xhat(&self.ports.node, &self.topo, j, step, stage, &values)
-                    .or_else(|e| if e.contains("no agent here reads it") { Ok(()) } else { Err(e) })?;
+                    .or_else(|e| {
+                        if e.contains("no agent here reads it") {
+                            Ok(())
+                        } else {
+                            Err(e)
+                        }
+                    })?;
                 Ok(false)
             }
             Body::Stop { reason } if tail == "launcher" => {
@@ -263,7 +301,9 @@ impl HostRun {
     fn publish_clock(&mut self, sample: &ipc::ClockSample) -> Result<(), Fail> {
         self.ports.clock.publish(sample).map_err(fail("clock"))?;
         for (a, _) in &self.agents {
-            self.ports.relay.wake(&self.ports.node, &self.topo, *a as usize)?;
+            self.ports
+                .relay
+                .wake(&self.ports.node, &self.topo, *a as usize)?;
         }
         Ok(())
     }
@@ -324,7 +364,10 @@ impl HostRun {
         match (failed, stuck.is_empty()) {
             (Some(f), _) => Some(f),
             (None, true) => None,
-            (None, false) => Some(format!("agents {} did not exit and were killed", stuck.join(", "))),
+            (None, false) => Some(format!(
+                "agents {} did not exit and were killed",
+                stuck.join(", ")
+            )),
         }
     }
 
@@ -357,12 +400,23 @@ impl Ports {
                 .map_err(fail("agent config"))?
                 .layout()
                 .len();
-            let sub = TelemetrySubscriber::create(&node, topo, *agent, len).map_err(fail("telemetry"))?;
-            let out = Outlet::declare(session, wire::telemetry_key(run, *agent)).map_err(|e| e.to_string())?;
+            let sub =
+                TelemetrySubscriber::create(&node, topo, *agent, len).map_err(fail("telemetry"))?;
+            let out = Outlet::declare(session, wire::telemetry_key(run, *agent))
+                .map_err(|e| e.to_string())?;
             telemetry.push((sub, out, vec![0.0; len]));
         }
         let x_len = boots.first().map_or(0, |(_, b)| b.config.n);
-        let relay = Relay::create(&node, |_| &node, topo, here, board.clone(), session, run, x_len)?;
+        let relay = Relay::create(
+            &node,
+            |_| &node,
+            topo,
+            here,
+            board.clone(),
+            session,
+            run,
+            x_len,
+        )?;
         let mut clock = ClockPublisher::create(&node, topo).map_err(fail("clock"))?;
         if let Some(bell) = board
             .as_ref()
@@ -388,7 +442,13 @@ impl Ports {
 
 /// Starts `ptbc-agent` (the one next to this executable) for agent `agent` of run `run`; the
 /// command line is built here from typed values only.
-fn spawn_agent(exe: &Path, run: RunId, agent: u32, n: u32, wait: WireWait) -> std::io::Result<Child> {
+fn spawn_agent(
+    exe: &Path,
+    run: RunId,
+    agent: u32,
+    n: u32,
+    wait: WireWait,
+) -> std::io::Result<Child> {
     let (kind, spin) = match wait {
         WireWait::Block => ("block", ipc::DEFAULT_SPIN.as_micros() as u64),
         WireWait::SpinBlock { spin_us } => ("spin-block", spin_us),
@@ -422,7 +482,9 @@ fn die_with_daemon(cmd: &mut Command) {
     use std::os::unix::process::CommandExt;
     // SAFETY: between fork and exec only prctl, which is async-signal-safe.
     unsafe {
-        cmd.pre_exec(|| set_parent_process_death_signal(Some(Signal::TERM)).map_err(std::io::Error::from));
+        cmd.pre_exec(|| {
+            set_parent_process_death_signal(Some(Signal::TERM)).map_err(std::io::Error::from)
+        });
     }
 }
 

@@ -82,7 +82,8 @@ struct StandIn {
 
 /// Runs the launcher's end until every host has finished (`Ok`) or the run failed.
 pub fn run(args: &LinkArgs) -> Result<(), LinkFailure> {
-    let placement = Placement::read(&args.hosts, args.n_agents).map_err(|e| general(e.to_string()))?;
+    let placement =
+        Placement::read(&args.hosts, args.n_agents).map_err(|e| general(e.to_string()))?;
     let secret = placement.secret().map_err(general)?;
     let mut remotes: Vec<Remote> = placement
         .remotes()
@@ -96,24 +97,38 @@ pub fn run(args: &LinkArgs) -> Result<(), LinkFailure> {
         .collect();
     let connect: Vec<String> = remotes.iter().flat_map(|r| r.endpoints.clone()).collect();
     let session = zlink::open(&[], &connect).map_err(|e| general(e.to_string()))?;
-    let inbox = Inbox::declare(&session, wire::run_keys(args.run)).map_err(|e| general(e.to_string()))?;
+    let inbox =
+        Inbox::declare(&session, wire::run_keys(args.run)).map_err(|e| general(e.to_string()))?;
     let mut stand_ins = admit_stand_ins(args, &remotes)?;
     let mut link = Link::create(args, &placement, &session, &mut stand_ins)?;
+    let mut result = Ok(());
     for r in &mut remotes {
-        start_host(&session, args, &placement, &secret, r, &stand_ins)?;
+        result = start_host(&session, args, &placement, &secret, r, &stand_ins);
+        if result.is_err() {
+            break;
+        }
         r.last_seen = Instant::now();
     }
-    let result = link.pump(args, &inbox, &mut remotes, &mut stand_ins);
-    if let Err(f) = &result {
-        link.abort(f, &remotes, &mut stand_ins);
+    if result.is_ok() {
+        result = link.pump(args, &inbox, &mut remotes, &mut stand_ins);
     }
-    drop(session);
+    if let Err(f) = &result {
+        // Said first: telling the hosts may block on a dead link.
+        eprintln!("ptbc run: {f}");
+        link.abort(f, &remotes, &mut stand_ins);
+        // The process exits next; closing the session over a dead link would wait for Zenoh's
+        // own timeouts.
+        std::mem::forget(session);
+    }
     result
 }
 
 /// The config handshake for every remote agent, on a node of its own (the coordinator checks
 /// each agent's node by name).
-fn admit_stand_ins(args: &LinkArgs, remotes: &[Remote]) -> Result<HashMap<u32, StandIn>, LinkFailure> {
+fn admit_stand_ins(
+    args: &LinkArgs,
+    remotes: &[Remote],
+) -> Result<HashMap<u32, StandIn>, LinkFailure> {
     let n = args.n_agents as u32;
     let mut out = HashMap::new();
     for r in remotes {
@@ -191,12 +206,18 @@ fn start_host(
     let deadline = Instant::now() + args.answer_timeout;
     while Instant::now() < deadline {
         if let Some(sig) = signals::received() {
-            return Err(host_fail(format!("interrupted by signal {sig} while starting")));
+            return Err(host_fail(format!(
+                "interrupted by signal {sig} while starting"
+            )));
         }
         let replies = session
             .get(wire::start_key(&r.name))
             .payload(payload.clone())
-            .timeout(deadline.saturating_duration_since(Instant::now()).max(Duration::from_millis(100)))
+            .timeout(
+                deadline
+                    .saturating_duration_since(Instant::now())
+                    .max(Duration::from_millis(100)),
+            )
             .wait()
             .map_err(|e| host_fail(format!("start request: {e}")))?;
         if let Ok(reply) = replies.recv() {
@@ -226,9 +247,12 @@ struct Link {
     relay: Relay,
     clock: ClockSubscriber,
     clock_out: Outlet,
-    me: Outlet,
+    /// The launcher's own stream (heartbeats, stop); taken by [`Link::abort`].
+    me: Option<Outlet>,
     local: Vec<bool>,
     ending: Option<Instant>,
+    /// The step of the last clock entry sent to the hosts.
+    last_step: u64,
 }
 
 impl Link {
@@ -238,11 +262,20 @@ impl Link {
         session: &Session,
         stand_ins: &mut HashMap<u32, StandIn>,
     ) -> Result<Self, LinkFailure> {
-        let main = *stand_ins.keys().min().ok_or_else(|| general("no remote agent".into()))?;
+        let main = *stand_ins
+            .keys()
+            .min()
+            .ok_or_else(|| general("no remote agent".into()))?;
         let topo = stand_ins[&main].boot.topology.clone();
         let n = topo.n_agents();
-        let local: Vec<bool> = placement.host_of.iter().map(|&h| h == placement.launcher).collect();
-        let board = SleepBoard::open(args.run, n as usize + 1).ok().map(Arc::new);
+        let local: Vec<bool> = placement
+            .host_of
+            .iter()
+            .map(|&h| h == placement.launcher)
+            .collect();
+        let board = SleepBoard::open(args.run, n as usize + 1)
+            .ok()
+            .map(Arc::new);
         let x_len = stand_ins[&main].boot.config.n;
         for (&j, s) in stand_ins.iter_mut() {
             let len = AgentStepper::new(&s.boot.config)
@@ -275,8 +308,10 @@ impl Link {
         let clock = ClockSubscriber::create(main_node, &topo)
             .map_err(fail("bridge clock subscriber"))
             .map_err(general)?;
-        let clock_out = Outlet::declare(session, wire::clock_key(args.run)).map_err(|e| general(e.to_string()))?;
-        let me = Outlet::declare(session, wire::launcher_key(args.run)).map_err(|e| general(e.to_string()))?;
+        let clock_out = Outlet::declare(session, wire::clock_key(args.run))
+            .map_err(|e| general(e.to_string()))?;
+        let me = Outlet::declare(session, wire::launcher_key(args.run))
+            .map_err(|e| general(e.to_string()))?;
         Ok(Self {
             run: args.run,
             n,
@@ -285,9 +320,10 @@ impl Link {
             relay,
             clock,
             clock_out,
-            me,
+            me: Some(me),
             local,
             ending: None,
+            last_step: 0,
         })
     }
 
@@ -314,12 +350,17 @@ impl Link {
                 self.clock_out
                     .send(Body::clock(&entry))
                     .map_err(|e| general(e.to_string()))?;
+                self.last_step = entry.step;
                 if matches!(entry.kind(), Ok(ClockKind::Final | ClockKind::Abort)) {
                     self.ending.get_or_insert_with(Instant::now);
                 }
                 moved = true;
             }
-            let timeout = if moved { Duration::ZERO } else { pace.timeout() };
+            let timeout = if moved {
+                Duration::ZERO
+            } else {
+                pace.timeout()
+            };
             while let Some((key, body)) = inbox.next(timeout).map_err(general)? {
                 self.handle(&key, body, remotes, stand_ins)?;
                 moved = true;
@@ -332,7 +373,10 @@ impl Link {
             }
             if last_beat.elapsed() >= HEARTBEAT {
                 last_beat = Instant::now();
-                self.me.send(Body::Heartbeat).map_err(|e| general(e.to_string()))?;
+                if let Some(me) = self.me.as_mut() {
+                    me.send(Body::Heartbeat)
+                        .map_err(|e| general(e.to_string()))?;
+                }
                 check_hosts(remotes, args.link_timeout)?;
             }
             if self.ending.is_some() && remotes.iter().all(|r| r.done.is_some()) {
@@ -379,15 +423,26 @@ impl Link {
             let mine = |a: u32| r.agents.contains(&a);
             match body {
                 Body::Ready { agent } | Body::Abort { agent, .. } if !mine(agent) => {
-                    return Err(host_fail(format!("spoke for agent {}, which is not its", agent + 1)));
+                    return Err(host_fail(format!(
+                        "spoke for agent {}, which is not its",
+                        agent + 1
+                    )));
                 }
                 Body::Ready { agent } => {
-                    let s = stand_ins.get_mut(&agent).ok_or_else(|| host_fail("unknown agent".into()))?;
-                    s.control.send(ControlKind::Ready, 0, 0).map_err(|e| host_fail(e.to_string()))?;
+                    let s = stand_ins
+                        .get_mut(&agent)
+                        .ok_or_else(|| host_fail("unknown agent".into()))?;
+                    s.control
+                        .send(ControlKind::Ready, 0, 0)
+                        .map_err(|e| host_fail(e.to_string()))?;
                 }
                 Body::Abort { agent, step, code } => {
-                    let s = stand_ins.get_mut(&agent).ok_or_else(|| host_fail("unknown agent".into()))?;
-                    s.control.send(ControlKind::Abort, step, code).map_err(|e| host_fail(e.to_string()))?;
+                    let s = stand_ins
+                        .get_mut(&agent)
+                        .ok_or_else(|| host_fail("unknown agent".into()))?;
+                    s.control
+                        .send(ControlKind::Abort, step, code)
+                        .map_err(|e| host_fail(e.to_string()))?;
                 }
                 Body::Done { failed } => {
                     if let Some(why) = &failed
@@ -401,23 +456,41 @@ impl Link {
                 _ => return Ok(()),
             }
             let main_node = &stand_ins[&self.main].node;
-            return self.relay.wake(main_node, &self.topo, coordinator_slot).map_err(general);
+            return self
+                .relay
+                .wake(main_node, &self.topo, coordinator_slot)
+                .map_err(general);
         }
-        if let Some(j) = tail.strip_prefix("telemetry/").and_then(|s| s.parse::<u32>().ok()) {
-            if let Body::Telemetry { step, status, values } = body
+        if let Some(j) = tail
+            .strip_prefix("telemetry/")
+            .and_then(|s| s.parse::<u32>().ok())
+        {
+            if let Body::Telemetry {
+                step,
+                status,
+                values,
+            } = body
                 && let Some(t) = stand_ins.get_mut(&j).and_then(|s| s.telemetry.as_mut())
             {
                 t.publish(step, status, &values)
                     .map_err(fail("stand-in telemetry publisher"))
                     .map_err(general)?;
                 let main_node = &stand_ins[&self.main].node;
-                self.relay.wake(main_node, &self.topo, coordinator_slot).map_err(general)?;
+                self.relay
+                    .wake(main_node, &self.topo, coordinator_slot)
+                    .map_err(general)?;
             }
             return Ok(());
         }
-        if let Some(j) = tail.strip_prefix("xhat/").and_then(|s| s.parse::<u32>().ok())
+        if let Some(j) = tail
+            .strip_prefix("xhat/")
+            .and_then(|s| s.parse::<u32>().ok())
             && !self.local.get(j as usize).copied().unwrap_or(true)
-            && let Body::Xhat { step, stage, values } = body
+            && let Body::Xhat {
+                step,
+                stage,
+                values,
+            } = body
         {
             return self
                 .relay
@@ -429,7 +502,12 @@ impl Link {
 
     /// The run failed here: the coordinator hears it from a stand-in (so it stops in order and
     /// flushes what it has), and the hosts are told to stop.
-    fn abort(&mut self, f: &LinkFailure, remotes: &[Remote], stand_ins: &mut HashMap<u32, StandIn>) {
+    fn abort(
+        &mut self,
+        f: &LinkFailure,
+        remotes: &[Remote],
+        stand_ins: &mut HashMap<u32, StandIn>,
+    ) {
         let agent = f
             .host
             .as_ref()
@@ -437,13 +515,25 @@ impl Link {
             .and_then(|r| r.agents.first().copied())
             .unwrap_or(self.main);
         if let Some(s) = stand_ins.get_mut(&agent) {
-            let _ = s.control.send(ControlKind::Abort, 0, abort_code::TRANSPORT);
+            let _ = s
+                .control
+                .send(ControlKind::Abort, self.last_step, abort_code::TRANSPORT);
         }
         let main_node = &stand_ins[&self.main].node;
         let _ = self.relay.wake(main_node, &self.topo, self.n as usize);
-        let _ = self.me.send(Body::Stop {
-            reason: f.to_string(),
+        // Best effort and bounded: a put blocks while the link it needs is down (congestion
+        // control "block"); the hosts also notice the silence themselves.
+        let Some(mut me) = self.me.take() else {
+            return;
+        };
+        let reason = f.to_string();
+        let sent = std::thread::spawn(move || {
+            let _ = me.send(Body::Stop { reason });
         });
+        let deadline = Instant::now() + Duration::from_millis(500);
+        while !sent.is_finished() && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(10));
+        }
     }
 }
 

@@ -60,7 +60,8 @@ struct LinkCli {
 }
 
 fn secs(s: f64, flag: &str) -> anyhow::Result<Duration> {
-    Duration::try_from_secs_f64(s).map_err(|_| anyhow::anyhow!("--{flag} {s}: not a duration in seconds"))
+    Duration::try_from_secs_f64(s)
+        .map_err(|_| anyhow::anyhow!("--{flag} {s}: not a duration in seconds"))
 }
 
 fn main() -> ExitCode {
@@ -96,7 +97,10 @@ fn run_daemon(a: DaemonCli) -> anyhow::Result<ExitCode> {
     };
     let name = match a.name {
         Some(n) => n,
-        None => rustix::system::uname().nodename().to_string_lossy().into_owned(),
+        None => rustix::system::uname()
+            .nodename()
+            .to_string_lossy()
+            .into_owned(),
     };
     let exe = std::env::current_exe().context("locating ptbc-host")?;
     let agent_exe = exe
@@ -125,9 +129,7 @@ fn run_link(a: LinkCli) -> anyhow::Result<ExitCode> {
     };
     match launcher_side::run(&args) {
         Ok(()) => Ok(ExitCode::SUCCESS),
-        Err(f) => {
-            eprintln!("ptbc run: {f}");
-            Ok(ExitCode::FAILURE)
-        }
+        // Already said on stderr, naming the host.
+        Err(_) => Ok(ExitCode::FAILURE),
     }
 }

@@ -61,7 +61,11 @@ impl Relay {
             }
         }
         for j in 0..topo.n_agents() {
-            let local: Vec<u32> = topo.readers_of(j).into_iter().filter(|&r| here(r)).collect();
+            let local: Vec<u32> = topo
+                .readers_of(j)
+                .into_iter()
+                .filter(|&r| here(r))
+                .collect();
             if !here(j) && !local.is_empty() {
                 let mut publisher = XhatPublisher::create(node_of(j), topo, j, n)
                     .map_err(fail("stand-in estimate publisher"))?;

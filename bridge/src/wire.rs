@@ -74,15 +74,25 @@ pub enum Body {
         values: Vec<f64>,
     },
     /// Agent `agent` (0-based) has its ports and waits for step 0.
-    Ready { agent: u32 },
+    Ready {
+        agent: u32,
+    },
     /// Agent `agent` gave up (`code` as on `control`) or its process ended early.
-    Abort { agent: u32, step: u64, code: u32 },
+    Abort {
+        agent: u32,
+        step: u64,
+        code: u32,
+    },
     Heartbeat,
     /// The host's part of the run is over: all its agents have exited; `failed` says why not
     /// cleanly.
-    Done { failed: Option<String> },
+    Done {
+        failed: Option<String>,
+    },
     /// The launcher ends the run (it failed or was interrupted there).
-    Stop { reason: String },
+    Stop {
+        reason: String,
+    },
 }
 
 impl Body {

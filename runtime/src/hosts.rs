@@ -155,8 +155,9 @@ impl Placement {
 pub fn read_secret(file: Option<&Path>) -> Result<String, String> {
     let secret = match (std::env::var(SECRET_ENV), file) {
         (Ok(s), _) => s,
-        (Err(_), Some(f)) => std::fs::read_to_string(f)
-            .map_err(|e| format!("secret file {}: {e}", f.display()))?,
+        (Err(_), Some(f)) => {
+            std::fs::read_to_string(f).map_err(|e| format!("secret file {}: {e}", f.display()))?
+        }
         (Err(_), None) => {
             return Err(format!(
                 "no shared secret: set {SECRET_ENV} or give a secret file"
@@ -212,11 +213,14 @@ fn check_host(
     }
     let mut agents = Vec::new();
     for item in &f.agents {
-        let (lo, hi) = agent_range(item, n).map_err(|why| format!("host {name:?}: agents: {why}"))?;
+        let (lo, hi) =
+            agent_range(item, n).map_err(|why| format!("host {name:?}: agents: {why}"))?;
         for a in lo..=hi {
             let slot = &mut host_of[a - 1];
             if *slot != usize::MAX {
-                let other = earlier.get(*slot).map_or(name.as_str(), |e| e.name.as_str());
+                let other = earlier
+                    .get(*slot)
+                    .map_or(name.as_str(), |e| e.name.as_str());
                 return Err(format!(
                     "host {name:?}: agents: agent {a} is placed on host {other:?} already"
                 ));

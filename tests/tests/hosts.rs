@@ -125,17 +125,25 @@ impl Hosts {
     /// private /dev/shm and /tmp, and no XDG_RUNTIME_DIR (the iceoryx2 root then lies in /tmp).
     fn command(&self, ns: &str, program: &Path, args: &[&str]) -> Command {
         let mut c = Command::new("ip");
-        c.args(["netns", "exec", ns, "unshare", "-m", "--propagation", "private"])
-            .args([
-                "sh",
-                "-c",
-                "mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp && exec \"$@\"",
-                "sh",
-            ])
-            .arg(program)
-            .args(args)
-            .env_remove("XDG_RUNTIME_DIR")
-            .env("PTBC_HOST_SECRET", SECRET);
+        c.args([
+            "netns",
+            "exec",
+            ns,
+            "unshare",
+            "-m",
+            "--propagation",
+            "private",
+        ])
+        .args([
+            "sh",
+            "-c",
+            "mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp && exec \"$@\"",
+            "sh",
+        ])
+        .arg(program)
+        .args(args)
+        .env_remove("XDG_RUNTIME_DIR")
+        .env("PTBC_HOST_SECRET", SECRET);
         c
     }
 
@@ -210,9 +218,11 @@ impl Hosts {
         net::wait_for("host A to be empty", Duration::from_secs(10), || {
             self.pids(&self.a).is_empty()
         });
-        net::wait_for("host B to hold only its daemon", Duration::from_secs(10), || {
-            self.pids(&self.b).iter().all(|&p| Some(p) == daemon)
-        });
+        net::wait_for(
+            "host B to hold only its daemon",
+            Duration::from_secs(10),
+            || self.pids(&self.b).iter().all(|&p| Some(p) == daemon),
+        );
         if let Some(pid) = daemon {
             let out = sh(&format!(
                 "nsenter -t {pid} -m -- find /dev/shm /tmp -name 'ptbc_*'"
@@ -269,11 +279,19 @@ fn output_text(out: &Output) -> String {
 
 /// Runs the split and checks it equals `ptbc simulate`; returns grid points per wall second.
 fn split_equals_simulate(h: &mut Hosts, name: &str, scenario: Option<&Path>, hosts: &Path) -> f64 {
-    let (net_dir, sim_dir) = (h.dir.join(format!("{name}-run")), h.dir.join(format!("{name}-sim")));
+    let (net_dir, sim_dir) = (
+        h.dir.join(format!("{name}-run")),
+        h.dir.join(format!("{name}-sim")),
+    );
     let start = Instant::now();
     let out = run_with_deadline(&mut h.run(scenario, hosts, &net_dir, SECRET), TIMEOUT);
     let wall = start.elapsed().as_secs_f64();
-    assert!(out.status.success(), "{name}: ptbc run --hosts failed: {}\ndaemon: {}", output_text(&out), h.daemon_log());
+    assert!(
+        out.status.success(),
+        "{name}: ptbc run --hosts failed: {}\ndaemon: {}",
+        output_text(&out),
+        h.daemon_log()
+    );
     simulate(scenario, &sim_dir);
     for f in ["metrics.csv", "trajectory.csv"] {
         assert_same_file(&net_dir, &sim_dir, f);
@@ -298,19 +316,32 @@ fn split_over_two_hosts_equals_simulate_and_a_wrong_secret_is_refused() {
     // A launcher without the secret is refused; the daemon keeps serving.
     let bad = h.dir.join("bad");
     let out = run_with_deadline(&mut h.run(None, &hosts, &bad, "not-the-secret"), TIMEOUT);
-    assert!(!out.status.success(), "a wrong secret was accepted: {}", output_text(&out));
+    assert!(
+        !out.status.success(),
+        "a wrong secret was accepted: {}",
+        output_text(&out)
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("host B") && err.contains("secret"), "{err}");
-    assert!(h.daemon_log().contains("refused a run request: wrong or missing shared secret"));
+    assert!(
+        h.daemon_log()
+            .contains("refused a run request: wrong or missing shared secret")
+    );
     h.assert_nothing_left();
 
     // The paper example, agents 1-5 on A and 6-10 on B.
     split_equals_simulate(&mut h, "paper", None, &hosts);
 
     // With 1 ms more delay each way on the link: the same files.
-    sh_ok(&format!("ip netns exec {} tc qdisc add dev {} root netem delay 1ms", h.a, h.veth_a));
+    sh_ok(&format!(
+        "ip netns exec {} tc qdisc add dev {} root netem delay 1ms",
+        h.a, h.veth_a
+    ));
     split_equals_simulate(&mut h, "paper-delay", None, &hosts);
-    sh_ok(&format!("ip netns exec {} tc qdisc del dev {} root", h.a, h.veth_a));
+    sh_ok(&format!(
+        "ip netns exec {} tc qdisc del dev {} root",
+        h.a, h.veth_a
+    ));
 
     // N = 50, agents 1-25 on A and 26-50 on B.
     let scenario = h.dir.join("n50.toml");
@@ -329,7 +360,9 @@ fn fault_fails_the_run_naming_host_b(fault: impl FnOnce(&mut Hosts)) -> Hosts {
     let mut run = h.run(None, &hosts, &out_dir, SECRET);
     // Slow enough to be mid-run when the fault comes.
     run.args(["--pace", "1"]);
-    run.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
+    run.stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
     let mut child = run.spawn().expect("spawn ptbc run");
     let log = h.dir.join("daemon.log");
     net::wait_for("the run to go on host B", Duration::from_secs(60), || {
@@ -344,18 +377,35 @@ fn fault_fails_the_run_naming_host_b(fault: impl FnOnce(&mut Hosts)) -> Hosts {
         }
         if at.elapsed() > Duration::from_secs(20) {
             let _ = child.kill();
-            panic!("ptbc run did not end within 20 s of the fault: {}", output_text(&child.wait_with_output().expect("output")));
+            panic!(
+                "ptbc run did not end within 20 s of the fault: {}",
+                output_text(&child.wait_with_output().expect("output"))
+            );
         }
         std::thread::sleep(Duration::from_millis(20));
     };
     let took = at.elapsed();
-    assert!(!out.status.success(), "the run did not fail: {}", output_text(&out));
-    assert!(took < Duration::from_secs(10), "the run took {took:?} to fail: {}", output_text(&out));
+    assert!(
+        !out.status.success(),
+        "the run did not fail: {}",
+        output_text(&out)
+    );
+    assert!(
+        took < Duration::from_secs(10),
+        "the run took {took:?} to fail: {}",
+        output_text(&out)
+    );
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("host B"), "the failure does not name host B: {err}");
+    assert!(
+        err.contains("host B"),
+        "the failure does not name host B: {err}"
+    );
     let s = summary(&out_dir);
     assert_eq!(s["status"], "failed", "{s}");
-    assert!(metrics(&out_dir).len() > 10, "the rows before the fault were not flushed");
+    assert!(
+        metrics(&out_dir).len() > 10,
+        "the rows before the fault were not flushed"
+    );
     h
 }
 

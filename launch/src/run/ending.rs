@@ -115,7 +115,9 @@ pub async fn wait_for_link(l: &mut Launched, ended: &mut AgentsEnded) {
             "the link to the other hosts (ptbc-host) exited with {}",
             describe(s)
         )),
-        Ok(Err(e)) => ended.failures.push(format!("the link to the other hosts: {e}")),
+        Ok(Err(e)) => ended
+            .failures
+            .push(format!("the link to the other hosts: {e}")),
         Err(_) => {
             let _ = link.start_kill();
             let _ = link.wait().await;
