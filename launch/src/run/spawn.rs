@@ -179,11 +179,7 @@ pub async fn spawn_agents(
         // No parent-death signal here: should the launcher die, the coordinator (which gets
         // one) stops the agents in order; a signal of their own would make them abort first
         // and the run would read "failed" instead of "interrupted".
-        cmd.process_group(pgid)
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .kill_on_drop(true);
+        in_run_group(&mut cmd, pgid);
         match cmd.spawn() {
             Ok(child) => {
                 l.agents.push(child);
@@ -222,14 +218,20 @@ pub fn spawn_link(
         .arg("--startup-timeout")
         .arg(net.startup_timeout.to_string())
         .args(net.wait.to_args());
-    cmd.process_group(pgid)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .kill_on_drop(true);
+    in_run_group(&mut cmd, pgid);
     let child = cmd
         .spawn()
         .with_context(|| format!("starting {}", exe.display()))?;
     l.link = Some(child);
     Ok(())
+}
+
+/// A process of the run beside the coordinator: in its group, no stdin or stdout, stderr to
+/// the launcher's.
+fn in_run_group(cmd: &mut Command, pgid: i32) {
+    cmd.process_group(pgid)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .kill_on_drop(true);
 }
