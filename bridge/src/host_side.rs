@@ -413,8 +413,7 @@ impl Ports {
             topo,
             here,
             board.clone(),
-            session,
-            run,
+            (session, run),
             x_len,
         )?;
         let mut clock = ClockPublisher::create(&node, topo).map_err(fail("clock"))?;

@@ -300,8 +300,7 @@ impl Link {
             &topo,
             |i| local[i as usize],
             board,
-            session,
-            args.run,
+            (session, args.run),
             x_len,
         )
         .map_err(general)?;

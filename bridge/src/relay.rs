@@ -37,15 +37,15 @@ pub struct Relay {
 
 impl Relay {
     /// Creates the estimate ports of a host whose agents are those `here` accepts (subscribers
-    /// first). `node_of(j)` is the node a stand-in publisher of remote agent j goes on.
+    /// first). `node_of(j)` is the node a stand-in publisher of remote agent j goes on; the
+    /// Zenoh streams are the run's on `session`.
     pub fn create<'n>(
         main: &Node,
         node_of: impl Fn(u32) -> &'n Node,
         topo: &Topology,
         here: impl Fn(u32) -> bool,
         board: Option<Arc<SleepBoard>>,
-        session: &Session,
-        run: RunId,
+        (session, run): (&Session, RunId),
         n: usize,
     ) -> Result<Self, Fail> {
         let mut xhat_out = Vec::new();

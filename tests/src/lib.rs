@@ -312,3 +312,27 @@ checkpoints = [1.0, 2.0, 2.9]
         edge_text.join("\n")
     )
 }
+
+/// Asserts that summary.json names `n` distinct agent pids, none of them the coordinator's.
+pub fn distinct_pids(s: &serde_json::Value, n: usize) {
+    let mut pids: Vec<u64> = s["execution"]["agent_pids"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p.as_u64().unwrap())
+        .collect();
+    assert_eq!(pids.len(), n);
+    assert!(pids.iter().all(|&p| p > 0));
+    pids.sort_unstable();
+    pids.dedup();
+    assert_eq!(pids.len(), n, "agent pids are not distinct: {s}");
+    let coordinator = s["execution"]["coordinator_pid"].as_u64().unwrap();
+    assert!(!pids.contains(&coordinator));
+}
+
+/// Writes `text` to `dir/name`; its path as text (for a command line).
+pub fn write_text(dir: &Path, name: &str, text: &str) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p.to_string_lossy().to_string()
+}

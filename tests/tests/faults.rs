@@ -27,7 +27,7 @@ fn paper_with_dt(dir: &Path, name: &str, dt: f64) -> String {
         text.contains("dt = "),
         "the paper example changed its [solver] section"
     );
-    write(dir, name, &text)
+    write_text(dir, name, &text)
 }
 
 /// About 42 000 grid points: far longer than any test lets it run before breaking it.
@@ -38,12 +38,6 @@ fn long_scenario(dir: &Path) -> String {
 /// About 14 000 grid points: a few seconds, long enough to do things to it while it runs.
 fn medium_scenario(dir: &Path) -> String {
     paper_with_dt(dir, "medium.toml", 0.001)
-}
-
-fn write(dir: &Path, name: &str, text: &str) -> String {
-    let p = dir.join(name);
-    std::fs::write(&p, text).expect("write scenario");
-    p.to_string_lossy().into_owned()
 }
 
 fn now_unix() -> f64 {
@@ -452,7 +446,7 @@ fn blow_up_scenario(dir: &Path) -> String {
         r#"f = ["x1*x1", "0.2*cos(x3)", "2*sin(2*x1)"]"#,
     );
     assert!(text.contains("x1*x1"), "the paper example changed its f");
-    write(dir, "blow-up.toml", &text)
+    write_text(dir, "blow-up.toml", &text)
 }
 
 #[test]
@@ -621,7 +615,7 @@ fn too_few_file_descriptors_are_refused_before_anything_is_spawned() {
 #[test]
 fn a_low_soft_fd_limit_is_raised_and_the_run_works() {
     let dir = tempdir("fault-soft-ulimit");
-    let scenario = write(&dir, "n3.toml", &random_balanced_scenario(3, 11, 3.2));
+    let scenario = write_text(&dir, "n3.toml", &random_balanced_scenario(3, 11, 3.2));
     let out = dir.join("out");
     let out_s = out.to_string_lossy().into_owned();
     let o = ptbc_under_ulimit(
@@ -643,7 +637,7 @@ fn a_million_agents_are_refused_at_once_by_every_command() {
         .replace("agents = 10", "agents = 1000000")
         .replace("groups = [[1, 2, 3, 4], [5, 6, 7, 8, 9, 10]]", "");
     assert!(text_.contains("agents = 1000000"));
-    let scenario = write(&dir, "million.toml", &text_);
+    let scenario = write_text(&dir, "million.toml", &text_);
     let out = dir.join("out");
     let out_s = out.to_string_lossy().into_owned();
 

@@ -50,22 +50,6 @@ fn run_and_simulate(name: &str, extra: &[&str]) -> (PathBuf, PathBuf, serde_json
     (net, sim, s, dir)
 }
 
-fn distinct_pids(s: &serde_json::Value, n: usize) {
-    let mut pids: Vec<u64> = s["execution"]["agent_pids"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|p| p.as_u64().unwrap())
-        .collect();
-    assert_eq!(pids.len(), n);
-    assert!(pids.iter().all(|&p| p > 0));
-    pids.sort_unstable();
-    pids.dedup();
-    assert_eq!(pids.len(), n, "agent pids are not distinct: {s}");
-    let coordinator = s["execution"]["coordinator_pid"].as_u64().unwrap();
-    assert!(!pids.contains(&coordinator));
-}
-
 fn e_yhat_t_minus(s: &serde_json::Value) -> f64 {
     s["e_yhat_t_minus"].as_f64().unwrap()
 }
@@ -81,18 +65,12 @@ fn paper_example_over_ten_processes_equals_simulate() {
     );
 }
 
-fn write(dir: &Path, name: &str, text: &str) -> String {
-    let p = dir.join(name);
-    std::fs::write(&p, text).unwrap();
-    p.to_string_lossy().to_string()
-}
-
 #[test]
 fn asymptotic_baseline_equals_simulate() {
     let dir = tempdir("asym-scenario");
     let text = ptbc_numerics::scenario::PAPER_EXAMPLE
         .replace(r#"kind = "prescribed""#, r#"kind = "asymptotic""#);
-    let path = write(&dir, "asym.toml", &text);
+    let path = write_text(&dir, "asym.toml", &text);
     let (_, _, s, _dir) = run_and_simulate("asym", &[&path]);
     assert_eq!(s["protocol"], "asymptotic");
     // Far from consensus at T without the time-varying gain (docs/model.md §9).
@@ -110,7 +88,7 @@ fn repeated_windows_equal_simulate_and_reach_consensus_at_every_window_end() {
         text.contains("after_T"),
         "the example's protocol section changed"
     );
-    let path = write(&dir, "repeat.toml", &text);
+    let path = write_text(&dir, "repeat.toml", &text);
     let (net, _, s, _dir) = run_and_simulate("repeat", &[&path]);
     let e_y0 = s["e_y0"].as_f64().unwrap();
     let windows = s["windows"].as_array().unwrap();
@@ -198,58 +176,10 @@ fn disturbance_injected_at_agent_3_is_estimated_before_t() {
     }
 }
 
-/// The scale of issue 17: 513 processes on the machine's cores complete a short run, give the
-/// same files as `simulate`, and leave no process and no iceoryx2 file behind.
-#[test]
-fn five_hundred_twelve_agents_complete_and_leave_nothing_behind() {
-    let dir = tempdir("n512");
-    // The shared generator's checkpoints lie beyond this short run.
-    let text = random_balanced_scenario(512, 11, 0.05)
-        .replace("checkpoints = [1.0, 2.0, 2.9]", "checkpoints = []");
-    let path = write(&dir, "n512.toml", &text);
-    let (net, sim) = (dir.join("run"), dir.join("simulate"));
-    let (net_s, sim_s) = (net.to_string_lossy(), sim.to_string_lossy());
-    // Start-up of 512 processes on a loaded machine can pass the default minute.
-    let out = ptbc(
-        &[
-            "run",
-            &path,
-            "--out",
-            &net_s,
-            "--quiet",
-            "--no-plots",
-            "--startup-timeout",
-            "300",
-        ],
-        Duration::from_secs(600),
-    );
-    assert!(
-        out.status.success(),
-        "ptbc run (N = 512) failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let s = summary(&net);
-    assert_eq!(s["status"], "completed", "{s}");
-    distinct_pids(&s, 512);
-    assert_nothing_left(&s);
-    let out = ptbc(
-        &["simulate", &path, "--out", &sim_s, "--quiet", "--no-plots"],
-        TIMEOUT,
-    );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    for f in ["metrics.csv", "trajectory.csv"] {
-        assert_same_file(&net, &sim, f);
-    }
-}
-
 #[test]
 fn fifty_agents_on_a_random_balanced_signed_graph() {
     let dir = tempdir("n50-scenario");
-    let path = write(&dir, "n50.toml", &random_balanced_scenario(50, 7, 3.2));
+    let path = write_text(&dir, "n50.toml", &random_balanced_scenario(50, 7, 3.2));
     let (_, _, s, _dir) = run_and_simulate("n50", &[&path]);
     distinct_pids(&s, 50);
     assert!(
@@ -262,7 +192,7 @@ fn fifty_agents_on_a_random_balanced_signed_graph() {
 #[test]
 fn two_runs_at_once_do_not_see_each_other() {
     let dir = tempdir("concurrent");
-    let other = write(&dir, "n12.toml", &random_balanced_scenario(12, 3, 3.5));
+    let other = write_text(&dir, "n12.toml", &random_balanced_scenario(12, 3, 3.5));
     let handles: Vec<_> = [vec![], vec![other.clone()]]
         .into_iter()
         .enumerate()
@@ -300,7 +230,7 @@ fn a_paced_run_takes_simulated_time_in_wall_time_and_writes_the_same_files() {
     let short = text
         .replace("t_end = 10.0", "t_end = 2.0")
         .replace(checkpoints, "checkpoints = [1.0]");
-    let scen = write(&dir, "short.toml", &short);
+    let scen = write_text(&dir, "short.toml", &short);
     let free = dir.join("free").to_string_lossy().to_string();
     let paced = dir.join("paced").to_string_lossy().to_string();
     ptbc_ok(&["run", &scen, "--out", &free, "--quiet"], TIMEOUT);

@@ -17,18 +17,12 @@ use std::time::{Duration, Instant};
 // Scenarios and helpers
 // ---------------------------------------------------------------------------------------------
 
-fn write(dir: &Path, name: &str, text: &str) -> String {
-    let p = dir.join(name);
-    std::fs::write(&p, text).expect("write scenario");
-    p.to_string_lossy().into_owned()
-}
-
 /// The paper's example with a fixed step `dt` after T: more grid points, same network.
 fn paper_with_dt(dir: &Path, dt: f64) -> String {
     let text = ptbc_numerics::scenario::PAPER_EXAMPLE
         .replace("t_end = 10.0", &format!("t_end = 10.0\ndt = {dt}"));
     assert!(text.contains("dt = "), "the paper example changed");
-    write(dir, &format!("paper-dt-{dt}.toml"), &text)
+    write_text(dir, &format!("paper-dt-{dt}.toml"), &text)
 }
 
 fn text(b: &[u8]) -> String {
@@ -443,7 +437,7 @@ fn a_launcher_stopped_before_it_starts_the_agents_fails_the_run_by_the_startup_l
     let dir = tempdir("rel-stop-launcher-early");
     // Enough agents that the coordinator's set-up takes far longer than the moment the test
     // needs to stop the launcher after it appears.
-    let scenario = write(&dir, "n120.toml", &random_balanced_scenario(120, 5, 3.2));
+    let scenario = write_text(&dir, "n120.toml", &random_balanced_scenario(120, 5, 3.2));
     let out = dir.join("out");
     let mut net = Net::start(&scenario, &out, &["--startup-timeout", "2", "--no-plots"]);
     let launcher = net.launcher;
@@ -515,7 +509,7 @@ fn a_prescribed_time_the_clock_cannot_resolve_is_refused_with_the_limit() {
     let dir = tempdir("rel-tiny-t");
     let text_ = ptbc_numerics::scenario::PAPER_EXAMPLE.replace("T = 3.0", "T = 1e-300");
     assert!(text_.contains("T = 1e-300"));
-    let scenario = write(&dir, "tiny.toml", &text_);
+    let scenario = write_text(&dir, "tiny.toml", &text_);
     let out = dir.join("out");
     let out_s = out.to_string_lossy().into_owned();
     let want = format!(
@@ -536,7 +530,7 @@ fn a_prescribed_time_the_clock_cannot_resolve_is_refused_with_the_limit() {
         assert!(!out.exists(), "{args:?} wrote {}", out.display());
     }
     // At the limit it runs.
-    let ok = write(
+    let ok = write_text(
         &dir,
         "small.toml",
         &ptbc_numerics::scenario::PAPER_EXAMPLE.replace("T = 3.0", "T = 7.22e-282"),
@@ -550,7 +544,7 @@ fn a_failure_of_every_agent_is_one_line_with_quiet() {
     let dir = tempdir("rel-one-line");
     let text_ = ptbc_numerics::scenario::PAPER_EXAMPLE.replace("\"0.5*sin(x2)\"", "\"x1^1e6\"");
     assert!(text_.contains("x1^1e6"));
-    let scenario = write(&dir, "pow.toml", &text_);
+    let scenario = write_text(&dir, "pow.toml", &text_);
     let out = dir.join("run");
     let mut net = Net::start(&scenario, &out, &[]);
     let end = net.finish();
@@ -614,7 +608,7 @@ fn a_command_line_error_is_one_line_and_the_usage() {
 #[test]
 fn checking_a_large_network_logs_its_validation_phase() {
     let dir = tempdir("rel-check-large");
-    let scenario = write(&dir, "n1000.toml", &random_balanced_scenario(1000, 3, 3.2));
+    let scenario = write_text(&dir, "n1000.toml", &random_balanced_scenario(1000, 3, 3.2));
     let o = ptbc(&["check", &scenario], DEADLINE);
     let err = text(&o.stderr);
     assert!(o.status.success(), "{err}");
