@@ -123,7 +123,13 @@ impl Hosts {
 
     /// `cmd` as a process of host `ns`: its network namespace, a mount namespace of its own with
     /// private /dev/shm and /tmp, and no XDG_RUNTIME_DIR (the iceoryx2 root then lies in /tmp).
+    /// The build's target directory (the binaries and this test's files) stays visible at its
+    /// path even when it lies under /tmp, as in a clone made there: it is bound to /mnt before
+    /// the tmpfs covers /tmp and bound back after (all inside the private mount namespace).
     fn command(&self, ns: &str, program: &Path, args: &[&str]) -> Command {
+        let target = Path::new(env!("CARGO_TARGET_TMPDIR"))
+            .parent()
+            .expect("CARGO_TARGET_TMPDIR has a parent");
         let mut c = Command::new("ip");
         c.args([
             "netns",
@@ -137,9 +143,12 @@ impl Hosts {
         .args([
             "sh",
             "-c",
-            "mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp && exec \"$@\"",
+            "keep=\"$1\"; shift; mount --bind \"$keep\" /mnt && \
+             mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp && \
+             mkdir -p \"$keep\" && mount --bind /mnt \"$keep\" && exec \"$@\"",
             "sh",
         ])
+        .arg(target)
         .arg(program)
         .args(args)
         .env_remove("XDG_RUNTIME_DIR")
