@@ -218,7 +218,8 @@ impl Hosts {
     }
 
     /// Only the daemon (if running) is left: no process in A, nothing but the daemon in B, and
-    /// no file of any run in the daemon's /dev/shm and /tmp.
+    /// no file of any run in the daemon's /dev/shm and /tmp (`-xdev`: the tmpfs mounts
+    /// themselves, not the target directory bound into them).
     fn assert_nothing_left(&mut self) {
         let daemon = self.daemon.as_mut().and_then(|d| match d.try_wait() {
             Ok(None) => Some(d.id()),
@@ -234,7 +235,7 @@ impl Hosts {
         );
         if let Some(pid) = daemon {
             let out = sh(&format!(
-                "nsenter -t {pid} -m -- find /dev/shm /tmp -name 'ptbc_*'"
+                "nsenter -t {pid} -m -- find /dev/shm /tmp -xdev -name 'ptbc_*'"
             ));
             let files = String::from_utf8_lossy(&out.stdout).into_owned();
             assert!(files.trim().is_empty(), "host B kept files: {files}");
