@@ -171,17 +171,12 @@ pub fn run_config(run: RunId) -> Result<Config, RunError> {
     cfg.global.node.cleanup_dead_nodes_on_creation = false;
     cfg.global.node.cleanup_dead_nodes_on_destruction = false;
     cfg.global.service.cleanup_dead_nodes_on_open = false;
-    // A subscriber preallocates room for this many connections of publishers that left while
-    // it still held their samples, each a few kB: the default 128 made the coordinator's 256
-    // telemetry subscribers 120 MB of its heap (heaptrack, N = 256). Every ptbc stream has one
-    // publisher and its readers copy each sample out at once, so iceoryx2's own floor (a
-    // subscriber's borrowed samples) is all that can be needed.
-    cfg.defaults
-        .publish_subscribe
-        .subscriber_expired_connection_buffer = cfg
-        .defaults
-        .publish_subscribe
-        .subscriber_max_borrowed_samples;
+    // `subscriber_expired_connection_buffer` stays at iceoryx2's default (128), although it is
+    // most of the coordinator's heap at large N (heaptrack, N = 256: 120 MB in the 256 telemetry
+    // subscribers): the control service has a publisher per agent, and when many agents leave
+    // at once with messages not yet read (a failing run), a smaller buffer discards them
+    // ("Expired connection buffer exceeded", tests/reliability.rs). The fix is a node of its own,
+    // with a buffer for every control publisher, for the control subscriber (issue 17 note).
     Ok(cfg)
 }
 
