@@ -177,6 +177,21 @@ impl<'n> Network<'n> {
         let _ = self.coordinator.wake();
     }
 
+    /// After a failure this agent reported: waits until the coordinator stops the run (the abort
+    /// on the clock), bounded by the stall timeout. Meanwhile this agent's ports, and so its
+    /// shared memory, stay open: a publisher's data segment goes with its process, and a reader
+    /// that had not yet mapped it (the coordinator's telemetry reader when the failure comes
+    /// at the first grid point) would find the segment gone instead of the samples and the
+    /// abort waiting in it.
+    pub fn await_stop(&mut self, waiting: &mut Waiting) -> Result<(), AgentError> {
+        let clock = &mut self.clock;
+        let pending = &mut self.pending;
+        waiting.wait(|| {
+            Self::drain_clock(clock, pending)?;
+            Ok(pending.drain(..).any(|e| e.is_none()).then_some(()))
+        })
+    }
+
     /// Moves newly published clock entries into `pending`; `None` marks an abort.
     fn drain_clock(
         clock: &mut ClockSubscriber,

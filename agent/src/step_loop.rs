@@ -98,6 +98,14 @@ impl<'n> StepLoop<'n> {
             };
             // Best effort: the coordinator names this agent and the reason.
             self.network.report_abort(self.step, code);
+            if code != abort_code::INTERRUPTED
+                && let Err(e) = self.network.await_stop(&mut self.waiting)
+            {
+                tracing::debug!(
+                    agent = self.id + 1,
+                    "waiting for the stop after the failure: {e}"
+                );
+            }
         }
         result
     }

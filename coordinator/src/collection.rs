@@ -35,6 +35,9 @@ pub struct Collector {
     holding: bool,
     /// Which agents' telemetry of `collected` is in.
     have: Vec<bool>,
+    /// Agents whose telemetry can no longer be read (their process took its shared memory
+    /// along); the peer watch reports how they left.
+    gone: Vec<bool>,
     collected: usize,
 }
 
@@ -56,6 +59,7 @@ impl Collector {
             held: vec![0.0; n * len],
             holding: false,
             have: vec![false; n],
+            gone: vec![false; n],
             collected: 0,
         }
     }
@@ -85,10 +89,18 @@ impl Collector {
     pub fn receive(&mut self) -> Result<bool, StreamError> {
         let (len, collecting) = (self.len, self.collected as u64);
         for (i, sub) in self.subs.iter_mut().enumerate() {
-            if self.have[i] {
+            if self.have[i] || self.gone[i] {
                 continue;
             }
-            if let Some(h) = sub.try_next_into(&mut self.telemetry[i * len..(i + 1) * len])? {
+            let got = match sub.try_next_into(&mut self.telemetry[i * len..(i + 1) * len]) {
+                Err(e) if e.sender_gone() => {
+                    tracing::debug!("agent {}: {e}", i + 1);
+                    self.gone[i] = true;
+                    continue;
+                }
+                got => got?,
+            };
+            if let Some(h) = got {
                 if h.step != collecting {
                     return Err(StreamError::Gap {
                         service: ipc::service_names::agent_telemetry(i as u32),

@@ -463,12 +463,31 @@ fn periodic(x: Interval, f: fn(f64) -> f64, peak: f64) -> Interval {
 
 /// mᵏ rounded up, m ≥ 0.
 fn pow_up(m: f64, k: u32) -> f64 {
-    (1..k).fold(m, |p, _| mul_up(p, m))
+    pow_rounded(m, k, mul_up)
 }
 
 /// mᵏ rounded down, m ≥ 0.
 fn pow_down(m: f64, k: u32) -> f64 {
-    (1..k).fold(m, |p, _| mul_down(p, m).max(0.0))
+    pow_rounded(m, k, |a, b| mul_down(a, b).max(0.0))
+}
+
+/// mᵏ (k ≥ 1, m ≥ 0) by squaring, every product rounded the same way: for non-negative
+/// factors a product is monotone in each, so the rounded partial powers stay on their side of
+/// the exact ones. O(log k) products, where the exponent is a user's (`x^1e6` must not take
+/// seconds per box).
+fn pow_rounded(m: f64, k: u32, mul: impl Fn(f64, f64) -> f64) -> f64 {
+    let (mut base, mut k) = (m, k);
+    let mut acc: Option<f64> = None;
+    loop {
+        if k & 1 == 1 {
+            acc = Some(acc.map_or(base, |a| mul(a, base)));
+        }
+        k >>= 1;
+        if k == 0 {
+            return acc.unwrap_or(1.0);
+        }
+        base = mul(base, base);
+    }
 }
 
 #[cfg(test)]
@@ -519,6 +538,31 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn integer_powers_enclose_the_exact_power() {
+        // 3ᵏ and 1.5ᵏ = 3ᵏ/2ᵏ are exact in f64 for k ≤ 33: the enclosure must hold them.
+        for k in 1..=33u32 {
+            let exact = 3f64.powi(k as i32);
+            assert_eq!(exact, (0..k).fold(1u64, |p, _| p * 3) as f64);
+            for (m, want) in [(3.0, exact), (1.5, exact / 2f64.powi(k as i32))] {
+                let p = Interval::point(m).powi(k as i32);
+                assert!(p.lo <= want && want <= p.hi, "{m}^{k}: {p:?}");
+                assert!(p.hi - p.lo <= want * 1e-13, "{m}^{k} too wide: {p:?}");
+                let n = Interval::point(-m).powi(k as i32);
+                let signed = if k % 2 == 1 { -want } else { want };
+                assert!(n.lo <= signed && signed <= n.hi, "(-{m})^{k}: {n:?}");
+            }
+        }
+        // A user's large exponent: by squaring, not a million products.
+        let big = Interval::new(0.5, 1.0001).powi(1_000_000);
+        assert_eq!(big.lo, 0.5f64.powi(1_000_000));
+        let want = (1e6 * 1.0001f64.ln()).exp();
+        assert!(
+            big.hi >= want * (1.0 - 1e-9) && big.hi <= want * 1.001,
+            "{big:?}"
+        );
     }
 
     #[test]

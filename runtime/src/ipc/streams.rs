@@ -116,6 +116,21 @@ pub enum StreamError {
     },
 }
 
+impl StreamError {
+    /// The sender's shared memory could not be mapped: in practice its process has exited (and
+    /// taken its data segment along) before this reader mapped it. The sender's state is the
+    /// caller's to judge (the peer watch names how an agent left); this error is not the reason.
+    pub fn sender_gone(&self) -> bool {
+        matches!(
+            self,
+            StreamError::Receive {
+                source: ReceiveError::ConnectionFailure(_),
+                ..
+            }
+        )
+    }
+}
+
 /// Expected next sequence number of one publisher.
 #[derive(Debug, Default)]
 struct SeqTracker {
