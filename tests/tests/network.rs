@@ -244,9 +244,17 @@ fn a_paced_run_takes_simulated_time_in_wall_time_and_writes_the_same_files() {
     let s = summary(Path::new(&paced));
     assert_eq!(s["status"], "completed", "{s}");
     let phase = s["execution"]["run_phase_s"].as_f64().unwrap();
+    let free_phase = summary(Path::new(&free))["execution"]["run_phase_s"]
+        .as_f64()
+        .unwrap();
+    // Every point is released at its own due time (start + t / pace), so a paced run ends when
+    // the later of the schedule and the work does: never before 2 s, and not much after both
+    // (delays added per point would pile up far beyond). Bound by the unpaced run's own time, not
+    // by a wall-clock constant, since the machine may be loaded.
     assert!(
-        (2.0..=2.5).contains(&phase),
-        "--pace 1 over 2 simulated seconds took {phase} s of run phase"
+        phase >= 2.0 && phase <= 2.0 + 2.0 * free_phase + 0.5,
+        "--pace 1 over 2 simulated seconds took {phase} s of run phase \
+         (the same run unpaced: {free_phase} s)"
     );
     assert_nothing_left(&s);
 }
