@@ -3,10 +3,12 @@
 //! namespace with a private tmpfs on /dev/shm and /tmp (`unshare -m`), so the hosts share
 //! neither shared memory nor files. Host A runs `ptbc run --hosts` (coordinator, launcher and
 //! its agents), host B `ptbc host`. The results equal `ptbc simulate` bit for bit; a wrong
-//! secret is refused and the daemon keeps serving; a killed daemon or a link taken down fails
-//! the run within 10 s naming host B, and nothing is left in either namespace.
+//! secret is refused and the daemon keeps serving; with 1 ms of delay added each way on the
+//! link (a user-space relay, `ptbc-delay-relay`: this kernel has no netem) the results are the
+//! same and the rounds/s are printed; a killed daemon or a link taken down fails the run within
+//! 10 s naming host B, and nothing is left in either namespace.
 //!
-//! Needs root and `ip`, `unshare`, `tc`; skipped (with a message) otherwise. Everything the test
+//! Needs root and `ip`, `unshare`, `nsenter`; skipped (with a message) otherwise. Everything the test
 //! creates is removed by a guard, also when it fails.
 
 use ptbc_tests::*;
@@ -42,7 +44,7 @@ fn unsupported() -> Option<String> {
     if !rustix::process::geteuid().is_root() {
         return Some("not root".into());
     }
-    for tool in ["ip", "unshare", "tc", "nsenter"] {
+    for tool in ["ip", "unshare", "nsenter"] {
         if !have(tool) {
             return Some(format!("no `{tool}`"));
         }
@@ -53,7 +55,7 @@ fn unsupported() -> Option<String> {
 macro_rules! skip_unless_supported {
     () => {
         if let Some(why) = unsupported() {
-            eprintln!("skipped: two emulated hosts need root, ip, unshare, tc and nsenter ({why})");
+            eprintln!("skipped: two emulated hosts need root, ip, unshare and nsenter ({why})");
             return;
         }
     };
@@ -84,6 +86,8 @@ struct Hosts {
     ip_a: String,
     ip_b: String,
     daemon: Option<Child>,
+    /// The delaying relay on A's side of the link, when a test added delay.
+    relay: Option<Child>,
     dir: PathBuf,
 }
 
@@ -103,6 +107,7 @@ impl Hosts {
             ip_a: format!("10.213.{octet}.1"),
             ip_b: format!("10.213.{octet}.2"),
             daemon: None,
+            relay: None,
             dir,
         };
         let vb = format!("pvb{tag}");
@@ -157,17 +162,50 @@ impl Hosts {
     }
 
     fn hosts_file(&self, agents_a: &str, agents_b: &str) -> PathBuf {
+        self.hosts_file_via(agents_a, agents_b, &format!("{}:7447", self.ip_b))
+    }
+
+    /// A hosts file whose endpoint of B is `b_addr` (B's own, or the relay's in front of it).
+    fn hosts_file_via(&self, agents_a: &str, agents_b: &str, b_addr: &str) -> PathBuf {
         let path = self.dir.join("hosts.toml");
         std::fs::write(
             &path,
             format!(
                 "[[host]]\nname = \"A\"\nlauncher = true\nagents = [{agents_a}]\n\n\
-                 [[host]]\nname = \"B\"\nendpoints = [\"tcp/{}:7447\"]\nagents = [{agents_b}]\n",
-                self.ip_b
+                 [[host]]\nname = \"B\"\nendpoints = [\"tcp/{b_addr}\"]\nagents = [{agents_b}]\n"
             ),
         )
         .expect("hosts file");
         path
+    }
+
+    /// Starts [`ptbc-delay-relay`](../src/bin/ptbc-delay-relay.rs) in A, on A's loopback,
+    /// forwarding to B's daemon with `delay_ms` per chunk and direction; returns its address.
+    /// Every byte between the hosts then crosses the veth through it, delayed.
+    fn start_relay(&mut self, delay_ms: f64) -> String {
+        let listen = "127.0.0.1:7448".to_string();
+        let log = self.dir.join("relay.log");
+        let child = Command::new("ip")
+            .args(["netns", "exec", &self.a])
+            .arg(env!("CARGO_BIN_EXE_ptbc-delay-relay"))
+            .args([&listen, &format!("{}:7447", self.ip_b), &delay_ms.to_string()])
+            .stdin(Stdio::null())
+            .stdout(Stdio::from(std::fs::File::create(&log).expect("log")))
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn ptbc-delay-relay");
+        self.relay = Some(child);
+        net::wait_for("the relay to listen", Duration::from_secs(10), || {
+            std::fs::read_to_string(&log).is_ok_and(|s| s.contains("relaying"))
+        });
+        listen
+    }
+
+    fn stop_relay(&mut self) {
+        if let Some(mut r) = self.relay.take() {
+            let _ = r.kill();
+            let _ = r.wait();
+        }
     }
 
     /// Starts `ptbc host` on B with `secret` and waits until it listens.
@@ -225,9 +263,12 @@ impl Hosts {
             Ok(None) => Some(d.id()),
             _ => None,
         });
-        net::wait_for("host A to be empty", Duration::from_secs(10), || {
-            self.pids(&self.a).is_empty()
-        });
+        let relay = self.relay.as_ref().map(Child::id);
+        net::wait_for(
+            "host A to be empty (but for the relay)",
+            Duration::from_secs(10),
+            || self.pids(&self.a).iter().all(|&p| Some(p) == relay),
+        );
         net::wait_for(
             "host B to hold only its daemon",
             Duration::from_secs(10),
@@ -253,6 +294,7 @@ impl Hosts {
 impl Drop for Hosts {
     fn drop(&mut self) {
         self.kill_daemon();
+        self.stop_relay();
         for ns in [&self.a, &self.b] {
             for pid in self.pids(ns) {
                 let _ = sh(&format!("kill -9 {pid}"));
@@ -342,24 +384,14 @@ fn split_over_two_hosts_equals_simulate_and_a_wrong_secret_is_refused() {
     // The paper example, agents 1-5 on A and 6-10 on B.
     split_equals_simulate(&mut h, "paper", None, &hosts);
 
-    // With 1 ms more delay on the link: the same files. Some kernels (containers) have no
-    // netem; that part is then skipped with a message.
-    let netem = sh(&format!(
-        "ip netns exec {} tc qdisc add dev {} root netem delay 1ms",
-        h.a, h.veth_a
-    ));
-    if netem.status.success() {
-        split_equals_simulate(&mut h, "paper-delay", None, &hosts);
-        sh_ok(&format!(
-            "ip netns exec {} tc qdisc del dev {} root",
-            h.a, h.veth_a
-        ));
-    } else {
-        eprintln!(
-            "skipped the 1 ms delay: tc netem is not available here ({})",
-            String::from_utf8_lossy(&netem.stderr).trim()
-        );
-    }
+    // With 1 ms more delay each way: the same files. Not `tc qdisc … netem delay 1ms`: this
+    // kernel (a Firecracker VM) has no sch_netem and no other qdisc that delays every packet,
+    // so a relay in A (ptbc-delay-relay) forwards each chunk 1 ms after it read it, both ways.
+    let via = h.start_relay(1.0);
+    let delayed = h.hosts_file_via("\"1-5\"", "\"6-10\"", &via);
+    let rate = split_equals_simulate(&mut h, "paper-delay-1ms", None, &delayed);
+    assert!(rate.is_finite() && rate > 0.0, "rounds/s: {rate}");
+    h.stop_relay();
 
     // N = 50, agents 1-25 on A and 26-50 on B.
     let scenario = h.dir.join("n50.toml");
