@@ -329,7 +329,8 @@ fn output_text(out: &Output) -> String {
     )
 }
 
-/// Runs the split and checks it equals `ptbc simulate`; returns grid points per wall second.
+/// Runs the split and checks it equals `ptbc simulate`; returns the run's exchange rounds per second of
+/// its run phase (summary.json, as `ptbc bench` counts them).
 fn split_equals_simulate(h: &mut Hosts, name: &str, scenario: Option<&Path>, hosts: &Path) -> f64 {
     let (net_dir, sim_dir) = (
         h.dir.join(format!("{name}-run")),
@@ -351,9 +352,12 @@ fn split_equals_simulate(h: &mut Hosts, name: &str, scenario: Option<&Path>, hos
     let s = summary(&net_dir);
     assert_eq!(s["status"], "completed", "{s}");
     h.assert_nothing_left();
-    let rows = metrics(&net_dir).len() as f64;
-    let rate = rows / wall;
-    eprintln!("{name}: {rows} grid points in {wall:.2} s over two hosts: {rate:.0} rounds/s");
+    let e = &s["execution"];
+    let rounds = e["exchange_rounds"].as_f64().unwrap_or(f64::NAN);
+    let rate = rounds / e["run_phase_s"].as_f64().unwrap_or(f64::NAN);
+    eprintln!(
+        "{name}: {rounds} exchange rounds over two hosts at {rate:.0} rounds/s ({wall:.2} s wall, start-up included)"
+    );
     rate
 }
 
