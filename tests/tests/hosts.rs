@@ -188,7 +188,11 @@ impl Hosts {
         let child = Command::new("ip")
             .args(["netns", "exec", &self.a])
             .arg(env!("CARGO_BIN_EXE_ptbc-delay-relay"))
-            .args([&listen, &format!("{}:7447", self.ip_b), &delay_ms.to_string()])
+            .args([
+                &listen,
+                &format!("{}:7447", self.ip_b),
+                &delay_ms.to_string(),
+            ])
             .stdin(Stdio::null())
             .stdout(Stdio::from(std::fs::File::create(&log).expect("log")))
             .stderr(Stdio::inherit())

@@ -57,16 +57,17 @@ fn splice(client: TcpStream, server: TcpStream, delay: Duration) -> Result<()> {
         // Zenoh sets TCP_NODELAY on its own sockets; Nagle here would add delay of its own.
         s.set_nodelay(true).context("TCP_NODELAY")?;
     }
-    for (from, to) in [
-        (client.try_clone()?, server.try_clone()?),
-        (server, client),
-    ] {
+    for (from, to) in [(client.try_clone()?, server.try_clone()?), (server, client)] {
         let (tx, rx) = channel::<(Instant, Vec<u8>)>();
         let mut reader = from.try_clone()?;
         std::thread::spawn(move || {
             let mut buf = vec![0u8; 64 * 1024];
             while let Ok(n) = reader.read(&mut buf) {
-                if n == 0 || tx.send((Instant::now() + delay, buf[..n].to_vec())).is_err() {
+                if n == 0
+                    || tx
+                        .send((Instant::now() + delay, buf[..n].to_vec()))
+                        .is_err()
+                {
                     break;
                 }
             }
