@@ -207,7 +207,7 @@ impl Ports {
                 bootstrap::EXTRA_READERS,
                 max_reply,
             )?,
-            control: ControlSubscriber::create(node, topo)?,
+            control: ControlSubscriber::create(plan.run, topo)?,
             listener: WakeListener::for_coordinator(node, topo)?,
             metrics: MetricsOut::create(node, topo, plan.run, readers)?,
         })

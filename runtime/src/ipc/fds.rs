@@ -72,7 +72,8 @@ impl PortCounts {
     /// before the scenario (and its O(N³) spectra) is validated.
     pub fn coordinator_for(n: usize, x: usize) -> Self {
         Self {
-            nodes: 1,
+            // Its own and the control subscriber's (`COORDINATOR_CONTROL_NODE`).
+            nodes: 2,
             services: 5 + 2 * n,
             publishers: 2,
             subscribers: 1 + n,

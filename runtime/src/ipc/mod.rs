@@ -133,8 +133,8 @@ pub use messages::{
 pub use regime::{Regime, RegimeCell, RegimeChooser};
 pub use root::{RootError, iceoryx2_root};
 pub use run::{
-    COORDINATOR_NODE, Node, RunError, RunId, RunIdParseError, agent_node_name, create_node,
-    init_iceoryx2_logging, run_config,
+    COORDINATOR_CONTROL_NODE, COORDINATOR_NODE, Node, RunError, RunId, RunIdParseError,
+    agent_node_name, create_node, init_iceoryx2_logging, run_config,
 };
 pub use sleepers::{
     Counter, Doorbell, SleepBoard, SleepBoardError, announce_awake, announce_sleep, is_sleeping,

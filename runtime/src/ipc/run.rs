@@ -24,6 +24,10 @@ pub const COORDINATOR_NODE: &str = "ptbc-coordinator";
 /// Prefix that every ptbc run puts in front of its iceoryx2 files.
 pub(crate) const PREFIX_HEAD: &str = "ptbc_";
 
+/// Node name of the coordinator's control subscriber (a node of its own: see
+/// [`create_receiver_node`]).
+pub const COORDINATOR_CONTROL_NODE: &str = "ptbc-coordinator-control";
+
 /// Node name of agent `i`.
 pub fn agent_node_name(agent: u32) -> String {
     format!("ptbc-agent-{agent}")
@@ -171,12 +175,19 @@ pub fn run_config(run: RunId) -> Result<Config, RunError> {
     cfg.global.node.cleanup_dead_nodes_on_creation = false;
     cfg.global.node.cleanup_dead_nodes_on_destruction = false;
     cfg.global.service.cleanup_dead_nodes_on_open = false;
-    // `subscriber_expired_connection_buffer` stays at iceoryx2's default (128), although it is
-    // most of the coordinator's heap at large N (heaptrack, N = 256: 120 MB in the 256 telemetry
-    // subscribers): the control service has a publisher per agent, and when many agents leave
-    // at once with messages not yet read (a failing run), a smaller buffer discards them
-    // ("Expired connection buffer exceeded", tests/reliability.rs). The fix is a node of its own,
-    // with a buffer for every control publisher, for the control subscriber (issue 17 note).
+    // Expired-connection slots (a publisher that left with samples unread) are preallocated per
+    // subscriber: at iceoryx2's default of 128 they were 120 MB of the coordinator's heap at
+    // N = 256 (heaptrack: its 256 telemetry subscribers). Every subscriber on a node of this
+    // config reads a service with a single publisher, so the floor (the borrowed samples, which
+    // iceoryx2 raises it to anyway) holds every connection that can expire. The control service
+    // has a publisher per agent; its subscriber lives on a node of its own
+    // ([`create_receiver_node`]).
+    cfg.defaults
+        .publish_subscribe
+        .subscriber_expired_connection_buffer = cfg
+        .defaults
+        .publish_subscribe
+        .subscriber_max_borrowed_samples;
     Ok(cfg)
 }
 
@@ -189,9 +200,28 @@ pub fn run_config(run: RunId) -> Result<Config, RunError> {
 /// swallows them. Binaries that want a graceful stop install a handler that sets a flag and
 /// check the flag inside their wait conditions (see [`crate::ipc::WaitStrategy`]).
 pub fn create_node(run: RunId, name: &str) -> Result<Node, RunError> {
+    create_node_with(run, name, run_config(run)?)
+}
+
+/// [`create_node`] for a subscriber of a service with up to `publishers` publishers: when they
+/// all leave at once with samples unread (the agents of a failing run), each connection keeps
+/// its samples until read, where the floor of [`run_config`] would discard them ("Expired
+/// connection buffer exceeded").
+pub(crate) fn create_receiver_node(
+    run: RunId,
+    name: &str,
+    publishers: usize,
+) -> Result<Node, RunError> {
+    let mut cfg = run_config(run)?;
+    let pubsub = &mut cfg.defaults.publish_subscribe;
+    pubsub.subscriber_expired_connection_buffer =
+        publishers.max(pubsub.subscriber_max_borrowed_samples);
+    create_node_with(run, name, cfg)
+}
+
+fn create_node_with(run: RunId, name: &str, cfg: Config) -> Result<Node, RunError> {
     init_iceoryx2_logging();
     pin_signal_dispositions();
-    let cfg = run_config(run)?;
     let node_name = NodeName::new(name).map_err(|_| RunError::NodeName {
         run,
         name: name.to_owned(),

@@ -28,7 +28,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFac
 use super::messages::{
     ClockSample, ControlKind, ControlMsg, MetricsSample, SeqHeader, TelemetryHeader, XhatHeader,
 };
-use super::run::Node;
+use super::run::{COORDINATOR_CONTROL_NODE, Node, RunError, RunId, create_receiver_node};
 use super::sleepers::Doorbell;
 use super::topology::{PubSubLimits, Topology, control_limits};
 
@@ -58,6 +58,8 @@ type BoxedError = Box<dyn std::error::Error + Send + Sync + 'static>;
 /// Failures of the pub/sub streams. Each names the service it happened on.
 #[derive(Debug, thiserror::Error)]
 pub enum StreamError {
+    #[error(transparent)]
+    Node(#[from] Box<RunError>),
     #[error("service {service:?}: invalid service name")]
     ServiceName { service: String },
     #[error("service {service:?}: open or create failed: {source}")]
@@ -593,13 +595,21 @@ pub struct ControlSubscriber {
     port: FixedSub<ControlMsg>,
     /// Admitted publisher id → its agent, and the sequence of each.
     agents: HashMap<u128, (u32, SeqTracker)>,
+    /// Declared after `port`, so dropped after it.
+    _node: Node,
 }
 
 impl ControlSubscriber {
-    pub fn create(node: &Node, topology: &Topology) -> Result<Self, StreamError> {
+    /// Opens the subscriber on a node of its own ([`COORDINATOR_CONTROL_NODE`]) that keeps the
+    /// unread messages of every publisher of `control` when they leave together.
+    pub fn create(run: RunId, topology: &Topology) -> Result<Self, StreamError> {
+        let limits = topology.control_limits();
+        let node = create_receiver_node(run, COORDINATOR_CONTROL_NODE, limits.max_publishers)
+            .map_err(Box::new)?;
         Ok(Self {
-            port: FixedSub::new(node, service_names::CONTROL, topology.control_limits())?,
+            port: FixedSub::new(&node, service_names::CONTROL, limits)?,
             agents: HashMap::new(),
+            _node: node,
         })
     }
 

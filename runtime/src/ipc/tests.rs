@@ -186,7 +186,7 @@ fn coordinator_thread(
     let fds_before = open_fd_count();
     let node = create_node(run, COORDINATOR_NODE)?;
     let n = topo.n_agents();
-    let mut control = ControlSubscriber::create(&node, &topo)?;
+    let mut control = ControlSubscriber::create(run, &topo)?;
     let mut telemetry: Vec<TelemetrySubscriber> = (0..n)
         .map(|i| TelemetrySubscriber::create(&node, &topo, i, TEL_LEN))
         .collect::<Result<_, _>>()?;
@@ -624,7 +624,7 @@ fn control_messages_are_verified_by_their_publisher() -> TestResult {
     let run = RunId::random();
     let topo = Topology::ring(2, 4)?;
     let node = create_node(run, COORDINATOR_NODE)?;
-    let mut control = ControlSubscriber::create(&node, &topo)?;
+    let mut control = ControlSubscriber::create(run, &topo)?;
     let agent_node = create_node(run, &agent_node_name(0))?;
     let mut agent = ControlPublisher::for_run(&agent_node, 2, topo.extra_readers(), 0)?;
     let tool_node = create_node(run, "forger")?;
@@ -653,6 +653,40 @@ fn control_messages_are_verified_by_their_publisher() -> TestResult {
     assert_ne!(agent.id(), forger.id());
     drop((agent, forger, other, control));
     drop((agent_node, tool_node, node));
+    remove_run_resources(run)?;
+    Ok(())
+}
+
+/// Issue 17: every other subscriber keeps iceoryx2's floor of expired-connection slots, but the
+/// control subscriber has one per publisher: when every agent of a failing run leaves with its
+/// messages unread, none of them is discarded.
+#[test]
+fn control_keeps_the_messages_of_publishers_that_left_together() -> TestResult {
+    let _g = serial();
+    let run = RunId::random();
+    let n = 40;
+    let topo = Topology::ring(n, 4)?;
+    let mut control = ControlSubscriber::create(run, &topo)?;
+    let mut nodes = Vec::new();
+    let mut agents = Vec::new();
+    for i in 0..n {
+        let node = create_node(run, &agent_node_name(i))?;
+        let mut agent = ControlPublisher::create(&node, &topo, i)?;
+        control.admit(i, agent.id());
+        agent.send(ControlKind::Abort, 3, i)?;
+        agents.push(agent);
+        nodes.push(node);
+    }
+    drop(agents);
+    drop(nodes);
+    let mut codes = Vec::new();
+    while let Some(m) = control.try_next()? {
+        assert!(m.verified && m.kind == Ok(ControlKind::Abort), "{m:?}");
+        codes.push(m.msg.code);
+    }
+    codes.sort_unstable();
+    assert_eq!(codes, (0..n).collect::<Vec<_>>());
+    drop(control);
     remove_run_resources(run)?;
     Ok(())
 }
@@ -882,7 +916,7 @@ fn child_process_agent() -> TestResult {
     let topo = Topology::ring(1, 4)?;
     let node = create_node(run, COORDINATOR_NODE)?;
     let mut server = ConfigServer::create(&node, run, 1, topo.extra_readers(), 4096)?;
-    let mut control = ControlSubscriber::create(&node, &topo)?;
+    let mut control = ControlSubscriber::create(run, &topo)?;
     let listener = WakeListener::for_coordinator(&node, &topo)?;
 
     let mut child = std::process::Command::new(std::env::current_exe()?)
