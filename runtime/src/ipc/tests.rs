@@ -673,9 +673,18 @@ fn control_keeps_the_messages_of_publishers_that_left_together() -> TestResult {
         let node = create_node(run, &agent_node_name(i))?;
         let mut agent = ControlPublisher::create(&node, &topo, i)?;
         control.admit(i, agent.id());
-        agent.send(ControlKind::Abort, 3, i)?;
+        agent.send(ControlKind::Ready, 0, 0)?;
         agents.push(agent);
         nodes.push(node);
+    }
+    // As in a run: the coordinator has read every agent's Ready (and so mapped its data
+    // segment) before the agents fail.
+    for _ in 0..n {
+        let m = control.try_next()?;
+        assert!(m.is_some_and(|m| m.kind == Ok(ControlKind::Ready)), "{m:?}");
+    }
+    for (i, agent) in agents.iter_mut().enumerate() {
+        agent.send(ControlKind::Abort, 3, i as u32)?;
     }
     drop(agents);
     drop(nodes);
