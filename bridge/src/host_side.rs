@@ -393,7 +393,7 @@ impl Ports {
         let max_reply = replies.iter().map(Vec::len).max().unwrap_or(0);
         let server = ConfigServer::create(&node, run, n, bootstrap::EXTRA_READERS, max_reply)
             .map_err(fail("config server"))?;
-        let control = ControlSubscriber::create(&node, topo).map_err(fail("control"))?;
+        let control = ControlSubscriber::create(run, topo).map_err(fail("control"))?;
         let mut telemetry = Vec::new();
         for (agent, boot) in boots {
             let len = AgentStepper::new(&boot.config)

@@ -21,6 +21,7 @@
 //! | node name            | process                                  |
 //! |----------------------|------------------------------------------|
 //! | `ptbc-coordinator`   | the coordinator                          |
+//! | `ptbc-coordinator-control` | the coordinator's `control` subscriber |
 //! | `ptbc-agent-<i>`     | agent `i` (0-based)                      |
 //! | anything else        | outside tools (viewers, `iox2`, Python)  |
 //!
