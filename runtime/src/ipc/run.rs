@@ -25,7 +25,7 @@ pub const COORDINATOR_NODE: &str = "ptbc-coordinator";
 pub(crate) const PREFIX_HEAD: &str = "ptbc_";
 
 /// Node name of the coordinator's control subscriber (a node of its own: see
-/// [`create_receiver_node`]).
+/// `create_receiver_node` in this file).
 pub const COORDINATOR_CONTROL_NODE: &str = "ptbc-coordinator-control";
 
 /// Node name of agent `i`.
