@@ -29,5 +29,5 @@ pub mod sweep;
 
 pub use agent::{AgentConfig, AgentStepper, StepError, TelemetryLayout};
 pub use clock::{Clock, ClockCursor, ClockEntry, GridPoint, StepKind};
-pub use results::{MetricsRow, PointSink, ResultWriter, Status, Summary};
+pub use results::{LiveViewReport, MetricsRow, PointSink, ResultWriter, Status, Summary};
 pub use scenario::{Scenario, ScenarioError};

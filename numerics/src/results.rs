@@ -365,6 +365,24 @@ pub struct Summary {
     /// not complete or the coarse pass could not be made (a note says why).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error_estimate: Option<ErrorEstimate>,
+    /// With `ptbc run --foxglove`: what the live view delivered (absent without it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub foxglove: Option<LiveViewReport>,
+}
+
+/// summary.json's `foxglove`: what the live Foxglove view of a run delivered. Dropping is how
+/// it keeps a slow viewer from slowing the run, so these say whether a viewer saw everything.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LiveViewReport {
+    /// Viewers that connected (completed the WebSocket handshake).
+    pub clients: u64,
+    /// Messages written to viewers, all viewers together.
+    pub sent: u64,
+    /// Messages of a channel a viewer subscribed to that did not fit its queue (it lagged
+    /// behind), all viewers together.
+    pub dropped: u64,
+    /// Grid points the server never got to serve (it fell behind the run).
+    pub points_not_served: u64,
 }
 
 /// What a run says of its consensus error E at t0, at T− and after T: the numbers summary.json
@@ -478,6 +496,9 @@ pub trait PointSink: Send {
     /// Grid point `entry` with its metrics row and every agent's telemetry (agent order, back
     /// to back); `recorded` when trajectory.csv gets the point too.
     fn point(&mut self, entry: &ClockEntry, recorded: bool, telemetry: &[f64], row: &MetricsRow);
+    /// Called once before summary.json is written: a sink that reports on itself there (the
+    /// live view's delivery counts) stops now and adds its record to `summary`.
+    fn report(&mut self, _summary: &mut Summary) {}
     /// The run's summary, as written to summary.json; the sink finishes its output.
     fn finish(self: Box<Self>, summary: &Summary);
 }
@@ -816,6 +837,9 @@ impl ResultWriter {
             let path = self.dir.join("links.csv");
             write_atomic(&path, report.csv().as_bytes()).map_err(io_err(&path))?;
         }
+        for sink in &mut self.sinks {
+            sink.report(&mut summary);
+        }
         write_summary(&self.dir, &summary)?;
         for sink in std::mem::take(&mut self.sinks) {
             sink.finish(&summary);
@@ -894,6 +918,7 @@ fn summary_of(a: &Accumulator, scenario: &Scenario, clock: &Clock, end: RunEnd) 
         notes,
         links,
         error_estimate: None,
+        foxglove: None,
     }
 }
 

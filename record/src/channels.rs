@@ -4,7 +4,8 @@
 //! Every message is a JSON object (message encoding `json`) described by a JSON Schema (schema
 //! encoding `jsonschema`), which Foxglove and PlotJuggler plot without a plugin. Numbers are
 //! written with Ryū, the shortest text that reads back as the same f64 (the same digits as the
-//! CSV files); a NaN or infinity, which JSON cannot hold, is written as `null`.
+//! CSV files); a NaN or infinity, which JSON cannot hold, is written as `null` (the schemas
+//! still say `number`: Foxglove's schema reader takes one type name per field).
 //!
 //! Log time: simulated time in nanoseconds, `round((t − min(t0, 0))·1e9)`. For t0 ≥ 0 (the
 //! paper example: t0 = 0) the log time is the simulated time itself; a negative t0 is shifted to
@@ -30,13 +31,13 @@ pub fn agent_topic(i: usize) -> String {
     format!("/agents/{i}")
 }
 
-const METRICS_SCHEMA: &str = r#"{"title":"ptbc.Metrics","description":"Metrics of one grid point, the columns of metrics.csv (k: the grid index)","type":"object","properties":{"t":{"type":"number"},"k":{"type":"integer"},"E_yhat":{"type":["number","null"]},"E_y":{"type":["number","null"]},"observer_error":{"type":["number","null"]},"disturbance_error":{"type":["number","null"]},"control_max":{"type":["number","null"]}},"required":["t","k","E_yhat","E_y","observer_error","disturbance_error","control_max"]}"#;
+const METRICS_SCHEMA: &str = r#"{"title":"ptbc.Metrics","description":"Metrics of one grid point, the columns of metrics.csv (k: the grid index)","type":"object","properties":{"t":{"type":"number"},"k":{"type":"integer"},"E_yhat":{"type":"number"},"E_y":{"type":"number"},"observer_error":{"type":"number"},"disturbance_error":{"type":"number"},"control_max":{"type":"number"}},"required":["t","k","E_yhat","E_y","observer_error","disturbance_error","control_max"]}"#;
 
-const CLOCK_SCHEMA: &str = r#"{"title":"ptbc.Clock","description":"The lock-step clock at one grid point: step kind, step h, c(t) and g(t) = g0*c(t)","type":"object","properties":{"t":{"type":"number"},"k":{"type":"integer"},"kind":{"type":"string","enum":["step","jump","final"]},"h":{"type":"number"},"c":{"type":["number","null"]},"g":{"type":["number","null"]}},"required":["t","k","kind","h","c","g"]}"#;
+const CLOCK_SCHEMA: &str = r#"{"title":"ptbc.Clock","description":"The lock-step clock at one grid point: step kind, step h, c(t) and g(t) = g0*c(t)","type":"object","properties":{"t":{"type":"number"},"k":{"type":"integer"},"kind":{"type":"string","enum":["step","jump","final"]},"h":{"type":"number"},"c":{"type":"number"},"g":{"type":"number"}},"required":["t","k","kind","h","c","g"]}"#;
 
-const AGENT_SCHEMA: &str = r#"{"title":"ptbc.Agent","description":"One agent at a recorded point, the columns of trajectory.csv: output y, its estimate yhat, state x, estimate xhat, control u, disturbance w = K*d and its estimate what","type":"object","properties":{"t":{"type":"number"},"agent":{"type":"integer"},"group":{"type":"integer","enum":[1,2]},"y":{"type":"array","items":{"type":["number","null"]}},"yhat":{"type":"array","items":{"type":["number","null"]}},"x":{"type":"array","items":{"type":["number","null"]}},"xhat":{"type":"array","items":{"type":["number","null"]}},"u":{"type":"array","items":{"type":["number","null"]}},"w":{"type":"array","items":{"type":["number","null"]}},"what":{"type":"array","items":{"type":["number","null"]}}},"required":["t","agent","group","y","yhat","x","xhat","u","w","what"]}"#;
+const AGENT_SCHEMA: &str = r#"{"title":"ptbc.Agent","description":"One agent at a recorded point, the columns of trajectory.csv: output y, its estimate yhat, state x, estimate xhat, control u, disturbance w = K*d and its estimate what","type":"object","properties":{"t":{"type":"number"},"agent":{"type":"integer"},"group":{"type":"integer","enum":[1,2]},"y":{"type":"array","items":{"type":"number"}},"yhat":{"type":"array","items":{"type":"number"}},"x":{"type":"array","items":{"type":"number"}},"xhat":{"type":"array","items":{"type":"number"}},"u":{"type":"array","items":{"type":"number"}},"w":{"type":"array","items":{"type":"number"}},"what":{"type":"array","items":{"type":"number"}}},"required":["t","agent","group","y","yhat","x","xhat","u","w","what"]}"#;
 
-const LINK_SCHEMA: &str = r#"{"title":"ptbc.LinkEvent","description":"An event on the directed link from agent `from` to agent `to` (1-based): a sample k sent, lost or delivered (value: its age on arrival, s), or the edge switched on or off","type":"object","properties":{"t":{"type":"number"},"from":{"type":"integer"},"to":{"type":"integer"},"event":{"type":"string","enum":["sent","lost","delivered","on","off"]},"k":{"type":["integer","null"]},"value":{"type":["number","null"]}},"required":["t","from","to","event"]}"#;
+const LINK_SCHEMA: &str = r#"{"title":"ptbc.LinkEvent","description":"An event on the directed link from agent `from` to agent `to` (1-based): a sample k sent, lost or delivered (value: its age on arrival, s), or the edge switched on or off","type":"object","properties":{"t":{"type":"number"},"from":{"type":"integer"},"to":{"type":"integer"},"event":{"type":"string","enum":["sent","lost","delivered","on","off"]},"k":{"type":"integer"},"value":{"type":"number"}},"required":["t","from","to","event"]}"#;
 
 /// One channel: topic and schema.
 #[derive(Debug, Clone)]
@@ -321,6 +322,27 @@ mod tests {
         for s in [METRICS_SCHEMA, CLOCK_SCHEMA, AGENT_SCHEMA, LINK_SCHEMA] {
             let v: serde_json::Value = serde_json::from_str(s).unwrap();
             assert_eq!(v["type"], "object");
+        }
+    }
+
+    /// Foxglove's (and Lichtblick's) JSON Schema reader takes one type name per field: with
+    /// `["number","null"]` it refused every channel ("Unsupported type"), so nothing could be
+    /// plotted. A NaN's `null` needs no schema type of its own: the viewers show a gap.
+    #[test]
+    fn every_field_has_one_type_name_as_foxglove_reads_it() {
+        fn check(path: &str, v: &serde_json::Value) {
+            let t = &v["type"];
+            assert!(t.is_string(), "{path}: type {t}");
+            if let Some(p) = v["properties"].as_object() {
+                p.iter().for_each(|(k, f)| check(&format!("{path}.{k}"), f));
+            }
+            if v["items"].is_object() {
+                check(&format!("{path}[]"), &v["items"]);
+            }
+        }
+        for s in [METRICS_SCHEMA, CLOCK_SCHEMA, AGENT_SCHEMA, LINK_SCHEMA] {
+            let v: serde_json::Value = serde_json::from_str(s).unwrap();
+            check(v["title"].as_str().unwrap(), &v);
         }
     }
 

@@ -5,19 +5,20 @@
 //!
 //! A slow or absent viewer never slows the run: the run's thread only offers batches of points
 //! to a bounded queue (64 batches) and counts what does not fit; a distributor thread encodes
-//! each point once and offers its messages to every viewer's own bounded queue
-//! (16 384 messages), counting what a viewer that lags behind misses; each viewer has a thread
-//! that writes to it (with a write timeout, after which it is dropped). The server ends with the
-//! run: [`PointSink::finish`] hands over the rest, every viewer gets what was queued for it and
-//! a close frame, and the threads are joined.
+//! each point once and offers the messages of the channels a viewer subscribed to to its own
+//! bounded queue (16 384 messages), counting what a viewer that lags behind misses; each viewer
+//! has a thread that writes to it (with a write timeout, after which it is dropped). The server
+//! ends with the run: [`PointSink::report`] hands over the rest, every viewer gets what was
+//! queued for it and a close frame, the threads are joined, and the counts (viewers, messages
+//! sent and dropped) go into summary.json's `foxglove`.
 
 use crate::RecordError;
 use crate::channels::{Channels, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use crate::mcap_file::Point;
-use ptbc_numerics::{ClockEntry, MetricsRow, PointSink, Scenario, Summary};
+use ptbc_numerics::{ClockEntry, LiveViewReport, MetricsRow, PointSink, Scenario, Summary};
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -59,13 +60,28 @@ struct Outgoing {
     data: Box<[u8]>,
 }
 
-/// What was not delivered, for the report at the end.
+/// What was delivered and what not, for summary.json's `foxglove` at the end.
 #[derive(Debug, Default)]
-struct Losses {
+struct Counts {
+    /// Viewers that completed the handshake.
+    clients: AtomicU64,
+    /// Messages written to viewers.
+    sent: AtomicU64,
     /// Points the run offered while the distributor's queue was full.
     points: AtomicU64,
-    /// Messages a viewer missed because its queue was full.
+    /// Messages of a subscribed channel a viewer missed because its queue was full.
     messages: AtomicU64,
+}
+
+impl Counts {
+    fn report(&self) -> LiveViewReport {
+        LiveViewReport {
+            clients: self.clients.load(Ordering::Relaxed),
+            sent: self.sent.load(Ordering::Relaxed),
+            dropped: self.messages.load(Ordering::Relaxed),
+            points_not_served: self.points.load(Ordering::Relaxed),
+        }
+    }
 }
 
 /// The live Foxglove WebSocket server of one run (a [`PointSink`] of the result writer).
@@ -74,7 +90,7 @@ pub struct LiveServer {
     jobs: Option<SyncSender<Job>>,
     batch: Vec<Point>,
     last_sent: Instant,
-    losses: Arc<Losses>,
+    counts: Arc<Counts>,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -90,13 +106,13 @@ impl LiveServer {
             .set_nonblocking(true)
             .map_err(|error| RecordError::Listen { addr, error })?;
         let (jobs, queue) = sync_channel(QUEUE);
-        let losses = Arc::new(Losses::default());
+        let counts = Arc::new(Counts::default());
         let distributor = Distributor {
             listener,
             channels: Channels::of(scenario),
             hello: hello_texts(scenario),
             viewers: Vec::new(),
-            losses: losses.clone(),
+            counts: counts.clone(),
         };
         let thread = std::thread::Builder::new()
             .name("ptbc-foxglove".into())
@@ -107,7 +123,7 @@ impl LiveServer {
             jobs: Some(jobs),
             batch: Vec::with_capacity(BATCH),
             last_sent: Instant::now(),
-            losses,
+            counts,
             thread: Some(thread),
         })
     }
@@ -126,13 +142,17 @@ impl LiveServer {
         }
         let points = std::mem::replace(&mut self.batch, Vec::with_capacity(BATCH));
         if let Err(TrySendError::Full(Job::Points(p))) = jobs.try_send(Job::Points(points)) {
-            self.losses
+            self.counts
                 .points
                 .fetch_add(p.len() as u64, Ordering::Relaxed);
         }
     }
 
-    fn end(&mut self) {
+    /// Stops the server (once) and says what it delivered.
+    fn end(&mut self) -> LiveViewReport {
+        if self.jobs.is_none() {
+            return self.counts.report();
+        }
         self.send_batch();
         if let Some(jobs) = self.jobs.take() {
             let _ = jobs.send(Job::End);
@@ -140,16 +160,16 @@ impl LiveServer {
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
-        let (points, messages) = (
-            self.losses.points.load(Ordering::Relaxed),
-            self.losses.messages.load(Ordering::Relaxed),
-        );
-        if points > 0 || messages > 0 {
+        let r = self.counts.report();
+        if r.points_not_served > 0 || r.dropped > 0 {
             tracing::warn!(
-                "foxglove: {points} grid points not served (the server fell behind) and \
-                 {messages} messages not delivered to slow viewers; the results are complete"
+                "foxglove: {} grid points not served (the server fell behind) and {} messages \
+                 not delivered to slow viewers; the results are complete",
+                r.points_not_served,
+                r.dropped
             );
         }
+        r
     }
 }
 
@@ -166,6 +186,10 @@ impl PointSink for LiveServer {
         if self.batch.len() >= BATCH || self.last_sent.elapsed() >= BATCH_AGE {
             self.send_batch();
         }
+    }
+
+    fn report(&mut self, summary: &mut Summary) {
+        summary.foxglove = Some(self.end());
     }
 
     fn finish(mut self: Box<Self>, _summary: &Summary) {
@@ -208,11 +232,25 @@ fn hello_texts(scenario: &Scenario) -> Arc<[String; 2]> {
     Arc::new([info.to_string(), advertise.to_string()])
 }
 
-/// A viewer's queue, its thread, and its socket (to shut it at the end).
+/// A viewer's queue, the channels it subscribed to, its thread, and its socket (to shut it at
+/// the end).
 struct Viewer {
     queue: SyncSender<Arc<Outgoing>>,
+    wanted: Wanted,
     thread: JoinHandle<()>,
     socket: TcpStream,
+}
+
+/// Per channel index, whether a viewer subscribed to it (set by its thread, read by the
+/// distributor, which queues only those: a viewer's queue is not filled with what it never sends).
+type Wanted = Arc<[AtomicBool]>;
+
+/// What a viewer's thread works from.
+struct ViewerFeed {
+    hello: Arc<[String; 2]>,
+    queue: Receiver<Arc<Outgoing>>,
+    wanted: Wanted,
+    counts: Arc<Counts>,
 }
 
 struct Distributor {
@@ -220,7 +258,7 @@ struct Distributor {
     channels: Channels,
     hello: Arc<[String; 2]>,
     viewers: Vec<Viewer>,
-    losses: Arc<Losses>,
+    counts: Arc<Counts>,
 }
 
 impl Distributor {
@@ -242,6 +280,7 @@ impl Distributor {
             queue,
             thread,
             socket,
+            ..
         } in viewers
         {
             drop(queue);
@@ -268,17 +307,26 @@ impl Distributor {
                 }
             };
             let (queue, rx) = sync_channel(CLIENT_QUEUE);
-            let hello = self.hello.clone();
+            let wanted: Wanted = (0..self.channels.list().len())
+                .map(|_| AtomicBool::new(false))
+                .collect();
+            let feed = ViewerFeed {
+                hello: self.hello.clone(),
+                queue: rx,
+                wanted: wanted.clone(),
+                counts: self.counts.clone(),
+            };
             let spawned = std::thread::Builder::new()
                 .name("ptbc-foxglove-viewer".into())
                 .spawn(move || {
-                    if let Err(e) = serve_viewer(stream, &hello, rx) {
+                    if let Err(e) = serve_viewer(stream, feed) {
                         tracing::info!(%peer, "foxglove viewer ended: {e}");
                     }
                 });
             match spawned {
                 Ok(thread) => self.viewers.push(Viewer {
                     queue,
+                    wanted,
                     thread,
                     socket,
                 }),
@@ -304,13 +352,16 @@ impl Distributor {
                 }));
             },
         );
-        let losses = &self.losses;
+        let counts = &self.counts;
         self.viewers.retain(|v| {
             for m in &out {
+                if !v.wanted[m.channel].load(Ordering::Relaxed) {
+                    continue;
+                }
                 match v.queue.try_send(m.clone()) {
                     Ok(()) => {}
                     Err(TrySendError::Full(_)) => {
-                        losses.messages.fetch_add(1, Ordering::Relaxed);
+                        counts.messages.fetch_add(1, Ordering::Relaxed);
                     }
                     Err(TrySendError::Disconnected(_)) => return false,
                 }
@@ -322,24 +373,33 @@ impl Distributor {
 
 /// One viewer: the handshake, the hello texts, then its subscriptions served until the run
 /// ends (its queue closes) or the viewer goes.
-fn serve_viewer(
-    stream: TcpStream,
-    hello: &[String; 2],
-    queue: Receiver<Arc<Outgoing>>,
-) -> Result<(), tungstenite::Error> {
+fn serve_viewer(stream: TcpStream, feed: ViewerFeed) -> Result<(), tungstenite::Error> {
+    let ViewerFeed {
+        hello,
+        queue,
+        wanted,
+        counts,
+    } = feed;
     stream.set_nonblocking(false)?;
     stream.set_write_timeout(Some(WRITE_TIMEOUT))?;
     let mut ws = tungstenite::accept_hdr(stream, choose_subprotocol)
         .map_err(|e| tungstenite::Error::Io(std::io::Error::other(e.to_string())))?;
+    counts.clients.fetch_add(1, Ordering::Relaxed);
     ws.get_ref().set_read_timeout(Some(READ_POLL))?;
-    for text in hello {
+    for text in hello.iter() {
         ws.send(Message::text(text.clone()))?;
     }
     // Subscription id per channel index.
     let mut subscribed: Vec<Option<u32>> = Vec::new();
     loop {
         match ws.read() {
-            Ok(Message::Text(t)) => subscriptions(&t, &mut subscribed),
+            Ok(Message::Text(t)) => {
+                subscriptions(&t, &mut subscribed);
+                for (i, w) in wanted.iter().enumerate() {
+                    let on = subscribed.get(i).is_some_and(Option::is_some);
+                    w.store(on, Ordering::Relaxed);
+                }
+            }
             Ok(Message::Close(_)) => return Ok(()),
             Ok(_) => {}
             Err(tungstenite::Error::Io(e))
@@ -354,6 +414,7 @@ fn serve_viewer(
                 Ok(m) => {
                     if let Some(Some(id)) = subscribed.get(m.channel) {
                         ws.write(Message::binary(frame(*id, &m)))?;
+                        counts.sent.fetch_add(1, Ordering::Relaxed);
                     }
                 }
                 Err(std::sync::mpsc::TryRecvError::Empty) => break,

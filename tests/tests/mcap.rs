@@ -226,6 +226,14 @@ fn a_foxglove_viewer_of_a_paced_run_gets_the_metrics_while_it_goes_and_the_last_
         );
     }
     assert_eq!(sample["k"].as_u64(), Some(rows.len() as u64 - 1));
+    // summary.json says what the live view delivered: one viewer, every /metrics message it
+    // got (it subscribed to that channel only), none dropped.
+    let s = net.summary();
+    let f = &s["foxglove"];
+    assert_eq!(f["clients"].as_u64(), Some(1), "{f}");
+    assert_eq!(f["sent"].as_u64(), Some(got), "{f}");
+    assert_eq!(f["dropped"].as_u64(), Some(0), "{f}");
+    assert_eq!(f["points_not_served"].as_u64(), Some(0), "{f}");
     net.assert_nothing_left();
 }
 
@@ -302,5 +310,6 @@ fn a_viewer_that_stops_reading_does_not_stop_the_run() {
     end.assert_code(Some(0), "the run must complete with a stalled viewer");
     let s = net.summary();
     assert_eq!(s["status"], "completed", "{s}");
+    assert_eq!(s["foxglove"]["clients"].as_u64(), Some(1), "{s}");
     net.assert_nothing_left();
 }
