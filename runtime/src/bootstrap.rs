@@ -6,8 +6,8 @@ use crate::ipc::{self, Topology};
 use ptbc_numerics::agent::{AgentConfig, StepError};
 use ptbc_numerics::clock::{Clock, ClockCount, ClockEntry, ClockError, StepKind};
 use ptbc_numerics::scenario::{
-    DisturbanceOverride, Scenario, ScenarioError, ScenarioFile, apply_disturbance_overrides,
-    read_file,
+    DisturbanceOverride, Scenario, ScenarioError, ScenarioFile, StepChoice,
+    apply_disturbance_overrides, read_file,
 };
 use ptbc_numerics::spectra::Spectra;
 use serde::{Deserialize, Serialize};
@@ -72,6 +72,9 @@ pub struct ResolvedScenario {
     /// What the launcher's walk over the clock's grid found: the coordinator builds the same
     /// clock without walking it again.
     pub clock: ClockCount,
+    /// Where the step scale (stated in `toml`) came from: the launcher chose it to meet
+    /// `solver.tolerance`, or it was given (`ptbc_numerics::step_control`).
+    pub step_choice: StepChoice,
 }
 
 /// A [`ResolvedScenario`] that cannot be read back.
@@ -98,6 +101,7 @@ impl ResolvedScenario {
             toml: scenario.resolved_toml(),
             spectra: scenario.spectra.clone(),
             clock: clock.count(),
+            step_choice: scenario.solver.step_choice,
         }
     }
 
@@ -121,6 +125,7 @@ impl ResolvedScenario {
     /// walking the grid again.
     pub fn scenario_and_clock(self) -> Result<(Scenario, Clock), HandOverError> {
         let scenario = Scenario::from_resolved_toml(&self.toml, Self::ORIGIN, self.spectra)?;
+        let scenario = scenario.with_step_scale(scenario.solver.step_scale, self.step_choice);
         let clock = Clock::with_count(&scenario, self.clock)?;
         Ok((scenario, clock))
     }
