@@ -6,8 +6,8 @@ use crate::agent::TelemetryLayout;
 use crate::agent::{AgentConfig, AgentConfigError, AgentStepper, StepError};
 use crate::clock::{Clock, ClockEntry};
 use crate::results::{
-    CoarsePass, CoarseResult, ErrorEstimate, Execution, FineProbe, MetricsRow, PointSink, Probe, ResultWriter, ResultsError,
-    Status, Summary, metrics_row,
+    CoarsePass, CoarseResult, ErrorEstimate, Execution, FineProbe, MetricsRow, PointSink, Probe,
+    ResultWriter, ResultsError, Status, Summary, metrics_row,
 };
 use crate::scenario::Scenario;
 use std::path::Path;
@@ -307,12 +307,23 @@ pub fn estimate(
     let layout = TelemetryLayout::of(scenario);
     let signs = scenario.graph.signs();
     let net = Network::new(scenario)?;
-    let outcome = walk(net, clock, |_| {}, interrupted, |entry, _, telemetry| {
-        let row = metrics_row(entry.t, layout, signs, telemetry);
-        let values = [row.e_yhat, row.e_y, row.observer_error];
-        fine.push((entry.index as usize, entry.t), values, (layout, signs), telemetry);
-        Ok(())
-    });
+    let outcome = walk(
+        net,
+        clock,
+        |_| {},
+        interrupted,
+        |entry, _, telemetry| {
+            let row = metrics_row(entry.t, layout, signs, telemetry);
+            let values = [row.e_yhat, row.e_y, row.observer_error];
+            fine.push(
+                (entry.index as usize, entry.t),
+                values,
+                (layout, signs),
+                telemetry,
+            );
+            Ok(())
+        },
+    );
     let complete = outcome.is_ok();
     Ok(match coarse.join(complete) {
         Ok(c) if complete => Some(fine.estimate(&c, scenario.solver.scheme.order())),

@@ -741,7 +741,11 @@ fn solver_settings_out_of_range_are_named() {
             "solver.tau_max",
             "double precision",
         ),
-        (|f| f.solver.step_scale = Some(-1.0), "solver.step_scale", "≤ 0"),
+        (
+            |f| f.solver.step_scale = Some(-1.0),
+            "solver.step_scale",
+            "≤ 0",
+        ),
         (
             |f| f.solver.step_scale = Some(1e9),
             "solver.step_scale",

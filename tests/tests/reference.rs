@@ -241,8 +241,14 @@ fn check_estimate(out: &Path, refs: &serde_json::Value, agree: f64, t_minus_meas
                 .unwrap_or_else(|| panic!("no grid point at t = {t}"));
             let (ours, theirs) = (row[5], r["control_max"].as_f64().unwrap());
             let rel = (ours - theirs).abs() / theirs.abs();
-            println!("{}: control_max at t = {t}: measured {rel:.1e}", out.display());
-            assert!(rel <= agree, "control_max at t = {t}: relative error {rel:e}");
+            println!(
+                "{}: control_max at t = {t}: measured {rel:.1e}",
+                out.display()
+            );
+            assert!(
+                rel <= agree,
+                "control_max at t = {t}: relative error {rel:e}"
+            );
         }
     }
     let overall = est["overall_relative"].as_f64().unwrap();
