@@ -66,6 +66,11 @@ def messages_whole(path):
             fail(f"{path}: no chunk index")
         if summary.statistics is None:
             fail(f"{path}: no statistics")
+        # Foxglove's and Lichtblick's readers refuse a chunk without message indexes ("Chunks
+        # without message indexes are not currently supported"): every chunk must hold messages.
+        for ci in summary.chunk_indexes:
+            if not ci.message_index_offsets:
+                fail(f"{path}: the chunk at offset {ci.chunk_start_offset} holds no message")
         out = [(ch.topic, sc, ch, m) for sc, ch, m in reader.iter_messages(log_time_order=False)]
         attachments = {a.name: a.data for a in reader.iter_attachments()}
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}

@@ -182,6 +182,29 @@ impl McapFile {
             .create(BufWriter::with_capacity(256 * 1024, file))
             .map_err(err)?;
         let channels = Channels::of(scenario);
+        // Metadata and attachments first, outside any chunk: written after the schemas and
+        // channels they would close a chunk that holds no message, and Foxglove's and
+        // Lichtblick's readers refuse such a chunk (it has no message index).
+        writer
+            .write_metadata(&run_metadata(scenario, &channels))
+            .map_err(err)?;
+        let start = channels.log_time(scenario.protocol.t0);
+        for (name, media_type, data) in [
+            (
+                "scenario.toml",
+                "application/toml",
+                scenario.resolved_toml(),
+            ),
+            (
+                "initial_conditions.json",
+                "application/json",
+                ptbc_numerics::results::initial_conditions_json(scenario),
+            ),
+        ] {
+            writer
+                .attach(&attachment(start, name, media_type, data.into_bytes()))
+                .map_err(err)?;
+        }
         let mut schemas: BTreeMap<&str, u16> = BTreeMap::new();
         let mut ids = Vec::with_capacity(channels.list().len());
         for c in channels.list() {
@@ -209,26 +232,6 @@ impl McapFile {
                     )
                     .map_err(err)?,
             );
-        }
-        writer
-            .write_metadata(&run_metadata(scenario, &channels))
-            .map_err(err)?;
-        let start = channels.log_time(scenario.protocol.t0);
-        for (name, media_type, data) in [
-            (
-                "scenario.toml",
-                "application/toml",
-                scenario.resolved_toml(),
-            ),
-            (
-                "initial_conditions.json",
-                "application/json",
-                ptbc_numerics::results::initial_conditions_json(scenario),
-            ),
-        ] {
-            writer
-                .attach(&attachment(start, name, media_type, data.into_bytes()))
-                .map_err(err)?;
         }
         Ok(Self {
             path: path.to_path_buf(),
