@@ -514,6 +514,7 @@ fn yhat_pair(runs: [(&RunInfo, &Trajectory); 2], k: usize, trange: (f64, f64)) -
                 caption: Some(format!("{cap}: ŷᵢ{sub}")),
                 x: figures::t_axis(trange),
                 y: Axis {
+                    labels: Vec::new(),
                     scale: Scale::Linear,
                     range: yr,
                     desc: format!("ŷᵢ{sub}(t) [output units]"),

@@ -337,6 +337,7 @@ fn lin_line(t: &[f64], v: &[f64], label: &str, color: RGBColor, width: f64) -> L
 /// The log axis of the consensus error E(t), over `range` (log10 values).
 pub fn e_log_axis(range: (f64, f64)) -> Axis {
     Axis {
+        labels: Vec::new(),
         scale: Scale::Log,
         range,
         desc: "E(t) [output units], log".into(),
@@ -345,6 +346,7 @@ pub fn e_log_axis(range: (f64, f64)) -> Axis {
 
 pub fn t_axis(range: (f64, f64)) -> Axis {
     Axis {
+        labels: Vec::new(),
         scale: Scale::Linear,
         range,
         desc: "t [s]".into(),
@@ -371,6 +373,7 @@ pub fn time_panel(
         caption: None,
         x: t_axis(trange),
         y: Axis {
+            labels: Vec::new(),
             scale,
             range,
             desc: desc.into(),
@@ -589,6 +592,7 @@ fn agent_panels(
                 caption: None,
                 x: t_axis(trange),
                 y: Axis {
+                    labels: Vec::new(),
                     scale: Scale::Linear,
                     range: y,
                     desc: fig.desc(k),
@@ -962,6 +966,7 @@ fn time_to_go_panel(info: &RunInfo, m: &Metrics) -> Option<Panel> {
     Some(Panel {
         caption: None,
         x: Axis {
+            labels: Vec::new(),
             scale: Scale::NegLog,
             range: xr,
             desc: format!(

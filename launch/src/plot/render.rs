@@ -26,6 +26,10 @@ pub struct Axis {
     /// In drawing coordinates.
     pub range: (f64, f64),
     pub desc: String,
+    /// Names of the positions 0, 1, 2, … of a categorical axis (swept values that are not
+    /// numbers, or a heat map's cells): ticked and labelled at each position. Empty for a
+    /// numeric axis.
+    pub labels: Vec<String>,
 }
 
 #[derive(Debug, Clone)]
@@ -140,6 +144,14 @@ fn nice_step(span: f64, target: usize) -> f64 {
 
 fn ticks(a: &Axis, target: usize) -> Ticks {
     let (lo, hi) = a.range;
+    if !a.labels.is_empty() {
+        return Ticks {
+            bold: (0..a.labels.len()).map(|i| i as f64).collect(),
+            light: Vec::new(),
+            decimals: 0,
+            sci: None,
+        };
+    }
     match a.scale {
         Scale::Linear => {
             let step = nice_step(hi - lo, target);
@@ -298,6 +310,13 @@ fn desc(a: &Axis, t: &Ticks) -> String {
 }
 
 fn label(v: f64, a: &Axis, t: &Ticks) -> String {
+    if !a.labels.is_empty() {
+        let i = v.round();
+        return match a.labels.get(i as usize) {
+            Some(name) if (v - i).abs() < 1e-9 && i >= 0.0 => name.clone(),
+            _ => String::new(),
+        };
+    }
     match a.scale {
         Scale::Linear => label_linear(v, t),
         Scale::Log | Scale::NegLog => {
@@ -765,9 +784,28 @@ mod tests {
         assert_eq!(subscript(12), "₁₂");
     }
 
+    /// A categorical axis is ticked at every position and labelled with its names only there.
+    #[test]
+    fn a_categorical_axis_names_its_positions() {
+        let a = Axis {
+            labels: vec!["rk4".into(), "euler".into(), "1e-3".into()],
+            scale: Scale::Linear,
+            range: (-0.5, 2.5),
+            desc: String::new(),
+        };
+        let t = ticks(&a, 10);
+        assert_eq!(t.bold, vec![0.0, 1.0, 2.0]);
+        assert!(t.light.is_empty());
+        let names: Vec<String> = t.bold.iter().map(|v| label(*v, &a, &t)).collect();
+        assert_eq!(names, ["rk4", "euler", "1e-3"]);
+        assert_eq!(label(0.5, &a, &t), "");
+        assert_eq!(label(3.0, &a, &t), "");
+    }
+
     #[test]
     fn linear_ticks_are_round_numbers() {
         let a = Axis {
+            labels: Vec::new(),
             scale: Scale::Linear,
             range: (0.0, 10.0),
             desc: String::new(),
@@ -776,6 +814,7 @@ mod tests {
         assert_eq!(t.bold, (0..=10).map(f64::from).collect::<Vec<_>>());
         assert_eq!(label(3.0, &a, &t), "3");
         let a = Axis {
+            labels: Vec::new(),
             scale: Scale::Linear,
             range: (-0.013, 0.021),
             desc: String::new(),
@@ -789,6 +828,7 @@ mod tests {
     #[test]
     fn log_ticks_are_decades() {
         let a = Axis {
+            labels: Vec::new(),
             scale: Scale::Log,
             range: (-12.0, 3.0),
             desc: String::new(),

@@ -209,19 +209,26 @@ fn one_key(s: &Sweep) -> Figure {
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
                 (a.min(*v), b.max(*v))
             });
-        let pad = if hi > lo { 0.05 * (hi - lo) } else { 0.5 };
+        // Values that are not numbers stand at their positions, named by the ticks.
+        let pad = if hi > lo && numeric {
+            0.05 * (hi - lo)
+        } else {
+            0.5
+        };
         Panel {
             caption: Some(format!("{desc} against {key}")),
             x: Axis {
+                labels: if numeric {
+                    Vec::new()
+                } else {
+                    values.iter().map(|v| v.to_string()).collect()
+                },
                 scale: Scale::Linear,
                 range: (lo - pad, hi + pad),
-                desc: if numeric {
-                    key.clone()
-                } else {
-                    format!("{key} (position in the list)")
-                },
+                desc: key.clone(),
             },
             y: Axis {
+                labels: Vec::new(),
                 scale: Scale::Log,
                 range: yr,
                 desc: format!("{desc}, log"),
@@ -321,11 +328,13 @@ fn histogram_panel(
     Panel {
         caption: Some(caption),
         x: Axis {
+            labels: Vec::new(),
             scale: if scale_log { Scale::Log } else { Scale::Linear },
             range: (lo, hi),
             desc: desc.into(),
         },
         y: Axis {
+            labels: Vec::new(),
             scale: Scale::Linear,
             range: yr,
             desc: "runs".into(),
@@ -473,25 +482,23 @@ fn heatmap(s: &Sweep) -> Figure {
             segs: vec![],
         });
     }
-    let notes = vec![
-        format!("{} (x): {}", s.keys[1], kx.join(", ")),
-        format!("{} (y): {}", s.keys[0], ky.join(", ")),
-        "grey: no E(T−) (failed run)".to_string(),
-    ];
+    let notes = vec!["grey: no E(T−) (failed run)".to_string()];
     let panel = Panel {
         caption: Some(format!(
             "E(T−) on ŷ over {} × {}, log colour",
             s.keys[1], s.keys[0]
         )),
         x: Axis {
+            labels: kx.iter().map(|v| v.to_string()).collect(),
             scale: Scale::Linear,
             range: (-0.5, kx.len() as f64 - 0.5),
-            desc: format!("{} (position in the list)", s.keys[1]),
+            desc: s.keys[1].clone(),
         },
         y: Axis {
+            labels: ky.iter().map(|v| v.to_string()).collect(),
             scale: Scale::Linear,
             range: (-0.5, ky.len() as f64 - 0.5),
-            desc: format!("{} (position)", s.keys[0]),
+            desc: s.keys[0].clone(),
         },
         lines,
         legend: true,
