@@ -1,6 +1,7 @@
 //! The live `metrics` stream and the readers it waits for (`--wait-for-readers K`): the
 //! start-up wait until K readers are attached, the samples held back while a reader's buffer is
-//! full, and the verdict on a reader that stopped reading.
+//! full, the removal of a reader that died (its port would hold the run back until the progress
+//! timeout), and the verdict on a reader that stopped reading.
 //!
 //! Without the flag the stream is lossy: a sample goes out once, to whoever keeps up, and a
 //! failed send is ignored (no reader is part of the run). With it, every sample is queued and
@@ -19,6 +20,11 @@ const LIVENESS_CHECK: Duration = Duration::from_millis(500);
 /// How often a held-back sample is tried again (a reader's read does not wake the coordinator).
 pub const RETRY: Duration = Duration::from_millis(1);
 
+/// How long samples may be held back before the readers' nodes are looked at for a dead one,
+/// and how often while they stay held: listing the run's nodes reads a file per node, too much
+/// for every retry, and a reader that is merely slow gets its buffer's worth of time anyway.
+const DEAD_READER_CHECK: Duration = Duration::from_millis(200);
+
 pub struct MetricsOut {
     publisher: MetricsPublisher,
     run: RunId,
@@ -28,6 +34,8 @@ pub struct MetricsOut {
     pending: VecDeque<MetricsSample>,
     /// Since when the oldest pending sample has been refused.
     blocked_since: Option<Instant>,
+    /// When the readers' nodes were last looked at for a dead one.
+    last_dead_check: Option<Instant>,
 }
 
 impl MetricsOut {
@@ -49,6 +57,7 @@ impl MetricsOut {
             readers,
             pending: VecDeque::new(),
             blocked_since: None,
+            last_dead_check: None,
         })
     }
 
@@ -87,11 +96,24 @@ impl MetricsOut {
         !self.pending.is_empty()
     }
 
-    /// `Err` once a reader has kept the oldest sample out for longer than `limit`.
-    pub fn check_stall(&self, limit: Duration) -> Result<(), Stop> {
+    /// `Err` once a reader has kept the oldest sample out for longer than `limit`. A reader
+    /// whose process died (SIGKILL, crash) is removed first: its port keeps its full buffer
+    /// until somebody cleans up its node, and the run goes on for the readers left.
+    pub fn check_stall(&mut self, limit: Duration) -> Result<(), Stop> {
         let Some(since) = self.blocked_since else {
             return Ok(());
         };
+        if since.elapsed() >= DEAD_READER_CHECK
+            && self
+                .last_dead_check
+                .is_none_or(|t| t.elapsed() >= DEAD_READER_CHECK)
+        {
+            self.last_dead_check = Some(Instant::now());
+            if self.remove_dead_readers() {
+                self.blocked_since = None;
+                return Ok(());
+            }
+        }
         let stalled = since.elapsed();
         if stalled <= limit {
             return Ok(());
@@ -105,6 +127,44 @@ impl MetricsOut {
             self.publisher.held_buffer().unwrap_or(0),
             self.describe_readers()
         )))
+    }
+
+    /// Removes the resources of the run's dead nodes if one of them holds a metrics reader;
+    /// true if it did.
+    fn remove_dead_readers(&self) -> bool {
+        let Ok(nodes) = ipc::list_nodes(self.run) else {
+            return false;
+        };
+        let readers = self.publisher.readers();
+        let dead: Vec<String> = nodes
+            .iter()
+            .filter(|n| {
+                n.state == ipc::PeerState::Dead && readers.iter().any(|r| r.node_id == n.id)
+            })
+            .map(|n| {
+                let pid = n.pid.map_or("?".to_string(), |p| p.to_string());
+                format!("node {} (pid {pid})", n.name)
+            })
+            .collect();
+        if dead.is_empty() {
+            return false;
+        }
+        match ipc::cleanup_dead_nodes(self.run) {
+            Ok(report) if report.cleaned > 0 => {
+                tracing::warn!(
+                    "--wait-for-readers: metrics reader {} died; its port was removed and the run \
+                     goes on for the {} reader(s) left",
+                    dead.join(", "),
+                    readers.len().saturating_sub(dead.len())
+                );
+                true
+            }
+            Ok(_) => false,
+            Err(e) => {
+                tracing::warn!("--wait-for-readers: removing a dead metrics reader failed: {e}");
+                false
+            }
+        }
     }
 
     /// The readers attached, by node name and pid (and state, if not alive).

@@ -351,3 +351,72 @@ fn a_reader_waited_for_that_never_reads_fails_the_run_by_the_progress_timeout() 
     assert_nothing_left(&s);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `--wait-for-readers 1` with a reader that attaches, never reads, and is SIGKILLed: its port
+/// would hold the run until --progress-timeout; the coordinator removes the dead reader's node
+/// instead, says so, and the run completes with every row.
+#[test]
+fn a_reader_waited_for_that_is_killed_does_not_hold_the_run() {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+    let dir = tempdir("reader-killed");
+    let out = dir.join("run");
+    let out_s = out.to_string_lossy().to_string();
+    let run = std::thread::spawn(move || {
+        ptbc(
+            &[
+                "run",
+                "--out",
+                &out_s,
+                "--quiet",
+                "--no-plots",
+                "--wait-for-readers",
+                "1",
+                "--progress-timeout",
+                "60",
+            ],
+            TIMEOUT,
+        )
+    });
+    let id = wait_for_run_id(&out);
+    let mut reader = Command::new(bin("ptbc-test-reader"))
+        .args([id.to_string().as_str(), "test-reader-killed"])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("ptbc-test-reader");
+    let mut line = String::new();
+    let stdout = reader.stdout.take().expect("reader stdout");
+    BufReader::new(stdout)
+        .read_line(&mut line)
+        .expect("reader output");
+    assert_eq!(line.trim(), "attached");
+    // Whenever it dies, its port keeps the buffer it had: once 64 samples are in it (the
+    // run's first 64 grid points), the run is held back, until the dead reader is removed.
+    std::thread::sleep(Duration::from_millis(300));
+    reader.kill().expect("SIGKILL the reader");
+    let _ = reader.wait();
+    let result = run.join().expect("ptbc run thread");
+    let stderr = String::from_utf8_lossy(&result.stderr).into_owned();
+    assert_eq!(result.status.code(), Some(0), "{stderr}");
+    assert!(
+        stderr.contains("metrics reader node test-reader-killed (pid")
+            && stderr.contains("died; its port was removed"),
+        "{stderr}"
+    );
+    let s = summary(&out);
+    assert_eq!(s["status"], "completed", "{s}");
+    let simulated = dir.join("sim");
+    ptbc_ok(
+        &[
+            "simulate",
+            "--out",
+            &simulated.to_string_lossy(),
+            "--quiet",
+            "--no-plots",
+        ],
+        TIMEOUT,
+    );
+    assert_eq!(metrics(&out), metrics(&simulated), "every row, as simulate");
+    assert_nothing_left(&s);
+    let _ = std::fs::remove_dir_all(&dir);
+}
