@@ -393,6 +393,7 @@ fn pin_signal_dispositions() {
         for sig in IOX2_CAPTURED_SIGNALS {
             // SAFETY: querying only (null new action); `old` is a plain C struct we own.
             let mut old: libc::sigaction = unsafe { std::mem::zeroed() };
+            // SAFETY: as above: a null new action only reads the disposition into `old`.
             let rc = unsafe { libc::sigaction(sig, std::ptr::null(), &mut old) };
             if rc == 0 {
                 saved.push((sig, old));

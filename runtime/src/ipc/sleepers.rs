@@ -60,6 +60,7 @@ pub struct SleepBoard {
 
 // SAFETY: the mapping is only accessed through atomics.
 unsafe impl Send for SleepBoard {}
+// SAFETY: as for Send: every access to the mapping is an atomic operation.
 unsafe impl Sync for SleepBoard {}
 
 impl SleepBoard {

@@ -856,6 +856,7 @@ fn signal_dispositions_stay_with_the_process() -> TestResult {
     let handler = |sig| {
         // SAFETY: query only.
         let mut old: libc::sigaction = unsafe { std::mem::zeroed() };
+        // SAFETY: a null new action only reads the disposition into `old`, which we own.
         unsafe { libc::sigaction(sig, std::ptr::null(), &mut old) };
         old.sa_sigaction
     };
