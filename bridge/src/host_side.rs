@@ -8,7 +8,7 @@
 use crate::launcher_side::HEARTBEAT;
 use crate::relay::{Fail, Pace, Relay, fail};
 use crate::wire::{self, Body, StartRequest, WireWait};
-use crate::zlink::{Inbox, Outlet, Session};
+use crate::zlink::{Inbox, Listening, Outlet, Session};
 use ptbc_numerics::agent::AgentStepper;
 use ptbc_runtime::bootstrap::{self, AgentBootstrap, abort_code};
 use ptbc_runtime::ipc::{
@@ -24,6 +24,12 @@ use std::time::{Duration, Instant};
 /// How long agents get to exit after the run's last clock entry before they are killed.
 const EXIT_GRACE: Duration = Duration::from_secs(3);
 
+/// How long a host waits to see the other hosts' subscriptions (their liveliness tokens)
+/// before it gives up: with more than two hosts they connect to each other by gossip, and the
+/// hosts file may name endpoints one host cannot reach from another. Below the agents' stall
+/// timeout (20 s), so that this reason, not theirs, ends the run.
+const PEERS_TIMEOUT: Duration = Duration::from_secs(10);
+
 /// One run on this host, set up and with its agents started.
 pub struct HostRun {
     run: RunId,
@@ -34,6 +40,12 @@ pub struct HostRun {
     exited: Vec<bool>,
     replies: Vec<Vec<u8>>,
     ports: Ports,
+    /// The run's other hosts, the launcher's included.
+    peers: Vec<String>,
+    /// Readiness of agents here, held until every peer's subscriptions are seen: what this
+    /// host publishes from step 0 on then reaches every host that reads it.
+    held: Vec<Body>,
+    started: Instant,
 }
 
 /// The iceoryx2 and Zenoh ports of the run; dropped before the run's files are removed.
@@ -45,6 +57,7 @@ struct Ports {
     relay: Relay,
     out: Outlet,
     inbox: Inbox,
+    listening: Listening,
     // Last: the node outlives its ports.
     node: Node,
     _board: Option<Arc<SleepBoard>>,
@@ -107,6 +120,14 @@ impl HostRun {
             agents,
             replies,
             ports,
+            peers: req
+                .host_names
+                .iter()
+                .filter(|h| *h != me)
+                .cloned()
+                .collect(),
+            held: Vec::new(),
+            started: Instant::now(),
         })
     }
 
@@ -146,6 +167,7 @@ impl HostRun {
                 return Err(format!("the host daemon got signal {sig}"));
             }
             let mut moved = self.admit()?;
+            moved |= self.release_readiness()?;
             moved |= self.ports.relay.pump_out()?;
             moved |= self.pump_telemetry()?;
             let timeout = if moved {
@@ -209,9 +231,12 @@ impl HostRun {
                 continue;
             }
             let body = match msg.kind {
-                Ok(ControlKind::Ready) => Body::Ready {
-                    agent: msg.msg.agent,
-                },
+                Ok(ControlKind::Ready) => {
+                    self.held.push(Body::Ready {
+                        agent: msg.msg.agent,
+                    });
+                    continue;
+                }
                 Ok(ControlKind::Abort) => Body::Abort {
                     agent: msg.msg.agent,
                     step: msg.msg.step,
@@ -222,6 +247,31 @@ impl HostRun {
             self.ports.out.send(body).map_err(|e| e.to_string())?;
         }
         Ok(moved)
+    }
+
+    /// Sends the held readiness once every peer's subscriptions are seen; true if it did.
+    fn release_readiness(&mut self) -> Result<bool, Fail> {
+        if self.held.is_empty() {
+            return Ok(false);
+        }
+        let missing = self.ports.listening.missing(&self.peers);
+        if !missing.is_empty() {
+            if self.started.elapsed() > PEERS_TIMEOUT {
+                return Err(format!(
+                    "the subscriptions of host{} {} were not seen within {:.0} s: every host of \
+                     a run must reach every other directly (Zenoh peer to peer), so each one's \
+                     endpoints must be reachable from the others too",
+                    if missing.len() == 1 { "" } else { "s" },
+                    missing.join(", "),
+                    PEERS_TIMEOUT.as_secs_f64()
+                ));
+            }
+            return Ok(false);
+        }
+        for body in std::mem::take(&mut self.held) {
+            self.ports.out.send(body).map_err(|e| e.to_string())?;
+        }
+        Ok(true)
     }
 
     fn pump_telemetry(&mut self) -> Result<bool, Fail> {
@@ -277,16 +327,14 @@ impl HostRun {
                 if self.agents.iter().any(|(a, _)| *a == j) {
                     return Ok(false);
                 }
-                self.ports
-                    .relay
-                    .deliver_xhat(&self.ports.node, &self.topo, j, step, stage, &values)
-                    .or_else(|e| {
-                        if e.contains("no agent here reads it") {
-                            Ok(())
-                        } else {
-                            Err(e)
-                        }
-                    })?;
+                self.ports.relay.deliver_xhat(
+                    &self.ports.node,
+                    &self.topo,
+                    j,
+                    step,
+                    stage,
+                    &values,
+                )?;
                 Ok(false)
             }
             Body::Stop { reason } if tail == "launcher" => {
@@ -424,7 +472,11 @@ impl Ports {
             clock.set_doorbell(bell);
         }
         let out = Outlet::declare(session, wire::host_key(run, me)).map_err(|e| e.to_string())?;
-        let inbox = Inbox::declare(session, wire::run_keys(run)).map_err(|e| e.to_string())?;
+        // Only what this host reads (wire.rs): a stream it joined late would look like a gap.
+        let mut keys = vec![wire::clock_key(run), wire::launcher_key(run)];
+        keys.extend(relay.remote_sources().map(|j| wire::xhat_key(run, j)));
+        let inbox = Inbox::declare(session, &keys).map_err(|e| e.to_string())?;
+        let listening = Listening::declare(session, run, me).map_err(|e| e.to_string())?;
         Ok(Self {
             server,
             control,
@@ -433,6 +485,7 @@ impl Ports {
             relay,
             out,
             inbox,
+            listening,
             node,
             _board: board,
         })

@@ -11,7 +11,7 @@
 
 use crate::relay::{Fail, Pace, Relay, fail};
 use crate::wire::{self, Body, StartReply, StartRequest, WireWait};
-use crate::zlink::{self, Inbox, Outlet, Session};
+use crate::zlink::{self, Inbox, Listening, Outlet, Session};
 use ptbc_numerics::agent::AgentStepper;
 use ptbc_runtime::bootstrap::{self, AgentBootstrap, abort_code};
 use ptbc_runtime::hosts::Placement;
@@ -97,10 +97,23 @@ pub fn run(args: &LinkArgs) -> Result<(), LinkFailure> {
         .collect();
     let connect: Vec<String> = remotes.iter().flat_map(|r| r.endpoints.clone()).collect();
     let session = zlink::open(&[], &connect).map_err(|e| general(e.to_string()))?;
-    let inbox =
-        Inbox::declare(&session, wire::run_keys(args.run)).map_err(|e| general(e.to_string()))?;
     let mut stand_ins = admit_stand_ins(args, &remotes)?;
     let mut link = Link::create(args, &placement, &session, &mut stand_ins)?;
+    // Only what the launcher reads (wire.rs), declared before any host is asked to start.
+    let mut keys = vec![wire::host_keys(args.run), wire::telemetry_keys(args.run)];
+    keys.extend(
+        link.relay
+            .remote_sources()
+            .map(|j| wire::xhat_key(args.run, j)),
+    );
+    let inbox = Inbox::declare(&session, &keys).map_err(|e| general(e.to_string()))?;
+    // The hosts hold their agents' readiness until they see it (and each other's).
+    let _listening = Listening::declare(
+        &session,
+        args.run,
+        &placement.hosts[placement.launcher].name,
+    )
+    .map_err(|e| general(e.to_string()))?;
     let mut result = Ok(());
     for r in &mut remotes {
         result = start_host(&session, args, &placement, &secret, r, &stand_ins);

@@ -87,6 +87,13 @@ impl Relay {
         })
     }
 
+    /// The remote agents whose estimates agents here read, in order.
+    pub fn remote_sources(&self) -> impl Iterator<Item = u32> + use<> {
+        let mut js: Vec<u32> = self.xhat_in.keys().copied().collect();
+        js.sort_unstable();
+        js.into_iter()
+    }
+
     pub fn board(&self) -> Option<&Arc<SleepBoard>> {
         self.board.as_ref()
     }

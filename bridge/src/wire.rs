@@ -10,6 +10,12 @@
 //! | `ptbc/run/<run>/telemetry/<i>`    | agent i's host → launcher  | [`Body::Telemetry`]                |
 //! | `ptbc/run/<run>/host/<name>`      | host → launcher            | `Ready`, `Abort`, `Heartbeat`, `Done` |
 //! | `ptbc/run/<run>/launcher`         | launcher → hosts           | `Heartbeat`, `Stop`                |
+//! | `ptbc/listening/<run>/<name>`     | liveliness token           | a host's subscribers are declared  |
+//!
+//! Each side subscribes only to what it reads: a host to the clock, the launcher's stream and
+//! the estimates of the remote agents its agents read; the launcher to the hosts' streams, the
+//! telemetry and the estimates its agents read. A stream that another
+//! host joined late would look like a gap there: it never subscribes to one it does not read.
 
 use ptbc_runtime::ipc::{ClockSample, RunId};
 use serde::{Deserialize, Serialize};
@@ -20,9 +26,14 @@ pub fn start_key(host: &str) -> String {
     format!("ptbc/host/{host}/start")
 }
 
-/// Every key of run `run`.
-pub fn run_keys(run: RunId) -> String {
-    format!("ptbc/run/{run}/**")
+/// The streams of every host of run `run` (readiness, aborts, heartbeats, done).
+pub fn host_keys(run: RunId) -> String {
+    format!("ptbc/run/{run}/host/*")
+}
+
+/// The telemetry of every agent of run `run`.
+pub fn telemetry_keys(run: RunId) -> String {
+    format!("ptbc/run/{run}/telemetry/*")
 }
 
 pub fn clock_key(run: RunId) -> String {
@@ -43,6 +54,19 @@ pub fn host_key(run: RunId, host: &str) -> String {
 
 pub fn launcher_key(run: RunId) -> String {
     format!("ptbc/run/{run}/launcher")
+}
+
+/// The liveliness token a host (or the launcher) of run `run` declares once its subscribers
+/// are: a host that sees the token of another also has that one's subscriptions (Zenoh sends a
+/// session's declarations over a link in order), so what it publishes next reaches it. Not
+/// under `ptbc/run/`: a token is not a message of a stream.
+pub fn listening_key(run: RunId, host: &str) -> String {
+    format!("ptbc/listening/{run}/{host}")
+}
+
+/// The tokens of every host of run `run`.
+pub fn listening_keys(run: RunId) -> String {
+    format!("ptbc/listening/{run}/*")
 }
 
 /// One message of a stream: its number and what it carries.

@@ -3,7 +3,10 @@
 //! of a run lands in.
 
 use crate::wire::{self, Body, Frame, SeqCheck};
+use ptbc_runtime::ipc::RunId;
+use std::collections::HashSet;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
+use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
@@ -100,36 +103,41 @@ impl Outlet {
 /// One message received: its key and frame, checked for order.
 pub type Inbound = (String, Body);
 
-/// Every message on `keys`, decoded and checked in order ([`SeqCheck`]); a bad message or a
-/// gap arrives as `Err`.
+/// Every message on `keys` (key expressions), decoded and checked in order ([`SeqCheck`]); a bad
+/// message or a gap arrives as `Err`.
 pub struct Inbox {
     rx: Receiver<Result<Inbound, String>>,
-    _subscriber: zenoh::pubsub::Subscriber<()>,
+    _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
 }
 
 impl Inbox {
-    pub fn declare(session: &Session, keys: String) -> Result<Self, LinkError> {
+    pub fn declare(session: &Session, keys: &[String]) -> Result<Self, LinkError> {
         let (tx, rx): (Sender<Result<Inbound, String>>, _) = channel();
-        let mut seqs = SeqCheck::default();
-        let subscriber = session
-            .declare_subscriber(keys.clone())
-            .callback_mut(move |sample| {
-                let key = sample.key_expr().as_str().to_owned();
-                let bytes = sample.payload().to_bytes();
-                let msg = wire::decode::<Frame>(&bytes)
-                    .map_err(|e| format!("Zenoh stream {key}: {e}"))
-                    .and_then(|f| seqs.check(&key, f.seq).map(|()| (key, f.body)));
-                let _ = tx.send(msg);
-            })
-            .wait()
-            .map_err(|e| LinkError::Declare {
-                what: "subscriber",
-                key: keys,
-                message: e.to_string(),
-            })?;
+        let mut subscribers = Vec::with_capacity(keys.len());
+        for keys in keys {
+            let tx = tx.clone();
+            let mut seqs = SeqCheck::default();
+            let subscriber = session
+                .declare_subscriber(keys.clone())
+                .callback_mut(move |sample| {
+                    let key = sample.key_expr().as_str().to_owned();
+                    let bytes = sample.payload().to_bytes();
+                    let msg = wire::decode::<Frame>(&bytes)
+                        .map_err(|e| format!("Zenoh stream {key}: {e}"))
+                        .and_then(|f| seqs.check(&key, f.seq).map(|()| (key, f.body)));
+                    let _ = tx.send(msg);
+                })
+                .wait()
+                .map_err(|e| LinkError::Declare {
+                    what: "subscriber",
+                    key: keys.clone(),
+                    message: e.to_string(),
+                })?;
+            subscribers.push(subscriber);
+        }
         Ok(Self {
             rx,
-            _subscriber: subscriber,
+            _subscribers: subscribers,
         })
     }
 
@@ -148,5 +156,87 @@ impl Inbox {
             Err(RecvTimeoutError::Timeout) => Ok(None),
             Err(RecvTimeoutError::Disconnected) => Err("the Zenoh subscriber has gone".into()),
         }
+    }
+}
+
+/// This side's liveliness token for run `run` (declare it after the [`Inbox`]) and the tokens
+/// of the others seen so far.
+pub struct Listening {
+    seen: Arc<Mutex<HashSet<String>>>,
+    _token: zenoh::liveliness::LivelinessToken,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Listening {
+    pub fn declare(session: &Session, run: RunId, me: &str) -> Result<Self, LinkError> {
+        let key = wire::listening_key(run, me);
+        fn declare(what: &'static str, key: &str) -> impl FnOnce(zenoh::Error) -> LinkError {
+            let key = key.to_owned();
+            move |e| LinkError::Declare {
+                what,
+                key,
+                message: e.to_string(),
+            }
+        }
+        let token = session
+            .liveliness()
+            .declare_token(key.clone())
+            .wait()
+            .map_err(declare("liveliness token", &key))?;
+        let seen = Arc::new(Mutex::new(HashSet::new()));
+        let keys = wire::listening_keys(run);
+        let prefix = keys.trim_end_matches('*').to_owned();
+        let note = {
+            let (seen, prefix) = (seen.clone(), prefix.clone());
+            move |key: &str, put: bool| {
+                let Some(host) = key.strip_prefix(&prefix) else {
+                    return;
+                };
+                let mut seen = seen.lock().unwrap_or_else(PoisonError::into_inner);
+                if put {
+                    seen.insert(host.to_owned());
+                } else {
+                    seen.remove(host);
+                }
+            }
+        };
+        // Tokens to come, from the subscriber; tokens already there, from a query whose replies
+        // arrive in the background (a subscriber with history would block its declaration
+        // until every peer's final reply, seconds when one is slow to answer).
+        let on_sample = note.clone();
+        let subscriber = session
+            .liveliness()
+            .declare_subscriber(keys.clone())
+            .callback(move |sample| {
+                let put = sample.kind() == zenoh::sample::SampleKind::Put;
+                on_sample(sample.key_expr().as_str(), put);
+            })
+            .wait()
+            .map_err(declare("liveliness subscriber", &keys))?;
+        session
+            .liveliness()
+            .get(keys.clone())
+            .callback(move |reply| {
+                if let Ok(sample) = reply.result() {
+                    note(sample.key_expr().as_str(), true);
+                }
+            })
+            .wait()
+            .map_err(declare("liveliness query", &keys))?;
+        Ok(Self {
+            seen,
+            _token: token,
+            _subscriber: subscriber,
+        })
+    }
+
+    /// Those of `hosts` whose token has not been seen.
+    pub fn missing<'h>(&self, hosts: &'h [String]) -> Vec<&'h str> {
+        let seen = self.seen.lock().unwrap_or_else(PoisonError::into_inner);
+        hosts
+            .iter()
+            .filter(|h| !seen.contains(h.as_str()))
+            .map(String::as_str)
+            .collect()
     }
 }

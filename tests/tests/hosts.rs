@@ -6,7 +6,9 @@
 //! secret is refused and the daemon keeps serving; with 1 ms of delay added each way on the
 //! link (a user-space relay, `ptbc-delay-relay`: this kernel has no netem) the results are the
 //! same and the rounds/s are printed; a killed daemon or a link taken down fails the run within
-//! 10 s naming host B, and nothing is left in either namespace.
+//! 10 s naming host B, and nothing is left in either namespace. With a third host C: on one
+//! switch with A and B the results equal `ptbc simulate` too; where B and C cannot reach each
+//! other the run fails at start-up saying so.
 //!
 //! Needs root and `ip`, `unshare`, `nsenter`; skipped (with a message) otherwise. Everything the test
 //! creates is removed by a guard, also when it fails.
@@ -69,6 +71,25 @@ fn sh(cmd: &str) -> Output {
         .unwrap_or_else(|e| panic!("sh -c {cmd}: {e}"))
 }
 
+/// The processes of network namespace `ns`.
+fn self_pids(ns: &str) -> Vec<u32> {
+    let out = sh(&format!("ip netns pids {ns}"));
+    String::from_utf8_lossy(&out.stdout)
+        .split_whitespace()
+        .filter_map(|p| p.parse().ok())
+        .collect()
+}
+
+/// No file of any run in the /dev/shm and /tmp of the daemon `pid` of host `name` (`-xdev`: the
+/// tmpfs mounts themselves, not the target directory bound into them).
+fn assert_no_run_files(pid: u32, name: &str) {
+    let out = sh(&format!(
+        "nsenter -t {pid} -m -- find /dev/shm /tmp -xdev -name 'ptbc_*'"
+    ));
+    let files = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(files.trim().is_empty(), "host {name} kept files: {files}");
+}
+
 fn sh_ok(cmd: &str) {
     let out = sh(cmd);
     assert!(
@@ -88,7 +109,16 @@ struct Hosts {
     daemon: Option<Child>,
     /// The delaying relay on A's side of the link, when a test added delay.
     relay: Option<Child>,
+    /// A third host, C, when a test added one ([`Hosts::add_c`]).
+    c: Option<Third>,
     dir: PathBuf,
+}
+
+/// Host C: its namespace, address and daemon.
+struct Third {
+    ns: String,
+    ip: String,
+    daemon: Option<Child>,
 }
 
 impl Hosts {
@@ -108,6 +138,7 @@ impl Hosts {
             ip_b: format!("10.213.{octet}.2"),
             daemon: None,
             relay: None,
+            c: None,
             dir,
         };
         let vb = format!("pvb{tag}");
@@ -214,23 +245,91 @@ impl Hosts {
 
     /// Starts `ptbc host` on B with `secret` and waits until it listens.
     fn start_daemon(&mut self, secret: &str) {
-        let listen = format!("tcp/{}:7447", self.ip_b);
+        let (b, ip_b) = (self.b.clone(), self.ip_b.clone());
+        self.daemon = Some(self.spawn_daemon(&b, "B", &ip_b, secret));
+    }
+
+    /// `ptbc host --name NAME` in namespace `ns`, listening on `ip`:7447, its log in
+    /// `daemon.log` (B) or `daemon-NAME.log`; waits until it listens.
+    fn spawn_daemon(&self, ns: &str, name: &str, ip: &str, secret: &str) -> Child {
+        let listen = format!("tcp/{ip}:7447");
         let mut cmd = self.command(
-            &self.b,
+            ns,
             &bin("ptbc"),
-            &["host", "--name", "B", "--listen", &listen],
+            &["host", "--name", name, "--listen", &listen],
         );
+        let log = self.dir.join(if name == "B" {
+            "daemon.log".to_string()
+        } else {
+            format!("daemon-{name}.log")
+        });
         cmd.env("PTBC_HOST_SECRET", secret)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
-            .stderr(Stdio::from(
-                std::fs::File::create(self.dir.join("daemon.log")).expect("log"),
-            ));
-        self.daemon = Some(cmd.spawn().expect("spawn ptbc host"));
-        let log = self.dir.join("daemon.log");
+            .stderr(Stdio::from(std::fs::File::create(&log).expect("log")));
+        let child = cmd.spawn().expect("spawn ptbc host");
         net::wait_for("ptbc host to listen", Duration::from_secs(20), || {
             std::fs::read_to_string(&log).is_ok_and(|s| s.contains("listening on"))
         });
+        child
+    }
+
+    /// Adds host C with a veth to A and its daemon. `switched`: A's two links are joined by a
+    /// bridge in A (one subnet, so B and C reach each other through it, as on one switch);
+    /// otherwise C is on a subnet of its own that B cannot reach.
+    fn add_c(&mut self, switched: bool) {
+        let tag = self.a.trim_start_matches("ptbcA").to_string();
+        let (c, va, vc) = (
+            format!("ptbcC{tag}"),
+            format!("pvc{tag}"),
+            format!("pvcc{tag}"),
+        );
+        let subnet = self.ip_a.rsplit_once('.').map(|(net, _)| net.to_string());
+        let subnet = subnet.expect("dotted address");
+        sh_ok(&format!(
+            "ip netns add {c} && ip link add {va} netns {a} type veth peer name {vc} netns {c} && \
+             ip -n {c} link set {vc} up && ip -n {c} link set lo up && ip -n {a} link set {va} up",
+            a = self.a
+        ));
+        let ip_c = if switched {
+            sh_ok(&format!(
+                "ip -n {a} link add br{tag} type bridge && ip -n {a} addr del {ipa}/24 dev {vab} && \
+                 ip -n {a} link set {vab} master br{tag} && ip -n {a} link set {va} master br{tag} && \
+                 ip -n {a} addr add {ipa}/24 dev br{tag} && ip -n {a} link set br{tag} up",
+                a = self.a,
+                ipa = self.ip_a,
+                vab = self.veth_a
+            ));
+            format!("{subnet}.3")
+        } else {
+            let other = subnet.replacen("10.213.", "10.214.", 1);
+            sh_ok(&format!("ip -n {} addr add {other}.1/24 dev {va}", self.a));
+            format!("{other}.3")
+        };
+        sh_ok(&format!("ip -n {c} addr add {ip_c}/24 dev {vc}"));
+        let daemon = self.spawn_daemon(&c, "C", &ip_c, SECRET);
+        self.c = Some(Third {
+            ns: c,
+            ip: ip_c,
+            daemon: Some(daemon),
+        });
+    }
+
+    /// The hosts file of A, B and C.
+    fn hosts_file3(&self, agents: [&str; 3]) -> PathBuf {
+        let c = self.c.as_ref().expect("host C");
+        let path = self.dir.join("hosts3.toml");
+        std::fs::write(
+            &path,
+            format!(
+                "[[host]]\nname = \"A\"\nlauncher = true\nagents = [{}]\n\n\
+                 [[host]]\nname = \"B\"\nendpoints = [\"tcp/{}:7447\"]\nagents = [{}]\n\n\
+                 [[host]]\nname = \"C\"\nendpoints = [\"tcp/{}:7447\"]\nagents = [{}]\n",
+                agents[0], self.ip_b, agents[1], c.ip, agents[2]
+            ),
+        )
+        .expect("hosts file");
+        path
     }
 
     fn daemon_log(&self) -> String {
@@ -252,11 +351,7 @@ impl Hosts {
     }
 
     fn pids(&self, ns: &str) -> Vec<u32> {
-        let out = sh(&format!("ip netns pids {ns}"));
-        String::from_utf8_lossy(&out.stdout)
-            .split_whitespace()
-            .filter_map(|p| p.parse().ok())
-            .collect()
+        self_pids(ns)
     }
 
     /// Only the daemon (if running) is left: no process in A, nothing but the daemon in B, and
@@ -279,11 +374,22 @@ impl Hosts {
             || self.pids(&self.b).iter().all(|&p| Some(p) == daemon),
         );
         if let Some(pid) = daemon {
-            let out = sh(&format!(
-                "nsenter -t {pid} -m -- find /dev/shm /tmp -xdev -name 'ptbc_*'"
-            ));
-            let files = String::from_utf8_lossy(&out.stdout).into_owned();
-            assert!(files.trim().is_empty(), "host B kept files: {files}");
+            assert_no_run_files(pid, "B");
+        }
+        if let Some(c) = self.c.as_mut() {
+            let daemon = c.daemon.as_mut().and_then(|d| match d.try_wait() {
+                Ok(None) => Some(d.id()),
+                _ => None,
+            });
+            let ns = c.ns.clone();
+            net::wait_for(
+                "host C to hold only its daemon",
+                Duration::from_secs(10),
+                || self_pids(&ns).iter().all(|&p| Some(p) == daemon),
+            );
+            if let Some(pid) = daemon {
+                assert_no_run_files(pid, "C");
+            }
         }
     }
 
@@ -299,12 +405,20 @@ impl Drop for Hosts {
     fn drop(&mut self) {
         self.kill_daemon();
         self.stop_relay();
-        for ns in [&self.a, &self.b] {
+        if let Some(d) = self.c.as_mut().and_then(|c| c.daemon.as_mut()) {
+            let _ = d.kill();
+            let _ = d.wait();
+        }
+        let c = self.c.as_ref().map(|c| c.ns.clone());
+        for ns in [Some(&self.a), Some(&self.b), c.as_ref()]
+            .into_iter()
+            .flatten()
+        {
             for pid in self.pids(ns) {
                 let _ = sh(&format!("kill -9 {pid}"));
             }
+            let _ = sh(&format!("ip netns del {ns}"));
         }
-        let _ = sh(&format!("ip netns del {}; ip netns del {}", self.a, self.b));
         if !std::thread::panicking() {
             let _ = std::fs::remove_dir_all(&self.dir);
         } else {
@@ -499,4 +613,43 @@ fn a_link_taken_down_fails_the_run_naming_the_host() {
     sh_ok(&format!("ip -n {} link set {} up", h.a, h.veth_a));
     let hosts = h.hosts_file("\"1-5\"", "\"6-10\"");
     split_equals_simulate(&mut h, "after-link-down", None, &hosts);
+}
+
+/// Three hosts on one switch (a bridge in A): B and C also exchange estimates with each other,
+/// over their own connection (Zenoh peer to peer, found by gossip through A). Every host holds
+/// its agents' readiness until it sees the others' subscriptions, so nothing published from
+/// step 0 on is missed; the files equal `ptbc simulate`.
+#[test]
+fn split_over_three_hosts_equals_simulate() {
+    skip_unless_supported!();
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let mut h = Hosts::new();
+    h.start_daemon(SECRET);
+    h.add_c(true);
+    let hosts = h.hosts_file3(["\"1-4\"", "\"5-7\"", "\"8-10\""]);
+    split_equals_simulate(&mut h, "paper-3-hosts", None, &hosts);
+}
+
+/// Three hosts where B and C cannot reach each other (C on a subnet of its own behind A): the
+/// run fails at start-up with a reason that says the hosts must reach each other, and nothing
+/// is left on any host.
+#[test]
+fn three_hosts_that_cannot_reach_each_other_fail_at_start_up_saying_so() {
+    skip_unless_supported!();
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let mut h = Hosts::new();
+    h.start_daemon(SECRET);
+    h.add_c(false);
+    let hosts = h.hosts_file3(["\"1-4\"", "\"5-7\"", "\"8-10\""]);
+    let out_dir = h.dir.join("unreachable");
+    let out = run_with_deadline(&mut h.run(None, &hosts, &out_dir, SECRET), TIMEOUT);
+    assert!(!out.status.success(), "{}", output_text(&out));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("must reach every other directly"),
+        "{}",
+        output_text(&out)
+    );
+    assert_eq!(summary(&out_dir)["status"], "failed");
+    h.assert_nothing_left();
 }
