@@ -11,9 +11,9 @@
 //!
 //! Every run has a random [`RunId`]; all iceoryx2 files of the run start with the prefix
 //! `ptbc_<16 hex digits>_` (see [`RunId::prefix`]), so concurrent runs never see each other.
-//! Service and node names below are *inside* that namespace. The files outside `/dev/shm` go
-//! into the iceoryx2 root of the user ([`iceoryx2_root`]: `$XDG_RUNTIME_DIR/iceoryx2/` or
-//! `/tmp/iceoryx2-<uid>/`), so runs of different users share no folder, and every file of a
+//! Service and node names below are *inside* that namespace. The node, service and event files
+//! go into the iceoryx2 root of the user ([`iceoryx2_root`]: `$XDG_RUNTIME_DIR/iceoryx2/`,
+//! `/dev/shm/iceoryx2-<uid>/` or `/tmp/iceoryx2-<uid>/`), so runs of different users share no folder, and every file of a
 //! run is its user's alone (mode 0600, the global management segment included).
 //!
 //! # Nodes

@@ -9,7 +9,14 @@
 //! 1. `$XDG_RUNTIME_DIR/iceoryx2/` when `XDG_RUNTIME_DIR` names a private folder of this user
 //!    (a directory, not a symlink, owned by the user, no access for group or others — what
 //!    systemd-logind makes at `/run/user/<uid>`) short enough for the event sockets' paths;
-//! 2. otherwise `/tmp/iceoryx2-<uid>/`.
+//! 2. otherwise `/dev/shm/iceoryx2-<uid>/` when `/dev/shm` is a tmpfs (where iceoryx2 keeps
+//!    the run's segments anyway);
+//! 3. otherwise `/tmp/iceoryx2-<uid>/`.
+//!
+//! Not `/tmp` first: every node and service of a run creates files there, and iceoryx2 syncs
+//! each one to disk (`fsync`) as it writes it. On a disk file system (ext4 `/tmp`) that was
+//! most of a 256-agent start-up (inode allocation and journal-less syncs: 3.8–4.3 s against
+//! 1.1–1.4 s on tmpfs, same binaries); on tmpfs the sync is free.
 //!
 //! The folder is made with mode 0700 if it is missing. One that exists must be a directory of
 //! this user that nobody else can write; one another user made (to squat the name, or by
@@ -88,8 +95,21 @@ pub(crate) fn choose_root(xdg_runtime_dir: Option<&std::ffi::OsStr>, uid: u32) -
         {
             dir.join("iceoryx2/")
         }
+        _ if shm_is_tmpfs() => PathBuf::from(format!("{SHM}/iceoryx2-{uid}/")),
         _ => PathBuf::from(format!("/tmp/iceoryx2-{uid}/")),
     }
+}
+
+/// Where iceoryx2 0.10 puts its shared-memory segments on Linux.
+const SHM: &str = "/dev/shm";
+
+/// `f_type` of a tmpfs (`TMPFS_MAGIC` of linux/magic.h).
+const TMPFS_MAGIC: u64 = 0x0102_1994;
+
+/// Whether `/dev/shm` is a memory file system: a folder there costs no disk syncs.
+fn shm_is_tmpfs() -> bool {
+    // `f_type` is signed on x86-64; the magic is positive either way.
+    rustix::fs::statfs(SHM).is_ok_and(|s| s.f_type as u64 == TMPFS_MAGIC)
 }
 
 /// Makes `root` (mode 0700) or checks that the folder there is a private one of `uid`.
@@ -145,10 +165,11 @@ mod tests {
     #[test]
     fn root_is_private_per_user_and_xdg_only_when_private() {
         let uid = rustix::process::geteuid().as_raw();
-        assert_eq!(
-            choose_root(None, uid),
-            PathBuf::from(format!("/tmp/iceoryx2-{uid}/"))
-        );
+        let fallback = |uid: u32| {
+            let dir = if shm_is_tmpfs() { SHM } else { "/tmp" };
+            PathBuf::from(format!("{dir}/iceoryx2-{uid}/"))
+        };
+        assert_eq!(choose_root(None, uid), fallback(uid));
         let xdg = scratch("xdg");
         fs::set_permissions(&xdg, fs::Permissions::from_mode(0o700)).unwrap();
         assert_eq!(
@@ -157,20 +178,17 @@ mod tests {
         );
         // Open to others, someone else's, relative or too long: not used.
         fs::set_permissions(&xdg, fs::Permissions::from_mode(0o755)).unwrap();
-        assert_eq!(
-            choose_root(Some(xdg.as_os_str()), uid),
-            PathBuf::from(format!("/tmp/iceoryx2-{uid}/"))
-        );
+        assert_eq!(choose_root(Some(xdg.as_os_str()), uid), fallback(uid));
         fs::set_permissions(&xdg, fs::Permissions::from_mode(0o700)).unwrap();
         assert_eq!(
             choose_root(Some(xdg.as_os_str()), uid + 1),
-            PathBuf::from(format!("/tmp/iceoryx2-{}/", uid + 1))
+            fallback(uid + 1)
         );
-        assert!(choose_root(Some("run/user".as_ref()), uid).starts_with("/tmp"));
+        assert_eq!(choose_root(Some("run/user".as_ref()), uid), fallback(uid));
         let long = xdg.join("x".repeat(60));
         fs::create_dir(&long).unwrap();
         fs::set_permissions(&long, fs::Permissions::from_mode(0o700)).unwrap();
-        assert!(choose_root(Some(long.as_os_str()), uid).starts_with("/tmp"));
+        assert_eq!(choose_root(Some(long.as_os_str()), uid), fallback(uid));
         fs::remove_dir_all(&xdg).unwrap();
     }
 
