@@ -10,7 +10,7 @@
 //! {
 //!   "run_id": "0123456789abcdef",
 //!   "iceoryx2_prefix": "ptbc_0123456789abcdef_",
-//!   "iceoryx2_root": "/tmp/iceoryx2-1000/",
+//!   "iceoryx2_root": "/dev/shm/iceoryx2-1000/",
 //!   "coordinator_pid": 4242,
 //!   "agents": 10,
 //!   "grid_points": 9680,

@@ -169,7 +169,8 @@ SOCKET_PATH_MAX = 107
 
 def default_iceoryx2_root():
     """This user's iceoryx2 root as ptbc chooses it: $XDG_RUNTIME_DIR/iceoryx2/ when that is a
-    private folder of this user (and short enough for socket paths), else /tmp/iceoryx2-<uid>/."""
+    private folder of this user (and short enough for socket paths), else
+    /dev/shm/iceoryx2-<uid>/ when /dev/shm is a tmpfs, else /tmp/iceoryx2-<uid>/."""
     uid = os.geteuid()
     xdg = os.environ.get("XDG_RUNTIME_DIR")
     if xdg and os.path.isabs(xdg):
@@ -186,7 +187,27 @@ def default_iceoryx2_root():
         )
         if private and len(os.fsencode(root)) + LONGEST_SOCKET_NAME <= SOCKET_PATH_MAX:
             return root
+    if _is_tmpfs("/dev/shm"):
+        return f"/dev/shm/iceoryx2-{uid}/"
     return f"/tmp/iceoryx2-{uid}/"
+
+
+def _is_tmpfs(path):
+    """Whether `path` is on a tmpfs: the type of the last-mounted of the mounts holding it
+    (the statfs f_type check of ptbc, from /proc/mounts)."""
+    kind = None
+    try:
+        with open("/proc/mounts", encoding="utf-8") as mounts:
+            best = -1
+            for fields in (line.split() for line in mounts):
+                if len(fields) < 3:
+                    continue
+                point = fields[1].rstrip("/") + "/"
+                if (path + "/").startswith(point) and len(point) >= best:
+                    best, kind = len(point), fields[2]
+    except OSError:
+        return False
+    return kind == "tmpfs"
 
 
 def run_config(info):
