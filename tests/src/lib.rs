@@ -199,6 +199,9 @@ pub fn leftovers(run_id: &str) -> Vec<PathBuf> {
     for root in [PathBuf::from("/dev/shm"), iceoryx2_root()] {
         walk(&root, &prefix, &mut found);
     }
+    // The root may be inside /dev/shm (`/dev/shm/iceoryx2-<uid>/`): its files once.
+    found.sort();
+    found.dedup();
     found
 }
 
