@@ -188,6 +188,16 @@ pub fn run_config(run: RunId) -> Result<Config, RunError> {
         .defaults
         .publish_subscribe
         .subscriber_max_borrowed_samples;
+    // The same for clients: the only one is an agent's `config` client, of a service with one
+    // server, so one connection can ever expire. At the default of 128 every agent built and
+    // zeroed 129 connection slots when it opened the client, 4 % of an agent's CPU in a
+    // 256-agent start-up (perf, `MetaSlotMap::new` under `Client::new`).
+    cfg.defaults
+        .request_response
+        .client_expired_connection_buffer = cfg
+        .defaults
+        .request_response
+        .max_borrowed_responses_per_pending_response;
     Ok(cfg)
 }
 
