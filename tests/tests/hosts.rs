@@ -127,7 +127,7 @@ impl Hosts {
     }
 
     /// `cmd` as a process of host `ns`: its network namespace, a mount namespace of its own with
-    /// private /dev/shm and /tmp, and no XDG_RUNTIME_DIR (the iceoryx2 root then lies in /tmp).
+    /// private /dev/shm and /tmp, and no XDG_RUNTIME_DIR (the iceoryx2 root then lies in /dev/shm).
     /// The build's target directory (the binaries and this test's files) stays visible at its
     /// path even when it lies under /tmp, as in a clone made there: it is bound to /mnt before
     /// the tmpfs covers /tmp and bound back after (all inside the private mount namespace).
