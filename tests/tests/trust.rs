@@ -210,8 +210,13 @@ impl TempUser {
         run_with_deadline(&mut cmd, net::DEADLINE)
     }
 
+    /// The user's iceoryx2 root as ptbc picks it without XDG_RUNTIME_DIR: in /dev/shm when
+    /// that is a tmpfs, else in /tmp.
     fn root(&self) -> PathBuf {
-        PathBuf::from(format!("/tmp/iceoryx2-{}", self.uid))
+        const TMPFS_MAGIC: u64 = 0x0102_1994;
+        let tmpfs = rustix::fs::statfs("/dev/shm").is_ok_and(|s| s.f_type as u64 == TMPFS_MAGIC);
+        let dir = if tmpfs { "/dev/shm" } else { "/tmp" };
+        PathBuf::from(format!("{dir}/iceoryx2-{}", self.uid))
     }
 }
 
