@@ -6,6 +6,7 @@ use crate::error::{BadInput, CliResult, EXIT_FAILED};
 use crate::report;
 use crate::stdout::{out, outln};
 use anyhow::{Context, anyhow};
+use ptbc_numerics::step_control;
 use ptbc_numerics::{Clock, PointSink, Scenario, Status, Summary};
 use ptbc_runtime::signals;
 use std::io::IsTerminal;
@@ -50,8 +51,45 @@ pub fn simulate(args: RunArgs, quiet: bool) -> CliResult {
 
 /// Simulates `scenario` into `dir` (a progress bar on a terminal, stopping at SIGINT/SIGTERM,
 /// DIR/run.mcap with `--mcap`), then draws its figures unless `--no-plots`, whatever the
-/// outcome: they show what was written.
+/// outcome: they show what was written. Without a given `solver.step_scale` each try of the
+/// tolerance's rule (`ptbc_numerics::step_control::choose`) is a whole simulation into `dir`,
+/// so a scenario whose first scale meets the tolerance costs no extra pass; the last try's
+/// files stay.
 pub fn run_in_process(
+    scenario: &Scenario,
+    clock: &Clock,
+    dir: &Path,
+    tty: bool,
+    args: &RunArgs,
+) -> anyhow::Result<Summary> {
+    let chosen = step_control::choose(scenario, clock.clone(), |s, clock| {
+        let summary = simulate_once(s, clock, dir, tty, args)?;
+        let estimate = match summary.status {
+            Status::Completed => summary
+                .error_estimate
+                .as_ref()
+                .and_then(|e| e.overall_relative),
+            _ => None,
+        };
+        if let Some(e) = estimate.filter(|&e| e > s.solver.tolerance) {
+            tracing::info!(
+                step_scale = s.solver.step_scale,
+                estimate = e,
+                tolerance = s.solver.tolerance,
+                "the estimated error exceeds the tolerance"
+            );
+        }
+        Ok::<_, anyhow::Error>((summary, estimate))
+    });
+    if !args.no_plots {
+        let failed = !matches!(&chosen, Ok(c) if c.outcome.status == Status::Completed);
+        crate::plot::after_run(dir, failed);
+    }
+    Ok(chosen?.outcome)
+}
+
+/// One simulation of `scenario` on `clock` into `dir`.
+fn simulate_once(
     scenario: &Scenario,
     clock: &Clock,
     dir: &Path,
@@ -75,9 +113,5 @@ pub fn run_in_process(
         sinks,
     );
     bar.finish();
-    if !args.no_plots {
-        let failed = !matches!(&result, Ok(s) if s.status == Status::Completed);
-        crate::plot::after_run(dir, failed);
-    }
     Ok(result?)
 }

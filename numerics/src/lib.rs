@@ -5,7 +5,7 @@
 //! with exactly this code.
 //!
 //! Module dependencies run one way: `rng`, `interval` → `expr`, `graph` → `rho` → `spectra` →
-//! `scenario` → `conditions`, `clock` → `agent` → `link_report` → `results` → `simulate`
+//! `scenario` → `conditions`, `clock` → `step_control`, `agent` → `link_report` → `results` → `simulate`
 //! (`links` is plain settings, used from `scenario` on).
 
 #![warn(missing_docs)]
@@ -25,6 +25,7 @@ pub mod rng;
 pub mod scenario;
 pub mod simulate;
 pub mod spectra;
+pub mod step_control;
 pub mod sweep;
 
 pub use agent::{AgentConfig, AgentStepper, StepError, TelemetryLayout};

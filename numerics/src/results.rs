@@ -17,6 +17,7 @@ use crate::conditions::{Condition, conditions};
 use crate::link_report::LinkReport;
 use crate::scenario::Scenario;
 use crate::spectra::Spectra;
+use crate::step_control::StepControl;
 use rows::RowFile;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -30,7 +31,7 @@ mod run_metrics;
 mod salvage;
 mod windows;
 pub use estimate::{
-    CoarsePass, CoarseResult, ErrorEstimate, Estimated, PointEstimate, Probe, Sample,
+    CoarsePass, CoarseResult, ErrorEstimate, Estimated, FineProbe, PointEstimate, Probe, Sample,
 };
 pub use run_metrics::{MetricsAccumulator, RunMetrics};
 pub use salvage::{salvage_summary, trim_to_complete_rows, write_atomic};
@@ -368,6 +369,10 @@ pub struct Summary {
     /// With `ptbc run --foxglove`: what the live view delivered (absent without it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub foxglove: Option<LiveViewReport>,
+    /// The tolerance, the step scale the run used, where it came from and whether the error
+    /// estimate met the tolerance (module `crate::step_control`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step_control: Option<StepControl>,
 }
 
 /// summary.json's `foxglove`: what the live Foxglove view of a run delivered. Dropping is how
@@ -523,8 +528,7 @@ pub struct ResultWriter {
     /// Who else gets every point ([`PointSink`]).
     sinks: Vec<Box<dyn PointSink>>,
     /// The points the error estimate is made at, and the run's samples there.
-    probe: Probe,
-    fine: Vec<estimate::FineSample>,
+    fine: FineProbe,
     /// The coarse pass of the error estimate, once one was handed over.
     coarse: Option<CoarsePass>,
 }
@@ -659,8 +663,7 @@ impl ResultWriter {
             thread: Some(thread),
             broken: false,
             sinks: Vec::new(),
-            probe: Probe::new(&scenario.solver.checkpoints, clock),
-            fine: Vec::new(),
+            fine: FineProbe::new(&scenario.solver.checkpoints, clock),
             coarse: None,
         })
     }
@@ -763,16 +766,12 @@ impl ResultWriter {
             })?;
         }
         self.acc.add(k, &row, self.t_minus_index, self.t_star_index);
-        if self.probe.wants(k, entry.t) {
-            let values = [row.e_yhat, row.e_y, row.observer_error];
-            let sample = self.probe.sample(k, entry.t, values);
-            self.fine.push(estimate::FineSample::new(
-                sample,
-                self.layout,
-                &self.signs,
-                telemetry,
-            ));
-        }
+        self.fine.push(
+            (k, entry.t),
+            [row.e_yhat, row.e_y, row.observer_error],
+            (self.layout, &self.signs),
+            telemetry,
+        );
         for sink in &mut self.sinks {
             sink.point(entry, recorded, telemetry, &row);
         }
@@ -825,7 +824,11 @@ impl ResultWriter {
             match pass.join(summary.status == Status::Completed) {
                 Ok(coarse) if summary.status == Status::Completed => {
                     let order = scenario.solver.scheme.order();
-                    summary.error_estimate = Some(estimate::combine(&self.fine, &coarse, order));
+                    let estimate = self.fine.estimate(&coarse, order);
+                    if let Some(c) = &mut summary.step_control {
+                        c.met = estimate.overall_relative.map(|e| e <= c.tolerance);
+                    }
+                    summary.error_estimate = Some(estimate);
                 }
                 Ok(_) => summary
                     .notes
@@ -919,6 +922,7 @@ fn summary_of(a: &Accumulator, scenario: &Scenario, clock: &Clock, end: RunEnd) 
         links,
         error_estimate: None,
         foxglove: None,
+        step_control: Some(StepControl::of(&scenario.solver)),
     }
 }
 

@@ -6,8 +6,8 @@ use crate::agent::TelemetryLayout;
 use crate::agent::{AgentConfig, AgentConfigError, AgentStepper, StepError};
 use crate::clock::{Clock, ClockEntry};
 use crate::results::{
-    CoarsePass, CoarseResult, Execution, MetricsRow, PointSink, Probe, ResultWriter, ResultsError,
-    Status, Summary, metrics_row,
+    CoarsePass, CoarseResult, ErrorEstimate, Execution, FineProbe, MetricsRow, PointSink, Probe,
+    ResultWriter, ResultsError, Status, Summary, metrics_row,
 };
 use crate::scenario::Scenario;
 use std::path::Path;
@@ -291,6 +291,44 @@ pub fn coarse_pass(scenario: &Scenario) -> CoarsePass {
         Ok(thread) => CoarsePass::new(stop, thread),
         Err(e) => CoarsePass::unavailable(format!("its thread could not start: {e}")),
     }
+}
+
+/// The run's error estimate without its result files (the estimating pass `ptbc run` and
+/// `ptbc sweep` make to choose the step scale, `crate::step_control`): the in-process network
+/// on `clock` beside the coarse pass, sampled as the result writer samples, so the estimate is
+/// the one the run's summary will report. `None` when either pass did not complete.
+pub fn estimate(
+    scenario: &Scenario,
+    clock: &Clock,
+    interrupted: impl Fn() -> bool,
+) -> Result<Option<ErrorEstimate>, AgentConfigError> {
+    let coarse = coarse_pass(scenario);
+    let mut fine = FineProbe::new(&scenario.solver.checkpoints, clock);
+    let layout = TelemetryLayout::of(scenario);
+    let signs = scenario.graph.signs();
+    let net = Network::new(scenario)?;
+    let outcome = walk(
+        net,
+        clock,
+        |_| {},
+        interrupted,
+        |entry, _, telemetry| {
+            let row = metrics_row(entry.t, layout, signs, telemetry);
+            let values = [row.e_yhat, row.e_y, row.observer_error];
+            fine.push(
+                (entry.index as usize, entry.t),
+                values,
+                (layout, signs),
+                telemetry,
+            );
+            Ok(())
+        },
+    );
+    let complete = outcome.is_ok();
+    Ok(match coarse.join(complete) {
+        Ok(c) if complete => Some(fine.estimate(&c, scenario.solver.scheme.order())),
+        _ => None,
+    })
 }
 
 /// The coarse pass itself, given up once `stop` is set.

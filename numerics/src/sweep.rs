@@ -7,8 +7,11 @@
 use crate::TelemetryLayout;
 use crate::clock::Clock;
 use crate::results::{MetricsAccumulator, MetricsRow, RunMetrics, Status, metrics_row};
-use crate::scenario::{KeyPath, Scenario, Setting};
-use crate::simulate::{Network, SimulateError, StopReason, simulate_with, status_of, walk};
+use crate::scenario::{KeyPath, Scenario, Setting, StepChoice};
+use crate::simulate::{
+    Network, SimulateError, StopReason, estimate, simulate_with, status_of, walk,
+};
+use crate::step_control;
 use std::path::Path;
 use std::time::Instant;
 
@@ -87,6 +90,26 @@ pub struct RunOutcome {
     pub steps: usize,
     /// Seconds it took.
     pub wall_time_s: f64,
+}
+
+/// [`run_one`] on the step scale `ptbc simulate` ends on for the same combination
+/// (`crate::step_control`): unless `solver.step_scale` is given, each try of the rule is the
+/// estimating pass (`crate::simulate::estimate`), then the run is made on the chosen scale.
+pub fn run_one_chosen(
+    scenario: &Scenario,
+    clock: &Clock,
+    keep: Option<&Path>,
+    interrupted: impl Fn() -> bool,
+    on_row: impl FnMut(&MetricsRow),
+) -> Result<RunOutcome, SimulateError> {
+    if scenario.solver.step_choice == StepChoice::Given {
+        return run_one(scenario, clock, keep, interrupted, on_row);
+    }
+    let chosen = step_control::choose(scenario, clock.clone(), |s, c| {
+        let e = estimate(s, c, &interrupted)?;
+        Ok::<_, SimulateError>(((), e.and_then(|e| e.overall_relative)))
+    })?;
+    run_one(&chosen.scenario, &chosen.clock, keep, interrupted, on_row)
 }
 
 /// Runs `scenario` in process; with `keep`, writes its result files there as `ptbc simulate`

@@ -67,7 +67,7 @@ impl Run {
 
 fn scaled(scale: f64, scheme: Scheme) -> ScenarioFile {
     let mut f = paper();
-    f.solver.step_scale = scale;
+    f.solver.step_scale = Some(scale);
     f.solver.scheme = scheme;
     f.solver.t_end = 2.9;
     f.solver.checkpoints = vec![1.0, 2.0, 2.9];
@@ -126,7 +126,7 @@ fn euler_self_convergence_is_first_order() {
 fn disturbance_mismatch(scale: f64) -> f64 {
     let times = [0.005, 0.01, 0.02];
     let mut f = paper();
-    f.solver.step_scale = scale;
+    f.solver.step_scale = Some(scale);
     f.solver.t_end = 0.05;
     f.solver.checkpoints = times.to_vec();
     let r = run_with(f, &times);
@@ -261,7 +261,7 @@ fn clock_is_computed_from_indices_and_lands_on_checkpoints() {
     assert!(last_pre.h < 1e-12 && last_pre.h > 0.0);
     // Halving the step scale interleaves the grid: every coarse point is a fine point.
     let mut f = paper();
-    f.solver.step_scale = 0.5;
+    f.solver.step_scale = Some(0.5);
     let fine = Clock::new(&Scenario::from_file(f).unwrap()).unwrap();
     let fine_t: Vec<f64> = fine.cursor().map(|p| p.entry.t).collect();
     let mut matched = 0;

@@ -741,14 +741,18 @@ fn solver_settings_out_of_range_are_named() {
             "solver.tau_max",
             "double precision",
         ),
-        (|f| f.solver.step_scale = -1.0, "solver.step_scale", "≤ 0"),
         (
-            |f| f.solver.step_scale = 1e9,
+            |f| f.solver.step_scale = Some(-1.0),
+            "solver.step_scale",
+            "≤ 0",
+        ),
+        (
+            |f| f.solver.step_scale = Some(1e9),
             "solver.step_scale",
             "stability region",
         ),
         (
-            |f| f.solver.step_scale = 2.6,
+            |f| f.solver.step_scale = Some(2.6),
             "solver.step_scale",
             "use at most 2.5",
         ),

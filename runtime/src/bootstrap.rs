@@ -6,8 +6,8 @@ use crate::ipc::{self, Topology};
 use ptbc_numerics::agent::{AgentConfig, StepError};
 use ptbc_numerics::clock::{Clock, ClockCount, ClockEntry, ClockError, StepKind};
 use ptbc_numerics::scenario::{
-    DisturbanceOverride, Scenario, ScenarioError, ScenarioFile, apply_disturbance_overrides,
-    read_file,
+    DisturbanceOverride, Scenario, ScenarioError, ScenarioFile, StepChoice,
+    apply_disturbance_overrides, read_file,
 };
 use ptbc_numerics::spectra::Spectra;
 use serde::{Deserialize, Serialize};
@@ -72,6 +72,10 @@ pub struct ResolvedScenario {
     /// What the launcher's walk over the clock's grid found: the coordinator builds the same
     /// clock without walking it again.
     pub clock: ClockCount,
+    /// With the step scale (stated in `toml`) chosen by the launcher to meet `solver.tolerance`
+    /// (`ptbc_numerics::step_control`): the tries it took; `None` when it was given. (Not the
+    /// tagged [`StepChoice`] itself: bincode does not decode internally tagged enums.)
+    pub step_tries: Option<u32>,
 }
 
 /// A [`ResolvedScenario`] that cannot be read back.
@@ -98,6 +102,10 @@ impl ResolvedScenario {
             toml: scenario.resolved_toml(),
             spectra: scenario.spectra.clone(),
             clock: clock.count(),
+            step_tries: match scenario.solver.step_choice {
+                StepChoice::Chosen { tries } => Some(tries),
+                StepChoice::Given | StepChoice::Unchosen => None,
+            },
         }
     }
 
@@ -121,6 +129,12 @@ impl ResolvedScenario {
     /// walking the grid again.
     pub fn scenario_and_clock(self) -> Result<(Scenario, Clock), HandOverError> {
         let scenario = Scenario::from_resolved_toml(&self.toml, Self::ORIGIN, self.spectra)?;
+        let scenario = match self.step_tries {
+            Some(tries) => {
+                scenario.with_step_scale(scenario.solver.step_scale, StepChoice::Chosen { tries })
+            }
+            None => scenario,
+        };
         let clock = Clock::with_count(&scenario, self.clock)?;
         Ok((scenario, clock))
     }
@@ -457,7 +471,10 @@ mod tests {
 
     #[test]
     fn resolved_scenario_round_trips() {
-        let s = Scenario::paper_example().unwrap();
+        // A scale chosen for the tolerance comes back as chosen, with its tries.
+        let s = Scenario::paper_example()
+            .unwrap()
+            .with_step_scale(0.75, StepChoice::Chosen { tries: 2 });
         let clock = Clock::new(&s).unwrap();
         let bytes = ResolvedScenario::of(&s, &clock).encode().unwrap();
         let (again, clock_again) = ResolvedScenario::decode(&bytes)
@@ -466,6 +483,7 @@ mod tests {
             .unwrap();
         assert_eq!(again.resolved_toml(), s.resolved_toml());
         assert_eq!(again.agents, s.agents);
+        assert_eq!(again.solver, s.solver);
         // The clock handed over is the one a walk of the scenario finds, point for point.
         assert_eq!(clock_again.count(), Clock::new(&again).unwrap().count());
         assert!(clock_again.cursor().eq(clock.cursor()));

@@ -100,89 +100,14 @@ fn compare_listing(dir: &Path, rel: f64, list: bool) {
 
 #[test]
 fn paper_example_agrees_with_an_independent_solver() {
-    let dir = tempdir("reference-paper");
-    let d = dir.to_string_lossy().to_string();
-    let out = ptbc(
-        &["simulate", "--out", &d, "--quiet"],
-        Duration::from_secs(120),
-    );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    compare(&dir, 1e-7);
+    let dir = simulate_variant("reference-paper", "prescribed", true, "");
+    compare(&dir.join("out"), 1e-7);
 }
 
 #[test]
 fn asymptotic_baseline_agrees_with_an_independent_solver() {
-    let dir = tempdir("reference-asym");
-    let scenario = dir.join("asym.toml");
-    std::fs::write(
-        &scenario,
-        ptbc_numerics::scenario::PAPER_EXAMPLE
-            .replace(r#"kind = "prescribed""#, r#"kind = "asymptotic""#),
-    )
-    .unwrap();
-    let out_dir = dir.join("out");
-    let out = ptbc(
-        &[
-            "simulate",
-            &scenario.to_string_lossy(),
-            "--out",
-            &out_dir.to_string_lossy(),
-            "--quiet",
-        ],
-        Duration::from_secs(120),
-    );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    compare(&out_dir, 1e-7);
-}
-
-/// The variants without the disturbance observer's stiffness (σ = 0, prescribed and asymptotic):
-/// the stability bound alone gives steps several times longer than the paper example's, and the
-/// accuracy with them. Measured with default settings (worst over E_yhat, E_y, observer error and
-/// max ‖u‖ at the checkpoints but T⁻): σ = 0 2.5e-6, asymptotic σ = 0 4.9e-6, against 7.4e-9 for
-/// the paper example and 2.1e-8 for the asymptotic baseline with σ. The bound guards today's
-/// level until a tolerance-driven step (issue 15, part 1) tightens it to the paper's; run with
-/// `--nocapture` for the list of errors. T⁻ is listed, not asserted: without the disturbance
-/// observer, max ‖u‖ there is c(T⁻) ≈ 10¹¹ times a cancellation-limited difference (measured
-/// 28 % apart from the reference, E_yhat 7.5e-3).
-#[test]
-fn undisturbed_variants_agree_with_an_independent_solver() {
-    let dir = tempdir("reference-sigma0");
-    for (name, kind) in [("prescribed", "prescribed"), ("asymptotic", "asymptotic")] {
-        let scenario = dir.join(format!("{name}.toml"));
-        std::fs::write(
-            &scenario,
-            ptbc_numerics::scenario::PAPER_EXAMPLE
-                .replace(r#"kind = "prescribed""#, &format!(r#"kind = "{kind}""#)),
-        )
-        .unwrap();
-        let out_dir = dir.join(name);
-        let out = ptbc(
-            &[
-                "simulate",
-                &scenario.to_string_lossy(),
-                "--out",
-                &out_dir.to_string_lossy(),
-                "--no-disturbance",
-                "--no-plots",
-                "--quiet",
-            ],
-            Duration::from_secs(120),
-        );
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        compare_listing(&out_dir, 1e-5, true);
-    }
+    let dir = simulate_variant("reference-asym", "asymptotic", true, "");
+    compare(&dir.join("out"), 1e-7);
 }
 
 /// The reference's own tests (tools/test_reference.py): its link model against an exact solution
@@ -240,17 +165,21 @@ fn simulate_variant(name: &str, kind: &str, disturbed: bool, solver: &str) -> Te
     dir
 }
 
-/// summary.json's error estimate against the error measured with the tight reference, listed
-/// (`--nocapture`): at every checkpoint and t_end the run agrees with the reference within
-/// `agree` relative (E_yhat, E_y, observer error), and wherever the measured error is above
-/// 1e-8 relative the estimate is within a factor 10 of it; at T⁻ the estimate is at least the
-/// round-off floor and not below a tenth of the measured error; the overall estimate is within
-/// a factor 10 of the worst measured error (or below 1e-7 when that is below 1e-8).
-fn check_estimate(out: &Path, agree: f64) {
-    let refs = tight_reference(out);
+/// summary.json's error estimate and `step_control` against the error measured with the tight
+/// reference `refs`, listed (`--nocapture`): at every checkpoint and t_end the run agrees with
+/// the reference within `agree` relative (E_yhat, E_y, observer error, max ‖u‖), and wherever
+/// the measured error is above 1e-8 relative the estimate is within a factor 10 of it; at T⁻
+/// the estimate is at least the round-off floor, and (`t_minus_measured`: the reference's T⁻ is
+/// this run's) not below a tenth of the measured error; the overall estimate is within a factor
+/// 10 of the worst measured error (or below 1e-7 when that is below 1e-8).
+fn check_estimate(out: &Path, refs: &serde_json::Value, agree: f64, t_minus_measured: bool) {
     let s = summary(out);
+    let control = &s["step_control"];
+    println!("{}: step_control {control}", out.display());
+    assert_eq!(control["met"], true, "{control}");
     let est = &s["error_estimate"];
     assert_eq!(est["order"], 4, "{est}");
+    let rows = metrics(out);
     let mut worst: f64 = 0.0;
     let points = est["points"].as_array().expect("error_estimate.points");
     assert!(points.len() >= 9, "checkpoints, T- and t_end: {est}");
@@ -271,6 +200,10 @@ fn check_estimate(out: &Path, agree: f64) {
             let value = p[q]["value"].as_f64().unwrap();
             let error = p[q]["error"].as_f64().unwrap();
             let round_off = p[q]["round_off"].as_f64().unwrap();
+            assert!(round_off > 0.0 && error >= round_off, "{q} at {t}: {p}");
+            if at_t_minus && !t_minus_measured {
+                continue;
+            }
             let theirs = r[q].as_f64().unwrap();
             let measured = (value - theirs).abs();
             println!(
@@ -281,7 +214,6 @@ fn check_estimate(out: &Path, agree: f64) {
                 error / value.abs(),
                 error / measured
             );
-            assert!(round_off > 0.0 && error >= round_off, "{q} at {t}: {p}");
             if at_t_minus {
                 assert!(
                     error >= measured / 10.0,
@@ -302,6 +234,22 @@ fn check_estimate(out: &Path, agree: f64) {
                 );
             }
         }
+        if !at_t_minus {
+            let row = rows
+                .iter()
+                .find(|x| x[0] == t)
+                .unwrap_or_else(|| panic!("no grid point at t = {t}"));
+            let (ours, theirs) = (row[5], r["control_max"].as_f64().unwrap());
+            let rel = (ours - theirs).abs() / theirs.abs();
+            println!(
+                "{}: control_max at t = {t}: measured {rel:.1e}",
+                out.display()
+            );
+            assert!(
+                rel <= agree,
+                "control_max at t = {t}: relative error {rel:e}"
+            );
+        }
     }
     let overall = est["overall_relative"].as_f64().unwrap();
     println!(
@@ -315,32 +263,41 @@ fn check_estimate(out: &Path, agree: f64) {
     }
 }
 
-#[test]
-fn error_estimate_of_the_paper_example() {
-    let dir = simulate_variant("estimate-paper", "prescribed", true, "");
-    check_estimate(&dir.join("out"), 1e-7);
+/// One variant with default settings (within 1e-7 of the tight reference, the estimate
+/// checked) and with `tolerance = 1e-10` (within 1e-9), against one reference run shared by
+/// both: the Radau reference is the slow part.
+fn tolerance_is_met(name: &str, kind: &str, disturbed: bool) {
+    let default = simulate_variant(&format!("tol-{name}"), kind, disturbed, "");
+    let tight = simulate_variant(
+        &format!("tol-{name}-1e-10"),
+        kind,
+        disturbed,
+        "tolerance = 1e-10",
+    );
+    let refs = tight_reference(&default.join("out"));
+    check_estimate(&default.join("out"), &refs, 1e-7, true);
+    check_estimate(&tight.join("out"), &refs, 1e-9, false);
 }
 
 #[test]
-fn error_estimate_of_the_asymptotic_baseline() {
-    let dir = simulate_variant("estimate-asym", "asymptotic", true, "");
-    check_estimate(&dir.join("out"), 1e-7);
+fn tolerance_and_estimate_of_the_paper_example() {
+    tolerance_is_met("paper", "prescribed", true);
 }
 
-/// Without the disturbance observer the default steps are set by the consensus mode (its
-/// |λ·Δt| is 1.1 on the run's grid, 2.2 on the coarse one), where the coarse pass is not yet in
-/// RK4's asymptotic range: with default steps the estimate of E_y at t = 2.9 is 24 times below
-/// the measured 2.2e-8 (prescribed). At half the step (what a tolerance-driven step would pick)
-/// it holds.
 #[test]
-fn error_estimate_of_the_undisturbed_variants_at_half_step() {
-    for kind in ["prescribed", "asymptotic"] {
-        let dir = simulate_variant(
-            &format!("estimate-sigma0-{kind}"),
-            kind,
-            false,
-            "step_scale = 0.5",
-        );
-        check_estimate(&dir.join("out"), 1e-6);
-    }
+fn tolerance_and_estimate_of_the_asymptotic_baseline() {
+    tolerance_is_met("asym", "asymptotic", true);
+}
+
+/// Without the disturbance observer the stability bound alone would give steps several times
+/// longer (and errors of 1e-6); the tolerance picks shorter ones. The coarse pass's doubled step
+/// then stays inside RK4's asymptotic range, where the estimate holds.
+#[test]
+fn tolerance_and_estimate_of_the_undisturbed_prescribed_variant() {
+    tolerance_is_met("sigma0", "prescribed", false);
+}
+
+#[test]
+fn tolerance_and_estimate_of_the_undisturbed_asymptotic_variant() {
+    tolerance_is_met("sigma0-asym", "asymptotic", false);
 }

@@ -9,7 +9,7 @@ use super::plan::Run;
 use super::series::{Decimator, Series};
 use super::table::{RowRecord, line};
 use anyhow::{Context, Result};
-use ptbc_numerics::sweep::run_one;
+use ptbc_numerics::sweep::run_one_chosen;
 use ptbc_runtime::signals;
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -124,7 +124,7 @@ fn run_row(work: &Work<'_>, row: usize) -> Finished {
     let keep = work.keep.as_ref().map(|d| d.join(row.to_string()));
     let mut dec = work.series.map(|(t0, t1)| Decimator::new(t0, t1));
     let started = Instant::now();
-    let result = run_one(
+    let result = run_one_chosen(
         &run.scenario,
         &run.clock,
         keep.as_deref(),

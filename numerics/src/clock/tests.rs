@@ -39,7 +39,7 @@ fn variants() -> Vec<(&'static str, ScenarioFile)> {
     fixed.solver.dt = Some(0.003);
     let mut euler = paper();
     euler.solver.scheme = Scheme::Euler;
-    euler.solver.step_scale = 0.5;
+    euler.solver.step_scale = Some(0.5);
     vec![
         ("paper", paper()),
         ("sigma0", sigma0),

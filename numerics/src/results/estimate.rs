@@ -83,6 +83,46 @@ pub struct Sample {
     pub values: [f64; QUANTITIES],
 }
 
+/// The run's side of the estimate: its samples at the probe points, with their floors. The
+/// result writer and the tolerance's estimating pass (`crate::simulate::estimate`) both keep
+/// one, so both make the same estimate.
+#[derive(Debug, Clone)]
+pub struct FineProbe {
+    probe: Probe,
+    fine: Vec<FineSample>,
+}
+
+impl FineProbe {
+    /// For a run over `clock` with these (sorted) checkpoints.
+    pub fn new(checkpoints: &[f64], clock: &Clock) -> Self {
+        Self {
+            probe: Probe::new(checkpoints, clock),
+            fine: Vec::new(),
+        }
+    }
+
+    /// Grid point `k` at `t` with metrics `values` (E_ŷ, E_y, observer error) and every agent's
+    /// telemetry: kept when it is a probe point.
+    pub fn push(
+        &mut self,
+        (k, t): (usize, f64),
+        values: [f64; QUANTITIES],
+        (layout, signs): (TelemetryLayout, &[i8]),
+        telemetry: &[f64],
+    ) {
+        if self.probe.wants(k, t) {
+            let sample = self.probe.sample(k, t, values);
+            self.fine
+                .push(FineSample::new(sample, layout, signs, telemetry));
+        }
+    }
+
+    /// The estimate against the coarse pass's `coarse` for a scheme of `order`.
+    pub fn estimate(&self, coarse: &CoarseResult, order: u32) -> ErrorEstimate {
+        combine(&self.fine, coarse, order)
+    }
+}
+
 /// A probe point of the run itself: its sample and the round-off floors of its values.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct FineSample {
@@ -152,7 +192,7 @@ impl CoarsePass {
     }
 
     /// Waits for the pass (asking it to stop first unless `complete`).
-    pub(super) fn join(mut self, complete: bool) -> Result<CoarseResult, String> {
+    pub fn join(mut self, complete: bool) -> Result<CoarseResult, String> {
         if !complete {
             self.stop.store(true, Ordering::Relaxed);
         }

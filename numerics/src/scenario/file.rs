@@ -413,10 +413,16 @@ pub struct SolverSection {
     /// The pre-T stage ends at τ = tau_max, ε = T·e^{−τ_max} before T.
     #[serde(default = "default_tau_max")]
     pub tau_max: f64,
+    /// Relative error the run's step scale is chosen to meet (docs/model.md §8, "Tolerance"):
+    /// the run's error estimate, `overall_relative`, at most this. Not used when `step_scale`
+    /// is given.
+    #[serde(default = "default_tolerance")]
+    pub tolerance: f64,
     /// Multiplies every step; 0.5 halves them all (the grid of scale s is every other point of
-    /// the grid of scale s/2).
-    #[serde(default = "one")]
-    pub step_scale: f64,
+    /// the grid of scale s/2). Given, it is used as it is and `tolerance` is not; absent, the
+    /// scale is chosen to meet `tolerance`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step_scale: Option<f64>,
     /// |λ·dt| of the stiffest mode as a fraction of the scheme's real-axis stability limit.
     #[serde(default = "default_stability_fraction")]
     pub stability_fraction: f64,
@@ -449,7 +455,8 @@ impl Default for SolverSection {
         Self {
             scheme: Scheme::Rk4,
             tau_max: default_tau_max(),
-            step_scale: 1.0,
+            tolerance: default_tolerance(),
+            step_scale: None,
             stability_fraction: default_stability_fraction(),
             start_fraction: default_start_fraction(),
             dtau: None,
@@ -464,6 +471,12 @@ impl Default for SolverSection {
 
 pub(super) fn default_tau_max() -> f64 {
     25.0
+}
+/// `solver.tolerance` by default: the paper example's grid meets it with the default steps
+/// (estimate 7.7e-9), so its run is what it was before there was a tolerance.
+pub const DEFAULT_TOLERANCE: f64 = 1e-8;
+fn default_tolerance() -> f64 {
+    DEFAULT_TOLERANCE
 }
 fn default_stability_fraction() -> f64 {
     0.4

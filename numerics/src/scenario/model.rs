@@ -79,8 +79,13 @@ pub struct Solver {
     pub scheme: Scheme,
     /// The pre-T stage ends at τ = tau_max.
     pub tau_max: f64,
-    /// Multiplies every step.
+    /// Multiplies every step: the given `solver.step_scale`, or the one chosen to meet the
+    /// tolerance (`crate::step_control`), or 1 before that choice is made.
     pub step_scale: f64,
+    /// `solver.tolerance`.
+    pub tolerance: f64,
+    /// Where `step_scale` comes from.
+    pub step_choice: StepChoice,
     /// |λ·dt| of the stiffest mode as a fraction of the stability limit.
     pub stability_fraction: f64,
     /// The same fraction at t0 and at each disturbance onset.
@@ -97,6 +102,22 @@ pub struct Solver {
     pub checkpoints: Vec<f64>,
     /// Step budget.
     pub max_steps: u64,
+}
+
+/// Where a run's step scale comes from (summary.json `step_control.source`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "source")]
+pub enum StepChoice {
+    /// `solver.step_scale` was given: used as it is, the tolerance not.
+    Given,
+    /// Not chosen yet: the scenario as read, before `crate::step_control::choose` (library
+    /// use; every `ptbc` command chooses).
+    Unchosen,
+    /// Chosen by `crate::step_control::choose` after `tries` estimating passes.
+    Chosen {
+        /// Passes made (1: the first scale met the tolerance or no smaller one was tried).
+        tries: u32,
+    },
 }
 
 /// ε = T·e^{−τ_max}: the pre-T stage ends at t0 + T − ε.
@@ -189,6 +210,18 @@ impl Scenario {
     /// Is σ_i = 1 at any time for any agent?
     pub fn any_disturbance(&self) -> bool {
         self.agents.iter().any(|a| a.onset.is_some())
+    }
+
+    /// The same scenario on the steps of `scale`, which `choice` says where from. The resolved
+    /// file states the scale, so re-running it reproduces the run's grid.
+    pub fn with_step_scale(&self, scale: f64, choice: StepChoice) -> Self {
+        let mut s = self.clone();
+        s.solver.step_scale = scale;
+        s.solver.step_choice = choice;
+        if choice != StepChoice::Unchosen {
+            s.resolved.solver.step_scale = Some(scale);
+        }
+        s
     }
 
     /// The resolved scenario as TOML (explicit initial values at full precision).

@@ -4,7 +4,7 @@ use super::checks::check_finite;
 use super::error::{ScenarioErrorKind, invalid};
 use super::file::{ProtocolKind, SolverSection};
 use super::limits::MAX_STEPS_LIMIT;
-use super::model::{Protocol, Solver};
+use super::model::{Protocol, Solver, StepChoice};
 
 /// The solver settings of `[solver]` for the validated protocol `p`.
 pub(super) fn validate_solver(
@@ -13,7 +13,7 @@ pub(super) fn validate_solver(
 ) -> Result<Solver, ScenarioErrorKind> {
     for (name, v) in [
         ("solver.tau_max", s.tau_max),
-        ("solver.step_scale", s.step_scale),
+        ("solver.tolerance", s.tolerance),
         ("solver.stability_fraction", s.stability_fraction),
         ("solver.start_fraction", s.start_fraction),
         ("solver.t_end", s.t_end),
@@ -65,10 +65,18 @@ pub(super) fn validate_solver(
             ),
         ));
     }
+    let (step_scale, step_choice) = match s.step_scale {
+        Some(v) => (v, StepChoice::Given),
+        // The first scale tried: the default steps, or less where twice them (the error
+        // estimate's coarse pass) would leave the stability region.
+        None => (1f64.min(0.5 / s.stability_fraction), StepChoice::Unchosen),
+    };
     Ok(Solver {
         scheme: s.scheme,
         tau_max: s.tau_max,
-        step_scale: s.step_scale,
+        step_scale,
+        tolerance: s.tolerance,
+        step_choice,
         stability_fraction: s.stability_fraction,
         start_fraction: s.start_fraction,
         dtau: s.dtau,
@@ -115,30 +123,24 @@ fn check_tau_max(s: &SolverSection, p: &Protocol) -> Result<(), ScenarioErrorKin
     Ok(())
 }
 
-/// The step scale, the stability fractions and fixed steps.
+/// The tolerance, the step scale, the stability fractions and fixed steps.
 fn check_steps(s: &SolverSection) -> Result<(), ScenarioErrorKind> {
-    if s.step_scale <= 0.0 {
+    if !(s.tolerance >= MIN_TOLERANCE && s.tolerance < 1.0) {
         return Err(invalid(
-            "solver.step_scale",
-            format!("{} ≤ 0", s.step_scale),
+            "solver.tolerance",
+            format!(
+                "{} is outside [{MIN_TOLERANCE:e}, 1): a relative error below that is round-off's",
+                s.tolerance
+            ),
         ));
+    }
+    if let Some(scale) = s.step_scale {
+        check_step_scale(scale, s.stability_fraction)?;
     }
     if !(s.stability_fraction > 0.0 && s.stability_fraction <= 1.0) {
         return Err(invalid(
             "solver.stability_fraction",
             format!("{} is outside (0, 1]", s.stability_fraction),
-        ));
-    }
-    if s.step_scale * s.stability_fraction > 1.0 {
-        return Err(invalid(
-            "solver.step_scale",
-            format!(
-                "{} × stability_fraction = {} > 1: the derived steps would put the stiffest mode \
-                 outside the scheme's stability region; use at most {}",
-                s.step_scale,
-                s.step_scale * s.stability_fraction,
-                1.0 / s.stability_fraction
-            ),
         ));
     }
     if !(s.start_fraction > 0.0 && s.start_fraction <= s.stability_fraction) {
@@ -157,6 +159,30 @@ fn check_steps(s: &SolverSection) -> Result<(), ScenarioErrorKind> {
                 return Err(invalid(name, format!("{v} ≤ 0: a step must be positive")));
             }
         }
+    }
+    Ok(())
+}
+
+/// The smallest `solver.tolerance`: a few hundred ε, where the estimate meets its round-off
+/// floor.
+const MIN_TOLERANCE: f64 = 1e-13;
+
+/// A given step scale: positive and inside the stability region.
+fn check_step_scale(scale: f64, stability_fraction: f64) -> Result<(), ScenarioErrorKind> {
+    check_finite("solver.step_scale", scale)?;
+    if scale <= 0.0 {
+        return Err(invalid("solver.step_scale", format!("{scale} ≤ 0")));
+    }
+    if scale * stability_fraction > 1.0 {
+        return Err(invalid(
+            "solver.step_scale",
+            format!(
+                "{scale} × stability_fraction = {} > 1: the derived steps would put the stiffest \
+                 mode outside the scheme's stability region; use at most {}",
+                scale * stability_fraction,
+                1.0 / stability_fraction
+            ),
+        ));
     }
     Ok(())
 }

@@ -1,0 +1,11 @@
+#!/bin/bash
+# ten ptbc simulate runs of the paper example per binary: wall time min/median/max (s)
+for bin in "$@"; do
+  ts=()
+  for i in 1 2 3 4 5 6 7 8 9 10; do
+    d=$(mktemp -d /tmp/ptbc-bench.XXXX)
+    s=$(date +%s.%N); $bin simulate --out $d/o --quiet --no-plots >/dev/null 2>&1; e=$(date +%s.%N)
+    ts+=($(echo "$e - $s" | bc)); rm -rf $d
+  done
+  printf '%s\n' "${ts[@]}" | sort -n | awk -v b="$bin" '{a[NR]=$1} END {print b": min", a[1], "median", (a[5]+a[6])/2, "max", a[10]}'
+done
