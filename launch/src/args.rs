@@ -6,7 +6,7 @@ use crate::error::BadInput;
 use anyhow::Result;
 use clap::Args;
 use ptbc_numerics::Scenario;
-use ptbc_numerics::scenario::{DisturbanceOverride, ScenarioError, ScenarioErrorKind};
+use ptbc_numerics::scenario::{DisturbanceOverride, ScenarioError, ScenarioErrorKind, StepChoice};
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, Clone, Args)]
@@ -278,10 +278,20 @@ fn same_scenario(dir: &Path, s: &Scenario) -> Result<(), String> {
     if held.is_empty() {
         return Ok(());
     }
-    let theirs = std::fs::read_to_string(dir.join("scenario.toml"))
+    let mut theirs = std::fs::read_to_string(dir.join("scenario.toml"))
         .ok()
         .and_then(|t| t.parse::<toml::Table>().ok());
-    let ours = s.resolved_toml().parse::<toml::Table>().ok();
+    let mut ours = s.resolved_toml().parse::<toml::Table>().ok();
+    // A scale chosen for the tolerance is stated in scenario.toml but is the run's answer, not
+    // its question: without a given scale this run chooses again (the same one, for the same
+    // scenario). A scale the user gives, now or in the earlier run, is part of the scenario.
+    if s.solver.step_choice != StepChoice::Given && !scale_was_given(dir) {
+        for table in [&mut theirs, &mut ours].into_iter().flatten() {
+            if let Some(toml::Value::Table(solver)) = table.get_mut("solver") {
+                solver.remove("step_scale");
+            }
+        }
+    }
     match (theirs, ours) {
         (Some(a), Some(b)) if a == b => Ok(()),
         (Some(a), Some(b)) => Err(format!(
@@ -293,6 +303,15 @@ fn same_scenario(dir: &Path, s: &Scenario) -> Result<(), String> {
             held.join(", ")
         )),
     }
+}
+
+/// Whether the run whose results `dir` holds was given its `solver.step_scale` (its
+/// summary.json `step_control.source`; a run without one, or without a summary, chose it).
+fn scale_was_given(dir: &Path) -> bool {
+    std::fs::read_to_string(dir.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .is_some_and(|v| v["step_control"]["source"] == "given")
 }
 
 /// The dotted path of the first place where two TOML values differ (`protocol.k1`,

@@ -81,11 +81,28 @@ pub fn run_in_process(
         }
         Ok::<_, anyhow::Error>((summary, estimate))
     });
+    let chosen = chosen.and_then(|c| state_the_stop(c, dir));
     if !args.no_plots {
-        let failed = !matches!(&chosen, Ok(c) if c.outcome.status == Status::Completed);
+        let failed = !matches!(&chosen, Ok(s) if s.status == Status::Completed);
         crate::plot::after_run(dir, failed);
     }
-    Ok(chosen?.outcome)
+    chosen
+}
+
+/// The summary of the last try, with why the choice stopped above the tolerance (known only
+/// after that try wrote its summary.json, so written again) as `ptbc run` states it.
+fn state_the_stop(chosen: step_control::Chosen<Summary>, dir: &Path) -> anyhow::Result<Summary> {
+    let mut summary = chosen.outcome;
+    let (Some(stop), Some(control)) = (
+        chosen.scenario.solver.step_stop,
+        summary.step_control.as_mut(),
+    ) else {
+        return Ok(summary);
+    };
+    control.reason = Some(stop.to_string());
+    ptbc_numerics::results::write_summary(dir, &summary)
+        .with_context(|| format!("{}/summary.json", dir.display()))?;
+    Ok(summary)
 }
 
 /// One simulation of `scenario` on `clock` into `dir`.

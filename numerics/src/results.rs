@@ -826,7 +826,7 @@ impl ResultWriter {
                     let order = scenario.solver.scheme.order();
                     let estimate = self.fine.estimate(&coarse, order);
                     if let Some(c) = &mut summary.step_control {
-                        c.met = estimate.overall_relative.map(|e| e <= c.tolerance);
+                        c.judge(estimate.overall_relative);
                     }
                     summary.error_estimate = Some(estimate);
                 }

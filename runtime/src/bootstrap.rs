@@ -6,7 +6,7 @@ use crate::ipc::{self, Topology};
 use ptbc_numerics::agent::{AgentConfig, StepError};
 use ptbc_numerics::clock::{Clock, ClockCount, ClockEntry, ClockError, StepKind};
 use ptbc_numerics::scenario::{
-    DisturbanceOverride, Scenario, ScenarioError, ScenarioFile, StepChoice,
+    DisturbanceOverride, Scenario, ScenarioError, ScenarioFile, StepChoice, StepStop,
     apply_disturbance_overrides, read_file,
 };
 use ptbc_numerics::spectra::Spectra;
@@ -76,6 +76,9 @@ pub struct ResolvedScenario {
     /// (`ptbc_numerics::step_control`): the tries it took; `None` when it was given. (Not the
     /// tagged [`StepChoice`] itself: bincode does not decode internally tagged enums.)
     pub step_tries: Option<u32>,
+    /// Why the launcher's choice stopped above the tolerance, if it did (summary.json
+    /// `step_control.reason`).
+    pub step_stop: Option<StepStop>,
 }
 
 /// A [`ResolvedScenario`] that cannot be read back.
@@ -106,6 +109,7 @@ impl ResolvedScenario {
                 StepChoice::Chosen { tries } => Some(tries),
                 StepChoice::Given | StepChoice::Unchosen => None,
             },
+            step_stop: scenario.solver.step_stop,
         }
     }
 
@@ -129,12 +133,13 @@ impl ResolvedScenario {
     /// walking the grid again.
     pub fn scenario_and_clock(self) -> Result<(Scenario, Clock), HandOverError> {
         let scenario = Scenario::from_resolved_toml(&self.toml, Self::ORIGIN, self.spectra)?;
-        let scenario = match self.step_tries {
+        let mut scenario = match self.step_tries {
             Some(tries) => {
                 scenario.with_step_scale(scenario.solver.step_scale, StepChoice::Chosen { tries })
             }
             None => scenario,
         };
+        scenario.solver.step_stop = self.step_stop;
         let clock = Clock::with_count(&scenario, self.clock)?;
         Ok((scenario, clock))
     }
@@ -472,9 +477,14 @@ mod tests {
     #[test]
     fn resolved_scenario_round_trips() {
         // A scale chosen for the tolerance comes back as chosen, with its tries.
-        let s = Scenario::paper_example()
+        let mut s = Scenario::paper_example()
             .unwrap()
             .with_step_scale(0.75, StepChoice::Chosen { tries: 2 });
+        s.solver.step_stop = Some(StepStop::NotAsymptotic {
+            shrink: 0.75,
+            fell: 1.5,
+            predicted: 3.16,
+        });
         let clock = Clock::new(&s).unwrap();
         let bytes = ResolvedScenario::of(&s, &clock).encode().unwrap();
         let (again, clock_again) = ResolvedScenario::decode(&bytes)

@@ -4,7 +4,11 @@
 //! ramp and any fixed `dtau`/`dt` double). For a scheme of order p the fine run's error is then
 //! about (coarse − fine)/(2^p − 1). The estimate is made at every checkpoint and at T− for
 //! E_ŷ, E_y and the observer error, and is never reported below the round-off floor of the
-//! quantity: the spacing of doubles of the values it is a difference of.
+//! quantity: the spacing of doubles of the values it is a difference of. A quantity whose
+//! estimate is within [`ROUND_OFF_BOUND`] of that floor is flagged `round_off_bound`: smaller
+//! steps cannot make it more accurate (E at t = T, where it has collapsed to ~1e-11, is one),
+//! so it is left out of `overall_relative`, which the tolerance's step control reads, like an
+//! ODE solver's absolute tolerance.
 //!
 //! This module owns the bookkeeping (which points, the fine values, the floors, the combination);
 //! the coarse pass itself runs the in-process network (`crate::simulate::coarse_pass`) on a thread
@@ -32,6 +36,10 @@ const QUANTITIES: usize = 3;
 /// against tools/reference.py --tight: the observer error is off by 8 units, E_ŷ and E_y by
 /// less than 1.
 const ROUND_OFF_UNITS: f64 = 16.0;
+
+/// An estimate at most this many round-off floors is round-off's, not the steps': the
+/// Richardson difference of two runs that differ only by rounding is a few floors at most.
+pub const ROUND_OFF_BOUND: f64 = 4.0;
 
 /// Which grid points the estimate is made at: every checkpoint and t_end (by time, which both
 /// grids contain exactly) and T− (by index, which differs between the grids).
@@ -220,6 +228,9 @@ pub struct Estimated {
     pub error: f64,
     /// The round-off floor: no double-precision run can know the value better.
     pub round_off: f64,
+    /// `error` ≤ [`ROUND_OFF_BOUND`] × `round_off`: smaller steps would not lower it, so it
+    /// does not count in `overall_relative`.
+    pub round_off_bound: bool,
 }
 
 /// The estimate at one checkpoint or at T−.
@@ -237,7 +248,7 @@ pub struct PointEstimate {
     pub e_y: Estimated,
     /// max_i ‖y_i − ŷ_i‖.
     pub observer_error: Estimated,
-    /// The largest error / |value| of the three.
+    /// The largest error / |value| of the three, round-off-bound ones included.
     pub relative: f64,
 }
 
@@ -250,8 +261,10 @@ pub struct ErrorEstimate {
     pub order: u32,
     /// Integration steps of the coarse pass.
     pub coarse_steps: usize,
-    /// The largest `relative` over the checkpoints and t_end (T− not included: there E ≈ 1e-11 is a
-    /// difference of values of order 10, and its relative error is round-off's).
+    /// The largest error / |value| over the checkpoints and t_end of the quantities that are
+    /// not round-off-bound (T− not included: there E ≈ 1e-11 is a difference of values of
+    /// order 10, and its relative error is round-off's). What `solver.tolerance` bounds; 0 when
+    /// every quantity is round-off-bound.
     pub overall_relative: Option<f64>,
     /// At every checkpoint, at T− and at t_end, in time order.
     pub points: Vec<PointEstimate>,
@@ -273,18 +286,16 @@ pub(super) fn combine(fine: &[FineSample], coarse: &CoarseResult, order: u32) ->
         let q = |i: usize| {
             let value = f.sample.values[i];
             let round_off = f.floor[i];
+            let error = ((c.values[i] - value) / factor).abs().max(round_off);
             Estimated {
                 value,
-                error: ((c.values[i] - value) / factor).abs().max(round_off),
+                error,
                 round_off,
+                round_off_bound: error <= ROUND_OFF_BOUND * round_off,
             }
         };
         let (e_yhat, e_y, observer_error) = (q(0), q(1), q(2));
-        let relative = [e_yhat, e_y, observer_error]
-            .iter()
-            .filter(|e| e.value != 0.0)
-            .map(|e| e.error / e.value.abs())
-            .fold(0.0, f64::max);
+        let relative = largest_relative(&[e_yhat, e_y, observer_error], |_| true);
         points.push(PointEstimate {
             t: f.sample.t,
             at: if f.sample.t_minus { "T-" } else { "checkpoint" }.into(),
@@ -297,7 +308,10 @@ pub(super) fn combine(fine: &[FineSample], coarse: &CoarseResult, order: u32) ->
     let overall_relative = points
         .iter()
         .filter(|p| p.at == "checkpoint")
-        .map(|p| p.relative)
+        .map(|p| {
+            let q = [p.e_yhat, p.e_y, p.observer_error];
+            largest_relative(&q, |e| !e.round_off_bound)
+        })
         .reduce(f64::max);
     ErrorEstimate {
         method: METHOD.into(),
@@ -306,6 +320,14 @@ pub(super) fn combine(fine: &[FineSample], coarse: &CoarseResult, order: u32) ->
         overall_relative,
         points,
     }
+}
+
+/// The largest error / |value| of the quantities `counted` (0 when none is).
+fn largest_relative(q: &[Estimated], counted: impl Fn(&Estimated) -> bool) -> f64 {
+    q.iter()
+        .filter(|e| e.value != 0.0 && counted(e))
+        .map(|e| e.error / e.value.abs())
+        .fold(0.0, f64::max)
 }
 
 #[cfg(test)]
@@ -356,5 +378,49 @@ mod tests {
         assert_eq!(tm.e_y.error, 1e-14);
         assert!((tm.relative - 1e-12 / 15.0 / 1e-11).abs() < 1e-9);
         assert_eq!(e.overall_relative, Some(p.relative));
+    }
+
+    /// A checkpoint where E has collapsed to round-off (t = T of a run with T = 2): its
+    /// estimate is the floor and its relative error 1e-2, but it is flagged and left out of
+    /// the overall figure, which the step control reads; a quantity a little above four
+    /// floors counts again.
+    #[test]
+    fn round_off_bound_quantities_do_not_count_overall() {
+        let fine = [
+            fine(1.0, false, [1.0, 2.0, 4.0], [1e-15; 3]),
+            fine(2.0, false, [1e-11, 2e-11, 1e-10], [1e-13, 1e-13, 1e-14]),
+        ];
+        let coarse = CoarseResult {
+            steps: 10,
+            samples: vec![
+                Sample {
+                    t: 1.0,
+                    t_minus: false,
+                    values: [1.0 + 15e-9, 2.0, 4.0],
+                },
+                Sample {
+                    t: 2.0,
+                    t_minus: false,
+                    // E_yhat 2 floors off, E_y at the floor, the observer error 4.5 floors.
+                    values: [1e-11 + 30e-13, 2e-11, 1e-10 + 15.0 * 4.5e-14],
+                },
+            ],
+        };
+        let e = combine(&fine, &coarse, 4);
+        let p = &e.points[1];
+        assert!(p.e_yhat.round_off_bound && p.e_y.round_off_bound, "{p:?}");
+        assert!(!p.observer_error.round_off_bound, "{p:?}");
+        assert!((p.relative - 0.02).abs() < 1e-9, "{p:?}");
+        let observer = p.observer_error.error / 1e-10;
+        assert!(
+            (e.overall_relative.unwrap() - observer).abs() < 1e-12,
+            "{e:?}"
+        );
+        assert!(!e.points[0].e_yhat.round_off_bound);
+        // Without the observer error's excess, only t = 1 counts.
+        let mut coarse = coarse;
+        coarse.samples[1].values[2] = 1e-10;
+        let e = combine(&fine, &coarse, 4);
+        assert!((e.overall_relative.unwrap() - 1e-9).abs() < 1e-15, "{e:?}");
     }
 }

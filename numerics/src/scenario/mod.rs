@@ -41,7 +41,7 @@ pub use file::{
 pub use limits::{
     MAX_AGENTS, MAX_DIMENSION, MAX_MAGNITUDE, MAX_NAME_LEN, MAX_SCENARIO_BYTES, MAX_STEPS_LIMIT,
 };
-pub use model::{AgentSetup, Protocol, Scenario, Solver, StepChoice, pre_t_gap};
+pub use model::{AgentSetup, Protocol, Scenario, Solver, StepChoice, StepStop, pre_t_gap};
 pub use overrides::{DisturbanceOverride, apply_disturbance_overrides};
 pub use protocol::min_resolvable_t;
 pub use read::{PAPER_EXAMPLE, read_document, read_file};

@@ -86,6 +86,8 @@ pub struct Solver {
     pub tolerance: f64,
     /// Where `step_scale` comes from.
     pub step_choice: StepChoice,
+    /// Why the choice of `step_scale` stopped before the tolerance was met, if it did.
+    pub step_stop: Option<StepStop>,
     /// |λ·dt| of the stiffest mode as a fraction of the stability limit.
     pub stability_fraction: f64,
     /// The same fraction at t0 and at each disturbance onset.
@@ -118,6 +120,70 @@ pub enum StepChoice {
         /// Passes made (1: the first scale met the tolerance or no smaller one was tried).
         tries: u32,
     },
+}
+
+/// Why `crate::step_control::choose` stopped on a scale whose estimate is still above the
+/// tolerance (summary.json `step_control.reason`): smaller steps would not help, or would cost
+/// too much.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StepStop {
+    /// The last shrink of the scale by `shrink` lowered the estimate by the factor `fell`, far
+    /// less than the `predicted` factor of the scheme's order: the estimate is not in the
+    /// asymptotic range (round-off or a feature the grid does not resolve), so further
+    /// shrinking is not trusted. The finer try is kept.
+    NotAsymptotic {
+        /// New scale / old scale.
+        shrink: f64,
+        /// Old estimate / new estimate.
+        fell: f64,
+        /// (old scale / new scale)^p.
+        predicted: f64,
+    },
+    /// The next try, at `scale`, would take about `steps` steps: beyond `budget`, the smaller
+    /// of 16× the first try's grid and `solver.max_steps`.
+    Budget {
+        /// The scale the rule asked for.
+        scale: f64,
+        /// Its steps, about.
+        steps: u64,
+        /// The budget.
+        budget: u64,
+    },
+    /// Every try was made (`crate::step_control::MAX_TRIES`).
+    Tries,
+}
+
+impl std::fmt::Display for StepStop {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            Self::NotAsymptotic {
+                shrink,
+                fell,
+                predicted,
+            } => write!(
+                f,
+                "the estimate fell only {fell:.3}× when the steps shrank {shrink:.3}× (the \
+                 scheme's order predicts {predicted:.3}×): it is not in the scheme's asymptotic \
+                 range, so smaller steps were not tried; the finer try is kept"
+            ),
+            Self::Budget {
+                scale,
+                steps,
+                budget,
+            } => write!(
+                f,
+                "the next try (step_scale {scale:.4}) would take about {steps} steps, beyond the \
+                 budget of {budget} (16× the first try's grid, at most solver.max_steps); the \
+                 last try is kept"
+            ),
+            Self::Tries => write!(
+                f,
+                "every try was made and the estimate is still above the tolerance; the last \
+                 try is kept"
+            ),
+        }
+    }
 }
 
 /// ε = T·e^{−τ_max}: the pre-T stage ends at t0 + T − ε.
@@ -218,6 +284,7 @@ impl Scenario {
         let mut s = self.clone();
         s.solver.step_scale = scale;
         s.solver.step_choice = choice;
+        s.solver.step_stop = None;
         if choice != StepChoice::Unchosen {
             s.resolved.solver.step_scale = Some(scale);
         }

@@ -77,6 +77,7 @@ pub(super) fn validate_solver(
         step_scale,
         tolerance: s.tolerance,
         step_choice,
+        step_stop: None,
         stability_fraction: s.stability_fraction,
         start_fraction: s.start_fraction,
         dtau: s.dtau,
