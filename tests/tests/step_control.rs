@@ -1,0 +1,162 @@
+//! `solver.tolerance` end to end (numerics `step_control`): a checkpoint where E has collapsed
+//! to round-off does not drive the step scale, a tolerance that cannot be met stops within the
+//! step budget and says why, and results directories of a run with a chosen scale take the
+//! next run of the same scenario.
+
+use ptbc_numerics::scenario::PAPER_EXAMPLE;
+use ptbc_tests::*;
+use std::path::Path;
+use std::time::Duration;
+
+const TIMEOUT: Duration = Duration::from_secs(240);
+
+/// The paper example with `from` replaced by `to` (which must occur).
+fn paper_with(from: &str, to: &str) -> String {
+    assert!(
+        PAPER_EXAMPLE.contains(from),
+        "the paper example has no {from:?}"
+    );
+    PAPER_EXAMPLE.replacen(from, to, 1)
+}
+
+/// `ptbc simulate SCENARIO --out OUT`; its summary.json.
+fn simulate(scenario: &str, out: &Path) -> serde_json::Value {
+    simulate_with(scenario, out, &[])
+}
+
+/// [`simulate`] with the extra arguments `extra`.
+fn simulate_with(scenario: &str, out: &Path, extra: &[&str]) -> serde_json::Value {
+    let out_s = out.to_string_lossy();
+    let mut args = vec![
+        "simulate",
+        scenario,
+        "--out",
+        &out_s,
+        "--no-plots",
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    ptbc_ok(&args, TIMEOUT);
+    summary(out)
+}
+
+/// With T = 2 the checkpoint t = 2 lies at T, where E ≈ 1e-11 and its estimate is round-off
+/// (relative 1e-3 whatever the step): it is flagged and the scale stays the one of T = 3 (a
+/// run of T = 2 once chose 1000× smaller steps).
+#[test]
+fn a_checkpoint_at_round_off_does_not_drive_the_step() {
+    let dir = tempdir("step-t2");
+    let t3 = write_text(&dir, "t3.toml", PAPER_EXAMPLE);
+    let t2 = write_text(&dir, "t2.toml", &paper_with("\nT = 3.0\n", "\nT = 2.0\n"));
+    let (s3, s2) = (
+        simulate(&t3, &dir.join("t3")),
+        simulate(&t2, &dir.join("t2")),
+    );
+    for s in [&s3, &s2] {
+        assert_eq!(s["step_control"]["met"], true, "{}", s["step_control"]);
+        assert_eq!(s["step_control"]["source"], "chosen");
+    }
+    assert_eq!(s2["t_prescribed"], 2.0);
+    let (n3, n2) = (s3["steps"].as_f64().unwrap(), s2["steps"].as_f64().unwrap());
+    assert!(n2 <= 3.0 * n3, "T = 2: {n2} steps, T = 3: {n3}");
+    let at_t = s2["error_estimate"]["points"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["t"] == 2.0 && p["at"] == "checkpoint")
+        .expect("the checkpoint t = 2")
+        .clone();
+    assert!(at_t["relative"].as_f64().unwrap() > 1e-6, "{at_t}");
+    for q in ["E_yhat", "E_y", "observer_error"] {
+        assert_eq!(at_t[q]["round_off_bound"], true, "{q}: {at_t}");
+    }
+    let overall = s2["error_estimate"]["overall_relative"].as_f64().unwrap();
+    assert!(overall <= 1e-8, "{overall}");
+}
+
+/// Without the disturbance observer the first grid is good to ~1e-6, and the smallest
+/// tolerance allowed would need a grid far beyond 16× it: the search stops within that budget,
+/// and summary.json says the tolerance was not met and why.
+#[test]
+fn an_unreachable_tolerance_stops_within_the_budget_and_says_why() {
+    let dir = tempdir("step-unmet");
+    let solver = |line: &str| paper_with("scheme = \"rk4\"", &format!("scheme = \"rk4\"\n{line}"));
+    let given = write_text(&dir, "given.toml", &solver("step_scale = 1.0"));
+    let tight = write_text(&dir, "tight.toml", &solver("tolerance = 1e-13"));
+    let sigma0 = ["--no-disturbance"];
+    let first = simulate_with(&given, &dir.join("first"), &sigma0)["steps"]
+        .as_f64()
+        .unwrap();
+    let s = simulate_with(&tight, &dir.join("out"), &sigma0);
+    let control = &s["step_control"];
+    assert_eq!(control["met"], false, "{control}");
+    let reason = control["reason"].as_str().expect("a reason");
+    assert!(
+        reason.contains("budget") || reason.contains("asymptotic range"),
+        "{reason}"
+    );
+    let steps = s["steps"].as_f64().unwrap();
+    assert!(steps <= 16.0 * first, "{steps} steps > 16 × {first}");
+    assert!(
+        s["error_estimate"]["overall_relative"].as_f64().unwrap() > 1e-13,
+        "{control}"
+    );
+}
+
+/// A results directory of a run whose scale was chosen (scenario.toml states it) takes a
+/// second `ptbc simulate` and a `ptbc run` of the same scenario; a scale the user gives that
+/// differs is a different scenario, refused as before, and so is dropping a given scale.
+#[test]
+fn a_chosen_scale_is_no_difference_of_the_scenario() {
+    let dir = tempdir("step-rerun");
+    let out = dir.join("out");
+    let out_s = out.to_string_lossy().to_string();
+    let scenario = write_text(&dir, "paper.toml", PAPER_EXAMPLE);
+    let first = simulate(&scenario, &out);
+    let held = std::fs::read_to_string(out.join("scenario.toml")).unwrap();
+    assert!(held.contains("step_scale"), "{held}");
+    let again = simulate(&scenario, &out);
+    assert_eq!(first["steps"], again["steps"]);
+    let run = ptbc_ok(&["run", &scenario, "--out", &out_s, "--quiet"], TIMEOUT);
+    assert!(run.status.success());
+    let s = summary(&out);
+    assert_eq!(s["execution"]["mode"], "run");
+    assert_eq!(s["step_control"], first["step_control"]);
+    assert_nothing_left(&s);
+
+    let given = write_text(
+        &dir,
+        "given.toml",
+        &paper_with("scheme = \"rk4\"", "scheme = \"rk4\"\nstep_scale = 0.5"),
+    );
+    let refused = ptbc(
+        &["simulate", &given, "--out", &out_s, "--no-plots", "--quiet"],
+        TIMEOUT,
+    );
+    assert_eq!(refused.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        err.contains("differs") && err.contains("solver.step_scale"),
+        "{err}"
+    );
+
+    // Results of a given scale: the same scale again is the same scenario, none is not.
+    let out2 = dir.join("given");
+    let out2_s = out2.to_string_lossy().to_string();
+    simulate(&given, &out2);
+    simulate(&given, &out2);
+    let refused = ptbc(
+        &[
+            "simulate",
+            &scenario,
+            "--out",
+            &out2_s,
+            "--no-plots",
+            "--quiet",
+        ],
+        TIMEOUT,
+    );
+    assert_eq!(refused.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("solver.step_scale"), "{err}");
+}
