@@ -20,9 +20,14 @@ Input: a ptbc results directory (its scenario.toml has every initial value writt
 Output (stdout, JSON): the metrics of docs/model.md §7 at the requested times.
 
     python3 tools/reference.py results/paper-example-1 --times 1 2 2.9 2.99 2.999 T- 3.5 5 10
+
+With `--fixture FILE` it also writes FILE: the same values with the command, this tool's
+version and SHA-256, and the digest of the scenario (`scenario_digest`), for tests that hold a
+run to a reference without paying for it on every run (tests/tests/reference.rs).
 """
 
 import argparse
+import hashlib
 import json
 import math
 import re
@@ -473,6 +478,34 @@ def integrate_piece(p, net, z, ta, tb, prescribed, rtol, atol, method):
     return sol.y[:, -1]
 
 
+# Bumped whenever a change may move the values (the fixtures under tests/reference/ record it).
+VERSION = "1"
+
+
+def scenario_digest(path):
+    """SHA-256 of a results directory's scenario.toml without its `step_scale` and `tolerance`
+    lines: what the reference depends on (the run's step choice is not). The same rule as
+    tests/tests/reference.rs."""
+    with open(path, encoding="utf-8") as fh:
+        lines = [l for l in fh.read().splitlines()
+                 if not re.match(r"\s*(step_scale|tolerance)\s*=", l)]
+    return hashlib.sha256("\n".join(lines).encode()).hexdigest()
+
+
+def write_fixture(path, results, values):
+    with open(__file__, "rb") as fh:
+        tool_sha = hashlib.sha256(fh.read()).hexdigest()
+    doc = {
+        "command": "python3 tools/reference.py " + " ".join(sys.argv[1:]),
+        "tool": {"version": VERSION, "sha256": tool_sha},
+        "scenario_digest": scenario_digest(f"{results}/scenario.toml"),
+        "reference": values,
+    }
+    with open(path, "w", encoding="utf-8") as fh:
+        json.dump(doc, fh, indent=1)
+        fh.write("\n")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("results", help="a ptbc results directory (reads its scenario.toml)")
@@ -488,6 +521,9 @@ def main():
                          "the paper example without disturbance: it moves by at most 1.1e-11 "
                          "relative (checkpoints but T-) against Radau at rtol 3e-14, where "
                          "DOP853 at rtol 1e-13 moves by 1e-7; about a minute a scenario")
+    ap.add_argument("--fixture", metavar="FILE",
+                    help="also write the values to FILE with the command, this tool's version "
+                         "and the scenario's digest (tests/reference/)")
     a = ap.parse_args()
     if a.tight:
         a.method, a.rtol, a.atol = "Radau", 1e-13, 1e-18
@@ -496,7 +532,10 @@ def main():
     p = Problem(scenario)
     times = [t if t == "T-" else float(t) for t in a.times]
     run = solve if p.links is None else solve_links
-    json.dump(run(p, times, a.rtol, a.atol, a.method), sys.stdout, indent=1)
+    values = run(p, times, a.rtol, a.atol, a.method)
+    if a.fixture:
+        write_fixture(a.fixture, a.results, values)
+    json.dump(values, sys.stdout, indent=1)
     print()
 
 

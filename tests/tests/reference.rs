@@ -124,11 +124,73 @@ fn the_reference_passes_its_own_tests() {
     );
 }
 
-/// tools/reference.py --tight (Radau at rtol 1e-13, atol 1e-18): its own error, measured against
-/// Radau at rtol 3e-14 on the paper example without disturbance, is at most 1.1e-11 relative at
-/// the checkpoints but T⁻, far below the run's.
-fn tight_reference(dir: &Path) -> serde_json::Value {
-    reference_with(dir, &["--tight"], Duration::from_secs(900))
+/// tools/reference.py --tight (Radau at rtol 1e-13, atol 1e-18) on the run in `out`, live: its
+/// own error, measured against Radau at rtol 3e-14 on the paper example without disturbance, is
+/// at most 1.1e-11 relative at the checkpoints but T⁻, far below the run's. With `fixture` it
+/// also writes its values there (`--fixture`).
+fn live_tight_reference(out: &Path, fixture: Option<&Path>) -> serde_json::Value {
+    let path = fixture.map(|p| p.to_string_lossy().to_string());
+    let mut args = vec!["--tight"];
+    if let Some(p) = &path {
+        args.extend(["--fixture", p]);
+    }
+    reference_with(out, &args, Duration::from_secs(900))
+}
+
+/// The tight reference of the variant `name` whose run is in `out`: the committed fixture
+/// tests/reference/<name>.json, which must have been made for this scenario (its digest); with
+/// `PTBC_BLESS_REFERENCE=1` a live run that rewrites the fixture. The Radau runs take 45–210 s
+/// a variant; the fixtures keep CI from paying for four of them
+/// ([`the_tight_reference_reproduces_its_fixture`] pays for one).
+fn tight_reference(name: &str, out: &Path) -> serde_json::Value {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("reference")
+        .join(format!("{name}.json"));
+    if std::env::var_os("PTBC_BLESS_REFERENCE").is_some() {
+        return live_tight_reference(out, Some(&path));
+    }
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| {
+        panic!(
+            "{}: {e}; write it with PTBC_BLESS_REFERENCE=1",
+            path.display()
+        )
+    });
+    let fixture: serde_json::Value = serde_json::from_str(&text).expect("fixture JSON");
+    assert_eq!(
+        fixture["scenario_digest"].as_str(),
+        Some(scenario_digest(out).as_str()),
+        "{} was made for another scenario than this run's: rewrite it with \
+         PTBC_BLESS_REFERENCE=1 cargo test --release -p ptbc-tests --test reference",
+        path.display()
+    );
+    println!(
+        "{}: reference from {} (reference.py version {}, {})",
+        out.display(),
+        path.display(),
+        fixture["tool"]["version"],
+        fixture["command"]
+    );
+    fixture["reference"].clone()
+}
+
+/// SHA-256 of `out`/scenario.toml without its `step_scale` and `tolerance` lines (the
+/// reference does not depend on the run's step choice): tools/reference.py's
+/// `scenario_digest`.
+fn scenario_digest(out: &Path) -> String {
+    use sha2::{Digest, Sha256};
+    let text = std::fs::read_to_string(out.join("scenario.toml")).expect("scenario.toml");
+    let step_choice = |line: &str| {
+        let line = line.trim_start();
+        ["step_scale", "tolerance"].iter().any(|key| {
+            line.strip_prefix(key)
+                .is_some_and(|rest| rest.trim_start().starts_with('='))
+        })
+    };
+    let kept: Vec<&str> = text.lines().filter(|l| !step_choice(l)).collect();
+    Sha256::digest(kept.join("\n").as_bytes())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// Simulates the paper example with `kind`, `--no-disturbance` when `!disturbed`, and the extra
@@ -274,7 +336,7 @@ fn tolerance_is_met(name: &str, kind: &str, disturbed: bool) {
         disturbed,
         "tolerance = 1e-10",
     );
-    let refs = tight_reference(&default.join("out"));
+    let refs = tight_reference(name, &default.join("out"));
     check_estimate(&default.join("out"), &refs, 1e-7, true);
     check_estimate(&tight.join("out"), &refs, 1e-9, false);
 }
@@ -300,4 +362,27 @@ fn tolerance_and_estimate_of_the_undisturbed_prescribed_variant() {
 #[test]
 fn tolerance_and_estimate_of_the_undisturbed_asymptotic_variant() {
     tolerance_is_met("sigma0-asym", "asymptotic", false);
+}
+
+/// tools/reference.py --tight, live, still gives the values of its committed fixture (the σ = 0
+/// asymptotic variant: the quickest of the four to integrate), within far less than the
+/// tolerances the fixtures hold runs to.
+#[test]
+fn the_tight_reference_reproduces_its_fixture() {
+    let dir = simulate_variant("tight-live", "asymptotic", false, "");
+    let out = dir.join("out");
+    let fixture = tight_reference("sigma0-asym", &out);
+    let live = live_tight_reference(&out, None);
+    let mut compared = 0;
+    for (key, want) in fixture.as_object().expect("reference values") {
+        for (q, v) in want.as_object().expect("quantities") {
+            let (want, got) = (v.as_f64().unwrap(), live[key][q].as_f64().unwrap());
+            assert!(
+                (got - want).abs() <= 1e-10 * want.abs() + 1e-22,
+                "{q} at {key}: live {got:e}, fixture {want:e}"
+            );
+            compared += 1;
+        }
+    }
+    assert!(compared >= 40, "{compared} values");
 }

@@ -341,6 +341,17 @@ mod tests {
         }
     }
 
+    /// A coarse pass of 10 steps with samples (t, whether T−, values).
+    fn coarse(samples: &[(f64, bool, [f64; 3])]) -> CoarseResult {
+        CoarseResult {
+            steps: 10,
+            samples: samples
+                .iter()
+                .map(|&(t, t_minus, values)| Sample { t, t_minus, values })
+                .collect(),
+        }
+    }
+
     /// (coarse − fine)/(2^p − 1) at the points both passes have, floored at round-off; the
     /// overall figure leaves T− out.
     #[test]
@@ -350,22 +361,11 @@ mod tests {
             fine(2.9, true, [1e-11, 2e-11, 1e-11], [1e-14; 3]),
             fine(5.0, false, [1.0, 1.0, 1.0], [1e-15; 3]),
         ];
-        let coarse = CoarseResult {
-            steps: 10,
-            samples: vec![
-                Sample {
-                    t: 1.0,
-                    t_minus: false,
-                    values: [1.0 + 15e-6, 2.0 - 30e-6, 4.0],
-                },
-                // T− lies elsewhere on the coarse grid.
-                Sample {
-                    t: 2.8,
-                    t_minus: true,
-                    values: [1.1e-11, 2e-11, 1e-11],
-                },
-            ],
-        };
+        let coarse = coarse(&[
+            (1.0, false, [1.0 + 15e-6, 2.0 - 30e-6, 4.0]),
+            // T− lies elsewhere on the coarse grid.
+            (2.8, true, [1.1e-11, 2e-11, 1e-11]),
+        ]);
         let e = combine(&fine, &coarse, 4);
         assert_eq!(e.points.len(), 2, "t = 5 is not on the coarse pass");
         let p = &e.points[0];
@@ -390,22 +390,11 @@ mod tests {
             fine(1.0, false, [1.0, 2.0, 4.0], [1e-15; 3]),
             fine(2.0, false, [1e-11, 2e-11, 1e-10], [1e-13, 1e-13, 1e-14]),
         ];
-        let coarse = CoarseResult {
-            steps: 10,
-            samples: vec![
-                Sample {
-                    t: 1.0,
-                    t_minus: false,
-                    values: [1.0 + 15e-9, 2.0, 4.0],
-                },
-                Sample {
-                    t: 2.0,
-                    t_minus: false,
-                    // E_yhat 2 floors off, E_y at the floor, the observer error 4.5 floors.
-                    values: [1e-11 + 30e-13, 2e-11, 1e-10 + 15.0 * 4.5e-14],
-                },
-            ],
-        };
+        let coarse = coarse(&[
+            (1.0, false, [1.0 + 15e-9, 2.0, 4.0]),
+            // E_yhat 2 floors off, E_y at the floor, the observer error 4.5 floors.
+            (2.0, false, [1e-11 + 30e-13, 2e-11, 1e-10 + 15.0 * 4.5e-14]),
+        ]);
         let e = combine(&fine, &coarse, 4);
         let p = &e.points[1];
         assert!(p.e_yhat.round_off_bound && p.e_y.round_off_bound, "{p:?}");
