@@ -495,8 +495,15 @@ def scenario_digest(path):
 def write_fixture(path, results, values):
     with open(__file__, "rb") as fh:
         tool_sha = hashlib.sha256(fh.read()).hexdigest()
+    # The directories are scratch ones: the command names them by role.
+    args = ["RESULTS" if x == results else
+            f"tests/reference/{x.rsplit('/', 1)[-1]}" if x == path else x for x in sys.argv[1:]]
     doc = {
-        "command": "python3 tools/reference.py " + " ".join(sys.argv[1:]),
+        "command": "python3 tools/reference.py " + " ".join(args),
+        "results": "RESULTS: the variant's `ptbc simulate` with default settings, as "
+                   "tests/tests/reference.rs makes it; rewrite every fixture with "
+                   "PTBC_BLESS_REFERENCE=1 cargo test --release -p ptbc-tests --test reference "
+                   "tolerance_and",
         "tool": {"version": VERSION, "sha256": tool_sha},
         "scenario_digest": scenario_digest(f"{results}/scenario.toml"),
         "reference": values,

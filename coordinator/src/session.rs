@@ -131,8 +131,13 @@ fn load_scenario(args: &Args) -> anyhow::Result<(Scenario, Clock)> {
     if !args.resolved_stdin {
         let scenario =
             bootstrap::load_scenario(args.scenario.as_deref(), args.no_disturbance, &args.disturb)?;
+        // The step scale `ptbc run` would hand over (solver.tolerance).
         let clock = Clock::new(&scenario)?;
-        return Ok((scenario, clock));
+        return Ok(ptbc_numerics::simulate::choose_steps(
+            &scenario,
+            clock,
+            || false,
+        )?);
     }
     let bytes = read_stdin_within(args)?;
     let resolved = ResolvedScenario::decode(&bytes)

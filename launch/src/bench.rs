@@ -258,7 +258,9 @@ fn machine() -> String {
 
 fn micro(repeat: usize, out: &Path) -> Result<Micro> {
     let scenario = Scenario::paper_example()?;
+    // The steps `ptbc simulate` takes (solver.tolerance), chosen before any timing.
     let clock = Clock::new(&scenario)?;
+    let (scenario, clock) = ptbc_numerics::simulate::choose_steps(&scenario, clock, || false)?;
     // Expression evaluation: f(x) of the paper, one call = all three components.
     let f = &scenario.dynamics;
     let mut x = [0.3, -1.2, 2.5];

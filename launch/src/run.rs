@@ -19,8 +19,6 @@ pub use spawn::sibling;
 use crate::args::{NetArgs, Results, prepare_out_dir};
 use crate::error::BadInput;
 use anyhow::{Context, Result};
-use ptbc_numerics::scenario::StepChoice;
-use ptbc_numerics::step_control;
 use ptbc_numerics::{Clock, Scenario};
 use ptbc_runtime::bootstrap::{self, ResolvedScenario};
 use ptbc_runtime::hosts::Placement;
@@ -94,15 +92,8 @@ fn prepare(net: &NetArgs) -> Result<Prepared> {
 /// The step scale of the run (`ptbc_numerics::step_control`): each try is the estimating pass
 /// in this process, so the network runs once, on the scale `ptbc simulate` ends on.
 fn choose_steps(scenario: Scenario, clock: Clock) -> Result<(Scenario, Clock)> {
-    if scenario.solver.step_choice == StepChoice::Given {
-        return Ok((scenario, clock));
-    }
-    let chosen = step_control::choose(&scenario, clock, |s, clock| {
-        let estimate = ptbc_numerics::simulate::estimate(s, clock, || false)
-            .context("the estimating pass that chooses the step scale")?;
-        Ok::<_, anyhow::Error>(((), estimate.and_then(|e| e.overall_relative)))
-    })?;
-    Ok((chosen.scenario, chosen.clock))
+    ptbc_numerics::simulate::choose_steps(&scenario, clock, || false)
+        .context("the estimating pass that chooses the step scale")
 }
 
 async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {

@@ -9,7 +9,8 @@ use crate::results::{
     CoarsePass, CoarseResult, ErrorEstimate, Execution, FineProbe, MetricsRow, PointSink, Probe,
     ResultWriter, ResultsError, Status, Summary, metrics_row,
 };
-use crate::scenario::Scenario;
+use crate::scenario::{Scenario, StepChoice};
+use crate::step_control;
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -329,6 +330,24 @@ pub fn estimate(
         Ok(c) if complete => Some(fine.estimate(&c, scenario.solver.scheme.order())),
         _ => None,
     })
+}
+
+/// The scenario on the step scale `ptbc simulate` ends on (`crate::step_control::choose`, each
+/// try an estimating pass, [`estimate`]), with its clock: what `ptbc run`, `ptbc sweep` and a
+/// coordinator started by hand run. A given `solver.step_scale` is kept as it is.
+pub fn choose_steps(
+    scenario: &Scenario,
+    clock: Clock,
+    interrupted: impl Fn() -> bool,
+) -> Result<(Scenario, Clock), AgentConfigError> {
+    if scenario.solver.step_choice == StepChoice::Given {
+        return Ok((scenario.clone(), clock));
+    }
+    let chosen = step_control::choose(scenario, clock, |s, c| {
+        let e = estimate(s, c, &interrupted)?;
+        Ok::<_, AgentConfigError>(((), e.and_then(|e| e.overall_relative)))
+    })?;
+    Ok((chosen.scenario, chosen.clock))
 }
 
 /// The coarse pass itself, given up once `stop` is set.

@@ -7,11 +7,10 @@
 use crate::TelemetryLayout;
 use crate::clock::Clock;
 use crate::results::{MetricsAccumulator, MetricsRow, RunMetrics, Status, metrics_row};
-use crate::scenario::{KeyPath, Scenario, Setting, StepChoice};
+use crate::scenario::{KeyPath, Scenario, Setting};
 use crate::simulate::{
-    Network, SimulateError, StopReason, estimate, simulate_with, status_of, walk,
+    Network, SimulateError, StopReason, choose_steps, simulate_with, status_of, walk,
 };
-use crate::step_control;
 use std::path::Path;
 use std::time::Instant;
 
@@ -102,14 +101,8 @@ pub fn run_one_chosen(
     interrupted: impl Fn() -> bool,
     on_row: impl FnMut(&MetricsRow),
 ) -> Result<RunOutcome, SimulateError> {
-    if scenario.solver.step_choice == StepChoice::Given {
-        return run_one(scenario, clock, keep, interrupted, on_row);
-    }
-    let chosen = step_control::choose(scenario, clock.clone(), |s, c| {
-        let e = estimate(s, c, &interrupted)?;
-        Ok::<_, SimulateError>(((), e.and_then(|e| e.overall_relative)))
-    })?;
-    run_one(&chosen.scenario, &chosen.clock, keep, interrupted, on_row)
+    let (scenario, clock) = choose_steps(scenario, clock.clone(), &interrupted)?;
+    run_one(&scenario, &clock, keep, interrupted, on_row)
 }
 
 /// Runs `scenario` in process; with `keep`, writes its result files there as `ptbc simulate`
