@@ -62,6 +62,7 @@ fn prepare(net: &NetArgs) -> Result<Prepared> {
     bootstrap::check_network_limits(file.network.agents).map_err(BadInput)?;
     let scenario = crate::phase::validate(file, origin)?;
     let clock = Clock::new(&scenario).map_err(|e| BadInput(e.to_string()))?;
+    let (scenario, clock) = choose_steps(scenario, clock)?;
     bootstrap::topology(&scenario, net.window).map_err(|e| BadInput(e.to_string()))?;
     let hosts = match &net.hosts {
         None => None,
@@ -86,6 +87,13 @@ fn prepare(net: &NetArgs) -> Result<Prepared> {
         exes,
         hosts,
     })
+}
+
+/// The step scale of the run (`ptbc_numerics::step_control`): each try is the estimating pass
+/// in this process, so the network runs once, on the scale `ptbc simulate` ends on.
+fn choose_steps(scenario: Scenario, clock: Clock) -> Result<(Scenario, Clock)> {
+    ptbc_numerics::simulate::choose_steps(&scenario, clock, || false)
+        .context("the estimating pass that chooses the step scale")
 }
 
 async fn run_async(net: NetArgs, quiet: bool) -> Result<ExitCode> {

@@ -6,10 +6,11 @@ use crate::agent::TelemetryLayout;
 use crate::agent::{AgentConfig, AgentConfigError, AgentStepper, StepError};
 use crate::clock::{Clock, ClockEntry};
 use crate::results::{
-    CoarsePass, CoarseResult, Execution, MetricsRow, PointSink, Probe, ResultWriter, ResultsError,
-    Status, Summary, metrics_row,
+    CoarsePass, CoarseResult, ErrorEstimate, Execution, FineProbe, MetricsRow, PointSink, Probe,
+    ResultWriter, ResultsError, Status, Summary, metrics_row,
 };
-use crate::scenario::Scenario;
+use crate::scenario::{Scenario, StepChoice};
+use crate::step_control;
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -291,6 +292,62 @@ pub fn coarse_pass(scenario: &Scenario) -> CoarsePass {
         Ok(thread) => CoarsePass::new(stop, thread),
         Err(e) => CoarsePass::unavailable(format!("its thread could not start: {e}")),
     }
+}
+
+/// The run's error estimate without its result files (the estimating pass `ptbc run` and
+/// `ptbc sweep` make to choose the step scale, `crate::step_control`): the in-process network
+/// on `clock` beside the coarse pass, sampled as the result writer samples, so the estimate is
+/// the one the run's summary will report. `None` when either pass did not complete.
+pub fn estimate(
+    scenario: &Scenario,
+    clock: &Clock,
+    interrupted: impl Fn() -> bool,
+) -> Result<Option<ErrorEstimate>, AgentConfigError> {
+    let coarse = coarse_pass(scenario);
+    let mut fine = FineProbe::new(&scenario.solver.checkpoints, clock);
+    let layout = TelemetryLayout::of(scenario);
+    let signs = scenario.graph.signs();
+    let net = Network::new(scenario)?;
+    let outcome = walk(
+        net,
+        clock,
+        |_| {},
+        interrupted,
+        |entry, _, telemetry| {
+            let row = metrics_row(entry.t, layout, signs, telemetry);
+            let values = [row.e_yhat, row.e_y, row.observer_error];
+            fine.push(
+                (entry.index as usize, entry.t),
+                values,
+                (layout, signs),
+                telemetry,
+            );
+            Ok(())
+        },
+    );
+    let complete = outcome.is_ok();
+    Ok(match coarse.join(complete) {
+        Ok(c) if complete => Some(fine.estimate(&c, scenario.solver.scheme.order())),
+        _ => None,
+    })
+}
+
+/// The scenario on the step scale `ptbc simulate` ends on (`crate::step_control::choose`, each
+/// try an estimating pass, [`estimate`]), with its clock: what `ptbc run`, `ptbc sweep` and a
+/// coordinator started by hand run. A given `solver.step_scale` is kept as it is.
+pub fn choose_steps(
+    scenario: &Scenario,
+    clock: Clock,
+    interrupted: impl Fn() -> bool,
+) -> Result<(Scenario, Clock), AgentConfigError> {
+    if scenario.solver.step_choice == StepChoice::Given {
+        return Ok((scenario.clone(), clock));
+    }
+    let chosen = step_control::choose(scenario, clock, |s, c| {
+        let e = estimate(s, c, &interrupted)?;
+        Ok::<_, AgentConfigError>(((), e.and_then(|e| e.overall_relative)))
+    })?;
+    Ok((chosen.scenario, chosen.clock))
 }
 
 /// The coarse pass itself, given up once `stop` is set.

@@ -100,89 +100,14 @@ fn compare_listing(dir: &Path, rel: f64, list: bool) {
 
 #[test]
 fn paper_example_agrees_with_an_independent_solver() {
-    let dir = tempdir("reference-paper");
-    let d = dir.to_string_lossy().to_string();
-    let out = ptbc(
-        &["simulate", "--out", &d, "--quiet"],
-        Duration::from_secs(120),
-    );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    compare(&dir, 1e-7);
+    let dir = simulate_variant("reference-paper", "prescribed", true, "");
+    compare(&dir.join("out"), 1e-7);
 }
 
 #[test]
 fn asymptotic_baseline_agrees_with_an_independent_solver() {
-    let dir = tempdir("reference-asym");
-    let scenario = dir.join("asym.toml");
-    std::fs::write(
-        &scenario,
-        ptbc_numerics::scenario::PAPER_EXAMPLE
-            .replace(r#"kind = "prescribed""#, r#"kind = "asymptotic""#),
-    )
-    .unwrap();
-    let out_dir = dir.join("out");
-    let out = ptbc(
-        &[
-            "simulate",
-            &scenario.to_string_lossy(),
-            "--out",
-            &out_dir.to_string_lossy(),
-            "--quiet",
-        ],
-        Duration::from_secs(120),
-    );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    compare(&out_dir, 1e-7);
-}
-
-/// The variants without the disturbance observer's stiffness (σ = 0, prescribed and asymptotic):
-/// the stability bound alone gives steps several times longer than the paper example's, and the
-/// accuracy with them. Measured with default settings (worst over E_yhat, E_y, observer error and
-/// max ‖u‖ at the checkpoints but T⁻): σ = 0 2.5e-6, asymptotic σ = 0 4.9e-6, against 7.4e-9 for
-/// the paper example and 2.1e-8 for the asymptotic baseline with σ. The bound guards today's
-/// level until a tolerance-driven step (issue 15, part 1) tightens it to the paper's; run with
-/// `--nocapture` for the list of errors. T⁻ is listed, not asserted: without the disturbance
-/// observer, max ‖u‖ there is c(T⁻) ≈ 10¹¹ times a cancellation-limited difference (measured
-/// 28 % apart from the reference, E_yhat 7.5e-3).
-#[test]
-fn undisturbed_variants_agree_with_an_independent_solver() {
-    let dir = tempdir("reference-sigma0");
-    for (name, kind) in [("prescribed", "prescribed"), ("asymptotic", "asymptotic")] {
-        let scenario = dir.join(format!("{name}.toml"));
-        std::fs::write(
-            &scenario,
-            ptbc_numerics::scenario::PAPER_EXAMPLE
-                .replace(r#"kind = "prescribed""#, &format!(r#"kind = "{kind}""#)),
-        )
-        .unwrap();
-        let out_dir = dir.join(name);
-        let out = ptbc(
-            &[
-                "simulate",
-                &scenario.to_string_lossy(),
-                "--out",
-                &out_dir.to_string_lossy(),
-                "--no-disturbance",
-                "--no-plots",
-                "--quiet",
-            ],
-            Duration::from_secs(120),
-        );
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        compare_listing(&out_dir, 1e-5, true);
-    }
+    let dir = simulate_variant("reference-asym", "asymptotic", true, "");
+    compare(&dir.join("out"), 1e-7);
 }
 
 /// The reference's own tests (tools/test_reference.py): its link model against an exact solution
@@ -199,11 +124,73 @@ fn the_reference_passes_its_own_tests() {
     );
 }
 
-/// tools/reference.py --tight (Radau at rtol 1e-13, atol 1e-18): its own error, measured against
-/// Radau at rtol 3e-14 on the paper example without disturbance, is at most 1.1e-11 relative at
-/// the checkpoints but T⁻, far below the run's.
-fn tight_reference(dir: &Path) -> serde_json::Value {
-    reference_with(dir, &["--tight"], Duration::from_secs(900))
+/// tools/reference.py --tight (Radau at rtol 1e-13, atol 1e-18) on the run in `out`, live: its
+/// own error, measured against Radau at rtol 3e-14 on the paper example without disturbance, is
+/// at most 1.1e-11 relative at the checkpoints but T⁻, far below the run's. With `fixture` it
+/// also writes its values there (`--fixture`).
+fn live_tight_reference(out: &Path, fixture: Option<&Path>) -> serde_json::Value {
+    let path = fixture.map(|p| p.to_string_lossy().to_string());
+    let mut args = vec!["--tight"];
+    if let Some(p) = &path {
+        args.extend(["--fixture", p]);
+    }
+    reference_with(out, &args, Duration::from_secs(900))
+}
+
+/// The tight reference of the variant `name` whose run is in `out`: the committed fixture
+/// tests/reference/<name>.json, which must have been made for this scenario (its digest); with
+/// `PTBC_BLESS_REFERENCE=1` a live run that rewrites the fixture. The Radau runs take 45–210 s
+/// a variant; the fixtures keep CI from paying for four of them
+/// ([`the_tight_reference_reproduces_its_fixture`] pays for one).
+fn tight_reference(name: &str, out: &Path) -> serde_json::Value {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("reference")
+        .join(format!("{name}.json"));
+    if std::env::var_os("PTBC_BLESS_REFERENCE").is_some() {
+        return live_tight_reference(out, Some(&path));
+    }
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| {
+        panic!(
+            "{}: {e}; write it with PTBC_BLESS_REFERENCE=1",
+            path.display()
+        )
+    });
+    let fixture: serde_json::Value = serde_json::from_str(&text).expect("fixture JSON");
+    assert_eq!(
+        fixture["scenario_digest"].as_str(),
+        Some(scenario_digest(out).as_str()),
+        "{} was made for another scenario than this run's: rewrite it with \
+         PTBC_BLESS_REFERENCE=1 cargo test --release -p ptbc-tests --test reference",
+        path.display()
+    );
+    println!(
+        "{}: reference from {} (reference.py version {}, {})",
+        out.display(),
+        path.display(),
+        fixture["tool"]["version"],
+        fixture["command"]
+    );
+    fixture["reference"].clone()
+}
+
+/// SHA-256 of `out`/scenario.toml without its `step_scale` and `tolerance` lines (the
+/// reference does not depend on the run's step choice): tools/reference.py's
+/// `scenario_digest`.
+fn scenario_digest(out: &Path) -> String {
+    use sha2::{Digest, Sha256};
+    let text = std::fs::read_to_string(out.join("scenario.toml")).expect("scenario.toml");
+    let step_choice = |line: &str| {
+        let line = line.trim_start();
+        ["step_scale", "tolerance"].iter().any(|key| {
+            line.strip_prefix(key)
+                .is_some_and(|rest| rest.trim_start().starts_with('='))
+        })
+    };
+    let kept: Vec<&str> = text.lines().filter(|l| !step_choice(l)).collect();
+    Sha256::digest(kept.join("\n").as_bytes())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// Simulates the paper example with `kind`, `--no-disturbance` when `!disturbed`, and the extra
@@ -240,17 +227,21 @@ fn simulate_variant(name: &str, kind: &str, disturbed: bool, solver: &str) -> Te
     dir
 }
 
-/// summary.json's error estimate against the error measured with the tight reference, listed
-/// (`--nocapture`): at every checkpoint and t_end the run agrees with the reference within
-/// `agree` relative (E_yhat, E_y, observer error), and wherever the measured error is above
-/// 1e-8 relative the estimate is within a factor 10 of it; at T⁻ the estimate is at least the
-/// round-off floor and not below a tenth of the measured error; the overall estimate is within
-/// a factor 10 of the worst measured error (or below 1e-7 when that is below 1e-8).
-fn check_estimate(out: &Path, agree: f64) {
-    let refs = tight_reference(out);
+/// summary.json's error estimate and `step_control` against the error measured with the tight
+/// reference `refs`, listed (`--nocapture`): at every checkpoint and t_end the run agrees with
+/// the reference within `agree` relative (E_yhat, E_y, observer error, max ‖u‖), and wherever
+/// the measured error is above 1e-8 relative the estimate is within a factor 10 of it; at T⁻
+/// the estimate is at least the round-off floor, and (`t_minus_measured`: the reference's T⁻ is
+/// this run's) not below a tenth of the measured error; the overall estimate is within a factor
+/// 10 of the worst measured error (or below 1e-7 when that is below 1e-8).
+fn check_estimate(out: &Path, refs: &serde_json::Value, agree: f64, t_minus_measured: bool) {
     let s = summary(out);
+    let control = &s["step_control"];
+    println!("{}: step_control {control}", out.display());
+    assert_eq!(control["met"], true, "{control}");
     let est = &s["error_estimate"];
     assert_eq!(est["order"], 4, "{est}");
+    let rows = metrics(out);
     let mut worst: f64 = 0.0;
     let points = est["points"].as_array().expect("error_estimate.points");
     assert!(points.len() >= 9, "checkpoints, T- and t_end: {est}");
@@ -271,6 +262,10 @@ fn check_estimate(out: &Path, agree: f64) {
             let value = p[q]["value"].as_f64().unwrap();
             let error = p[q]["error"].as_f64().unwrap();
             let round_off = p[q]["round_off"].as_f64().unwrap();
+            assert!(round_off > 0.0 && error >= round_off, "{q} at {t}: {p}");
+            if at_t_minus && !t_minus_measured {
+                continue;
+            }
             let theirs = r[q].as_f64().unwrap();
             let measured = (value - theirs).abs();
             println!(
@@ -281,7 +276,6 @@ fn check_estimate(out: &Path, agree: f64) {
                 error / value.abs(),
                 error / measured
             );
-            assert!(round_off > 0.0 && error >= round_off, "{q} at {t}: {p}");
             if at_t_minus {
                 assert!(
                     error >= measured / 10.0,
@@ -302,6 +296,22 @@ fn check_estimate(out: &Path, agree: f64) {
                 );
             }
         }
+        if !at_t_minus {
+            let row = rows
+                .iter()
+                .find(|x| x[0] == t)
+                .unwrap_or_else(|| panic!("no grid point at t = {t}"));
+            let (ours, theirs) = (row[5], r["control_max"].as_f64().unwrap());
+            let rel = (ours - theirs).abs() / theirs.abs();
+            println!(
+                "{}: control_max at t = {t}: measured {rel:.1e}",
+                out.display()
+            );
+            assert!(
+                rel <= agree,
+                "control_max at t = {t}: relative error {rel:e}"
+            );
+        }
     }
     let overall = est["overall_relative"].as_f64().unwrap();
     println!(
@@ -315,32 +325,64 @@ fn check_estimate(out: &Path, agree: f64) {
     }
 }
 
-#[test]
-fn error_estimate_of_the_paper_example() {
-    let dir = simulate_variant("estimate-paper", "prescribed", true, "");
-    check_estimate(&dir.join("out"), 1e-7);
+/// One variant with default settings (within 1e-7 of the tight reference, the estimate
+/// checked) and with `tolerance = 1e-10` (within 1e-9), against one reference run shared by
+/// both: the Radau reference is the slow part.
+fn tolerance_is_met(name: &str, kind: &str, disturbed: bool) {
+    let default = simulate_variant(&format!("tol-{name}"), kind, disturbed, "");
+    let tight = simulate_variant(
+        &format!("tol-{name}-1e-10"),
+        kind,
+        disturbed,
+        "tolerance = 1e-10",
+    );
+    let refs = tight_reference(name, &default.join("out"));
+    check_estimate(&default.join("out"), &refs, 1e-7, true);
+    check_estimate(&tight.join("out"), &refs, 1e-9, false);
 }
 
 #[test]
-fn error_estimate_of_the_asymptotic_baseline() {
-    let dir = simulate_variant("estimate-asym", "asymptotic", true, "");
-    check_estimate(&dir.join("out"), 1e-7);
+fn tolerance_and_estimate_of_the_paper_example() {
+    tolerance_is_met("paper", "prescribed", true);
 }
 
-/// Without the disturbance observer the default steps are set by the consensus mode (its
-/// |λ·Δt| is 1.1 on the run's grid, 2.2 on the coarse one), where the coarse pass is not yet in
-/// RK4's asymptotic range: with default steps the estimate of E_y at t = 2.9 is 24 times below
-/// the measured 2.2e-8 (prescribed). At half the step (what a tolerance-driven step would pick)
-/// it holds.
 #[test]
-fn error_estimate_of_the_undisturbed_variants_at_half_step() {
-    for kind in ["prescribed", "asymptotic"] {
-        let dir = simulate_variant(
-            &format!("estimate-sigma0-{kind}"),
-            kind,
-            false,
-            "step_scale = 0.5",
-        );
-        check_estimate(&dir.join("out"), 1e-6);
+fn tolerance_and_estimate_of_the_asymptotic_baseline() {
+    tolerance_is_met("asym", "asymptotic", true);
+}
+
+/// Without the disturbance observer the stability bound alone would give steps several times
+/// longer (and errors of 1e-6); the tolerance picks shorter ones. The coarse pass's doubled step
+/// then stays inside RK4's asymptotic range, where the estimate holds.
+#[test]
+fn tolerance_and_estimate_of_the_undisturbed_prescribed_variant() {
+    tolerance_is_met("sigma0", "prescribed", false);
+}
+
+#[test]
+fn tolerance_and_estimate_of_the_undisturbed_asymptotic_variant() {
+    tolerance_is_met("sigma0-asym", "asymptotic", false);
+}
+
+/// tools/reference.py --tight, live, still gives the values of its committed fixture (the σ = 0
+/// asymptotic variant: the quickest of the four to integrate), within far less than the
+/// tolerances the fixtures hold runs to.
+#[test]
+fn the_tight_reference_reproduces_its_fixture() {
+    let dir = simulate_variant("tight-live", "asymptotic", false, "");
+    let out = dir.join("out");
+    let fixture = tight_reference("sigma0-asym", &out);
+    let live = live_tight_reference(&out, None);
+    let mut compared = 0;
+    for (key, want) in fixture.as_object().expect("reference values") {
+        for (q, v) in want.as_object().expect("quantities") {
+            let (want, got) = (v.as_f64().unwrap(), live[key][q].as_f64().unwrap());
+            assert!(
+                (got - want).abs() <= 1e-10 * want.abs() + 1e-22,
+                "{q} at {key}: live {got:e}, fixture {want:e}"
+            );
+            compared += 1;
+        }
     }
+    assert!(compared >= 40, "{compared} values");
 }
