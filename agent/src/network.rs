@@ -15,6 +15,7 @@ use ptbc_runtime::ipc::{
 };
 use std::collections::VecDeque;
 use std::sync::Arc;
+use std::sync::atomic::AtomicU32;
 
 /// The `stage` of an estimate that is a link sample (docs/model.md §10.5): its `step` is the
 /// sample index k, not a grid point. A sampled sender publishes nothing else.
@@ -139,12 +140,10 @@ impl<'n> Network<'n> {
         })
     }
 
-    /// Only a reader about to block needs a kernel wake-up (see ipc::SleepBoard).
-    fn needs_wake(&self, slot: usize) -> bool {
-        match self.board.as_ref().and_then(|b| b.flag(slot)) {
-            Some(flag) => ipc::is_sleeping(flag),
-            None => true,
-        }
+    /// The sleep flag of `slot`: only a reader about to block needs a kernel wake-up (see
+    /// ipc::SleepBoard).
+    fn flag(&self, slot: usize) -> Option<&AtomicU32> {
+        self.board.as_ref().and_then(|b| b.flag(slot))
     }
 
     /// Publishes this agent's estimate of (step, stage) and wakes the readers that block.
@@ -153,9 +152,8 @@ impl<'n> Network<'n> {
             .publish(step, stage, xhat)
             .context("publishing the stage estimate")?;
         for (w, slot) in &self.readers {
-            if self.needs_wake(*slot) {
-                w.wake().context("waking a neighbour")?;
-            }
+            w.wake_if_blocking(self.flag(*slot))
+                .context("waking a neighbour")?;
         }
         Ok(())
     }
@@ -165,15 +163,19 @@ impl<'n> Network<'n> {
         self.telemetry
             .publish(step, 0, telemetry)
             .context("publishing telemetry")?;
-        if self.needs_wake(self.coordinator_slot) {
-            self.coordinator.wake().context("waking the coordinator")?;
-        }
+        self.coordinator
+            .wake_if_blocking(self.flag(self.coordinator_slot))
+            .context("waking the coordinator")?;
         Ok(())
     }
 
-    /// Best effort: tells the coordinator this agent gives up at `step`, and why (`code`).
+    /// Best effort: tells the coordinator this agent gives up at `step`, and why (`code`);
+    /// through both its sleep flag and its wake event, whichever it waits on.
     pub fn report_abort(&mut self, step: u64, code: u32) {
         let _ = self.control.send(ControlKind::Abort, step, code);
+        if let Some(flag) = self.flag(self.coordinator_slot) {
+            ipc::wake_sleeper(flag);
+        }
         let _ = self.coordinator.wake();
     }
 

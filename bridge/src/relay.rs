@@ -140,11 +140,9 @@ impl Relay {
     /// Wakes the process of board slot `slot` (agent `slot`, or the coordinator at N) if it is
     /// about to block.
     pub fn wake(&mut self, main: &Node, topo: &Topology, slot: usize) -> Result<(), Fail> {
-        let sleeping = match self.board.as_ref().and_then(|b| b.flag(slot)) {
-            Some(flag) => ipc::is_sleeping(flag),
-            None => true,
-        };
-        if !sleeping {
+        // With the board, a blocking process sleeps on its flag (a futex), not on its event.
+        if let Some(flag) = self.board.as_ref().and_then(|b| b.flag(slot)) {
+            ipc::wake_sleeper(flag);
             return Ok(());
         }
         let waker = match self.wakers.entry(slot) {

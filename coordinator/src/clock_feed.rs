@@ -106,12 +106,17 @@ impl<'a> ClockFeed<'a> {
     /// themselves, without a kernel wake-up).
     fn wake_sleeping_agents(&mut self) -> Result<(), WakeError> {
         for (i, slot) in self.agents.iter_mut().enumerate() {
-            if self.board.flag(i).is_none_or(ipc::is_sleeping) {
-                let waker = match slot {
-                    Some(w) => w,
-                    None => slot.insert(Waker::to_agent(self.node, self.topo, i as u32)?),
-                };
-                waker.wake()?;
+            match self.board.flag(i) {
+                Some(flag) => {
+                    ipc::wake_sleeper(flag);
+                }
+                None => {
+                    let waker = match slot {
+                        Some(w) => w,
+                        None => slot.insert(Waker::to_agent(self.node, self.topo, i as u32)?),
+                    };
+                    waker.wake()?;
+                }
             }
         }
         Ok(())

@@ -138,7 +138,8 @@ pub use run::{
     agent_node_name, create_node, init_iceoryx2_logging, run_config,
 };
 pub use sleepers::{
-    Counter, Doorbell, SleepBoard, SleepBoardError, announce_awake, announce_sleep, is_sleeping,
+    Counter, Doorbell, SleepBoard, SleepBoardError, Slept, announce_awake, announce_sleep,
+    is_sleeping, sleep_on, wake_sleeper,
 };
 pub use streams::{
     ClockPublisher, ClockSubscriber, ControlPublisher, ControlSubscriber, MetricsPublisher,

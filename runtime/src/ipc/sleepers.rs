@@ -1,13 +1,19 @@
 //! The sleep board: one flag per waiter (agents 0..N−1, the coordinator at N) in a small shared
-//! memory segment `/dev/shm/<prefix>sleepers`, so a publisher notifies a reader's wake event only
-//! when that reader is about to block — a reader that is still polling sees the data without
-//! a system call on either side.
+//! memory segment `/dev/shm/<prefix>sleepers`, so a publisher wakes a reader only when that
+//! reader is about to block — a reader that is still polling sees the data without a system
+//! call on either side.
+//!
+//! The flag is also what a blocking waiter sleeps on: a futex on the shared word
+//! ([`sleep_on`], [`wake_sleeper`]), which costs one system call on each side; an iceoryx2
+//! event (a datagram on a unix socket) cost several and a wake-up of the socket's waiter
+//! besides. The waiter's iceoryx2 listener remains for notifiers without the board (outside
+//! tools) and for iceoryx2's own events, taken after every sleep slice that timed out.
 //!
 //! Race-freedom is Dekker's: the waiter stores its flag, fences, and checks for data once more
 //! before it blocks; the notifier publishes its data, fences, and reads the flag. With both
 //! fences sequentially consistent at least one side sees the other's write, so either the waiter
-//! finds the data or the notifier sees the flag and notifies (events are kept until the next
-//! wait, so a notification that lands before the waiter blocks is not lost).
+//! finds the data or the notifier sees the flag and clears it; the futex wait sleeps only while
+//! the flag is still set, so a wake-up that lands before the waiter sleeps is not lost.
 //!
 //! Each slot also holds its owner's publication counters ([`Counter`], used through
 //! [`Doorbell`]): how many samples it has sent on its x̂ and telemetry streams (the
@@ -297,9 +303,87 @@ pub fn is_sleeping(flag: &AtomicU32) -> bool {
     flag.load(Ordering::SeqCst) != 0
 }
 
+/// How a [`sleep_on`] ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Slept {
+    /// A notifier cleared the flag (or it was clear already, or a signal came): look again.
+    Woken,
+    /// The timeout passed.
+    TimedOut,
+    /// The kernel refused the futex: block some other way.
+    Unsupported,
+}
+
+/// The waiter's side, after [`announce_sleep`] and a last look at its condition: blocks on its
+/// own flag word (a shared, not process-private, futex: the board is mapped by every process
+/// of the run) until a notifier clears it with [`wake_sleeper`] or `timeout` passes. A
+/// notifier that cleared the flag between the last look and this call makes the kernel return
+/// at once (the word is no longer 1), so no wake-up is lost.
+pub fn sleep_on(flag: &AtomicU32, timeout: std::time::Duration) -> Slept {
+    use rustix::thread::futex;
+    let ts = futex::Timespec {
+        tv_sec: i64::try_from(timeout.as_secs()).unwrap_or(i64::MAX),
+        tv_nsec: i64::from(timeout.subsec_nanos()),
+    };
+    match futex::wait(flag, futex::Flags::empty(), 1, Some(&ts)) {
+        Ok(()) => Slept::Woken,
+        Err(Errno::TIMEDOUT) => Slept::TimedOut,
+        Err(Errno::AGAIN | Errno::INTR) => Slept::Woken,
+        Err(_) => Slept::Unsupported,
+    }
+}
+
+/// The notifier's side, after publishing: wakes the flag's owner if it is about to block or
+/// blocks ([`sleep_on`]); true if it did. Clearing the flag first means that of several
+/// notifiers only the first makes the system call.
+#[inline]
+pub fn wake_sleeper(flag: &AtomicU32) -> bool {
+    if !is_sleeping(flag) || flag.swap(0, Ordering::SeqCst) == 0 {
+        return false;
+    }
+    // At most one process (the slot's owner) waits on the word.
+    let _ = rustix::thread::futex::wake(flag, rustix::thread::futex::Flags::empty(), 1);
+    true
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_sleeper_on_its_flag_is_woken_by_the_notifier_and_only_then() {
+        use std::time::{Duration, Instant};
+        let run = RunId::random();
+        let board = Arc::new(SleepBoard::create(run, 2).unwrap());
+        let flag = board.flag(0).unwrap();
+        assert!(!wake_sleeper(flag), "nobody sleeps: no wake-up");
+        announce_sleep(flag);
+        let start = Instant::now();
+        assert_eq!(sleep_on(flag, Duration::from_millis(30)), Slept::TimedOut);
+        assert!(start.elapsed() >= Duration::from_millis(30));
+        // A notifier that came between the last look and the sleep: back at once.
+        assert!(wake_sleeper(flag));
+        assert!(!wake_sleeper(flag), "the first notifier cleared the flag");
+        let start = Instant::now();
+        assert_eq!(sleep_on(flag, Duration::from_secs(5)), Slept::Woken);
+        assert!(start.elapsed() < Duration::from_secs(1));
+        // Across a mapping of its own, as between processes.
+        let other = SleepBoard::open(run, 2).unwrap();
+        announce_sleep(flag);
+        let sleeper = std::thread::spawn({
+            let board = board.clone();
+            move || {
+                let start = Instant::now();
+                let slept = sleep_on(board.flag(0).unwrap(), Duration::from_secs(5));
+                (slept, start.elapsed())
+            }
+        });
+        std::thread::sleep(Duration::from_millis(50));
+        assert!(wake_sleeper(other.flag(0).unwrap()));
+        let (slept, took) = sleeper.join().unwrap();
+        assert_eq!(slept, Slept::Woken);
+        assert!(took < Duration::from_secs(2), "woken after {took:?}");
+    }
 
     #[test]
     fn board_is_shared_and_removed_by_its_creator() {

@@ -3,8 +3,9 @@
 //! All strategies share three rules, because iceoryx2 0.10 was observed to wake up spuriously by
 //! the thousand and a WaitSet was seen sleeping through pending events:
 //! * the condition is checked first, and again after *every* wake-up or timeout;
-//! * blocking happens only on [`WakeListener`] with a bounded slice ([`MAX_BLOCK_SLICE`]), so a
-//!   lost notification costs at most one slice, never the whole timeout;
+//! * blocking happens only with a bounded slice ([`MAX_BLOCK_SLICE`]), on the waiter's sleep
+//!   flag when it has one (a futex, see [`super::SleepBoard`]), else on its [`WakeListener`], so
+//!   a lost notification costs at most one slice, never the whole timeout;
 //! * no strategy spins without bound: every one ends up blocking until the deadline.
 
 use std::time::{Duration, Instant};
@@ -13,7 +14,7 @@ use ptbc_numerics::results::WaitTally;
 use std::sync::atomic::AtomicU32;
 
 use super::regime::{Regime, RegimeCell};
-use super::sleepers::{announce_awake, announce_sleep};
+use super::sleepers::{Slept, announce_awake, announce_sleep, sleep_on};
 use super::wake::{WakeError, WakeListener};
 
 /// Spin budget of the default strategy. On two cores a wake-up through the kernel costs
@@ -300,24 +301,34 @@ impl WaitStrategy {
                     peer_loss_seen: listener.peer_loss_seen(),
                 });
             }
-            if let Some(flag) = sleep_flag {
-                announce_sleep(flag);
-                // The Dekker check: data published before the notifier read our flag is seen here.
-                match ready() {
-                    Ok(None) => {}
-                    found => {
-                        announce_awake(flag);
-                        if let Some(v) = found.map_err(WaitError::Condition)? {
-                            return Ok(v);
+            let slice = (deadline - now).min(MAX_BLOCK_SLICE);
+            match sleep_flag {
+                Some(flag) => {
+                    announce_sleep(flag);
+                    // The Dekker check: data published before the notifier read our flag is
+                    // seen here.
+                    match ready() {
+                        Ok(None) => {}
+                        found => {
+                            announce_awake(flag);
+                            if let Some(v) = found.map_err(WaitError::Condition)? {
+                                return Ok(v);
+                            }
                         }
                     }
+                    let slept = sleep_on(flag, slice);
+                    announce_awake(flag);
+                    match slept {
+                        Slept::Woken => {}
+                        // Notifiers without the board (outside tools) and iceoryx2's own
+                        // events (a peer's notifier dead or dropped) reach the listener only:
+                        // taken after every slice that passed without a wake-up.
+                        Slept::TimedOut => listener.drain()?,
+                        Slept::Unsupported => listener.block(slice)?,
+                    }
                 }
+                None => listener.block(slice)?,
             }
-            let blocked = listener.block((deadline - now).min(MAX_BLOCK_SLICE));
-            if let Some(flag) = sleep_flag {
-                announce_awake(flag);
-            }
-            blocked?;
             if let Some(v) = ready().map_err(WaitError::Condition)? {
                 return Ok(v);
             }

@@ -12,6 +12,7 @@
 //! sleeper, which then re-checks its condition and can look at [`WakeListener::peer_loss_seen`].
 
 use std::cell::Cell;
+use std::sync::atomic::AtomicU32;
 use std::time::Duration;
 
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
@@ -233,6 +234,19 @@ impl Waker {
 
     pub fn service(&self) -> &str {
         &self.service
+    }
+
+    /// Wakes the peer if it blocks: through `flag`, its slot on the run's sleep board (a
+    /// futex, [`super::wake_sleeper`]; nothing to do while it polls), or, without the board,
+    /// through its wake event.
+    pub fn wake_if_blocking(&self, flag: Option<&AtomicU32>) -> Result<(), WakeError> {
+        match flag {
+            Some(flag) => {
+                super::wake_sleeper(flag);
+                Ok(())
+            }
+            None => self.wake().map(|_| ()),
+        }
     }
 
     /// Wakes the listener; returns how many listeners were notified (0 if the peer is gone or
