@@ -368,8 +368,11 @@ fn run_command(n: usize, wait: WaitKind, t_end: f64, out: &Path, dir: &Path) -> 
         std::fs::write(&scenario_path, toml::to_string(&file)?)?;
         cmd.arg(&scenario_path);
     }
+    // The directories are bench's scratch: a ptbc of another version (or a changed
+    // scenario) may have left them, and they are replaced without asking.
     cmd.arg("--out")
         .arg(dir)
+        .arg("--force")
         .arg("--quiet")
         .arg("--no-plots")
         .arg("--wait")
