@@ -5,7 +5,7 @@
 //! about (coarse − fine)/(2^p − 1). The estimate is made at every checkpoint and at T− for
 //! E_ŷ, E_y and the observer error, and is never reported below the round-off floor of the
 //! quantity: the spacing of doubles of the values it is a difference of. A quantity whose
-//! estimate is within [`ROUND_OFF_BOUND`] of that floor is flagged `round_off_bound`: smaller
+//! estimate is within `ROUND_OFF_BOUND` of that floor is flagged `round_off_bound`: smaller
 //! steps cannot make it more accurate (E at t = T, where it has collapsed to ~1e-11, is one),
 //! so it is left out of `overall_relative`, which the tolerance's step control reads, like an
 //! ODE solver's absolute tolerance.
@@ -228,7 +228,7 @@ pub struct Estimated {
     pub error: f64,
     /// The round-off floor: no double-precision run can know the value better.
     pub round_off: f64,
-    /// `error` ≤ [`ROUND_OFF_BOUND`] × `round_off`: smaller steps would not lower it, so it
+    /// `error` ≤ `ROUND_OFF_BOUND` × `round_off`: smaller steps would not lower it, so it
     /// does not count in `overall_relative`.
     pub round_off_bound: bool,
 }
