@@ -280,6 +280,7 @@ fn same_scenario(dir: &Path, s: &Scenario) -> Result<(), String> {
     }
     let mut theirs = std::fs::read_to_string(dir.join("scenario.toml"))
         .ok()
+        .map(|t| with_defaults(&t, s))
         .and_then(|t| t.parse::<toml::Table>().ok());
     let mut ours = s.resolved_toml().parse::<toml::Table>().ok();
     // A scale chosen for the tolerance is stated in scenario.toml but is the run's answer, not
@@ -303,6 +304,15 @@ fn same_scenario(dir: &Path, s: &Scenario) -> Result<(), String> {
             held.join(", ")
         )),
     }
+}
+
+/// An earlier run's scenario.toml as this version resolves it (every default it left out
+/// written in), so that a key a newer ptbc states (e.g. `solver.tolerance`) is no difference
+/// when its value is the default; the text as it is when this version cannot read it. The
+/// spectra are `s`'s: only the resolved file is compared, and they are not part of it.
+fn with_defaults(text: &str, s: &Scenario) -> String {
+    Scenario::from_resolved_toml(text, "scenario.toml", s.spectra.clone())
+        .map_or_else(|_| text.to_owned(), |earlier| earlier.resolved_toml())
 }
 
 /// Whether the run whose results `dir` holds was given its `solver.step_scale` (its

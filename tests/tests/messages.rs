@@ -533,6 +533,23 @@ fn results_of_another_scenario_are_never_replaced_without_force() {
     ] {
         ptbc_in(&cwd, &args).assert_ok();
     }
+    // Results of an earlier ptbc, whose scenario.toml did not state a key this one writes with
+    // its default (`solver.tolerance`): the same scenario, allowed. A changed value of that
+    // key is still another scenario.
+    let earlier = cwd.join(default).join("scenario.toml");
+    let text = std::fs::read_to_string(&earlier).expect("scenario.toml");
+    let line = text
+        .lines()
+        .find(|l| l.starts_with("tolerance = "))
+        .expect("a tolerance line")
+        .to_owned();
+    std::fs::write(&earlier, text.replace(&format!("{line}\n"), "")).expect("edit");
+    ptbc_in(&cwd, &["simulate", "-q", "--no-plots"]).assert_ok();
+    std::fs::write(&earlier, text.replace(&line, "tolerance = 1e-6")).expect("edit");
+    ptbc_in(&cwd, &["simulate", "-q", "--no-plots"]).assert_refused(&refused(
+        "results/paper-example-1 (the default --out)",
+        "solver.tolerance",
+    ));
     // --force replaces them.
     ptbc_in(
         &cwd,
