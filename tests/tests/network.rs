@@ -278,6 +278,22 @@ fn wait_for_run_id(out: &Path) -> ptbc_runtime::ipc::RunId {
     }
 }
 
+/// `ptbc run --out OUT --quiet --wait-for-readers 1 EXTRA...` on a thread of its own.
+fn run_waiting_for_a_reader(
+    out: &Path,
+    extra: &[&str],
+) -> std::thread::JoinHandle<std::process::Output> {
+    let out = out.to_string_lossy().to_string();
+    let mut args: Vec<String> = ["run", "--out", &out, "--quiet", "--wait-for-readers", "1"]
+        .map(String::from)
+        .to_vec();
+    args.extend(extra.iter().map(|a| a.to_string()));
+    std::thread::spawn(move || {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        ptbc(&args, TIMEOUT)
+    })
+}
+
 /// `--wait-for-readers 1` with a reader that attaches and never reads: the run holds back
 /// once the reader's buffer is full, and fails after --progress-timeout naming the reader,
 /// instead of hanging or overwriting its samples.
@@ -286,23 +302,8 @@ fn a_reader_waited_for_that_never_reads_fails_the_run_by_the_progress_timeout() 
     use ptbc_runtime::ipc::{self, MetricsSubscriber, PeerState, Topology};
     let dir = tempdir("reader-never-reads");
     let out = dir.join("run");
-    let out_s = out.to_string_lossy().to_string();
     let started = std::time::Instant::now();
-    let run = std::thread::spawn(move || {
-        ptbc(
-            &[
-                "run",
-                "--out",
-                &out_s,
-                "--quiet",
-                "--wait-for-readers",
-                "1",
-                "--progress-timeout",
-                "1",
-            ],
-            TIMEOUT,
-        )
-    });
+    let run = run_waiting_for_a_reader(&out, &["--progress-timeout", "1"]);
     let id = wait_for_run_id(&out);
     let name = "test-reader-that-never-reads";
     let node = ipc::create_node(id, name).expect("reader node");
@@ -361,23 +362,7 @@ fn a_reader_waited_for_that_is_killed_does_not_hold_the_run() {
     use std::process::{Command, Stdio};
     let dir = tempdir("reader-killed");
     let out = dir.join("run");
-    let out_s = out.to_string_lossy().to_string();
-    let run = std::thread::spawn(move || {
-        ptbc(
-            &[
-                "run",
-                "--out",
-                &out_s,
-                "--quiet",
-                "--no-plots",
-                "--wait-for-readers",
-                "1",
-                "--progress-timeout",
-                "60",
-            ],
-            TIMEOUT,
-        )
-    });
+    let run = run_waiting_for_a_reader(&out, &["--no-plots", "--progress-timeout", "60"]);
     let id = wait_for_run_id(&out);
     let mut reader = Command::new(bin("ptbc-test-reader"))
         .args([id.to_string().as_str(), "test-reader-killed"])
