@@ -294,46 +294,76 @@ pub fn coarse_pass(scenario: &Scenario) -> CoarsePass {
     }
 }
 
-/// The run's error estimate without its result files (the estimating pass `ptbc run` and
-/// `ptbc sweep` make to choose the step scale, `crate::step_control`): the in-process network
-/// on `clock` beside the coarse pass, sampled as the result writer samples, so the estimate is
-/// the one the run's summary will report. `None` when either pass did not complete.
+/// The run's error estimate without its result files (the estimating pass `ptbc run` makes to
+/// choose the step scale, `crate::step_control`): [`estimated_walk`] with nothing else to do.
+/// `None` when either pass did not complete.
 pub fn estimate(
     scenario: &Scenario,
     clock: &Clock,
     interrupted: impl Fn() -> bool,
 ) -> Result<Option<ErrorEstimate>, AgentConfigError> {
+    match estimated_walk(scenario, clock, interrupted, |_, _| {}) {
+        (Err(StopReason::Config(e)), _) => Err(e),
+        (_, estimate) => Ok(estimate),
+    }
+}
+
+/// Walks the in-process network on `clock`, handing every grid point's metrics row to
+/// `on_row`, beside the coarse pass, and samples it as the result writer samples: the walk and
+/// the run's error estimate (the one its summary would report) together, so a caller that
+/// keeps the walk's numbers (`ptbc sweep`) pays for no second fine pass. The estimate is
+/// `None` when either pass did not complete.
+pub fn estimated_walk(
+    scenario: &Scenario,
+    clock: &Clock,
+    interrupted: impl Fn() -> bool,
+    mut on_row: impl FnMut(&ClockEntry, &MetricsRow),
+) -> (Result<(), StopReason>, Option<ErrorEstimate>) {
     let coarse = coarse_pass(scenario);
     let mut fine = FineProbe::new(&scenario.solver.checkpoints, clock);
+    let shape = (TelemetryLayout::of(scenario), scenario.graph.signs());
+    let outcome = walk_rows(scenario, clock, interrupted, |entry, row, telemetry| {
+        let values = [row.e_yhat, row.e_y, row.observer_error];
+        fine.push((entry.index as usize, entry.t), values, shape, telemetry);
+        on_row(entry, row);
+    });
+    let complete = outcome.is_ok();
+    let estimate = match coarse.join(complete) {
+        Ok(c) if complete => Some(fine.estimate(&c, scenario.solver.scheme.order())),
+        _ => None,
+    };
+    (outcome, estimate)
+}
+
+/// [`walk`] from the scenario's initial values, handing `on_row` every grid point's metrics
+/// row with the telemetry it was made from.
+pub fn walk_rows(
+    scenario: &Scenario,
+    clock: &Clock,
+    interrupted: impl Fn() -> bool,
+    mut on_row: impl FnMut(&ClockEntry, &MetricsRow, &[f64]),
+) -> Result<(), StopReason> {
     let layout = TelemetryLayout::of(scenario);
     let signs = scenario.graph.signs();
     let net = Network::new(scenario)?;
-    let outcome = walk(
+    walk(
         net,
         clock,
         |_| {},
         interrupted,
         |entry, _, telemetry| {
-            let row = metrics_row(entry.t, layout, signs, telemetry);
-            let values = [row.e_yhat, row.e_y, row.observer_error];
-            fine.push(
-                (entry.index as usize, entry.t),
-                values,
-                (layout, signs),
+            on_row(
+                entry,
+                &metrics_row(entry.t, layout, signs, telemetry),
                 telemetry,
             );
             Ok(())
         },
-    );
-    let complete = outcome.is_ok();
-    Ok(match coarse.join(complete) {
-        Ok(c) if complete => Some(fine.estimate(&c, scenario.solver.scheme.order())),
-        _ => None,
-    })
+    )
 }
 
 /// The scenario on the step scale `ptbc simulate` ends on (`crate::step_control::choose`, each
-/// try an estimating pass, [`estimate`]), with its clock: what `ptbc run`, `ptbc sweep` and a
+/// try an estimating pass, [`estimate`]), with its clock: what `ptbc run`, `ptbc bench` and a
 /// coordinator started by hand run. A given `solver.step_scale` is kept as it is.
 pub fn choose_steps(
     scenario: &Scenario,
@@ -354,23 +384,17 @@ pub fn choose_steps(
 fn run_coarse(scenario: &Scenario, stop: &AtomicBool) -> Result<CoarseResult, String> {
     let clock = Clock::new(scenario).map_err(|e| format!("the coarse grid: {e}"))?;
     let probe = Probe::new(&scenario.solver.checkpoints, &clock);
-    let layout = TelemetryLayout::of(scenario);
-    let signs = scenario.graph.signs();
     let mut samples = Vec::new();
-    let net = Network::new(scenario).map_err(|e| e.to_string())?;
-    let outcome = walk(
-        net,
+    let outcome = walk_rows(
+        scenario,
         &clock,
-        |_| {},
         || stop.load(Ordering::Relaxed),
-        |entry, _, telemetry| {
+        |entry, row, _| {
             let k = entry.index as usize;
             if probe.wants(k, entry.t) {
-                let row = metrics_row(entry.t, layout, signs, telemetry);
                 let values = [row.e_yhat, row.e_y, row.observer_error];
                 samples.push(probe.sample(k, entry.t, values));
             }
-            Ok(())
         },
     );
     outcome.map_err(|e| format!("the coarse pass: {e}"))?;

@@ -13,10 +13,11 @@
 //! (summary.json `step_control.met` false with its `reason`). Quantities at their round-off
 //! floor do not drive the search at all: `overall_relative` leaves them out.
 //!
-//! What a try is belongs to the caller: `ptbc simulate` writes its results on each try (so a
-//! scenario that meets the tolerance at once costs nothing extra), `ptbc run` and `ptbc sweep`
-//! make the estimating pass alone (`crate::simulate::estimate`) before the run. The estimate is
-//! the same code and the same numbers either way, so all three end on the same scale.
+//! What a try is belongs to the caller: `ptbc simulate` writes its results on each try and a
+//! row of `ptbc sweep` is its last try (so a scenario that meets the tolerance at once costs
+//! nothing extra), `ptbc run` makes the estimating pass alone (`crate::simulate::estimate`)
+//! before the distributed run. The estimate is the same code and the same numbers either way,
+//! so all three end on the same scale.
 
 use crate::clock::Clock;
 use crate::scenario::{Scenario, Solver, StepChoice, StepStop};

@@ -4,13 +4,11 @@
 //! writes into summary.json, bit for bit: the same validation, clock, step function and
 //! accumulation.
 
-use crate::TelemetryLayout;
 use crate::clock::Clock;
-use crate::results::{MetricsAccumulator, MetricsRow, RunMetrics, Status, metrics_row};
+use crate::results::{MetricsAccumulator, MetricsRow, RunMetrics, Status};
 use crate::scenario::{KeyPath, Scenario, Setting};
-use crate::simulate::{
-    Network, SimulateError, StopReason, choose_steps, simulate_with, status_of, walk,
-};
+use crate::simulate::{SimulateError, StopReason, estimated_walk, simulate_with, status_of};
+use crate::step_control;
 use std::path::Path;
 use std::time::Instant;
 
@@ -85,6 +83,9 @@ pub struct RunOutcome {
     pub reason: Option<String>,
     /// Its summary numbers.
     pub metrics: RunMetrics,
+    /// Its estimated relative error (summary.json `error_estimate.overall_relative`); `None`
+    /// when there is no estimate.
+    pub overall_relative: Option<f64>,
     /// Steps of its grid.
     pub steps: usize,
     /// Seconds it took.
@@ -92,21 +93,38 @@ pub struct RunOutcome {
 }
 
 /// [`run_one`] on the step scale `ptbc simulate` ends on for the same combination
-/// (`crate::step_control`): unless `solver.step_scale` is given, each try of the rule is the
-/// estimating pass (`crate::simulate::estimate`), then the run is made on the chosen scale.
+/// (`crate::step_control::choose`), made as `ptbc simulate` makes it: each try of the rule is a
+/// whole run with its error estimate, and the row is the try the rule ends on, so a
+/// combination that meets the tolerance at once costs one run (and its coarse pass). `on_row`
+/// gets every metrics row with the number of its try (from 1): a later try's rows replace an
+/// earlier one's. The outcome's wall time is that of every try together.
 pub fn run_one_chosen(
     scenario: &Scenario,
     clock: &Clock,
     keep: Option<&Path>,
     interrupted: impl Fn() -> bool,
-    on_row: impl FnMut(&MetricsRow),
+    mut on_row: impl FnMut(u32, &MetricsRow),
 ) -> Result<RunOutcome, SimulateError> {
-    let (scenario, clock) = choose_steps(scenario, clock.clone(), &interrupted)?;
-    run_one(&scenario, &clock, keep, interrupted, on_row)
+    let start = Instant::now();
+    let mut tries = 0;
+    let chosen = step_control::choose(scenario, clock.clone(), |s, c| {
+        tries += 1;
+        let this = tries;
+        let outcome = run_one(s, c, keep, &interrupted, |row| on_row(this, row))?;
+        let estimate = match outcome.status {
+            Status::Completed => outcome.overall_relative,
+            _ => None,
+        };
+        Ok::<_, SimulateError>((outcome, estimate))
+    })?;
+    Ok(RunOutcome {
+        wall_time_s: start.elapsed().as_secs_f64(),
+        ..chosen.outcome
+    })
 }
 
-/// Runs `scenario` in process; with `keep`, writes its result files there as `ptbc simulate`
-/// does. Every metrics row goes to `on_row` as it is computed.
+/// Runs `scenario` in process with its error estimate; with `keep`, writes its result files
+/// there as `ptbc simulate` does. Every metrics row goes to `on_row` as it is computed.
 pub fn run_one(
     scenario: &Scenario,
     clock: &Clock,
@@ -120,32 +138,27 @@ pub fn run_one(
             status: s.status,
             reason: s.reason.clone(),
             metrics: RunMetrics::of_summary(&s),
+            overall_relative: s.error_estimate.as_ref().and_then(|e| e.overall_relative),
             steps: s.steps,
             wall_time_s: s.wall_time_s,
         });
     }
     let start = Instant::now();
-    let net = Network::new(scenario)?;
-    let layout = TelemetryLayout::of(scenario);
-    let signs = scenario.graph.signs();
     let mut acc = MetricsAccumulator::new(clock);
-    let outcome = walk(
-        net,
-        clock,
-        |_| {},
-        interrupted,
-        |entry, _, telemetry| {
-            let row = metrics_row(entry.t, layout, signs, telemetry);
-            acc.add(entry.index as usize, &row);
-            on_row(&row);
-            Ok::<(), StopReason>(())
-        },
-    );
+    let (outcome, estimate) = estimated_walk(scenario, clock, interrupted, |entry, row| {
+        acc.add(entry.index as usize, row);
+        on_row(row);
+    });
+    let outcome = match outcome {
+        Err(StopReason::Config(e)) => return Err(e.into()),
+        other => other,
+    };
     let (status, reason) = status_of(outcome);
     Ok(RunOutcome {
         status,
         reason,
         metrics: acc.metrics(),
+        overall_relative: estimate.and_then(|e| e.overall_relative),
         steps: clock.steps(),
         wall_time_s: start.elapsed().as_secs_f64(),
     })
@@ -206,6 +219,12 @@ mod tests {
         assert_eq!(kept.status, Status::Completed);
         assert_eq!(bare.status, Status::Completed);
         assert_eq!(kept.metrics, bare.metrics);
+        // The bare run's estimate is the one simulate's summary reports.
+        assert!(bare.overall_relative.is_some());
+        assert_eq!(
+            kept.overall_relative.map(f64::to_bits),
+            bare.overall_relative.map(f64::to_bits)
+        );
         assert_eq!(rows, clock.len());
         assert!(
             bare.metrics

@@ -9,7 +9,8 @@ use std::time::{Duration, Instant};
 
 const TIMEOUT: Duration = Duration::from_secs(300);
 
-/// The summary.json fields of sweep.csv's metric columns (same names).
+/// The summary.json fields of sweep.csv's metric columns (same names); the last column,
+/// estimated_relative_error, is `error_estimate.overall_relative`.
 const METRICS: [&str; 8] = [
     "e_y0",
     "e_yhat_t_minus",
@@ -92,9 +93,13 @@ fn assert_row_equals_simulate(
         "{replace:?}"
     );
     assert_eq!(row[col(header, "seed")], s_seed(&out), "{replace:?}");
-    for m in METRICS {
+    let estimate = (
+        "estimated_relative_error",
+        &s["error_estimate"]["overall_relative"],
+    );
+    for (m, theirs) in METRICS.map(|m| (m, &s[m])).into_iter().chain([estimate]) {
         let ours = &row[col(header, m)];
-        match s[m].as_f64() {
+        match theirs.as_f64() {
             Some(v) => assert_eq!(
                 ours.parse::<f64>().map(f64::to_bits),
                 Ok(v.to_bits()),

@@ -129,8 +129,9 @@ fn run_row(work: &Work<'_>, row: usize) -> Finished {
         &run.clock,
         keep.as_deref(),
         || signals::received().is_some(),
-        |m| {
+        |try_no, m| {
             if let Some(d) = &mut dec {
+                d.restart_for(try_no);
                 d.push(m);
             }
         },
@@ -152,6 +153,7 @@ fn run_row(work: &Work<'_>, row: usize) -> Finished {
             t_star,
             status: crate::report::status_str(o.status).to_string(),
             metrics: o.metrics,
+            estimated_error: o.overall_relative,
             steps: o.steps,
             wall_time_s: o.wall_time_s,
             reason: o.reason,
@@ -163,6 +165,7 @@ fn run_row(work: &Work<'_>, row: usize) -> Finished {
             t_star,
             status: "failed".into(),
             metrics: Default::default(),
+            estimated_error: None,
             steps: run.clock.steps(),
             wall_time_s: started.elapsed().as_secs_f64(),
             reason: Some(e.to_string()),

@@ -27,6 +27,8 @@ pub struct Decimator {
     /// first, min, max, last of the current column, as (t, E).
     bucket: Vec<(f64, f64)>,
     out: Series,
+    /// The try of the tolerance's rule whose rows these are.
+    try_no: u32,
 }
 
 impl Decimator {
@@ -37,6 +39,18 @@ impl Decimator {
             column: None,
             bucket: Vec::with_capacity(4),
             out: Series::default(),
+            try_no: 1,
+        }
+    }
+
+    /// Forgets the rows of an earlier try when `try_no` is a later one: the run's series is its
+    /// last try's (`ptbc_numerics::sweep::run_one_chosen`).
+    pub fn restart_for(&mut self, try_no: u32) {
+        if try_no != self.try_no {
+            self.try_no = try_no;
+            self.column = None;
+            self.bucket.clear();
+            self.out = Series::default();
         }
     }
 

@@ -7,8 +7,9 @@ use ptbc_numerics::results::{ConsensusMetrics, RunMetrics, push_f64};
 use serde_json::{Value, json};
 use std::path::Path;
 
-/// The metric columns after the swept values and the seed, in file order.
-pub const METRICS: [&str; 8] = [
+/// The metric columns after the swept values and the seed, in file order; the last is the run's
+/// own error estimate (summary.json `error_estimate.overall_relative`).
+pub const METRICS: [&str; 9] = [
     "e_y0",
     "e_yhat_t_minus",
     "e_y_t_minus",
@@ -17,6 +18,7 @@ pub const METRICS: [&str; 8] = [
     "e_yhat_max_after_t",
     "e_y_max_after_t",
     "control_max",
+    "estimated_relative_error",
 ];
 
 /// One finished run.
@@ -30,6 +32,8 @@ pub struct RowRecord {
     pub t_star: f64,
     pub status: String,
     pub metrics: RunMetrics,
+    /// Summary.json `error_estimate.overall_relative` of the run.
+    pub estimated_error: Option<f64>,
     pub steps: usize,
     pub wall_time_s: f64,
     pub reason: Option<String>,
@@ -37,7 +41,7 @@ pub struct RowRecord {
 
 impl RowRecord {
     /// The metric columns, in [`METRICS`] order.
-    pub fn metric_values(&self) -> [Option<f64>; 8] {
+    pub fn metric_values(&self) -> [Option<f64>; METRICS.len()] {
         let c = &self.metrics.consensus;
         [
             c.e_y0,
@@ -48,6 +52,7 @@ impl RowRecord {
             c.e_yhat_max_after_t,
             c.e_y_max_after_t,
             self.metrics.control_max,
+            self.estimated_error,
         ]
     }
 }
@@ -135,7 +140,7 @@ pub fn parse_line(text: &str, n_keys: usize) -> Option<RowRecord> {
         }
     };
     let at = n_keys + 4;
-    let mut m = [None; 8];
+    let mut m = [None; METRICS.len()];
     for (i, slot) in m.iter_mut().enumerate() {
         *slot = num(&f[at + i])?;
     }
@@ -159,6 +164,7 @@ pub fn parse_line(text: &str, n_keys: usize) -> Option<RowRecord> {
             },
             control_max: m[7],
         },
+        estimated_error: m[8],
         steps: f[rest].parse().ok()?,
         wall_time_s: num(&f[rest + 1])??,
         reason: Some(f[rest + 2].clone()).filter(|r| !r.is_empty()),
@@ -242,6 +248,7 @@ mod tests {
                 },
                 ..Default::default()
             },
+            estimated_error: Some(7.7e-9),
             steps: 9678,
             wall_time_s: 0.1,
             reason: Some("step 5: \"NaN\", stop".into()),
