@@ -10,10 +10,9 @@ use ptbc_numerics::agent::AgentStepper;
 use ptbc_numerics::clock::ClockEntry;
 use ptbc_runtime::bootstrap::{self, AgentBootstrap};
 use ptbc_runtime::ipc::{
-    self, Awaited, ClockSubscriber, ControlKind, ControlPublisher, Counter, Doorbell, RunId,
-    SleepBoard, TelemetryPublisher, WakeListener, Waker, XhatPublisher, XhatSubscriber,
+    self, ClockSubscriber, ControlKind, ControlPublisher, Counter, Doorbell, RunId, SleepBoard,
+    TelemetryPublisher, WakeListener, Waker, XhatPublisher, XhatSubscriber,
 };
-use std::cell::Cell;
 use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::atomic::AtomicU32;
@@ -153,7 +152,7 @@ impl<'n> Network<'n> {
             .publish(step, stage, xhat)
             .context("publishing the stage estimate")?;
         for (w, slot) in &self.readers {
-            w.wake_if_blocking_from(self.flag(*slot), self.id)
+            w.wake_if_blocking(self.flag(*slot))
                 .context("waking a neighbour")?;
         }
         Ok(())
@@ -289,8 +288,7 @@ impl<'n> Network<'n> {
         let clock = &mut self.clock;
         let pending = &mut self.pending;
         let id = self.id;
-        let awaited = Cell::new(Awaited::Anything);
-        waiting.wait_naming(Some(&awaited), || {
+        waiting.wait(|| {
             for (slot, sub) in subs.iter_mut().enumerate() {
                 if have[slot] {
                     continue;
@@ -308,10 +306,6 @@ impl<'n> Network<'n> {
                         ));
                     }
                     have[slot] = true;
-                } else {
-                    // Blocking, this wait is woken by this neighbour's next estimate only
-                    // (the last one missing in slot order; the clock's abort wakes anyone).
-                    awaited.set(Awaited::Agent(sub.agent()));
                 }
             }
             if have.iter().all(|&h| h) {

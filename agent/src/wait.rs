@@ -6,11 +6,9 @@ use crate::error::AgentError;
 use anyhow::anyhow;
 use ptbc_runtime::bootstrap;
 use ptbc_runtime::ipc::{
-    self, Awaited, PeerState, RunId, SleepBoard, SleepFlag, SpinAdapt, WaitError, WaitStrategy,
-    WakeListener,
+    self, PeerState, RunId, SleepBoard, SpinAdapt, WaitError, WaitStrategy, WakeListener,
 };
 use ptbc_runtime::{procfs, signals};
-use std::cell::Cell;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -97,33 +95,17 @@ pub struct Waiting {
 }
 
 impl Waiting {
-    /// Waits until `ready` returns `Some`; woken by any notifier.
+    /// Waits until `ready` returns `Some`.
     pub fn wait<T>(
         &mut self,
-        ready: impl FnMut() -> Result<Option<T>, AgentError>,
-    ) -> Result<T, AgentError> {
-        self.wait_naming(None, ready)
-    }
-
-    /// [`Self::wait`], blocking until the publisher of the stream `ready` leaves in `awaited`
-    /// wakes it (see [`Awaited`]); `None`: any notifier.
-    pub fn wait_naming<T>(
-        &mut self,
-        awaited: Option<&Cell<Awaited>>,
         mut ready: impl FnMut() -> Result<Option<T>, AgentError>,
     ) -> Result<T, AgentError> {
-        // Read only once a slice has passed: most waits end at their first look, and reading
-        // the clock is not free after a context switch.
-        let mut start: Option<Instant> = None;
+        let start = Instant::now();
         loop {
             if let Some(sig) = signals::received() {
                 return Err(AgentError::Interrupted(sig));
             }
             let flag = self.board.as_ref().and_then(|b| b.flag(self.slot));
-            let flag = flag.map(|f| match awaited {
-                Some(a) => SleepFlag::naming(f, a),
-                None => SleepFlag::anything(f),
-            });
             match self.strategy.wait_with(
                 &self.listener,
                 bootstrap::WAIT_SLICE,
@@ -140,10 +122,6 @@ impl Waiting {
                     self.coordinator
                         .check()
                         .map_err(AgentError::CoordinatorGone)?;
-                    let start = *start.get_or_insert_with(|| {
-                        let now = Instant::now();
-                        now.checked_sub(bootstrap::WAIT_SLICE).unwrap_or(now)
-                    });
                     if start.elapsed() > self.stall {
                         return Err(AgentError::Other(anyhow!(
                             "no progress for {:?} although the coordinator is alive",

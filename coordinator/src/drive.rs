@@ -9,7 +9,7 @@ use crate::readers;
 use crate::session::Session;
 use crate::stop::{Stop, check_signal};
 use ptbc_runtime::bootstrap;
-use ptbc_runtime::ipc::{SleepFlag, StreamError, WaitError};
+use ptbc_runtime::ipc::{StreamError, WaitError};
 use std::time::{Duration, Instant};
 
 /// How often late config requests (hand-started agents) are answered during the run.
@@ -162,10 +162,7 @@ impl Session<'_> {
     /// One wait slice for a control message or the rest of the current grid point.
     fn wait_event(&mut self) -> Result<Event, WaitError<StreamError>> {
         let (control, collector) = (&mut self.control, &mut self.collector);
-        let own_flag = self
-            .board
-            .flag(self.plan.topo.n_agents() as usize)
-            .map(SleepFlag::anything);
+        let own_flag = self.board.flag(self.plan.topo.n_agents() as usize);
         // A paced clock holding a point back: wake up when it is due.
         let slice = self.feed.held_until().map_or(bootstrap::WAIT_SLICE, |due| {
             due.saturating_duration_since(Instant::now())

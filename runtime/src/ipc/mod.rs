@@ -138,8 +138,8 @@ pub use run::{
     agent_node_name, create_node, init_iceoryx2_logging, run_config,
 };
 pub use sleepers::{
-    Awaited, Counter, Doorbell, SleepBoard, SleepBoardError, Slept, announce_awake, announce_sleep,
-    is_sleeping, sleep_on, wake_sleeper, wake_sleeper_from,
+    Counter, Doorbell, SleepBoard, SleepBoardError, Slept, announce_awake, announce_sleep,
+    is_sleeping, sleep_on, wake_sleeper,
 };
 pub use streams::{
     ClockPublisher, ClockSubscriber, ControlPublisher, ControlSubscriber, MetricsPublisher,
@@ -148,7 +148,7 @@ pub use streams::{
 };
 pub use topology::{Topology, TopologyError};
 pub use wait::{
-    DEFAULT_SPIN, MAX_BLOCK_SLICE, SleepFlag, SpinAdapt, WaitError, WaitStrategy, YIELD_POLL_BUDGET,
+    DEFAULT_SPIN, MAX_BLOCK_SLICE, SpinAdapt, WaitError, WaitStrategy, YIELD_POLL_BUDGET,
 };
 pub use wake::{WakeError, WakeListener, Waker, event_ids};
 

@@ -27,8 +27,7 @@
 //! the coordinator can say in the summary whether the lock-step polled or blocked.
 //!
 //! Slot layout (64 bytes, one cache line, written only by the slot's owner):
-//! offset 0 `u32` sleep flag (0 awake, else what its owner sleeps for: [`Awaited`]; cleared
-//! by the notifier that wakes it), offset 8 `u64` [`Counter::Stream`], offset 16 `u64`
+//! offset 0 `u32` sleep flag, offset 8 `u64` [`Counter::Stream`], offset 16 `u64`
 //! [`Counter::Telemetry`], offsets 24–48 `u64` the [`WaitTally`] fields in declaration order;
 //! the coordinator's slot: offset 56 `u64` the run's wait regime ([`super::RegimeCell`]).
 
@@ -285,38 +284,10 @@ impl Drop for SleepBoard {
     }
 }
 
-/// What a sleeper waits for, as the word of its flag says (0 is awake).
-///
-/// A waiter for several streams that names the one it still misses is woken only by that
-/// stream's publisher (or by a notifier that wakes anyone: the coordinator, the bridge), not by
-/// every neighbour that publishes meanwhile: at N = 50 an agent woken by whichever neighbour
-/// published first found the others still missing and went back to sleep, two or three
-/// sleeps and wake-ups per exchange round where one does.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Awaited {
-    /// Anything (the clock, control, several streams): every notifier wakes it.
-    #[default]
-    Anything,
-    /// The estimate stream of agent `j`: only agent `j`'s publications (and notifiers that
-    /// wake anyone) wake it.
-    Agent(u32),
-}
-
-impl Awaited {
-    /// The flag word: 1 for anything, 2 + j for agent j.
-    #[inline]
-    fn word(self) -> u32 {
-        match self {
-            Self::Anything => 1,
-            Self::Agent(j) => j.saturating_add(2),
-        }
-    }
-}
-
-/// The waiter's side: "I am about to block, waiting for `awaited`".
+/// The waiter's side: "I am about to block".
 #[inline]
-pub fn announce_sleep(flag: &AtomicU32, awaited: Awaited) {
-    flag.store(awaited.word(), Ordering::SeqCst);
+pub fn announce_sleep(flag: &AtomicU32) {
+    flag.store(1, Ordering::SeqCst);
     fence(Ordering::SeqCst);
 }
 
@@ -344,19 +315,18 @@ pub enum Slept {
     Unsupported,
 }
 
-/// The waiter's side, after [`announce_sleep`] of `awaited` and a last look at its condition:
-/// blocks on its own flag word (a shared, not process-private, futex: the board is mapped by
-/// every process of the run) until a notifier clears it with [`wake_sleeper`] or
-/// [`wake_sleeper_from`], or `timeout` passes. A notifier that cleared the flag between the
-/// last look and this call makes the kernel return at once (the word is no longer the one
-/// announced), so no wake-up is lost.
-pub fn sleep_on(flag: &AtomicU32, awaited: Awaited, timeout: std::time::Duration) -> Slept {
+/// The waiter's side, after [`announce_sleep`] and a last look at its condition: blocks on its
+/// own flag word (a shared, not process-private, futex: the board is mapped by every process
+/// of the run) until a notifier clears it with [`wake_sleeper`] or `timeout` passes. A
+/// notifier that cleared the flag between the last look and this call makes the kernel return
+/// at once (the word is no longer 1), so no wake-up is lost.
+pub fn sleep_on(flag: &AtomicU32, timeout: std::time::Duration) -> Slept {
     use rustix::thread::futex;
     let ts = futex::Timespec {
         tv_sec: i64::try_from(timeout.as_secs()).unwrap_or(i64::MAX),
         tv_nsec: i64::from(timeout.subsec_nanos()),
     };
-    match futex::wait(flag, futex::Flags::empty(), awaited.word(), Some(&ts)) {
+    match futex::wait(flag, futex::Flags::empty(), 1, Some(&ts)) {
         Ok(()) => Slept::Woken,
         Err(Errno::TIMEDOUT) => Slept::TimedOut,
         Err(Errno::AGAIN | Errno::INTR) => Slept::Woken,
@@ -365,41 +335,16 @@ pub fn sleep_on(flag: &AtomicU32, awaited: Awaited, timeout: std::time::Duration
 }
 
 /// The notifier's side, after publishing: wakes the flag's owner if it is about to block or
-/// blocks ([`sleep_on`]), whatever it waits for; true if it did. Clearing the flag first means
-/// that of several notifiers only the first makes the system call.
+/// blocks ([`sleep_on`]); true if it did. Clearing the flag first means that of several
+/// notifiers only the first makes the system call.
 #[inline]
 pub fn wake_sleeper(flag: &AtomicU32) -> bool {
     if !is_sleeping(flag) || flag.swap(0, Ordering::SeqCst) == 0 {
         return false;
     }
-    futex_wake(flag);
-    true
-}
-
-/// [`wake_sleeper`] for the publisher of agent `agent`'s estimates: wakes the owner only if it
-/// waits for anything or for exactly this agent ([`Awaited`]). The flag is cleared only if it
-/// still says so, so a waiter that meanwhile named another stream (it saw this one's data) is
-/// left asleep.
-#[inline]
-pub fn wake_sleeper_from(flag: &AtomicU32, agent: u32) -> bool {
-    fence(Ordering::SeqCst);
-    let word = flag.load(Ordering::SeqCst);
-    if word != Awaited::Anything.word() && word != Awaited::Agent(agent).word() {
-        return false;
-    }
-    if flag
-        .compare_exchange(word, 0, Ordering::SeqCst, Ordering::SeqCst)
-        .is_err()
-    {
-        return false;
-    }
-    futex_wake(flag);
-    true
-}
-
-fn futex_wake(flag: &AtomicU32) {
     // At most one process (the slot's owner) waits on the word.
     let _ = rustix::thread::futex::wake(flag, rustix::thread::futex::Flags::empty(), 1);
+    true
 }
 
 #[cfg(test)]
@@ -413,34 +358,24 @@ mod tests {
         let board = Arc::new(SleepBoard::create(run, 2).unwrap());
         let flag = board.flag(0).unwrap();
         assert!(!wake_sleeper(flag), "nobody sleeps: no wake-up");
-        announce_sleep(flag, Awaited::Anything);
+        announce_sleep(flag);
         let start = Instant::now();
-        assert_eq!(
-            sleep_on(flag, Awaited::Anything, Duration::from_millis(30)),
-            Slept::TimedOut
-        );
+        assert_eq!(sleep_on(flag, Duration::from_millis(30)), Slept::TimedOut);
         assert!(start.elapsed() >= Duration::from_millis(30));
         // A notifier that came between the last look and the sleep: back at once.
         assert!(wake_sleeper(flag));
         assert!(!wake_sleeper(flag), "the first notifier cleared the flag");
         let start = Instant::now();
-        assert_eq!(
-            sleep_on(flag, Awaited::Anything, Duration::from_secs(5)),
-            Slept::Woken
-        );
+        assert_eq!(sleep_on(flag, Duration::from_secs(5)), Slept::Woken);
         assert!(start.elapsed() < Duration::from_secs(1));
         // Across a mapping of its own, as between processes.
         let other = SleepBoard::open(run, 2).unwrap();
-        announce_sleep(flag, Awaited::Anything);
+        announce_sleep(flag);
         let sleeper = std::thread::spawn({
             let board = board.clone();
             move || {
                 let start = Instant::now();
-                let slept = sleep_on(
-                    board.flag(0).unwrap(),
-                    Awaited::Anything,
-                    Duration::from_secs(5),
-                );
+                let slept = sleep_on(board.flag(0).unwrap(), Duration::from_secs(5));
                 (slept, start.elapsed())
             }
         });
@@ -452,35 +387,6 @@ mod tests {
     }
 
     #[test]
-    fn a_sleeper_naming_a_stream_is_woken_by_its_publisher_only() {
-        use std::time::Duration;
-        let board = SleepBoard::create(RunId::random(), 1).unwrap();
-        let flag = board.flag(0).unwrap();
-        announce_sleep(flag, Awaited::Agent(3));
-        assert!(!wake_sleeper_from(flag, 2), "another neighbour's estimate");
-        assert_eq!(flag.load(Ordering::SeqCst), Awaited::Agent(3).word());
-        assert_eq!(
-            sleep_on(flag, Awaited::Agent(3), Duration::from_millis(20)),
-            Slept::TimedOut,
-            "the flag still names agent 3"
-        );
-        assert!(wake_sleeper_from(flag, 3));
-        assert!(!wake_sleeper_from(flag, 3), "cleared by the first");
-        assert_eq!(
-            sleep_on(flag, Awaited::Agent(3), Duration::from_secs(5)),
-            Slept::Woken,
-            "a wake-up before the sleep is not lost"
-        );
-        // Anyone wakes a sleeper naming a stream (the coordinator's abort); every publisher
-        // wakes one waiting for anything.
-        announce_sleep(flag, Awaited::Agent(3));
-        assert!(wake_sleeper(flag));
-        announce_sleep(flag, Awaited::Anything);
-        assert!(wake_sleeper_from(flag, 7));
-        assert!(!is_sleeping(flag));
-    }
-
-    #[test]
     fn board_is_shared_and_removed_by_its_creator() {
         let run = RunId::random();
         let a = SleepBoard::create(run, 3).unwrap();
@@ -489,7 +395,7 @@ mod tests {
             SleepBoard::open(run, 4).is_err(),
             "size mismatch must be refused"
         );
-        announce_sleep(a.flag(2).unwrap(), Awaited::Anything);
+        announce_sleep(a.flag(2).unwrap());
         assert!(is_sleeping(b.flag(2).unwrap()));
         announce_awake(b.flag(2).unwrap());
         assert!(!is_sleeping(a.flag(2).unwrap()));

@@ -8,14 +8,13 @@
 //!   a lost notification costs at most one slice, never the whole timeout;
 //! * no strategy spins without bound: every one ends up blocking until the deadline.
 
-use std::cell::Cell;
 use std::time::{Duration, Instant};
 
 use ptbc_numerics::results::WaitTally;
 use std::sync::atomic::AtomicU32;
 
 use super::regime::{Regime, RegimeCell};
-use super::sleepers::{Awaited, Slept, announce_awake, announce_sleep, sleep_on};
+use super::sleepers::{Slept, announce_awake, announce_sleep, sleep_on};
 use super::wake::{WakeError, WakeListener};
 
 /// Spin budget of the default strategy. On two cores a wake-up through the kernel costs
@@ -46,38 +45,6 @@ pub enum WaitStrategy {
 impl Default for WaitStrategy {
     fn default() -> Self {
         Self::SpinThenBlock { spin: DEFAULT_SPIN }
-    }
-}
-
-/// Where a blocking wait sleeps: the waiter's flag on the run's [`super::SleepBoard`], and
-/// what it waits for.
-#[derive(Debug, Clone, Copy)]
-pub struct SleepFlag<'a> {
-    flag: &'a AtomicU32,
-    /// Set by the condition each time it looks: the stream it still misses.
-    awaited: Option<&'a Cell<Awaited>>,
-}
-
-impl<'a> SleepFlag<'a> {
-    /// Woken by every notifier.
-    pub fn anything(flag: &'a AtomicU32) -> Self {
-        Self {
-            flag,
-            awaited: None,
-        }
-    }
-
-    /// Woken only by the notifier of the stream the condition last left in `awaited` (and by
-    /// those that wake anyone).
-    pub fn naming(flag: &'a AtomicU32, awaited: &'a Cell<Awaited>) -> Self {
-        Self {
-            flag,
-            awaited: Some(awaited),
-        }
-    }
-
-    fn awaited(&self) -> Awaited {
-        self.awaited.map_or(Awaited::Anything, Cell::get)
     }
 }
 
@@ -266,7 +233,7 @@ impl WaitStrategy {
         &self,
         listener: &WakeListener,
         timeout: Duration,
-        sleep_flag: Option<SleepFlag<'_>>,
+        sleep_flag: Option<&AtomicU32>,
         adapt: &mut SpinAdapt,
         mut ready: F,
     ) -> Result<T, WaitError<E>>
@@ -274,13 +241,13 @@ impl WaitStrategy {
         E: std::error::Error + 'static,
         F: FnMut() -> Result<Option<T>, E>,
     {
+        let start = Instant::now();
+        let deadline = start + timeout;
+
         if let Some(v) = ready().map_err(WaitError::Condition)? {
             adapt.timed_out = false;
             return Ok(v);
         }
-        // The clock is read only by waits that wait (about half of an agent's at N = 50).
-        let start = Instant::now();
-        let deadline = start + timeout;
 
         let poll_budget = match *self {
             Self::Block => Duration::ZERO,
@@ -318,7 +285,7 @@ impl WaitStrategy {
         listener: &WakeListener,
         start: Instant,
         deadline: Instant,
-        sleep_flag: Option<SleepFlag<'_>>,
+        sleep_flag: Option<&AtomicU32>,
         ready: &mut F,
     ) -> Result<T, WaitError<E>>
     where
@@ -336,31 +303,20 @@ impl WaitStrategy {
             }
             let slice = (deadline - now).min(MAX_BLOCK_SLICE);
             match sleep_flag {
-                Some(sleep) => {
-                    let flag = sleep.flag;
-                    let mut awaited = sleep.awaited();
-                    loop {
-                        announce_sleep(flag, awaited);
-                        // The Dekker check: data published before the notifier read our flag
-                        // is seen here.
-                        match ready() {
-                            Ok(None) => {}
-                            found => {
-                                announce_awake(flag);
-                                if let Some(v) = found.map_err(WaitError::Condition)? {
-                                    return Ok(v);
-                                }
+                Some(flag) => {
+                    announce_sleep(flag);
+                    // The Dekker check: data published before the notifier read our flag is
+                    // seen here.
+                    match ready() {
+                        Ok(None) => {}
+                        found => {
+                            announce_awake(flag);
+                            if let Some(v) = found.map_err(WaitError::Condition)? {
+                                return Ok(v);
                             }
                         }
-                        // The stream named came meanwhile and another is still missing: name
-                        // that one (at most once per stream waited for).
-                        let now = sleep.awaited();
-                        if now == awaited {
-                            break;
-                        }
-                        awaited = now;
                     }
-                    let slept = sleep_on(flag, awaited, slice);
+                    let slept = sleep_on(flag, slice);
                     announce_awake(flag);
                     match slept {
                         Slept::Woken => {}

@@ -249,22 +249,6 @@ impl Waker {
         }
     }
 
-    /// [`Self::wake_if_blocking`] from the publisher of agent `agent`'s estimates: through the
-    /// flag only if the peer waits for anything or for this agent ([`super::Awaited`]).
-    pub fn wake_if_blocking_from(
-        &self,
-        flag: Option<&AtomicU32>,
-        agent: u32,
-    ) -> Result<(), WakeError> {
-        match flag {
-            Some(flag) => {
-                super::wake_sleeper_from(flag, agent);
-                Ok(())
-            }
-            None => self.wake().map(|_| ()),
-        }
-    }
-
     /// Wakes the listener; returns how many listeners were notified (0 if the peer is gone or
     /// not there yet).
     pub fn wake(&self) -> Result<usize, WakeError> {
