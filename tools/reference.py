@@ -483,12 +483,12 @@ VERSION = "1"
 
 
 def scenario_digest(path):
-    """SHA-256 of a results directory's scenario.toml without its `step_scale` and `tolerance`
-    lines: what the reference depends on (the run's step choice is not). The same rule as
-    tests/tests/reference.rs."""
+    """SHA-256 of a results directory's scenario.toml without its `step_scale`,
+    `post_T_step_scale` and `tolerance` lines: what the reference depends on (the run's step
+    choice is not). The same rule as tests/tests/reference.rs."""
     with open(path, encoding="utf-8") as fh:
         lines = [l for l in fh.read().splitlines()
-                 if not re.match(r"\s*(step_scale|tolerance)\s*=", l)]
+                 if not re.match(r"\s*(step_scale|post_T_step_scale|tolerance)\s*=", l)]
     return hashlib.sha256("\n".join(lines).encode()).hexdigest()
 
 

@@ -290,6 +290,7 @@ fn same_scenario(dir: &Path, s: &Scenario) -> Result<(), String> {
         for table in [&mut theirs, &mut ours].into_iter().flatten() {
             if let Some(toml::Value::Table(solver)) = table.get_mut("solver") {
                 solver.remove("step_scale");
+                solver.remove("post_T_step_scale");
             }
         }
     }

@@ -62,23 +62,26 @@ pub fn run_in_process(
     tty: bool,
     args: &RunArgs,
 ) -> anyhow::Result<Summary> {
+    let segments = step_control::Segments::of(scenario);
     let chosen = step_control::choose(scenario, clock.clone(), |s, clock| {
         let summary = simulate_once(s, clock, dir, tty, args)?;
         let estimate = match summary.status {
-            Status::Completed => summary
-                .error_estimate
-                .as_ref()
-                .and_then(|e| e.overall_relative),
+            Status::Completed => summary.error_estimate.as_ref(),
             _ => None,
         };
-        if let Some(e) = estimate.filter(|&e| e > s.solver.tolerance) {
+        if let Some(e) = estimate
+            .and_then(|e| e.overall_relative)
+            .filter(|&e| e > s.solver.tolerance)
+        {
             tracing::info!(
                 step_scale = s.solver.step_scale,
+                post_t_step_scale = s.solver.post_t_step_scale,
                 estimate = e,
                 tolerance = s.solver.tolerance,
                 "the estimated error exceeds the tolerance"
             );
         }
+        let estimate = estimate.map(|e| step_control::Estimates::of(e, segments));
         Ok::<_, anyhow::Error>((summary, estimate))
     });
     let chosen = chosen.and_then(|c| state_the_stop(c, dir));

@@ -17,7 +17,7 @@ use crate::conditions::{Condition, conditions};
 use crate::link_report::LinkReport;
 use crate::scenario::Scenario;
 use crate::spectra::Spectra;
-use crate::step_control::StepControl;
+use crate::step_control::{self, StepControl};
 use rows::RowFile;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -826,6 +826,8 @@ impl ResultWriter {
                     let order = scenario.solver.scheme.order();
                     let estimate = self.fine.estimate(&coarse, order);
                     if let Some(c) = &mut summary.step_control {
+                        let segments = step_control::Segments::of(scenario);
+                        c.judge_segments(step_control::Estimates::of(&estimate, segments));
                         c.judge(estimate.overall_relative);
                     }
                     summary.error_estimate = Some(estimate);
@@ -922,7 +924,7 @@ fn summary_of(a: &Accumulator, scenario: &Scenario, clock: &Clock, end: RunEnd) 
         links,
         error_estimate: None,
         foxglove: None,
-        step_control: Some(StepControl::of(&scenario.solver)),
+        step_control: Some(StepControl::of(scenario)),
     }
 }
 

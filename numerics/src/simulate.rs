@@ -269,18 +269,21 @@ fn simulate_hooked(
 }
 
 /// The coarse pass of the run's error estimate (results module `estimate`), started on a thread
-/// of its own: the same scenario with `step_scale` doubled, walked by the in-process network,
-/// sampled at the checkpoints and T−. Unavailable when doubling the steps would leave the
-/// scheme's stability region.
+/// of its own: the same scenario with the step scale of every segment doubled (a consistent
+/// Richardson pair: every step of the run halves a step of the coarse grid), walked by the
+/// in-process network, sampled at the checkpoints and T−. Unavailable when doubling the steps
+/// would leave the scheme's stability region.
 pub fn coarse_pass(scenario: &Scenario) -> CoarsePass {
     let mut coarse = scenario.clone();
     let s = &mut coarse.solver;
     s.step_scale *= 2.0;
-    if s.step_scale * s.stability_fraction > 1.0 {
+    s.post_t_step_scale *= 2.0;
+    let largest = s.step_scale.max(s.post_t_step_scale);
+    if largest * s.stability_fraction > 1.0 {
         return CoarsePass::unavailable(format!(
-            "twice the step (step_scale {} × stability_fraction {} > 1) would leave the \
+            "twice the step (step_scale {largest} × stability_fraction {} > 1) would leave the \
              scheme's stability region",
-            s.step_scale, s.stability_fraction
+            s.stability_fraction
         ));
     }
     let stop = Arc::new(AtomicBool::new(false));
@@ -343,9 +346,11 @@ pub fn choose_steps(
     if scenario.solver.step_choice == StepChoice::Given {
         return Ok((scenario.clone(), clock));
     }
+    let segments = step_control::Segments::of(scenario);
     let chosen = step_control::choose(scenario, clock, |s, c| {
         let e = estimate(s, c, &interrupted)?;
-        Ok::<_, AgentConfigError>(((), e.and_then(|e| e.overall_relative)))
+        let e = e.map(|e| step_control::Estimates::of(&e, segments));
+        Ok::<_, AgentConfigError>(((), e))
     })?;
     Ok((chosen.scenario, chosen.clock))
 }

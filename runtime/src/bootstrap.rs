@@ -135,7 +135,11 @@ impl ResolvedScenario {
         let scenario = Scenario::from_resolved_toml(&self.toml, Self::ORIGIN, self.spectra)?;
         let mut scenario = match self.step_tries {
             Some(tries) => {
-                scenario.with_step_scale(scenario.solver.step_scale, StepChoice::Chosen { tries })
+                let scales = [
+                    scenario.solver.step_scale,
+                    scenario.solver.post_t_step_scale,
+                ];
+                scenario.with_step_scales(scales, StepChoice::Chosen { tries })
             }
             None => scenario,
         };
@@ -476,10 +480,10 @@ mod tests {
 
     #[test]
     fn resolved_scenario_round_trips() {
-        // A scale chosen for the tolerance comes back as chosen, with its tries.
+        // Scales chosen for the tolerance (one a segment) come back as chosen, with its tries.
         let mut s = Scenario::paper_example()
             .unwrap()
-            .with_step_scale(0.75, StepChoice::Chosen { tries: 2 });
+            .with_step_scales([0.75, 0.5], StepChoice::Chosen { tries: 2 });
         s.solver.step_stop = Some(StepStop::NotAsymptotic {
             shrink: 0.75,
             fell: 1.5,

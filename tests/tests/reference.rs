@@ -173,18 +173,20 @@ fn tight_reference(name: &str, out: &Path) -> serde_json::Value {
     fixture["reference"].clone()
 }
 
-/// SHA-256 of `out`/scenario.toml without its `step_scale` and `tolerance` lines (the
-/// reference does not depend on the run's step choice): tools/reference.py's
-/// `scenario_digest`.
+/// SHA-256 of `out`/scenario.toml without its `step_scale`, `post_T_step_scale` and
+/// `tolerance` lines (the reference does not depend on the run's step choice):
+/// tools/reference.py's `scenario_digest`.
 fn scenario_digest(out: &Path) -> String {
     use sha2::{Digest, Sha256};
     let text = std::fs::read_to_string(out.join("scenario.toml")).expect("scenario.toml");
     let step_choice = |line: &str| {
         let line = line.trim_start();
-        ["step_scale", "tolerance"].iter().any(|key| {
-            line.strip_prefix(key)
-                .is_some_and(|rest| rest.trim_start().starts_with('='))
-        })
+        ["step_scale", "post_T_step_scale", "tolerance"]
+            .iter()
+            .any(|key| {
+                line.strip_prefix(key)
+                    .is_some_and(|rest| rest.trim_start().starts_with('='))
+            })
     };
     let kept: Vec<&str> = text.lines().filter(|l| !step_choice(l)).collect();
     Sha256::digest(kept.join("\n").as_bytes())

@@ -1,7 +1,7 @@
 //! `solver.tolerance` end to end (numerics `step_control`): a checkpoint where E has collapsed
 //! to round-off does not drive the step scale, a tolerance that cannot be met stops within the
-//! step budget and says why, and results directories of a run with a chosen scale take the
-//! next run of the same scenario.
+//! step budget and says why, results directories of a run with a chosen scale take the next
+//! run of the same scenario, and a segment after T that needs smaller steps gets them alone.
 
 use ptbc_numerics::scenario::PAPER_EXAMPLE;
 use ptbc_tests::*;
@@ -159,4 +159,52 @@ fn a_chosen_scale_is_no_difference_of_the_scenario() {
     assert_eq!(refused.status.code(), Some(2));
     let err = String::from_utf8_lossy(&refused.stderr);
     assert!(err.contains("solver.step_scale"), "{err}");
+}
+
+/// The paper example without the disturbance observer at `tolerance = 1e-10`: its segment after
+/// T needs smaller steps than the one before T (measured: 0.091 after T, 0.1 before; one scale
+/// for both was 0.1). It gets two scales, each segment meets the tolerance on its own points,
+/// scenario.toml states both, and `ptbc run` of the same scenario chooses the same ones and
+/// equals `ptbc simulate` bit for bit.
+#[test]
+fn the_segment_after_t_gets_a_scale_of_its_own() {
+    let dir = tempdir("step-segments");
+    let text = paper_with("scheme = \"rk4\"", "scheme = \"rk4\"\ntolerance = 1e-10");
+    let scenario = write_text(&dir, "segments.toml", &text);
+    let sim_dir = dir.join("sim");
+    let sigma0 = "--no-disturbance";
+    let sim = simulate_with(&scenario, &sim_dir, &[sigma0]);
+    let control = &sim["step_control"];
+    println!("step_control {control}");
+    assert_eq!(control["met"], true, "{control}");
+    assert_eq!(control["source"], "chosen", "{control}");
+    let pre = control["step_scale"].as_f64().unwrap();
+    let post = control["post_T_step_scale"]
+        .as_f64()
+        .expect("a scale after T");
+    assert!(post < pre, "{control}");
+    let segments = control["segments"].as_array().expect("segments");
+    assert_eq!(segments.len(), 2, "{control}");
+    for (seg, (name, scale)) in segments.iter().zip([("pre_T", pre), ("post_T", post)]) {
+        assert_eq!(seg["segment"], name, "{control}");
+        assert_eq!(seg["step_scale"].as_f64(), Some(scale), "{control}");
+        assert_eq!(seg["met"], true, "{control}");
+    }
+    let held = std::fs::read_to_string(sim_dir.join("scenario.toml")).unwrap();
+    assert!(held.contains("post_T_step_scale"), "{held}");
+
+    let run_dir = dir.join("run");
+    let run_s = run_dir.to_string_lossy().to_string();
+    ptbc_ok(
+        &["run", &scenario, "--out", &run_s, "--quiet", sigma0],
+        TIMEOUT,
+    );
+    let run = summary(&run_dir);
+    assert_eq!(run["execution"]["mode"], "run");
+    assert_eq!(run["step_control"], sim["step_control"]);
+    assert_eq!(run["error_estimate"], sim["error_estimate"]);
+    for f in ["metrics.csv", "trajectory.csv", "scenario.toml"] {
+        assert_same_file(&sim_dir, &run_dir, f);
+    }
+    assert_nothing_left(&run);
 }

@@ -27,8 +27,7 @@ pub use entry::{ClockEntry, ClockError, GridPoint, StepKind};
 
 use crate::scenario::Scenario;
 use cursor::Ticks;
-use grid::Ramp;
-use plan::{Plan, Stiffness, check_budget};
+use plan::{Plan, Ramps, Stiffness, check_budget};
 use serde::{Deserialize, Serialize};
 
 /// The schedule of a run: its plan and its size, the grid itself computed as a cursor walks it.
@@ -74,9 +73,9 @@ impl Clock {
 
     fn build(scenario: &Scenario, known: Option<ClockCount>) -> Result<Self, ClockError> {
         let stiffness = Stiffness::of(scenario);
-        let ramp = Ramp::of(scenario);
-        check_budget(scenario, stiffness, ramp.z_stab)?;
-        let plan = Plan::new(scenario, stiffness, ramp);
+        let ramps = Ramps::of(scenario);
+        check_budget(scenario, stiffness, ramps)?;
+        let plan = Plan::new(scenario, stiffness, ramps);
         // Repeated windows need the walk for their ends (a list too long for the hand-over).
         let repeats = scenario.protocol.repeats();
         let (count, window_ends) = match known {

@@ -33,14 +33,33 @@ impl Stiffness {
 }
 
 impl Ramp {
-    /// The steps in stiffness time the solver settings ask for.
-    pub fn of(scenario: &Scenario) -> Self {
+    /// The steps in stiffness time the solver settings ask for in a segment of step scale
+    /// `scale`.
+    pub fn of(scenario: &Scenario, scale: f64) -> Self {
         let s = &scenario.solver;
         let limit = s.scheme.real_stability_limit();
         Self {
-            z0: s.start_fraction * limit * s.step_scale,
-            z_stab: s.stability_fraction * limit * s.step_scale,
+            z0: s.start_fraction * limit * scale,
+            z_stab: s.stability_fraction * limit * scale,
             power: f64::from(s.scheme.order() + 1),
+        }
+    }
+}
+
+/// The steps of the segments before T and after it (`solver.step_scale` and
+/// `solver.post_T_step_scale`); a protocol without a segment after T uses the first alone.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Ramps {
+    pub pre_t: Ramp,
+    pub post_t: Ramp,
+}
+
+impl Ramps {
+    pub fn of(scenario: &Scenario) -> Self {
+        let s = &scenario.solver;
+        Self {
+            pre_t: Ramp::of(scenario, s.step_scale),
+            post_t: Ramp::of(scenario, s.post_t_step_scale),
         }
     }
 }
@@ -50,8 +69,9 @@ impl Ramp {
 pub(super) fn check_budget(
     scenario: &Scenario,
     st: Stiffness,
-    z_stab: f64,
+    ramps: Ramps,
 ) -> Result<(), ClockError> {
+    let z_stab = ramps.pre_t.z_stab;
     let p = &scenario.protocol;
     let s = &scenario.solver;
     let (a, b) = (st.a, st.b);
@@ -79,8 +99,8 @@ pub(super) fn check_budget(
                 None => s_pre / z_stab,
             };
             let post = match s.dt {
-                Some(d) => (t_end - t_star).max(0.0) / (d * s.step_scale),
-                None => s_post / z_stab,
+                Some(d) => (t_end - t_star).max(0.0) / (d * s.post_t_step_scale),
+                None => s_post / ramps.post_t.z_stab,
             };
             pre + post
         }
@@ -155,7 +175,7 @@ pub(super) struct Plan {
 
 impl Plan {
     /// The plan of the scenario's run.
-    pub fn new(scenario: &Scenario, st: Stiffness, ramp: Ramp) -> Self {
+    pub fn new(scenario: &Scenario, st: Stiffness, ramps: Ramps) -> Self {
         let p = &scenario.protocol;
         let t0 = p.t0;
         let mut onsets: Vec<f64> = scenario
@@ -173,18 +193,24 @@ impl Plan {
                 repeat_segments(Frame {
                     scenario,
                     st,
-                    ramp,
+                    ramp: ramps.pre_t,
                     onsets: &onsets,
                     links: &links,
                 }),
                 None,
             ),
             ProtocolKind::Prescribed => (
-                prescribed_segments(scenario, st, ramp, &onsets, &links),
+                prescribed_segments(scenario, st, ramps, &onsets, &links),
                 None,
             ),
             ProtocolKind::Asymptotic => (
-                vec![asymptotic_segment(scenario, st, ramp, &onsets, &links)],
+                vec![asymptotic_segment(
+                    scenario,
+                    st,
+                    ramps.pre_t,
+                    &onsets,
+                    &links,
+                )],
                 Some(p.t_star()),
             ),
         };
@@ -245,11 +271,11 @@ pub(super) fn link_points(
         .collect()
 }
 
-/// The segment before T, and the one after it when the run reaches T.
+/// The segment before T, and the one after it when the run reaches T, each on its own steps.
 fn prescribed_segments(
     scenario: &Scenario,
     st: Stiffness,
-    ramp: Ramp,
+    ramps: Ramps,
     onsets: &[f64],
     links: &[f64],
 ) -> Vec<Segment> {
@@ -259,7 +285,7 @@ fn prescribed_segments(
     let frame = Frame {
         scenario,
         st,
-        ramp,
+        ramp: ramps.pre_t,
         onsets,
         links,
     };
@@ -267,8 +293,9 @@ fn prescribed_segments(
     if t_end >= t_star {
         let law = Law::Linear {
             rate: st.a * p.k1 + st.b,
-            fixed_dt: s.dt.map(|d| d * s.step_scale),
+            fixed_dt: s.dt.map(|d| d * s.post_t_step_scale),
         };
+        let ramp = ramps.post_t;
         segments.push(if t_end > t_star {
             // After the jump the closed loop restarts with a finite gain; an onset exactly at T
             // restarts the observer transient there.

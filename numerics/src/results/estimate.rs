@@ -266,6 +266,14 @@ pub struct ErrorEstimate {
     /// order 10, and its relative error is round-off's). What `solver.tolerance` bounds; 0 when
     /// every quantity is round-off-bound.
     pub overall_relative: Option<f64>,
+    /// How many of the `estimated` values are round-off-bound (left out of
+    /// `overall_relative`): when most are, a tolerance "met" is met at those values' floor.
+    /// Absent (0) in the summaries of earlier versions.
+    #[serde(default)]
+    pub round_off_bound: usize,
+    /// The values at the checkpoints and t_end (three a point) `overall_relative` is made of.
+    #[serde(default)]
+    pub estimated: usize,
     /// At every checkpoint, at T− and at t_end, in time order.
     pub points: Vec<PointEstimate>,
 }
@@ -305,20 +313,46 @@ pub(super) fn combine(fine: &[FineSample], coarse: &CoarseResult, order: u32) ->
             relative,
         });
     }
-    let overall_relative = points
-        .iter()
-        .filter(|p| p.at == "checkpoint")
-        .map(|p| {
-            let q = [p.e_yhat, p.e_y, p.observer_error];
-            largest_relative(&q, |e| !e.round_off_bound)
-        })
-        .reduce(f64::max);
-    ErrorEstimate {
+    let mut estimate = ErrorEstimate {
         method: METHOD.into(),
         order,
         coarse_steps: coarse.steps,
-        overall_relative,
+        overall_relative: None,
+        round_off_bound: 0,
+        estimated: 0,
         points,
+    };
+    estimate.overall_relative = estimate.relative_where(|_| true);
+    let counted = || estimate.checkpoint_values();
+    let (estimated, bound) = (
+        counted().count(),
+        counted().filter(|e| e.round_off_bound).count(),
+    );
+    (estimate.estimated, estimate.round_off_bound) = (estimated, bound);
+    estimate
+}
+
+impl ErrorEstimate {
+    /// `overall_relative` of the checkpoints (and t_end) whose time `counts`: the largest
+    /// error / |value| of their quantities that are not round-off-bound; `None` when no
+    /// checkpoint counts. The step control reads it per segment of the clock.
+    pub fn relative_where(&self, counts: impl Fn(f64) -> bool) -> Option<f64> {
+        self.points
+            .iter()
+            .filter(|p| p.at == "checkpoint" && counts(p.t))
+            .map(|p| {
+                let q = [p.e_yhat, p.e_y, p.observer_error];
+                largest_relative(&q, |e| !e.round_off_bound)
+            })
+            .reduce(f64::max)
+    }
+
+    /// Every quantity at the checkpoints and t_end: the values `overall_relative` is made of.
+    fn checkpoint_values(&self) -> impl Iterator<Item = &Estimated> {
+        self.points
+            .iter()
+            .filter(|p| p.at == "checkpoint")
+            .flat_map(|p| [&p.e_yhat, &p.e_y, &p.observer_error])
     }
 }
 
@@ -378,6 +412,11 @@ mod tests {
         assert_eq!(tm.e_y.error, 1e-14);
         assert!((tm.relative - 1e-12 / 15.0 / 1e-11).abs() < 1e-9);
         assert_eq!(e.overall_relative, Some(p.relative));
+        // Per segment: t = 1 alone, and none of its points after t = 5.
+        assert_eq!(e.relative_where(|t| t < 2.0), Some(p.relative));
+        assert_eq!(e.relative_where(|t| t > 5.0), None);
+        // The observer error at t = 1 did not move: at its floor.
+        assert_eq!((e.round_off_bound, e.estimated), (1, 3));
     }
 
     /// A checkpoint where E has collapsed to round-off (t = T of a run with T = 2): its
@@ -406,6 +445,8 @@ mod tests {
             "{e:?}"
         );
         assert!(!e.points[0].e_yhat.round_off_bound);
+        // E_y and the observer error at t = 1 did not move either.
+        assert_eq!((e.round_off_bound, e.estimated), (4, 6), "{e:?}");
         // Without the observer error's excess, only t = 1 counts.
         let mut coarse = coarse;
         coarse.samples[1].values[2] = 1e-10;

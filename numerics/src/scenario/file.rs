@@ -423,6 +423,16 @@ pub struct SolverSection {
     /// scale is chosen to meet `tolerance`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub step_scale: Option<f64>,
+    /// With `step_scale`, the scale of the steps after T instead (the prescribed protocol with
+    /// `after_T = "hold_k1"` only: the segment of constant c after the jump); `step_scale` is
+    /// then the scale before T. The tolerance's choice states it when it chose a scale of its
+    /// own for that segment (docs/model.md §8, "Tolerance").
+    #[serde(
+        default,
+        rename = "post_T_step_scale",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub post_t_step_scale: Option<f64>,
     /// |λ·dt| of the stiffest mode as a fraction of the scheme's real-axis stability limit.
     #[serde(default = "default_stability_fraction")]
     pub stability_fraction: f64,
@@ -457,6 +467,7 @@ impl Default for SolverSection {
             tau_max: default_tau_max(),
             tolerance: default_tolerance(),
             step_scale: None,
+            post_t_step_scale: None,
             stability_fraction: default_stability_fraction(),
             start_fraction: default_start_fraction(),
             dtau: None,

@@ -79,9 +79,14 @@ pub struct Solver {
     pub scheme: Scheme,
     /// The pre-T stage ends at τ = tau_max.
     pub tau_max: f64,
-    /// Multiplies every step: the given `solver.step_scale`, or the one chosen to meet the
-    /// tolerance (`crate::step_control`), or 1 before that choice is made.
+    /// Multiplies every step before T (and every step of a protocol without a segment after
+    /// T): the given `solver.step_scale`, or the one chosen to meet the tolerance
+    /// (`crate::step_control`), or 1 before that choice is made.
     pub step_scale: f64,
+    /// Multiplies every step after T (prescribed protocol, `after_T = "hold_k1"`): the given
+    /// `solver.post_T_step_scale`, else `step_scale` as given, or the one chosen for the
+    /// segment after T.
+    pub post_t_step_scale: f64,
     /// `solver.tolerance`.
     pub tolerance: f64,
     /// Where `step_scale` comes from.
@@ -278,15 +283,24 @@ impl Scenario {
         self.agents.iter().any(|a| a.onset.is_some())
     }
 
-    /// The same scenario on the steps of `scale`, which `choice` says where from. The resolved
-    /// file states the scale, so re-running it reproduces the run's grid.
+    /// The same scenario on the steps of `scale` in every segment, which `choice` says where
+    /// from (see [`Self::with_step_scales`]).
     pub fn with_step_scale(&self, scale: f64, choice: StepChoice) -> Self {
+        self.with_step_scales([scale, scale], choice)
+    }
+
+    /// The same scenario on the steps of `pre_t` before T and `post_t` after it, which
+    /// `choice` says where from. The resolved file states the scales (`post_T_step_scale` only
+    /// when it differs), so re-running it reproduces the run's grid.
+    pub fn with_step_scales(&self, [pre_t, post_t]: [f64; 2], choice: StepChoice) -> Self {
         let mut s = self.clone();
-        s.solver.step_scale = scale;
+        s.solver.step_scale = pre_t;
+        s.solver.post_t_step_scale = post_t;
         s.solver.step_choice = choice;
         s.solver.step_stop = None;
         if choice != StepChoice::Unchosen {
-            s.resolved.solver.step_scale = Some(scale);
+            s.resolved.solver.step_scale = Some(pre_t);
+            s.resolved.solver.post_t_step_scale = (post_t != pre_t).then_some(post_t);
         }
         s
     }

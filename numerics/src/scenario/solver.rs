@@ -71,10 +71,12 @@ pub(super) fn validate_solver(
         // estimate's coarse pass) would leave the stability region.
         None => (1f64.min(0.5 / s.stability_fraction), StepChoice::Unchosen),
     };
+    let post_t_step_scale = check_post_t_step_scale(s, p)?.unwrap_or(step_scale);
     Ok(Solver {
         scheme: s.scheme,
         tau_max: s.tau_max,
         step_scale,
+        post_t_step_scale,
         tolerance: s.tolerance,
         step_choice,
         step_stop: None,
@@ -136,7 +138,7 @@ fn check_steps(s: &SolverSection) -> Result<(), ScenarioErrorKind> {
         ));
     }
     if let Some(scale) = s.step_scale {
-        check_step_scale(scale, s.stability_fraction)?;
+        check_step_scale("solver.step_scale", scale, s.stability_fraction)?;
     }
     if !(s.stability_fraction > 0.0 && s.stability_fraction <= 1.0) {
         return Err(invalid(
@@ -164,19 +166,51 @@ fn check_steps(s: &SolverSection) -> Result<(), ScenarioErrorKind> {
     Ok(())
 }
 
+/// A given `solver.post_T_step_scale`: with `step_scale`, for a protocol with a segment after
+/// T, and inside the stability region as `step_scale` must be.
+fn check_post_t_step_scale(
+    s: &SolverSection,
+    p: &Protocol,
+) -> Result<Option<f64>, ScenarioErrorKind> {
+    const KEY: &str = "solver.post_T_step_scale";
+    let Some(scale) = s.post_t_step_scale else {
+        return Ok(None);
+    };
+    if s.step_scale.is_none() {
+        return Err(invalid(
+            KEY,
+            "given without solver.step_scale: the scale before T must be given with it (or \
+             neither, and the tolerance chooses both)",
+        ));
+    }
+    if p.kind != ProtocolKind::Prescribed || p.repeats() {
+        return Err(invalid(
+            KEY,
+            "this protocol has no segment after T (asymptotic: one segment of constant c; \
+             after_T = \"repeat\": one window after another); use solver.step_scale",
+        ));
+    }
+    check_step_scale(KEY, scale, s.stability_fraction)?;
+    Ok(Some(scale))
+}
+
 /// The smallest `solver.tolerance`: a few hundred ε, where the estimate meets its round-off
 /// floor.
 const MIN_TOLERANCE: f64 = 1e-13;
 
-/// A given step scale: positive and inside the stability region.
-fn check_step_scale(scale: f64, stability_fraction: f64) -> Result<(), ScenarioErrorKind> {
-    check_finite("solver.step_scale", scale)?;
+/// A given step scale (of the key `key`): positive and inside the stability region.
+fn check_step_scale(
+    key: &'static str,
+    scale: f64,
+    stability_fraction: f64,
+) -> Result<(), ScenarioErrorKind> {
+    check_finite(key, scale)?;
     if scale <= 0.0 {
-        return Err(invalid("solver.step_scale", format!("{scale} ≤ 0")));
+        return Err(invalid(key, format!("{scale} ≤ 0")));
     }
     if scale * stability_fraction > 1.0 {
         return Err(invalid(
-            "solver.step_scale",
+            key,
             format!(
                 "{scale} × stability_fraction = {} > 1: the derived steps would put the stiffest \
                  mode outside the scheme's stability region; use at most {}",
