@@ -1,8 +1,8 @@
 //! The error estimate every run reports in summary.json (docs/model.md §8, "Error estimate"):
 //! Richardson extrapolation against a second, coarse pass of the same scenario in the same
-//! process, on the grid of twice the step (`step_scale` × 2, so every derived step, the start
-//! ramp and any fixed `dtau`/`dt` double). For a scheme of order p the fine run's error is then
-//! about (coarse − fine)/(2^p − 1). The estimate is made at every checkpoint and at T− for
+//! process, on the grid of twice the step (the step scale of every segment × 2, so every
+//! derived step, the start ramp and any fixed `dtau`/`dt` double). For a scheme of order p the
+//! fine run's error is then about (coarse − fine)/(2^p − 1). The estimate is made at every checkpoint and at T− for
 //! E_ŷ, E_y and the observer error, and is never reported below the round-off floor of the
 //! quantity: the spacing of doubles of the values it is a difference of. A quantity whose
 //! estimate is within `ROUND_OFF_BOUND` of that floor is flagged `round_off_bound`: smaller
