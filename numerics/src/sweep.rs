@@ -5,7 +5,7 @@
 //! accumulation.
 
 use crate::clock::Clock;
-use crate::results::{MetricsAccumulator, MetricsRow, RunMetrics, Status};
+use crate::results::{ErrorEstimate, MetricsAccumulator, MetricsRow, RunMetrics, Status};
 use crate::scenario::{KeyPath, Scenario, Setting};
 use crate::simulate::{SimulateError, StopReason, estimated_walk, simulate_with, status_of};
 use crate::step_control;
@@ -83,9 +83,8 @@ pub struct RunOutcome {
     pub reason: Option<String>,
     /// Its summary numbers.
     pub metrics: RunMetrics,
-    /// Its estimated relative error (summary.json `error_estimate.overall_relative`); `None`
-    /// when there is no estimate.
-    pub overall_relative: Option<f64>,
+    /// Its error estimate (summary.json `error_estimate`); `None` when there is none.
+    pub error_estimate: Option<ErrorEstimate>,
     /// Steps of its grid.
     pub steps: usize,
     /// Seconds it took.
@@ -107,12 +106,13 @@ pub fn run_one_chosen(
 ) -> Result<RunOutcome, SimulateError> {
     let start = Instant::now();
     let mut tries = 0;
+    let segments = step_control::Segments::of(scenario);
     let chosen = step_control::choose(scenario, clock.clone(), |s, c| {
         tries += 1;
         let this = tries;
         let outcome = run_one(s, c, keep, &interrupted, |row| on_row(this, row))?;
-        let estimate = match outcome.status {
-            Status::Completed => outcome.overall_relative,
+        let estimate = match (outcome.status, &outcome.error_estimate) {
+            (Status::Completed, Some(e)) => Some(step_control::Estimates::of(e, segments)),
             _ => None,
         };
         Ok::<_, SimulateError>((outcome, estimate))
@@ -138,7 +138,7 @@ pub fn run_one(
             status: s.status,
             reason: s.reason.clone(),
             metrics: RunMetrics::of_summary(&s),
-            overall_relative: s.error_estimate.as_ref().and_then(|e| e.overall_relative),
+            error_estimate: s.error_estimate.clone(),
             steps: s.steps,
             wall_time_s: s.wall_time_s,
         });
@@ -158,7 +158,7 @@ pub fn run_one(
         status,
         reason,
         metrics: acc.metrics(),
-        overall_relative: estimate.and_then(|e| e.overall_relative),
+        error_estimate: estimate,
         steps: clock.steps(),
         wall_time_s: start.elapsed().as_secs_f64(),
     })
@@ -220,10 +220,11 @@ mod tests {
         assert_eq!(bare.status, Status::Completed);
         assert_eq!(kept.metrics, bare.metrics);
         // The bare run's estimate is the one simulate's summary reports.
-        assert!(bare.overall_relative.is_some());
+        let overall = |o: &RunOutcome| o.error_estimate.as_ref().and_then(|e| e.overall_relative);
+        assert!(overall(&bare).is_some());
         assert_eq!(
-            kept.overall_relative.map(f64::to_bits),
-            bare.overall_relative.map(f64::to_bits)
+            overall(&kept).map(f64::to_bits),
+            overall(&bare).map(f64::to_bits)
         );
         assert_eq!(rows, clock.len());
         assert!(

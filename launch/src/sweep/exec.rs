@@ -153,7 +153,7 @@ fn run_row(work: &Work<'_>, row: usize) -> Finished {
             t_star,
             status: crate::report::status_str(o.status).to_string(),
             metrics: o.metrics,
-            estimated_error: o.overall_relative,
+            estimated_error: o.error_estimate.and_then(|e| e.overall_relative),
             steps: o.steps,
             wall_time_s: o.wall_time_s,
             reason: o.reason,
