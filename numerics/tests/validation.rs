@@ -734,8 +734,30 @@ fn the_run_must_end_after_it_starts() {
 #[test]
 fn solver_settings_out_of_range_are_named() {
     type Case = (fn(&mut ScenarioFile), &'static str, &'static str);
-    let cases: [Case; 11] = [
+    let cases: [Case; 14] = [
         (|f| f.solver.tau_max = 0.0, "solver.tau_max", "≤ 0"),
+        (
+            |f| f.solver.post_t_step_scale = Some(0.5),
+            "solver.post_T_step_scale",
+            "without solver.step_scale",
+        ),
+        (
+            |f| {
+                f.solver.step_scale = Some(1.0);
+                f.solver.post_t_step_scale = Some(2.6);
+            },
+            "solver.post_T_step_scale",
+            "use at most 2.5",
+        ),
+        (
+            |f| {
+                f.protocol.after_t = Some("repeat".into());
+                f.solver.step_scale = Some(1.0);
+                f.solver.post_t_step_scale = Some(0.5);
+            },
+            "solver.post_T_step_scale",
+            "no segment after T",
+        ),
         (
             |f| f.solver.tau_max = 60.0,
             "solver.tau_max",
