@@ -145,8 +145,9 @@ pub enum StepStop {
         /// (old scale / new scale)^p.
         predicted: f64,
     },
-    /// The next try, at `scale`, would take about `steps` steps: beyond `budget`, the smaller
-    /// of 16× the first try's grid and `solver.max_steps`.
+    /// The next try, at `scale`, would take about `steps` steps: beyond `budget`, 16× the
+    /// first try's steps of the segment whose scale it is (or of the whole grid, at most
+    /// `solver.max_steps`).
     Budget {
         /// The scale the rule asked for.
         scale: f64,
@@ -179,8 +180,8 @@ impl std::fmt::Display for StepStop {
             } => write!(
                 f,
                 "the next try (step_scale {scale:.4}) would take about {steps} steps, beyond the \
-                 budget of {budget} (16× the first try's grid, at most solver.max_steps); the \
-                 last try is kept"
+                 budget of {budget} (16× the first try's steps of the segment, or of the whole \
+                 grid, at most solver.max_steps); the last try is kept"
             ),
             Self::Tries => write!(
                 f,
