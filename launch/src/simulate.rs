@@ -63,8 +63,10 @@ pub fn run_in_process(
     args: &RunArgs,
 ) -> anyhow::Result<Summary> {
     let segments = step_control::Segments::of(scenario);
-    let chosen = step_control::choose(scenario, clock.clone(), |s, clock| {
-        let summary = simulate_once(s, clock, dir, tty, args)?;
+    // Each try's summary states the search's verdict on it (why it stops above the tolerance
+    // after that try, if it does), so summary.json and run.mcap's copy are right as written.
+    let chosen = step_control::choose(scenario, clock.clone(), |s, clock, verdict| {
+        let summary = simulate_once((s, clock, verdict), dir, tty, args)?;
         let estimate = match summary.status {
             Status::Completed => summary.error_estimate.as_ref(),
             _ => None,
@@ -84,7 +86,7 @@ pub fn run_in_process(
         let estimate = estimate.map(|e| step_control::Estimates::of(e, segments));
         Ok::<_, anyhow::Error>((summary, estimate))
     });
-    let chosen = chosen.and_then(|c| state_the_stop(c, dir));
+    let chosen = chosen.map(|c| c.outcome);
     if !args.no_plots {
         let failed = !matches!(&chosen, Ok(s) if s.status == Status::Completed);
         crate::plot::after_run(dir, failed);
@@ -92,26 +94,10 @@ pub fn run_in_process(
     chosen
 }
 
-/// The summary of the last try, with why the choice stopped above the tolerance (known only
-/// after that try wrote its summary.json, so written again) as `ptbc run` states it.
-fn state_the_stop(chosen: step_control::Chosen<Summary>, dir: &Path) -> anyhow::Result<Summary> {
-    let mut summary = chosen.outcome;
-    let (Some(stop), Some(control)) = (
-        chosen.scenario.solver.step_stop,
-        summary.step_control.as_mut(),
-    ) else {
-        return Ok(summary);
-    };
-    control.reason = Some(stop.to_string());
-    ptbc_numerics::results::write_summary(dir, &summary)
-        .with_context(|| format!("{}/summary.json", dir.display()))?;
-    Ok(summary)
-}
-
-/// One simulation of `scenario` on `clock` into `dir`.
+/// One simulation of `scenario` on `clock` into `dir`, a try of the tolerance's search with
+/// its `verdict`.
 fn simulate_once(
-    scenario: &Scenario,
-    clock: &Clock,
+    (scenario, clock, verdict): (&Scenario, &Clock, Option<step_control::Verdict>),
     dir: &Path,
     tty: bool,
     args: &RunArgs,
@@ -130,7 +116,7 @@ fn simulate_once(
         dir,
         |p| bar.update(p.point, p.t),
         || signals::received().is_some(),
-        sinks,
+        (sinks, verdict),
     );
     bar.finish();
     Ok(result?)

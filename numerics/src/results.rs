@@ -531,6 +531,8 @@ pub struct ResultWriter {
     fine: FineProbe,
     /// The coarse pass of the error estimate, once one was handed over.
     coarse: Option<CoarsePass>,
+    /// What the tolerance's search concludes from this try's estimate, when the run is one.
+    verdict: Option<step_control::Verdict>,
 }
 
 enum Row {
@@ -665,6 +667,7 @@ impl ResultWriter {
             sinks: Vec::new(),
             fine: FineProbe::new(&scenario.solver.checkpoints, clock),
             coarse: None,
+            verdict: None,
         })
     }
 
@@ -730,6 +733,13 @@ impl ResultWriter {
     /// Takes the coarse pass the summary's error estimate compares the run with.
     pub fn add_coarse_pass(&mut self, pass: CoarsePass) {
         self.coarse = Some(pass);
+    }
+
+    /// The run is a try of the tolerance's search (`crate::step_control::choose`): its
+    /// summary states why the search stops above the tolerance after it, when it does, so
+    /// that summary.json and every sink's copy (run.mcap) say it as written.
+    pub fn set_verdict(&mut self, verdict: step_control::Verdict) {
+        self.verdict = Some(verdict);
     }
 
     /// Hands every following grid point and the summary to `sink` as well.
@@ -829,6 +839,9 @@ impl ResultWriter {
                         let segments = step_control::Segments::of(scenario);
                         c.judge_segments(step_control::Estimates::of(&estimate, segments));
                         c.judge(estimate.overall_relative);
+                        if let Some(stop) = self.verdict.as_ref().and_then(|v| v.stop(&estimate)) {
+                            c.reason = Some(stop.to_string());
+                        }
                     }
                     summary.error_estimate = Some(estimate);
                 }

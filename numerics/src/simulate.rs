@@ -10,7 +10,7 @@ use crate::results::{
     ResultWriter, ResultsError, Status, Summary, metrics_row,
 };
 use crate::scenario::{Scenario, StepChoice};
-use crate::step_control;
+use crate::step_control::{self, Verdict};
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -186,37 +186,49 @@ pub fn simulate(
     progress: impl FnMut(Progress),
     interrupted: impl Fn() -> bool,
 ) -> Result<Summary, SimulateError> {
-    simulate_recorded(scenario, clock, out, progress, interrupted, Vec::new())
+    simulate_recorded(
+        scenario,
+        clock,
+        out,
+        progress,
+        interrupted,
+        (Vec::new(), None),
+    )
 }
 
-/// [`simulate`], handing every grid point to `sinks` as well (the MCAP recording).
+/// [`simulate`], handing every grid point to `sinks` as well (the MCAP recording); with a
+/// `verdict`, the run is a try of the tolerance's search and its summary says why the search
+/// stops after it, when it stops above the tolerance.
 pub fn simulate_recorded(
     scenario: &Scenario,
     clock: &Clock,
     out: &Path,
     progress: impl FnMut(Progress),
     interrupted: impl Fn() -> bool,
-    sinks: Vec<Box<dyn PointSink>>,
+    (sinks, verdict): (Vec<Box<dyn PointSink>>, Option<Verdict>),
 ) -> Result<Summary, SimulateError> {
     let hooks = Hooks {
         sinks,
         on_row: |_: &MetricsRow| {},
+        verdict,
     };
     simulate_hooked(scenario, clock, out, progress, interrupted, hooks)
 }
 
-/// [`simulate`], handing every metrics row to `on_row` as well.
+/// [`simulate`], handing every metrics row to `on_row` as well; `verdict` as in
+/// [`simulate_recorded`].
 pub fn simulate_with(
     scenario: &Scenario,
     clock: &Clock,
     out: &Path,
     progress: impl FnMut(Progress),
     interrupted: impl Fn() -> bool,
-    on_row: impl FnMut(&MetricsRow),
+    (on_row, verdict): (impl FnMut(&MetricsRow), Option<Verdict>),
 ) -> Result<Summary, SimulateError> {
     let hooks = Hooks {
         sinks: Vec::new(),
         on_row,
+        verdict,
     };
     simulate_hooked(scenario, clock, out, progress, interrupted, hooks)
 }
@@ -225,6 +237,7 @@ pub fn simulate_with(
 struct Hooks<F> {
     sinks: Vec<Box<dyn PointSink>>,
     on_row: F,
+    verdict: Option<Verdict>,
 }
 
 fn simulate_hooked(
@@ -238,9 +251,16 @@ fn simulate_hooked(
     let start = Instant::now();
     let mut writer = ResultWriter::create(out, scenario, clock)?;
     writer.add_coarse_pass(coarse_pass(scenario));
-    let Hooks { sinks, mut on_row } = hooks;
+    let Hooks {
+        sinks,
+        mut on_row,
+        verdict,
+    } = hooks;
     for sink in sinks {
         writer.add_sink(sink);
+    }
+    if let Some(v) = verdict {
+        writer.set_verdict(v);
     }
     let net = Network::new(scenario)?;
     let outcome = walk(
@@ -377,7 +397,7 @@ pub fn choose_steps(
         return Ok((scenario.clone(), clock));
     }
     let segments = step_control::Segments::of(scenario);
-    let chosen = step_control::choose(scenario, clock, |s, c| {
+    let chosen = step_control::choose(scenario, clock, |s, c, _| {
         let e = estimate(s, c, &interrupted)?;
         let e = e.map(|e| step_control::Estimates::of(&e, segments));
         Ok::<_, AgentConfigError>(((), e))

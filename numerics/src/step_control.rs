@@ -415,78 +415,142 @@ pub struct Chosen<T> {
     pub outcome: T,
 }
 
+/// Where the search of [`choose`] is between tries: each segment's [`Search`], the phase, and
+/// what bounds the whole grid.
+#[derive(Debug, Clone)]
+struct SearchState {
+    segments: Segments,
+    pre: Search,
+    post: Search,
+    phase: Phase,
+    rule: (f64, u32),
+    budget: u64,
+    tries: u32,
+}
+
+impl SearchState {
+    /// The search from the first try of `scenario`, whose grid is `clock`.
+    fn new(scenario: &Scenario, clock: &Clock) -> Self {
+        let solver = &scenario.solver;
+        let segments = Segments::of(scenario);
+        let steps = clock.steps() as u64;
+        let first = solver.step_scale;
+        let (pre, post) = match segments {
+            Segments::One => (Search::new((first, steps)), Search::new((first, steps))),
+            Segments::Split { .. } => {
+                // The points up to T− are steps before T; the rest (but the jump) after it.
+                let before = clock.t_minus_index() as u64;
+                let after = steps.saturating_sub(before);
+                (Search::new((first, before)), Search::new((first, after)))
+            }
+        };
+        Self {
+            segments,
+            pre,
+            post,
+            phase: Phase::BeforeT,
+            rule: (solver.tolerance, solver.scheme.order()),
+            budget: BUDGET.saturating_mul(steps).min(solver.max_steps),
+            tries: 1,
+        }
+    }
+
+    /// After the try of `s` that estimated `estimates`: the next try's scenario and clock, or
+    /// `Err` with why the search ends there (`None`: met, or no estimate).
+    fn decide(
+        &mut self,
+        s: &Scenario,
+        estimates: Option<Estimates>,
+    ) -> Result<(Scenario, Clock), Option<StepStop>> {
+        let (e_pre, e_post) = estimates.map_or((None, None), |e| (e.pre_t, e.post_t));
+        let (pre, post, rule) = (&mut self.pre, &mut self.post, self.rule);
+        let next = match self.segments {
+            Segments::One => pre.next(e_pre, rule).map(|p| [Some(p), Some(p)]),
+            Segments::Split { .. } => {
+                let (p, q) = split_next((pre, post), &mut self.phase, [e_pre, e_post], rule);
+                (p.is_some() || q.is_some()).then_some([p, q])
+            }
+        };
+        let next = next.and_then(|[p, q]| {
+            let scales = [p.unwrap_or(self.pre.scale), q.unwrap_or(self.post.scale)];
+            let choice = StepChoice::Chosen {
+                tries: self.tries + 1,
+            };
+            let next = whole_grid(s.with_step_scales(scales, choice), self.budget);
+            for (search, changed) in [(&mut self.pre, p), (&mut self.post, q)] {
+                match (&next, changed) {
+                    (Ok(_), Some(scale)) => search.take(scale),
+                    // The grid of both is beyond the budget: no segment gets smaller steps.
+                    (Err(stop), Some(_)) => search.ended = Some(Some(*stop)),
+                    (_, None) => {}
+                }
+            }
+            next.ok()
+        });
+        match next {
+            Some(next) => {
+                self.tries += 1;
+                Ok(next)
+            }
+            None => Err(self.pre.stop().or(self.post.stop())),
+        }
+    }
+}
+
+/// What the search will conclude from the estimate of the try under way, for that try's own
+/// summary (written before [`choose`] sees the estimate): why the search stops above the
+/// tolerance after it, if it does. The same decision [`choose`] then makes.
+#[derive(Debug, Clone)]
+pub struct Verdict {
+    state: SearchState,
+    scenario: Scenario,
+}
+
+impl Verdict {
+    /// Why the search ends unmet after this try's `estimate`; `None` when it is met or another
+    /// try follows.
+    pub fn stop(&self, estimate: &ErrorEstimate) -> Option<StepStop> {
+        let estimates = Estimates::of(estimate, self.state.segments);
+        self.state
+            .clone()
+            .decide(&self.scenario, Some(estimates))
+            .err()
+            .flatten()
+    }
+}
+
 /// Runs `attempt` on `scenario` (whose grid is `clock`) and, unless `solver.step_scale` was
 /// given, on smaller scales while a segment's estimate (the second value it returns; `None`
 /// when there is none, which ends the search) exceeds the tolerance, within the guards of the
-/// module doc.
+/// module doc. Each try gets the [`Verdict`] its summary can state the search's end with
+/// (`None` with a given scale).
 pub fn choose<T, E>(
     scenario: &Scenario,
     clock: Clock,
-    mut attempt: impl FnMut(&Scenario, &Clock) -> Result<(T, Option<Estimates>), E>,
+    mut attempt: impl FnMut(&Scenario, &Clock, Option<Verdict>) -> Result<(T, Option<Estimates>), E>,
 ) -> Result<Chosen<T>, E> {
-    let solver = &scenario.solver;
-    if solver.step_choice == StepChoice::Given {
-        let (outcome, _) = attempt(scenario, &clock)?;
+    if scenario.solver.step_choice == StepChoice::Given {
+        let (outcome, _) = attempt(scenario, &clock, None)?;
         return Ok(Chosen {
             scenario: scenario.clone(),
             clock,
             outcome,
         });
     }
-    let rule = (solver.tolerance, solver.scheme.order());
-    let segments = Segments::of(scenario);
-    let steps = clock.steps() as u64;
-    let first = solver.step_scale;
-    let (mut pre, mut post) = match segments {
-        Segments::One => (Search::new((first, steps)), Search::new((first, steps))),
-        Segments::Split { .. } => {
-            // The points up to T− are steps before T; the rest (but the jump) after it.
-            let before = clock.t_minus_index() as u64;
-            let after = steps.saturating_sub(before);
-            (Search::new((first, before)), Search::new((first, after)))
-        }
-    };
-    let budget = BUDGET.saturating_mul(steps).min(solver.max_steps);
-    let mut phase = Phase::BeforeT;
+    let mut state = SearchState::new(scenario, &clock);
+    let first = scenario.solver.step_scale;
     let mut s = scenario.with_step_scales([first; 2], StepChoice::Chosen { tries: 1 });
-    let (mut clock, mut tries) = (clock, 1);
+    let mut clock = clock;
     loop {
-        let (outcome, estimates) = attempt(&s, &clock)?;
-        let (e_pre, e_post) = estimates.map_or((None, None), |e| (e.pre_t, e.post_t));
-        let next = match segments {
-            Segments::One => pre.next(e_pre, rule).map(|p| [Some(p), Some(p)]),
-            Segments::Split { .. } => {
-                let (p, q) = split_next((&mut pre, &mut post), &mut phase, [e_pre, e_post], rule);
-                (p.is_some() || q.is_some()).then_some([p, q])
-            }
+        let verdict = Verdict {
+            state: state.clone(),
+            scenario: s.clone(),
         };
-        let next = next.and_then(|[p, q]| {
-            let scales = [p.unwrap_or(pre.scale), q.unwrap_or(post.scale)];
-            let choice = StepChoice::Chosen { tries: tries + 1 };
-            match whole_grid(s.with_step_scales(scales, choice), budget) {
-                Ok(next) => {
-                    for (search, changed) in [(&mut pre, p), (&mut post, q)] {
-                        if let Some(scale) = changed {
-                            search.take(scale);
-                        }
-                    }
-                    Some(next)
-                }
-                Err(stop) => {
-                    // The grid of both is beyond the budget: no segment gets smaller steps.
-                    for (search, changed) in [(&mut pre, p), (&mut post, q)] {
-                        if changed.is_some() {
-                            search.ended = Some(Some(stop));
-                        }
-                    }
-                    None
-                }
-            }
-        });
-        match next {
-            Some((next, next_clock)) => (s, clock, tries) = (next, next_clock, tries + 1),
-            None => {
-                s.solver.step_stop = pre.stop().or(post.stop());
+        let (outcome, estimates) = attempt(&s, &clock, Some(verdict))?;
+        match state.decide(&s, estimates) {
+            Ok((next, next_clock)) => (s, clock) = (next, next_clock),
+            Err(stop) => {
+                s.solver.step_stop = stop;
                 return Ok(Chosen {
                     scenario: s,
                     clock,
@@ -574,7 +638,7 @@ mod tests {
         assert_eq!(s.solver.step_choice, StepChoice::Unchosen);
         let clock = Clock::new(s).unwrap();
         let mut tried = Vec::new();
-        let chosen = choose(s, clock, |s, c| {
+        let chosen = choose(s, clock, |s, c, _| {
             assert_eq!(c.steps(), Clock::new(s).unwrap().steps());
             let scales = [s.solver.step_scale, s.solver.post_t_step_scale];
             tried.push(scales);

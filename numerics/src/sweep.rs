@@ -107,10 +107,11 @@ pub fn run_one_chosen(
     let start = Instant::now();
     let mut tries = 0;
     let segments = step_control::Segments::of(scenario);
-    let chosen = step_control::choose(scenario, clock.clone(), |s, c| {
+    let chosen = step_control::choose(scenario, clock.clone(), |s, c, verdict| {
         tries += 1;
         let this = tries;
-        let outcome = run_one(s, c, keep, &interrupted, |row| on_row(this, row))?;
+        let rows = |row: &MetricsRow| on_row(this, row);
+        let outcome = run_one(s, c, keep, &interrupted, (rows, verdict))?;
         let estimate = match (outcome.status, &outcome.error_estimate) {
             (Status::Completed, Some(e)) => Some(step_control::Estimates::of(e, segments)),
             _ => None,
@@ -124,16 +125,17 @@ pub fn run_one_chosen(
 }
 
 /// Runs `scenario` in process with its error estimate; with `keep`, writes its result files
-/// there as `ptbc simulate` does. Every metrics row goes to `on_row` as it is computed.
+/// there as `ptbc simulate` does (stating the `verdict` of the tolerance's search when the run
+/// is one of its tries). Every metrics row goes to `on_row` as it is computed.
 pub fn run_one(
     scenario: &Scenario,
     clock: &Clock,
     keep: Option<&Path>,
     interrupted: impl Fn() -> bool,
-    mut on_row: impl FnMut(&MetricsRow),
+    (mut on_row, verdict): (impl FnMut(&MetricsRow), Option<step_control::Verdict>),
 ) -> Result<RunOutcome, SimulateError> {
     if let Some(dir) = keep {
-        let s = simulate_with(scenario, clock, dir, |_| {}, interrupted, on_row)?;
+        let s = simulate_with(scenario, clock, dir, |_| {}, interrupted, (on_row, verdict))?;
         return Ok(RunOutcome {
             status: s.status,
             reason: s.reason.clone(),
@@ -212,9 +214,17 @@ mod tests {
         let s = Scenario::from_file(file).unwrap();
         let clock = Clock::new(&s).unwrap();
         let dir = std::env::temp_dir().join(format!("ptbc-sweep-run-{}", std::process::id()));
-        let kept = run_one(&s, &clock, Some(&dir), || false, |_| {}).unwrap();
+        let kept = run_one(
+            &s,
+            &clock,
+            Some(&dir),
+            || false,
+            (|_: &MetricsRow| {}, None),
+        )
+        .unwrap();
         let mut rows = 0;
-        let bare = run_one(&s, &clock, None, || false, |_| rows += 1).unwrap();
+        let count = |_: &MetricsRow| rows += 1;
+        let bare = run_one(&s, &clock, None, || false, (count, None)).unwrap();
         let _ = std::fs::remove_dir_all(&dir);
         assert_eq!(kept.status, Status::Completed);
         assert_eq!(bare.status, Status::Completed);

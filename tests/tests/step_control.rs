@@ -87,7 +87,8 @@ fn an_unreachable_tolerance_stops_within_the_budget_and_says_why() {
     let first = simulate_with(&given, &dir.join("first"), &sigma0)["steps"]
         .as_f64()
         .unwrap();
-    let s = simulate_with(&tight, &dir.join("out"), &sigma0);
+    let out = dir.join("out");
+    let s = simulate_with(&tight, &out, &["--no-disturbance", "--mcap"]);
     let control = &s["step_control"];
     assert_eq!(control["met"], false, "{control}");
     let reason = control["reason"].as_str().expect("a reason");
@@ -95,6 +96,9 @@ fn an_unreachable_tolerance_stops_within_the_budget_and_says_why() {
         reason.contains("budget") || reason.contains("asymptotic range"),
         "{reason}"
     );
+    // The recording's copy of the summary is the one on disk, reason and all: the last try's
+    // summary states the search's verdict as it is written, not rewritten afterwards.
+    assert_eq!(mcap_summary(&out), s, "run.mcap's summary.json attachment");
     let steps = s["steps"].as_f64().unwrap();
     assert!(steps <= 16.0 * first, "{steps} steps > 16 × {first}");
     assert!(
@@ -207,4 +211,19 @@ fn the_segment_after_t_gets_a_scale_of_its_own() {
         assert_same_file(&sim_dir, &run_dir, f);
     }
     assert_nothing_left(&run);
+}
+
+/// The summary.json attachment of DIR/run.mcap.
+fn mcap_summary(dir: &Path) -> serde_json::Value {
+    let bytes = std::fs::read(dir.join("run.mcap")).expect("run.mcap");
+    let summary = mcap::read::Summary::read(&bytes)
+        .expect("run.mcap's summary section")
+        .expect("a summary section");
+    let index = summary
+        .attachment_indexes
+        .iter()
+        .find(|a| a.name == "summary.json")
+        .expect("a summary.json attachment");
+    let attachment = mcap::read::attachment(&bytes, index).expect("the attachment");
+    serde_json::from_slice(&attachment.data).expect("JSON")
 }
