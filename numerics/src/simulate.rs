@@ -409,17 +409,24 @@ pub fn choose_steps(
 fn run_coarse(scenario: &Scenario, stop: &AtomicBool) -> Result<CoarseResult, String> {
     let clock = Clock::new(scenario).map_err(|e| format!("the coarse grid: {e}"))?;
     let probe = Probe::new(&scenario.solver.checkpoints, &clock);
+    let (layout, signs) = (TelemetryLayout::of(scenario), scenario.graph.signs());
     let mut samples = Vec::new();
-    let outcome = walk_rows(
-        scenario,
+    let net = Network::new(scenario).map_err(|e| format!("the coarse pass: {e}"))?;
+    // Not `walk_rows`: the coarse pass needs a metrics row only at its probe points, not at
+    // every grid point.
+    let outcome = walk(
+        net,
         &clock,
+        |_| {},
         || stop.load(Ordering::Relaxed),
-        |entry, row, _| {
+        |entry, _, telemetry| {
             let k = entry.index as usize;
             if probe.wants(k, entry.t) {
+                let row = metrics_row(entry.t, layout, signs, telemetry);
                 let values = [row.e_yhat, row.e_y, row.observer_error];
                 samples.push(probe.sample(k, entry.t, values));
             }
+            Ok(())
         },
     );
     outcome.map_err(|e| format!("the coarse pass: {e}"))?;
