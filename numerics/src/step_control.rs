@@ -8,10 +8,13 @@
 //! The segments ([`Segments`]): the prescribed protocol with `after_T = "hold_k1"` has one
 //! before T (its checkpoints up to t0 + T judge it; the start ramps at t0 and at the onsets in
 //! it scale with it) and one after T (the later checkpoints and t_end). The points after T
-//! carry the error made before T as well as their own, so the scale after T shrinks only on a
-//! try whose segment before T is done (met, or stopped by a guard): until then its estimate
-//! is not its own. Every other run (the asymptotic protocol, repeated windows, a run ending at
-//! T, checkpoints on one side of T only) has one scale, judged by `overall_relative`.
+//! carry the error made before T as well as their own, and one try cannot tell the two apart:
+//! the search takes an estimate after T above the tolerance as carried first (the scale before
+//! T shrinks, the one after T is kept), and from two tries on which the scales changed
+//! differently it tells the parts apart and takes the cheapest pair of scales predicted to meet
+//! the tolerance (`split_next`). Every other run (the asymptotic protocol, repeated windows, a
+//! run ending at T, checkpoints on one side of T only) has one scale, judged by
+//! `overall_relative`.
 //!
 //! Three guards, per segment, keep a tolerance that smaller steps cannot meet from buying a
 //! huge grid: a shrink that did not lower the segment's estimate by at least the square root of
@@ -26,7 +29,8 @@
 //! row of `ptbc sweep` is its last try (so a scenario that meets the tolerance at once costs
 //! nothing extra), `ptbc run` makes the estimating pass alone (`crate::simulate::estimate`)
 //! before the distributed run. The estimate is the same code and the same numbers either way,
-//! so all three end on the same scales.
+//! so all three end on the same scales. Each try's scales, steps and estimates are logged at
+//! debug level (`RUST_LOG=ptbc_numerics=debug`).
 
 use crate::clock::{Clock, ClockError};
 use crate::results::ErrorEstimate;
@@ -251,29 +255,6 @@ fn after(
     Ok(next_scale(now.scale, now.estimate, tolerance, order))
 }
 
-/// The estimate `now` of the segment after T, and the one `before` it on a larger scale there
-/// and the same before T, as e = carried + own·scale^order: (carried, own) at `now` (an
-/// estimate that did not fall is all carried); `None` when they do not fit that (it fell more
-/// than the order says).
-fn carried(before: Try, now: Try, order: u32) -> Option<(f64, f64)> {
-    let r = (now.scale / before.scale).powi(order as i32);
-    let own = ((before.estimate - now.estimate) * r / (1.0 - r)).max(0.0);
-    let carried = now.estimate - own;
-    (r < 1.0 && carried >= 0.0).then_some((carried, own))
-}
-
-/// Where the search of a run with a scale per segment is.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Phase {
-    /// The segment before T is searched on its own points; the scale after T waits.
-    BeforeT,
-    /// The scale before T is settled; the one after T is searched on its points.
-    AfterT,
-    /// The error after T is mostly carried from before T and above the tolerance by itself:
-    /// the scale before T shrinks again, on the estimate after T, the one after T held.
-    Carried,
-}
-
 /// The search for one segment's scale.
 #[derive(Debug, Clone, Copy)]
 struct Search {
@@ -336,61 +317,6 @@ impl Search {
         Ok(scale)
     }
 
-    /// [`Self::next`] for the segment after T, whose estimate is the error carried from
-    /// before T plus its own. Where a shrink lowered it far less than the order predicts (the
-    /// guard that would end the search), the two tries, at the same scale before T (this
-    /// segment is judged only once that one is settled), tell the parts apart: the own part
-    /// falls with the order, the carried one not. The next scale then aims the own part at
-    /// what the carried one leaves of the tolerance; `Err(carried)` when the carried part alone
-    /// exceeds it: no scale after T meets it, the segment before T must shrink.
-    fn next_after_t(
-        &mut self,
-        estimate: Option<f64>,
-        rule: (f64, u32),
-    ) -> Result<Option<f64>, f64> {
-        let (tolerance, order) = rule;
-        if self.ended.is_some() {
-            return Ok(None);
-        }
-        let before = self.before;
-        let next = self.next(estimate, rule);
-        let (Some(Some(StepStop::NotAsymptotic { .. })), Some(before), Some(estimate)) =
-            (self.ended, before, estimate)
-        else {
-            return Ok(next);
-        };
-        let now = Try {
-            scale: self.scale,
-            estimate,
-        };
-        let Some((carried, own)) = carried(before, now, order) else {
-            return Ok(next);
-        };
-        self.ended = None;
-        if carried >= tolerance {
-            return Err(carried);
-        }
-        if self.tries >= MAX_TRIES {
-            self.ended = Some(Some(StepStop::Tries));
-            return Ok(None);
-        }
-        let scale = next_scale(now.scale, own, tolerance - carried, order);
-        Ok(self
-            .within_budget(scale)
-            .map_err(|stop| self.ended = Some(stop))
-            .ok())
-    }
-
-    /// Opens the ended search of the segment before T again: its own points met the tolerance,
-    /// but the error it carries past T, `carried` (relative, at the points after T), does not.
-    /// Its next scale by the order rule on that figure, and from then on it is searched on the
-    /// estimate after T ([`Phase::Carried`]).
-    fn reopen(&mut self, carried: f64, rule: (f64, u32)) -> Option<f64> {
-        // The carried figure is not comparable with the segment's own: no fall is judged.
-        (self.ended, self.before) = (None, None);
-        self.next(Some(carried), rule)
-    }
-
     /// Moves the search to `scale` for the next try.
     fn take(&mut self, scale: f64) {
         self.scale = scale;
@@ -415,14 +341,14 @@ pub struct Chosen<T> {
     pub outcome: T,
 }
 
-/// Where the search of [`choose`] is between tries: each segment's [`Search`], the phase, and
-/// what bounds the whole grid.
+/// Where the search of [`choose`] is between tries: each segment's [`Search`], the last try of
+/// a run with a scale per segment, and what bounds the whole grid.
 #[derive(Debug, Clone)]
 struct SearchState {
     segments: Segments,
     pre: Search,
     post: Search,
-    phase: Phase,
+    split: SplitState,
     rule: (f64, u32),
     budget: u64,
     tries: u32,
@@ -448,7 +374,7 @@ impl SearchState {
             segments,
             pre,
             post,
-            phase: Phase::BeforeT,
+            split: SplitState::default(),
             rule: (solver.tolerance, solver.scheme.order()),
             budget: BUDGET.saturating_mul(steps).min(solver.max_steps),
             tries: 1,
@@ -466,10 +392,10 @@ impl SearchState {
         let (pre, post, rule) = (&mut self.pre, &mut self.post, self.rule);
         let next = match self.segments {
             Segments::One => pre.next(e_pre, rule).map(|p| [Some(p), Some(p)]),
-            Segments::Split { .. } => {
-                let (p, q) = split_next((pre, post), &mut self.phase, [e_pre, e_post], rule);
-                (p.is_some() || q.is_some()).then_some([p, q])
-            }
+            Segments::Split { .. } => match (e_pre, e_post) {
+                (Some(e), Some(f)) => Some(split_next((pre, post), &mut self.split, [e, f], rule)?),
+                _ => None,
+            },
         };
         let next = next.and_then(|[p, q]| {
             let scales = [p.unwrap_or(self.pre.scale), q.unwrap_or(self.post.scale)];
@@ -547,6 +473,15 @@ pub fn choose<T, E>(
             scenario: s.clone(),
         };
         let (outcome, estimates) = attempt(&s, &clock, Some(verdict))?;
+        tracing::debug!(
+            tries = state.tries,
+            step_scale = s.solver.step_scale,
+            post_t_step_scale = s.solver.post_t_step_scale,
+            steps = clock.steps(),
+            pre_t = ?estimates.and_then(|e| e.pre_t),
+            post_t = ?estimates.and_then(|e| e.post_t),
+            "step control: a try"
+        );
         match state.decide(&s, estimates) {
             Ok((next, next_clock)) => (s, clock) = (next, next_clock),
             Err(stop) => {
@@ -561,29 +496,265 @@ pub fn choose<T, E>(
     }
 }
 
-/// The next scales before and after T (`None`: unchanged) after a try that estimated
-/// `[e_pre, e_post]` for them, in the search's `phase` (see [`Phase`]).
-fn split_next(
-    (pre, post): (&mut Search, &mut Search),
-    phase: &mut Phase,
-    [e_pre, e_post]: [Option<f64>; 2],
-    rule: (f64, u32),
-) -> (Option<f64>, Option<f64>) {
-    if *phase == Phase::Carried {
-        return (pre.next(e_post, rule), None);
+/// One try of a run with a scale per segment: its scales and estimates before and after T.
+#[derive(Debug, Clone, Copy)]
+struct SplitTry {
+    pre: Try,
+    post: Try,
+}
+
+/// The shrink factor of the order rule for an estimate `e` above the tolerance.
+fn factor(e: f64, (tolerance, order): (f64, u32)) -> f64 {
+    next_scale(1.0, e, tolerance, order)
+}
+
+/// Whether a shrink by `ratio` (old scale / new, > 1) lowered an estimate from `before` to
+/// `now` by less than the square root of what the order predicts: the estimate is not in the
+/// asymptotic range, and the rule is not trusted with another shrink.
+fn fell_too_little(ratio: f64, before: f64, now: f64, order: u32) -> Option<StepStop> {
+    let predicted = ratio.powi(order as i32);
+    let fell = before / now;
+    (ratio > 1.0 && fell < predicted.powf(ASYMPTOTIC_POWER)).then_some(StepStop::NotAsymptotic {
+        shrink: ratio,
+        fell,
+        predicted,
+    })
+}
+
+/// The estimate after T of a try as the search models it: the error carried over from T−
+/// (falls as the scale before T to the order) plus the segment's own (as the scale after T).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Parts {
+    carried: f64,
+    own: f64,
+}
+
+impl Parts {
+    /// The parts of `now`'s estimate after T that fit it and `last`'s, or `None` when the two
+    /// tries cannot tell them apart (both scales changed alike). A part the two tries make
+    /// negative (not the model's: round-off, or one part far outside the asymptotic range) is
+    /// taken as zero.
+    fn of(last: SplitTry, now: SplitTry, order: u32) -> Option<Self> {
+        let fall = |l: Try, n: Try| (l.scale / n.scale).powi(order as i32);
+        let (u, v) = (fall(last.pre, now.pre), fall(last.post, now.post));
+        if (u / v - 1.0).abs() < 0.1 {
+            return None;
+        }
+        let (f0, f) = (last.post.estimate, now.post.estimate);
+        let carried = ((f0 - v * f) / (u - v)).clamp(0.0, f);
+        Some(Self {
+            carried,
+            own: f - carried,
+        })
     }
-    let p = pre.next(e_pre, rule);
-    if pre.ended.is_none() {
-        return (p, None);
+
+    /// The estimate after T once the scales shrink by `x` before T and `y` after it.
+    fn at(&self, x: f64, y: f64, order: u32) -> f64 {
+        let p = order as i32;
+        self.carried * x.powi(p) + self.own * y.powi(p)
     }
-    *phase = Phase::AfterT;
-    match post.next_after_t(e_post, rule) {
-        Ok(q) => (p, q),
-        Err(carried) => {
-            *phase = Phase::Carried;
-            (pre.reopen(carried, rule), None)
+}
+
+/// What one segment may do on the next try: shrink (within its guards) or not.
+fn free(search: &Search) -> bool {
+    search.ended.is_none() && search.tries < MAX_TRIES
+}
+
+/// The cheapest shrinks `(x, y)` (≤ 1; 1: unchanged) of the scales before and after T whose
+/// predicted estimates meet the aim (the tolerance times the safety factor to the order), the
+/// cost the steps of both segments (`costs`, on the current scales; a segment's steps scale as
+/// 1/scale). `e`: the estimate before T; a segment that is not free keeps its scale. When no
+/// shrink within the bound of one try meets the aim, the largest allowed ones.
+fn cheapest(
+    parts: Parts,
+    e: f64,
+    [pre_free, post_free]: [bool; 2],
+    costs: [f64; 2],
+    (tolerance, order): (f64, u32),
+) -> (f64, f64) {
+    let aim = tolerance * SAFETY.powi(order as i32);
+    let root = |v: f64| v.powf(1.0 / f64::from(order));
+    // The estimate before T bounds x (within one try's shrink) while that segment may shrink.
+    let x_most = if e > tolerance && pre_free {
+        root(aim / e).clamp(MAX_SHRINK, 1.0)
+    } else {
+        1.0
+    };
+    // The shrinks of one try are bounded by MAX_SHRINK: scan x in that range (and its bound).
+    let xs = (0..=240)
+        .map(|k| MAX_SHRINK.powf(f64::from(k) / 240.0))
+        .chain([x_most])
+        .filter(|&x| x <= x_most && x >= MAX_SHRINK && (pre_free || x == 1.0));
+    let mut best: Option<(f64, f64, f64)> = None;
+    for x in xs {
+        let left = aim - parts.carried * x.powi(order as i32);
+        let y = match (left > 0.0, parts.own > 0.0) {
+            (true, true) => root(left / parts.own).min(1.0),
+            (true, false) => 1.0,
+            (false, _) => continue,
+        };
+        if y < MAX_SHRINK || (!post_free && y < 1.0) {
+            continue;
+        }
+        let cost = costs[0] / x + costs[1] / y;
+        if best.is_none_or(|(c, _, _)| cost < c) {
+            best = Some((cost, x, y));
         }
     }
+    let most = |free: bool, part: f64| if free && part > 0.0 { MAX_SHRINK } else { 1.0 };
+    best.map_or(
+        (
+            most(pre_free, parts.carried.max(e - tolerance)),
+            most(post_free, parts.own),
+        ),
+        |(_, x, y)| (x, y),
+    )
+}
+
+/// The search of a run with a scale per segment between tries: the last try, and what the
+/// error after T was predicted to be on the next one (when the parts of it were known).
+#[derive(Debug, Clone, Copy, Default)]
+struct SplitState {
+    last: Option<SplitTry>,
+    predicted: Option<f64>,
+}
+
+/// The next scales before and after T (`None`: unchanged) after a try that estimated `[e, f]`
+/// for them, or why the search ends (`Err(None)`: both segments meet the tolerance).
+///
+/// The error after T is the one carried over from T− plus the segment's own; the carried part
+/// falls with the scale before T, the own with the scale after it, and one try cannot tell
+/// them apart. The search first takes it as carried (the run after T inherits the state at T,
+/// and the steps before T are the finer ones): the scale before T shrinks by the larger of the
+/// order rule's shrinks for the two estimates and the one after T is kept. Two tries on which
+/// the two scales changed differently give the parts ([`Parts::of`]); the next scales are then
+/// the cheapest pair predicted to meet the tolerance ([`cheapest`]). Guards: a shrink before T
+/// that lowered its estimate too little stops that segment; an estimate after T that fell less
+/// than the square root of what its parts predicted stops the one after T; each segment's
+/// tries and budget. A stopped segment keeps its scale; the other one still may shrink.
+fn split_next(
+    (pre, post): (&mut Search, &mut Search),
+    state: &mut SplitState,
+    [e, f]: [f64; 2],
+    rule: (f64, u32),
+) -> Result<[Option<f64>; 2], Option<StepStop>> {
+    let tolerance = rule.0;
+    let at = |search: &Search, estimate| Try {
+        scale: search.scale,
+        estimate,
+    };
+    let now = SplitTry {
+        pre: at(pre, e),
+        post: at(post, f),
+    };
+    let (last, predicted) = (state.last.replace(now), state.predicted.take());
+    if e <= tolerance && f <= tolerance {
+        return Err(None);
+    }
+    if let Some(last) = last {
+        judge_falls((pre, post), last, now, predicted, rule);
+    }
+    let parts = last.and_then(|l| Parts::of(l, now, rule.1));
+    let (x, y) = shrinks((pre, post), parts, now, rule);
+    if parts.is_some() && f > tolerance && post.ended.is_none() {
+        state.predicted = parts.map(|p| p.at(x, y, rule.1));
+    }
+    let pre_next = shrink(pre, x);
+    // The scale before T could not take the error after T: the one after T tries.
+    let refused = pre_next.is_none() && x < 1.0;
+    let y = if refused && y >= 1.0 && f > tolerance && post.ended.is_none() {
+        factor(f, rule)
+    } else {
+        y
+    };
+    let next = [pre_next, shrink(post, y)];
+    if next.iter().any(Option::is_some) {
+        return Ok(next);
+    }
+    // The stop of the segment that misses the tolerance first.
+    Err(if e > tolerance {
+        pre.stop().or(post.stop())
+    } else {
+        post.stop().or(pre.stop())
+    })
+}
+
+/// The guards of a run with a scale per segment, from the fall of the estimates since the
+/// `last` try: before T, a shrink that lowered the estimate there by less than the square root
+/// of the order's prediction stops that segment; after T, an estimate that fell by less than
+/// the square root of what its parts `predicted` (when they were known) stops that one.
+fn judge_falls(
+    (pre, post): (&mut Search, &mut Search),
+    last: SplitTry,
+    now: SplitTry,
+    predicted: Option<f64>,
+    (tolerance, order): (f64, u32),
+) {
+    let shrink = last.pre.scale / now.pre.scale;
+    let (e, f) = (now.pre.estimate, now.post.estimate);
+    if e > tolerance && pre.ended.is_none() {
+        pre.ended = fell_too_little(shrink, last.pre.estimate, e, order).map(Some);
+    }
+    if let (true, None, Some(predicted)) = (f > tolerance, post.ended, predicted) {
+        let fell = last.post.estimate / f;
+        let predicted = last.post.estimate / predicted;
+        if fell < predicted.powf(ASYMPTOTIC_POWER) {
+            post.ended = Some(Some(StepStop::NotAsymptotic {
+                shrink: shrink.max(last.post.scale / now.post.scale),
+                fell,
+                predicted,
+            }));
+        }
+    }
+}
+
+/// The shrinks `(x, y)` (1: unchanged) of the scales before and after T after the try `now`:
+/// with the parts of the error after T known (and it above the tolerance), the cheapest pair
+/// predicted to meet the tolerance; else that error taken as carried: the scale before T by
+/// the larger of the rule's shrinks for both estimates (the one after T, if the one before T
+/// may not shrink).
+fn shrinks(
+    (pre, post): (&Search, &Search),
+    parts: Option<Parts>,
+    now: SplitTry,
+    rule: (f64, u32),
+) -> (f64, f64) {
+    let tolerance = rule.0;
+    let (e, f) = (now.pre.estimate, now.post.estimate);
+    let frees = [free(pre), free(post)];
+    match parts {
+        Some(parts) if f > tolerance && post.ended.is_none() => {
+            let steps = |s: &Search| s.first.1 as f64 * s.first.0 / s.scale;
+            cheapest(parts, e, frees, [steps(pre), steps(post)], rule)
+        }
+        _ => {
+            let by_rule = |e: f64| (e > tolerance).then(|| factor(e, rule));
+            let after_t = by_rule(f).filter(|_| post.ended.is_none());
+            let x = [by_rule(e), after_t].into_iter().flatten().reduce(f64::min);
+            if frees[0] {
+                (x.unwrap_or(1.0), 1.0)
+            } else {
+                (1.0, after_t.unwrap_or(1.0))
+            }
+        }
+    }
+}
+
+/// The segment's next scale after a shrink by `factor` (`None` for none, or when its guards
+/// forbid it: then its stop is recorded).
+fn shrink(search: &mut Search, factor: f64) -> Option<f64> {
+    if factor >= 1.0 {
+        return None;
+    }
+    if !free(search) {
+        search.ended.get_or_insert(Some(StepStop::Tries));
+        return None;
+    }
+    let scale = search.scale * factor;
+    search
+        .within_budget(scale)
+        .map_err(|stop| search.ended = Some(stop))
+        .ok()
 }
 
 /// `next` with its clock when its whole grid is within `budget` steps (16× the first try's, at
@@ -733,55 +904,88 @@ mod tests {
         s
     }
 
-    /// The segment after T needs smaller steps, the one before T none: only the scale after T
-    /// shrinks (by the order rule on its own estimate), and the resolved file states both.
+    /// The segment before T needs smaller steps, the one after T none: only the scale before T
+    /// shrinks (by the order rule on its own estimate; the error after T falls with it), and
+    /// the resolved file states both.
     #[test]
     fn only_the_segment_that_misses_the_tolerance_shrinks() {
         let s = split();
         let (tried, chosen) = search_on(&s, |[pre, post]| {
-            [3e-9 * pre.powi(4), 1e-7 * post.powi(4) + 1e-9 * pre.powi(4)]
+            [3e-8 * pre.powi(4), 1e-9 * post.powi(4) + 5e-9 * pre.powi(4)]
         });
         assert_eq!(tried.len(), 2, "{tried:?}");
-        assert_eq!(tried[1][0], 1.0, "{tried:?}");
-        let want = 0.8 * (1e-8f64 / 1.01e-7).powf(0.25);
-        assert!((tried[1][1] - want).abs() < 1e-12, "{tried:?}");
+        assert_eq!(tried[1][0], next_scale(1.0, 3e-8, 1e-8, 4), "{tried:?}");
+        assert_eq!(tried[1][1], 1.0, "{tried:?}");
         let solver = &chosen.scenario.solver;
         assert_eq!(
             (solver.step_scale, solver.post_t_step_scale),
-            (1.0, tried[1][1])
+            (tried[1][0], 1.0)
         );
         assert_eq!(solver.step_choice, StepChoice::Chosen { tries: 2 });
         assert_eq!(solver.step_stop, None);
         let resolved = &chosen.scenario.resolved.solver;
-        assert_eq!(resolved.step_scale, Some(1.0));
-        assert_eq!(resolved.post_t_step_scale, Some(tried[1][1]));
+        assert_eq!(resolved.step_scale, Some(tried[1][0]));
+        assert_eq!(resolved.post_t_step_scale, Some(1.0));
         // Fewer steps after T than one scale for both would have taken, as many before T.
-        let one = s.with_step_scale(tried[1][1], StepChoice::Chosen { tries: 2 });
+        let one = s.with_step_scale(tried[1][0], StepChoice::Chosen { tries: 2 });
         let one = Clock::new(&one).unwrap();
-        assert_eq!(
-            chosen.clock.t_minus_index(),
-            Clock::new(&s).unwrap().t_minus_index()
-        );
+        assert_eq!(chosen.clock.t_minus_index(), one.t_minus_index());
         assert!(chosen.clock.steps() < one.steps());
     }
 
-    /// The error after T is all carried from before T: the scale before T shrinks, and the
-    /// one after T waits for that try, then meets the tolerance on its first scale.
+    /// The shrink after T the two tries' parts of the estimate there ask for: the own part
+    /// `own` (at the current scales) aimed at what the carried part `carried` leaves of the aim.
+    fn own_shrink(carried: f64, own: f64) -> f64 {
+        ((0.8f64.powi(4) * 1e-8 - carried) / own).powf(0.25)
+    }
+
+    /// An estimate after T above the tolerance is first taken as carried over from before T:
+    /// the scale before T shrinks by the rule on it, the one after T is kept. Where that barely
+    /// lowers it (here it is nearly all the segment's own), the two tries tell the parts apart,
+    /// and the next try shrinks the scale after T alone, aiming its own part at what the
+    /// carried one leaves: the tolerance is met.
     #[test]
-    fn the_segment_after_t_waits_for_the_one_before() {
+    fn an_error_after_t_of_its_own_is_told_from_the_carried_one() {
+        let (tried, chosen) = search_on(&split(), |[pre, post]| {
+            [3e-9 * pre.powi(4), 1e-7 * post.powi(4) + 1e-9 * pre.powi(4)]
+        });
+        let x = next_scale(1.0, 1.01e-7, 1e-8, 4);
+        assert_eq!(tried[..2], [[1.0, 1.0], [x, 1.0]], "{tried:?}");
+        assert_eq!(tried.len(), 3, "{tried:?}");
+        assert_eq!(tried[2][0], x, "{tried:?}");
+        let y = own_shrink(1e-9 * x.powi(4), 1e-7);
+        assert!((tried[2][1] - y).abs() < 1e-9, "{tried:?}, want {y}");
+        assert_eq!(chosen.scenario.solver.step_stop, None);
+    }
+
+    /// Both estimates above the tolerance, the one after T (carried over from before T) the
+    /// larger: the scale before T shrinks by the larger of the two rules, the one after T is
+    /// kept, and one more try meets the tolerance on both sides.
+    #[test]
+    fn the_scale_before_t_takes_the_larger_shrink() {
         let (tried, chosen) = search_on(&split(), |[pre, _]| {
             [1e-7 * pre.powi(4), 2e-7 * pre.powi(4)]
         });
-        assert_eq!(tried.len(), 2, "{tried:?}");
-        assert!((0.4..0.5).contains(&tried[1][0]), "{tried:?}");
-        assert_eq!(tried[1][1], 1.0, "{tried:?}");
+        let want = next_scale(1.0, 2e-7, 1e-8, 4);
+        assert_eq!(tried, [[1.0, 1.0], [want, 1.0]]);
         assert_eq!(chosen.scenario.solver.step_stop, None);
-        assert_eq!(chosen.scenario.resolved.solver.post_t_step_scale, Some(1.0));
+        // The estimate before T the larger, the one after T its own: the segment after T
+        // waits for the try that tells its parts apart, then shrinks alone.
+        let (tried, chosen) = search_on(&split(), |[pre, post]| {
+            [2e-7 * pre.powi(4), 5e-8 * post.powi(4) + 5e-9 * pre.powi(4)]
+        });
+        let x = next_scale(1.0, 2e-7, 1e-8, 4);
+        assert_eq!(tried.len(), 3, "{tried:?}");
+        assert_eq!(tried[1], [x, 1.0], "{tried:?}");
+        assert_eq!(tried[2][0], x, "{tried:?}");
+        let y = own_shrink(5e-9 * x.powi(4), 5e-8);
+        assert!((tried[2][1] - y).abs() < 1e-9, "{tried:?}, want {y}");
+        assert_eq!(chosen.scenario.solver.step_stop, None);
     }
 
     /// Each segment has its own guards: before T an estimate that does not fall stops its
-    /// search after one shrink; the segment after T is then judged on its own and meets the
-    /// tolerance; the run says why the one before T stopped.
+    /// search after one shrink; the segment after T meets the tolerance; the run says why the
+    /// one before T stopped.
     #[test]
     fn each_segment_has_its_own_guards() {
         let (tried, chosen) = search_on(&split(), |_| [1e-4, 1e-9]);
@@ -790,12 +994,14 @@ mod tests {
             chosen.scenario.solver.step_stop,
             Some(StepStop::NotAsymptotic { .. })
         ));
-        // After T from far above the tolerance: no try beyond 16× that segment's first steps.
+        // After T from far above the tolerance, all of it its own: taken as carried first,
+        // then the scale after T shrinks as far as a try may, and no try is made beyond 16×
+        // that segment's first steps.
         let s = split();
         let first = Clock::new(&s).unwrap();
         let post_steps = (first.steps() - first.t_minus_index()) as u64;
         let (tried, chosen) = search_on(&s, |[_, post]| [1e-9, 1e3 * post.powi(4)]);
-        assert_eq!(tried, [[1.0, 1.0], [1.0, 0.1]]);
+        assert_eq!(tried, [[1.0, 1.0], [0.1, 1.0], [0.1, 0.1]]);
         match chosen.scenario.solver.step_stop {
             Some(StepStop::Budget { scale, budget, .. }) => {
                 assert!((scale - 0.01).abs() < 1e-12, "{scale}");
@@ -806,68 +1012,79 @@ mod tests {
         assert_eq!(chosen.scenario.solver.post_t_step_scale, 0.1);
     }
 
-    /// Most of the error after T is carried from before T: a shrink after T lowers it far less
-    /// than the order predicts (the guard would stop there, above the tolerance), but the two
-    /// tries, at the same scale before T, tell the parts apart, and the next scale aims the own
-    /// part at what the carried one leaves: the tolerance is met.
+    /// An estimate after T that falls with neither scale is out of reach of both: the search
+    /// stops once a shrink after T lowered it far less than its parts predicted, and says so.
     #[test]
-    fn the_error_carried_past_t_is_told_from_the_own() {
-        let p1 = 0.8 * 0.1f64.powf(0.25);
-        let (tried, chosen) = search_on(&split(), |[pre, post]| {
-            [
-                1e-7 * pre.powi(4),
-                9.5e-9 * (pre / p1).powi(4) + 3e-9 * post.powi(4),
-            ]
-        });
-        assert_eq!(tried.len(), 4, "{tried:?}");
-        assert!(tried[1..].iter().all(|t| t[0] == tried[1][0]), "{tried:?}");
-        assert!((tried[1][0] - p1).abs() < 1e-12, "{tried:?}");
-        let (s2, s3) = (tried[2][1], tried[3][1]);
-        // The own part at s2, 3e-9·s2⁴, aimed at 0.5e-9 with the safety factor.
-        let want = s2 * 0.8 * (0.5e-9 / (3e-9 * s2.powi(4))).powf(0.25);
-        assert!((s3 - want).abs() < 1e-6, "{tried:?}, want {want}");
-        assert_eq!(chosen.scenario.solver.step_stop, None);
-        let e = 9.5e-9 + 3e-9 * s3.powi(4);
-        assert!(e <= 1e-8, "{e:e}");
+    fn an_error_after_t_that_does_not_fall_stops_the_search() {
+        let (tried, chosen) = search_on(&split(), |[pre, _]| [1e-9 * pre.powi(4), 1e-4]);
+        assert_eq!(tried, [[1.0, 1.0], [0.1, 1.0], [0.1, 0.1]]);
+        match chosen.scenario.solver.step_stop {
+            Some(StepStop::NotAsymptotic { fell, .. }) => assert_eq!(fell, 1.0),
+            other => panic!("{other:?}"),
+        }
     }
 
-    /// The error carried past T alone exceeds the tolerance: no scale after T meets it, so
-    /// the scale before T shrinks again (its own points met it) by the order rule on that part.
+    /// A segment before T stopped by its guard no longer shrinks; the one after T still does,
+    /// on its own part of the estimate there, and meets the tolerance.
     #[test]
-    fn too_much_carried_past_t_shrinks_the_segment_before() {
-        let (tried, chosen) = search_on(&split(), |[pre, post]| {
-            [1e-9 * pre.powi(4), 2e-8 * pre.powi(4) + 1e-8 * post.powi(4)]
-        });
+    fn the_segment_after_t_shrinks_when_the_one_before_is_stopped() {
+        let (tried, chosen) = search_on(&split(), |[_, post]| [1e-4, 1e-6 * post.powi(4)]);
         assert_eq!(tried.len(), 3, "{tried:?}");
-        assert_eq!(tried[1][0], 1.0, "{tried:?}");
-        let s1 = tried[1][1];
-        assert!(
-            (s1 - 0.8 * (1.0f64 / 3.0).powf(0.25)).abs() < 1e-12,
-            "{tried:?}"
+        assert_eq!(tried[..2], [[1.0, 1.0], [0.1, 1.0]], "{tried:?}");
+        let y = own_shrink(0.0, 1e-6);
+        assert_eq!(tried[2][0], 0.1, "{tried:?}");
+        assert!((tried[2][1] - y).abs() < 1e-9, "{tried:?}, want {y}");
+        // The run says why the segment before T is above the tolerance.
+        assert!(matches!(
+            chosen.scenario.solver.step_stop,
+            Some(StepStop::NotAsymptotic { .. })
+        ));
+    }
+
+    /// The cheapest pair of shrinks meets the aim, shrinks only the segment a part is in, and
+    /// among pairs that meet the aim costs least.
+    #[test]
+    fn the_cheapest_pair_meets_the_aim() {
+        let rule = (1e-8, 4);
+        let aim = 1e-8 * 0.8f64.powi(4);
+        let own = Parts {
+            carried: 0.0,
+            own: 1e-7,
+        };
+        let (x, y) = cheapest(own, 0.0, [true, true], [3.0, 1.0], rule);
+        assert_eq!(x, 1.0);
+        assert!((y - (aim / 1e-7).powf(0.25)).abs() < 1e-12, "{y}");
+        let carried = Parts {
+            carried: 1e-7,
+            own: 0.0,
+        };
+        let (x, y) = cheapest(carried, 0.0, [true, true], [3.0, 1.0], rule);
+        assert_eq!(y, 1.0);
+        assert!((x - (aim / 1e-7).powf(0.25)).abs() < 1e-2, "{x}");
+        assert!(carried.at(x, y, 4) <= aim * (1.0 + 1e-12));
+        // Both parts: the pair meets the aim and no pair of a finer scan that meets it is
+        // cheaper than it by more than the scan's resolution.
+        let both = Parts {
+            carried: 4e-8,
+            own: 6e-8,
+        };
+        let (x, y) = cheapest(both, 0.0, [true, true], [3.0, 1.0], rule);
+        assert!(both.at(x, y, 4) <= aim * (1.0 + 1e-12));
+        let cost = 3.0 / x + 1.0 / y;
+        for k in 1..1000 {
+            let x2 = f64::from(k) / 1000.0;
+            let left = aim - 4e-8 * x2.powi(4);
+            if left > 0.0 {
+                let y2 = (left / 6e-8).powf(0.25).min(1.0);
+                assert!(3.0 / x2 + 1.0 / y2 >= cost * (1.0 - 1e-2), "{x2} {y2}");
+            }
+        }
+        // A segment that may not shrink keeps its scale; the other takes what is left.
+        let (x, y) = cheapest(both, 0.0, [false, true], [3.0, 1.0], rule);
+        assert_eq!(x, 1.0);
+        assert_eq!(
+            y, 0.1,
+            "the carried part alone is above the aim: the largest shrink"
         );
-        let back = next_scale(1.0, 2e-8, 1e-8, 4);
-        assert!((tried[2][0] - back).abs() < 1e-6, "{tried:?}, want {back}");
-        assert_eq!(tried[2][1], s1, "{tried:?}");
-        assert_eq!(chosen.scenario.solver.step_stop, None);
-    }
-
-    /// An error after T that does not fall at all with the steps after T (the run after T
-    /// amplifies what it inherits: the paper's f to t = 30) is all carried: the scale before T
-    /// shrinks, on the estimate after T, until that meets the tolerance.
-    #[test]
-    fn an_error_after_t_that_does_not_fall_is_carried() {
-        let (tried, chosen) = search_on(&split(), |[pre, _]| {
-            [5e-9 * pre.powi(4), 6e-8 * pre.powi(4)]
-        });
-        // Before T met at once; after T a shrink that changes nothing; then before T shrinks
-        // by the order rule on the estimate after T, which that meets.
-        assert_eq!(tried.len(), 3, "{tried:?}");
-        assert_eq!(tried[1][0], 1.0, "{tried:?}");
-        let s1 = tried[1][1];
-        assert!(s1 < 1.0 && tried[2][1] == s1, "{tried:?}");
-        let back = next_scale(1.0, 6e-8, 1e-8, 4);
-        assert!((tried[2][0] - back).abs() < 1e-12, "{tried:?}, want {back}");
-        assert!(6e-8 * back.powi(4) <= 1e-8, "{tried:?}");
-        assert_eq!(chosen.scenario.solver.step_stop, None);
     }
 }

@@ -165,11 +165,12 @@ fn a_chosen_scale_is_no_difference_of_the_scenario() {
     assert!(err.contains("solver.step_scale"), "{err}");
 }
 
-/// The paper example without the disturbance observer at `tolerance = 1e-10`: its segment after
-/// T needs smaller steps than the one before T (measured: 0.091 after T, 0.1 before; one scale
-/// for both was 0.1). It gets two scales, each segment meets the tolerance on its own points,
-/// scenario.toml states both, and `ptbc run` of the same scenario chooses the same ones and
-/// equals `ptbc simulate` bit for bit.
+/// The paper example without the disturbance observer at `tolerance = 1e-10`: the error after T
+/// is partly its own segment's and partly carried over from before T, and the search tells the
+/// two apart (measured: 0.083 before T, 0.106 after, three tries; one scale for both was 0.1).
+/// It gets two scales, each segment meets the tolerance on its own points, scenario.toml states
+/// both, and `ptbc run` of the same scenario chooses the same ones and equals `ptbc simulate`
+/// bit for bit.
 #[test]
 fn the_segment_after_t_gets_a_scale_of_its_own() {
     let dir = tempdir("step-segments");
@@ -186,7 +187,7 @@ fn the_segment_after_t_gets_a_scale_of_its_own() {
     let post = control["post_T_step_scale"]
         .as_f64()
         .expect("a scale after T");
-    assert!(post < pre, "{control}");
+    assert!((post - pre).abs() > 0.01 * pre, "two scales: {control}");
     let segments = control["segments"].as_array().expect("segments");
     assert_eq!(segments.len(), 2, "{control}");
     for (seg, (name, scale)) in segments.iter().zip([("pre_T", pre), ("post_T", post)]) {
