@@ -2,7 +2,7 @@
 //! (docs/model.md §8, "Tolerance"). One rule, [`choose`], for every command: try the scales,
 //! read the error estimate (module `crate::results::estimate`) of each segment of the clock,
 //! and while a segment's exceeds the tolerance shrink that segment's scale by the scheme-order
-//! rule 0.8·(tol/est)^(1/p) (bounded per try) and try again, at most [`MAX_TRIES`] scales a
+//! rule 0.9·(tol/est)^(1/p) (bounded per try) and try again, at most [`MAX_TRIES`] scales a
 //! segment.
 //!
 //! The segments ([`Segments`]): the prescribed protocol with `after_T = "hold_k1"` has one
@@ -44,7 +44,7 @@ pub const MAX_TRIES: u32 = 4;
 pub const BUDGET: u64 = 16;
 
 /// Aim below the tolerance by this factor of the step, so that a try usually suffices.
-const SAFETY: f64 = 0.8;
+const SAFETY: f64 = 0.9;
 
 /// A try shrinks the scale at most this much: an estimate far off (a coarse grid outside the
 /// scheme's asymptotic range) does not send the next try to a needlessly fine grid.
@@ -783,10 +783,10 @@ mod tests {
     #[test]
     fn the_scale_shrinks_by_the_order_rule_within_bounds() {
         let s = next_scale(1.0, 16e-8, 1e-8, 4);
-        assert!((s - 0.4).abs() < 1e-12, "{s}");
-        assert!((0.79..0.8).contains(&next_scale(1.0, 1.01e-8, 1e-8, 4)));
+        assert!((s - 0.45).abs() < 1e-12, "{s}");
+        assert!((0.89..0.9).contains(&next_scale(1.0, 1.01e-8, 1e-8, 4)));
         assert_eq!(next_scale(1.0, 1.0, 1e-8, 4), 0.1);
-        assert!((next_scale(1.0, 4e-8, 1e-8, 1) - 0.2).abs() < 1e-12);
+        assert!((next_scale(1.0, 4e-8, 1e-8, 1) - 0.225).abs() < 1e-12);
     }
 
     /// The asymptotic paper example: one scale for the whole run.
@@ -886,7 +886,7 @@ mod tests {
     fn an_estimate_in_the_asymptotic_range_is_met() {
         let (tried, chosen) = search(|s| 3e-8 * s.powi(4));
         assert_eq!(tried.len(), 2, "{tried:?}");
-        assert!((0.5..0.8).contains(&tried[1]), "{tried:?}");
+        assert!((0.5..0.9).contains(&tried[1]), "{tried:?}");
         assert_eq!(chosen.scenario.solver.step_stop, None);
         let (tried, chosen) = search(|_| 1e-9);
         assert_eq!(tried, [1.0]);
@@ -936,7 +936,7 @@ mod tests {
     /// The shrink after T the two tries' parts of the estimate there ask for: the own part
     /// `own` (at the current scales) aimed at what the carried part `carried` leaves of the aim.
     fn own_shrink(carried: f64, own: f64) -> f64 {
-        ((0.8f64.powi(4) * 1e-8 - carried) / own).powf(0.25)
+        ((0.9f64.powi(4) * 1e-8 - carried) / own).powf(0.25)
     }
 
     /// An estimate after T above the tolerance is first taken as carried over from before T:
@@ -1046,7 +1046,7 @@ mod tests {
     #[test]
     fn the_cheapest_pair_meets_the_aim() {
         let rule = (1e-8, 4);
-        let aim = 1e-8 * 0.8f64.powi(4);
+        let aim = 1e-8 * 0.9f64.powi(4);
         let own = Parts {
             carried: 0.0,
             own: 1e-7,
