@@ -6,7 +6,7 @@ use crate::error::{BadInput, CliResult, EXIT_FAILED};
 use crate::report;
 use crate::stdout::{out, outln};
 use anyhow::{Context, anyhow};
-use ptbc_numerics::step_control;
+use ptbc_numerics::step_control::{self, Estimated as _};
 use ptbc_numerics::{Clock, PointSink, Scenario, Status, Summary};
 use ptbc_runtime::signals;
 use std::io::IsTerminal;
@@ -62,16 +62,12 @@ pub fn run_in_process(
     tty: bool,
     args: &RunArgs,
 ) -> anyhow::Result<Summary> {
-    let segments = step_control::Segments::of(scenario);
     // Each try's summary states the search's verdict on it (why it stops above the tolerance
     // after that try, if it does), so summary.json and run.mcap's copy are right as written.
     let chosen = step_control::choose(scenario, clock.clone(), |s, clock, verdict| {
         let summary = simulate_once((s, clock, verdict), dir, tty, args)?;
-        let estimate = match summary.status {
-            Status::Completed => summary.error_estimate.as_ref(),
-            _ => None,
-        };
-        if let Some(e) = estimate
+        if let Some(e) = summary
+            .estimate()
             .and_then(|e| e.overall_relative)
             .filter(|&e| e > s.solver.tolerance)
         {
@@ -83,8 +79,7 @@ pub fn run_in_process(
                 "the estimated error exceeds the tolerance"
             );
         }
-        let estimate = estimate.map(|e| step_control::Estimates::of(e, segments));
-        Ok::<_, anyhow::Error>((summary, estimate))
+        Ok::<_, anyhow::Error>(summary)
     });
     let chosen = chosen.map(|c| c.outcome);
     if !args.no_plots {

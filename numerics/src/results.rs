@@ -375,6 +375,14 @@ pub struct Summary {
     pub step_control: Option<StepControl>,
 }
 
+impl step_control::Estimated for Summary {
+    fn estimate(&self) -> Option<&ErrorEstimate> {
+        self.error_estimate
+            .as_ref()
+            .filter(|_| self.status == Status::Completed)
+    }
+}
+
 /// summary.json's `foxglove`: what the live Foxglove view of a run delivered. Dropping is how
 /// it keeps a slow viewer from slowing the run, so these say whether a viewer saw everything.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]

@@ -396,12 +396,7 @@ pub fn choose_steps(
     if scenario.solver.step_choice == StepChoice::Given {
         return Ok((scenario.clone(), clock));
     }
-    let segments = step_control::Segments::of(scenario);
-    let chosen = step_control::choose(scenario, clock, |s, c, _| {
-        let e = estimate(s, c, &interrupted)?;
-        let e = e.map(|e| step_control::Estimates::of(&e, segments));
-        Ok::<_, AgentConfigError>(((), e))
-    })?;
+    let chosen = step_control::choose(scenario, clock, |s, c, _| estimate(s, c, &interrupted))?;
     Ok((chosen.scenario, chosen.clock))
 }
 

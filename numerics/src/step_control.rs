@@ -445,12 +445,40 @@ impl Verdict {
     }
 }
 
+/// A try's outcome as the search reads it: its error estimate, `None` when it has none (a try
+/// that did not complete, or a coarse pass that could not be made).
+pub trait Estimated {
+    /// The try's error estimate.
+    fn estimate(&self) -> Option<&ErrorEstimate>;
+}
+
+/// An estimating pass alone (`ptbc run`'s tries: `crate::simulate::estimate`).
+impl Estimated for Option<ErrorEstimate> {
+    fn estimate(&self) -> Option<&ErrorEstimate> {
+        self.as_ref()
+    }
+}
+
 /// Runs `attempt` on `scenario` (whose grid is `clock`) and, unless `solver.step_scale` was
-/// given, on smaller scales while a segment's estimate (the second value it returns; `None`
-/// when there is none, which ends the search) exceeds the tolerance, within the guards of the
-/// module doc. Each try gets the [`Verdict`] its summary can state the search's end with
+/// given, on smaller scales while a segment's estimate (of the try's [`Estimated`] outcome)
+/// exceeds the tolerance, within the guards of the module doc; a try without an estimate ends
+/// the search. Each try gets the [`Verdict`] its summary can state the search's end with
 /// (`None` with a given scale).
-pub fn choose<T, E>(
+pub fn choose<T: Estimated, E>(
+    scenario: &Scenario,
+    clock: Clock,
+    mut attempt: impl FnMut(&Scenario, &Clock, Option<Verdict>) -> Result<T, E>,
+) -> Result<Chosen<T>, E> {
+    let segments = Segments::of(scenario);
+    choose_by(scenario, clock, |s, c, verdict| {
+        let outcome = attempt(s, c, verdict)?;
+        let estimates = outcome.estimate().map(|e| Estimates::of(e, segments));
+        Ok((outcome, estimates))
+    })
+}
+
+/// [`choose`] on each try's figures per segment (the second value `attempt` returns).
+fn choose_by<T, E>(
     scenario: &Scenario,
     clock: Clock,
     mut attempt: impl FnMut(&Scenario, &Clock, Option<Verdict>) -> Result<(T, Option<Estimates>), E>,
@@ -809,7 +837,7 @@ mod tests {
         assert_eq!(s.solver.step_choice, StepChoice::Unchosen);
         let clock = Clock::new(s).unwrap();
         let mut tried = Vec::new();
-        let chosen = choose(s, clock, |s, c, _| {
+        let chosen = choose_by(s, clock, |s, c, _| {
             assert_eq!(c.steps(), Clock::new(s).unwrap().steps());
             let scales = [s.solver.step_scale, s.solver.post_t_step_scale];
             tried.push(scales);

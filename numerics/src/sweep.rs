@@ -91,6 +91,14 @@ pub struct RunOutcome {
     pub wall_time_s: f64,
 }
 
+impl step_control::Estimated for RunOutcome {
+    fn estimate(&self) -> Option<&ErrorEstimate> {
+        self.error_estimate
+            .as_ref()
+            .filter(|_| self.status == Status::Completed)
+    }
+}
+
 /// [`run_one`] on the step scale `ptbc simulate` ends on for the same combination
 /// (`crate::step_control::choose`), made as `ptbc simulate` makes it: each try of the rule is a
 /// whole run with its error estimate, and the row is the try the rule ends on, so a
@@ -106,17 +114,11 @@ pub fn run_one_chosen(
 ) -> Result<RunOutcome, SimulateError> {
     let start = Instant::now();
     let mut tries = 0;
-    let segments = step_control::Segments::of(scenario);
     let chosen = step_control::choose(scenario, clock.clone(), |s, c, verdict| {
         tries += 1;
         let this = tries;
         let rows = |row: &MetricsRow| on_row(this, row);
-        let outcome = run_one(s, c, keep, &interrupted, (rows, verdict))?;
-        let estimate = match (outcome.status, &outcome.error_estimate) {
-            (Status::Completed, Some(e)) => Some(step_control::Estimates::of(e, segments)),
-            _ => None,
-        };
-        Ok::<_, SimulateError>((outcome, estimate))
+        run_one(s, c, keep, &interrupted, (rows, verdict))
     })?;
     Ok(RunOutcome {
         wall_time_s: start.elapsed().as_secs_f64(),
