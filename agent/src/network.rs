@@ -22,6 +22,7 @@ use std::sync::atomic::AtomicU32;
 pub const SAMPLE_STAGE: u32 = u32::MAX;
 
 /// Every port agent i holds while running.
+#[derive(Debug)]
 pub struct Network<'n> {
     _node: &'n ipc::Node,
     id: u32,
@@ -48,6 +49,7 @@ pub struct Network<'n> {
 }
 
 /// What [`Network::connect`] hands the waits.
+#[derive(Debug)]
 pub struct Connected<'n> {
     pub network: Network<'n>,
     pub listener: WakeListener,

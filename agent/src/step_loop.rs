@@ -16,6 +16,7 @@ use ptbc_runtime::ipc::{self, ControlPublisher, RegimeCell, RunId, SpinAdapt, Wa
 use std::time::Duration;
 
 /// Everything agent i holds while running.
+#[derive(Debug)]
 pub struct StepLoop<'n> {
     id: u32,
     network: Network<'n>,

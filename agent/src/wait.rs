@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 /// Whether the coordinator is still there. Once its process is known (pid and start time, so a
 /// reused pid is not mistaken for it), checking is one small read of /proc; before that the
 /// run's nodes are listed, which reads every node's files (N agents do this at once).
+#[derive(Debug)]
 pub struct CoordinatorWatch {
     run: RunId,
     pid: Option<(u32, u64)>,
@@ -83,6 +84,7 @@ impl CoordinatorWatch {
 
 /// Waits cut in slices, checking between slices for signals and for the coordinator's death,
 /// and giving up after `stall` without progress.
+#[derive(Debug)]
 pub struct Waiting {
     pub listener: WakeListener,
     pub strategy: WaitStrategy,

@@ -18,6 +18,7 @@ use zenoh::Wait;
 /// How long setting up a run may take before the launcher is told it failed.
 const SETUP_TIMEOUT: Duration = Duration::from_secs(20);
 
+#[derive(Debug)]
 pub struct DaemonArgs {
     pub name: String,
     pub listen: Vec<String>,

@@ -31,6 +31,7 @@ const EXIT_GRACE: Duration = Duration::from_secs(3);
 const PEERS_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// One run on this host, set up and with its agents started.
+#[derive(Debug)]
 pub struct HostRun {
     run: RunId,
     me: String,
@@ -49,6 +50,7 @@ pub struct HostRun {
 }
 
 /// The iceoryx2 and Zenoh ports of the run; dropped before the run's files are removed.
+#[derive(Debug)]
 struct Ports {
     server: ConfigServer,
     control: ControlSubscriber,

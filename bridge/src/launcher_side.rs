@@ -31,6 +31,7 @@ use zenoh::Wait;
 pub const HEARTBEAT: Duration = Duration::from_millis(200);
 
 /// The launcher's end of run `run`.
+#[derive(Debug)]
 pub struct LinkArgs {
     pub run: RunId,
     pub hosts: PathBuf,

@@ -24,6 +24,7 @@ pub fn fail<E: std::fmt::Display>(what: &str) -> impl FnOnce(E) -> Fail + '_ {
 }
 
 /// Estimates across hosts and the wakers of local processes.
+#[derive(Debug)]
 pub struct Relay {
     board: Option<Arc<SleepBoard>>,
     /// Local agents whose estimate some remote agent reads, with the Zenoh stream it goes out on.
@@ -170,6 +171,7 @@ impl Relay {
 
 /// How long the bridge's loop waits for Zenoh messages between looks at its iceoryx2 ports:
 /// short while messages flow (a lock-step round waits for each), longer once it has been quiet.
+#[derive(Debug)]
 pub struct Pace {
     last_activity: Instant,
 }

@@ -58,6 +58,7 @@ pub fn open(listen: &[String], connect: &[String]) -> Result<Session, LinkError>
 
 /// A publisher that numbers its messages; blocking congestion control (never drops) and no
 /// batching (latency over throughput: a lock-step round waits for each message).
+#[derive(Debug)]
 pub struct Outlet {
     key: String,
     publisher: zenoh::pubsub::Publisher<'static>,
@@ -105,6 +106,7 @@ pub type Inbound = (String, Body);
 
 /// Every message on `keys` (key expressions), decoded and checked in order ([`SeqCheck`]); a bad
 /// message or a gap arrives as `Err`.
+#[derive(Debug)]
 pub struct Inbox {
     rx: Receiver<Result<Inbound, String>>,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
@@ -161,6 +163,7 @@ impl Inbox {
 
 /// This side's liveliness token for run `run` (declare it after the [`Inbox`]) and the tokens
 /// of the others seen so far.
+#[derive(Debug)]
 pub struct Listening {
     seen: Arc<Mutex<HashSet<String>>>,
     _token: zenoh::liveliness::LivelinessToken,

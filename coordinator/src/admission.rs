@@ -28,6 +28,7 @@ pub fn encode_bootstraps(
 }
 
 /// The coordinator's side of the config handshake.
+#[derive(Debug)]
 pub struct Admission {
     server: ConfigServer,
     replies: Vec<Vec<u8>>,

@@ -32,6 +32,7 @@ impl Pace {
     }
 }
 
+#[derive(Debug)]
 pub struct ClockFeed<'a> {
     node: &'a Node,
     topo: &'a Topology,

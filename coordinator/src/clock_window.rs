@@ -9,6 +9,7 @@ use ptbc_numerics::{Clock, ClockCursor, ClockEntry, GridPoint, StepKind};
 use std::collections::VecDeque;
 use std::iter::Peekable;
 
+#[derive(Debug)]
 pub struct ClockWindow {
     cursor: Peekable<ClockCursor>,
     ring: VecDeque<GridPoint>,

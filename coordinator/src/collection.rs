@@ -20,6 +20,7 @@ use std::time::{Duration, Instant};
 /// leaves what it gathered (the progress line to the launcher goes out at the same rate).
 const FLUSH_EVERY: Duration = Duration::from_millis(100);
 
+#[derive(Debug)]
 pub struct Collector {
     subs: Vec<TelemetrySubscriber>,
     /// Values of one agent's telemetry.

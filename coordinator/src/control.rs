@@ -25,6 +25,7 @@ pub enum Control {
     Stop { pid: u32 },
 }
 
+#[derive(Debug)]
 pub struct ControlReader {
     sub: ControlSubscriber,
     n_agents: usize,

@@ -21,6 +21,7 @@ pub struct Failing {
     pub step: u64,
 }
 
+#[derive(Debug)]
 pub struct PeerWatch {
     run: RunId,
     /// Each agent's pid once admitted (0 before).

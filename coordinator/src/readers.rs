@@ -25,6 +25,7 @@ pub const RETRY: Duration = Duration::from_millis(1);
 /// for every retry, and a reader that is merely slow gets its buffer's worth of time anyway.
 const DEAD_READER_CHECK: Duration = Duration::from_millis(200);
 
+#[derive(Debug)]
 pub struct MetricsOut {
     publisher: MetricsPublisher,
     run: RunId,

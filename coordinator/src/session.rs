@@ -27,6 +27,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 /// What a run is: decided before any service exists.
+#[derive(Debug)]
 pub struct Plan {
     pub run: RunId,
     pub strategy: WaitStrategy,
@@ -152,6 +153,7 @@ fn doorbell(board: &Arc<SleepBoard>, slot: usize, which: Counter) -> anyhow::Res
 }
 
 /// The coordinator while the run goes on.
+#[derive(Debug)]
 pub struct Session<'a> {
     pub(crate) plan: &'a Plan,
     pub(crate) admission: Admission,

@@ -543,6 +543,18 @@ pub struct ResultWriter {
     verdict: Option<step_control::Verdict>,
 }
 
+impl std::fmt::Debug for ResultWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ResultWriter")
+            .field("dir", &self.dir)
+            .field("batch", &self.batch.len())
+            .field("broken", &self.broken)
+            .field("sinks", &self.sinks.len())
+            .field("coarse", &self.coarse.is_some())
+            .finish_non_exhaustive()
+    }
+}
+
 enum Row {
     /// One metrics row: t, E_ŷ, E_y, observer error, disturbance error, max ‖u‖.
     Metrics([f64; 6]),

@@ -48,6 +48,7 @@ const WRITE_TIMEOUT: Duration = Duration::from_secs(2);
 /// their connections are shut: the run's end never waits longer for a viewer.
 const END_GRACE: Duration = Duration::from_secs(1);
 
+#[derive(Debug)]
 enum Job {
     Points(Vec<Point>),
     End,
@@ -85,6 +86,7 @@ impl Counts {
 }
 
 /// The live Foxglove WebSocket server of one run (a [`PointSink`] of the result writer).
+#[derive(Debug)]
 pub struct LiveServer {
     addr: SocketAddr,
     jobs: Option<SyncSender<Job>>,

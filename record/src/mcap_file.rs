@@ -39,6 +39,7 @@ const BATCH_VALUES: usize = 32 * 1024;
 const QUEUE: usize = 16;
 
 /// One grid point, as the thread gets it.
+#[derive(Debug)]
 pub(crate) struct Point {
     pub entry: ClockEntry,
     pub row: MetricsRow,
@@ -46,12 +47,14 @@ pub(crate) struct Point {
     pub telemetry: Option<Vec<f64>>,
 }
 
+#[derive(Debug)]
 enum Job {
     Points(Vec<Point>),
     Finish(String),
 }
 
 /// The MCAP recording of one run (a [`PointSink`] of the result writer).
+#[derive(Debug)]
 pub struct McapRecorder {
     path: PathBuf,
     batch: Vec<Point>,

@@ -127,6 +127,7 @@ pub fn wait_for(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool) {
 // ---------------------------------------------------------------------------------------------
 
 /// Output of a child, gathered on a thread so a full pipe never blocks it.
+#[derive(Debug)]
 struct Captured {
     buf: Arc<Mutex<Vec<u8>>>,
     thread: Option<JoinHandle<()>>,
@@ -166,6 +167,7 @@ impl Captured {
 }
 
 /// How a `ptbc run` ended.
+#[derive(Debug)]
 pub struct Finished {
     pub status: ExitStatus,
     pub stderr: String,
@@ -206,6 +208,7 @@ pub fn wait_gone(what: &str, procs: &[Proc]) {
 }
 
 /// One `ptbc run` and everything it started.
+#[derive(Debug)]
 pub struct Net {
     child: Child,
     pub launcher: Proc,

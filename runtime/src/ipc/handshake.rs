@@ -209,6 +209,7 @@ pub struct Admitted {
 }
 
 /// The coordinator's side of `config`.
+#[derive(Debug)]
 pub struct ConfigServer {
     run: RunId,
     n_agents: u32,
@@ -395,6 +396,7 @@ impl ConfigServer {
 /// goes away, iceoryx2 0.10's server tears down its connection on the next `receive`, which
 /// scans the whole response segment — at N = 100 agents dropping their clients right after
 /// the handshake this was most of the coordinator's start-up time.
+#[derive(Debug)]
 pub struct ConfigLease {
     _client: ConfigClient,
 }
@@ -408,6 +410,7 @@ pub const GIVE_UP_CHECK: Duration = Duration::from_millis(500);
 /// An agent's `config` client, open but not asked yet: opening it finds out whether the run has
 /// this many agents ([`HandshakeError::AgentCountMismatch`]) before the agent opens anything
 /// else of the run (its `control` publisher, whose id goes into the [`Hello`]).
+#[derive(Debug)]
 pub struct ConfigRequest {
     client: ConfigClient,
 }

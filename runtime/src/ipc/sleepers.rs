@@ -57,6 +57,7 @@ pub enum SleepBoardError {
 }
 
 /// A mapped sleep board.
+#[derive(Debug)]
 pub struct SleepBoard {
     name: String,
     base: *mut u8,

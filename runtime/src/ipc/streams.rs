@@ -237,6 +237,16 @@ struct FixedPub<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> {
     doorbell: Option<Doorbell>,
 }
 
+// By hand: iceoryx2's ports and factories print nothing useful; the service and count do.
+impl<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> Debug for FixedPub<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FixedPub")
+            .field("service", &self.service)
+            .field("seq", &self.seq)
+            .finish_non_exhaustive()
+    }
+}
+
 impl<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> FixedPub<T> {
     fn new(node: &Node, service: &str, limits: PubSubLimits) -> Result<Self, StreamError> {
         Self::with_pool(node, service, limits, None)
@@ -305,6 +315,14 @@ struct FixedSub<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> {
     port: Subscriber<ipc::Service, T, SeqHeader>,
 }
 
+impl<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> Debug for FixedSub<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FixedSub")
+            .field("service", &self.service)
+            .finish_non_exhaustive()
+    }
+}
+
 impl<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> FixedSub<T> {
     fn new(node: &Node, service: &str, limits: PubSubLimits) -> Result<Self, StreamError> {
         let factory = open_fixed::<T>(node, service, limits)?;
@@ -336,6 +354,7 @@ impl<T: Debug + ZeroCopySend + IceoryxSend + Copy + 'static> FixedSub<T> {
 // clock
 
 /// Coordinator side of `clock`.
+#[derive(Debug)]
 pub struct ClockPublisher(FixedPub<ClockSample>);
 
 impl ClockPublisher {
@@ -360,6 +379,7 @@ impl ClockPublisher {
 }
 
 /// Agent side of `clock`.
+#[derive(Debug)]
 pub struct ClockSubscriber {
     port: FixedSub<ClockSample>,
     seq: SeqTracker,
@@ -406,6 +426,7 @@ impl ClockSubscriber {
 /// samples (a sample goes back to the pool once every reader has released it), so while the
 /// slowest reader's buffer is full the next loan fails and [`MetricsPublisher::try_publish`]
 /// says "not yet" instead of iceoryx2 dropping that reader's oldest sample.
+#[derive(Debug)]
 pub struct MetricsPublisher {
     port: FixedPub<MetricsSample>,
     /// Each reader's buffer when held for readers.
@@ -492,6 +513,7 @@ impl MetricsPublisher {
 
 /// Reader of `metrics`. Lossy by contract: samples a slow reader misses are counted, not
 /// reported as errors.
+#[derive(Debug)]
 pub struct MetricsSubscriber {
     port: FixedSub<MetricsSample>,
     next: Option<u64>,
@@ -532,6 +554,7 @@ impl MetricsSubscriber {
 // control
 
 /// Agent / tool side of `control`.
+#[derive(Debug)]
 pub struct ControlPublisher {
     port: FixedPub<ControlMsg>,
     agent: u32,
@@ -591,6 +614,7 @@ pub struct ReceivedControl {
 /// Coordinator side of `control`. Several publishers share the service: each agent's own,
 /// made known by [`ControlSubscriber::admit`], and any an outside tool opens. Sequence numbers
 /// are checked for the agents' publishers only; what others send is never an error of the run.
+#[derive(Debug)]
 pub struct ControlSubscriber {
     port: FixedSub<ControlMsg>,
     /// Admitted publisher id → its agent, and the sequence of each.
@@ -755,6 +779,17 @@ struct SliceWriter<H: AgentStamped> {
     doorbell: Option<Doorbell>,
 }
 
+impl<H: AgentStamped> Debug for SliceWriter<H> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SliceWriter")
+            .field("service", &self.service)
+            .field("agent", &self.agent)
+            .field("len", &self.len)
+            .field("seq", &self.seq)
+            .finish_non_exhaustive()
+    }
+}
+
 impl<H: AgentStamped> SliceWriter<H> {
     fn create(
         node: &Node,
@@ -803,6 +838,7 @@ impl<H: AgentStamped> SliceWriter<H> {
 }
 
 /// Agent i's side of `agent/<i>/xhat`.
+#[derive(Debug)]
 pub struct XhatPublisher {
     writer: SliceWriter<XhatHeader>,
     factory: SliceFactory<XhatHeader>,
@@ -879,6 +915,16 @@ struct SliceReader<H: AgentStamped> {
     doorbell: Option<Doorbell>,
 }
 
+impl<H: AgentStamped> Debug for SliceReader<H> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SliceReader")
+            .field("service", &self.service)
+            .field("agent", &self.agent)
+            .field("len", &self.len)
+            .finish_non_exhaustive()
+    }
+}
+
 impl<H: AgentStamped> SliceReader<H> {
     fn create(
         node: &Node,
@@ -922,6 +968,7 @@ impl<H: AgentStamped> SliceReader<H> {
 }
 
 /// A reader of `agent/<j>/xhat`.
+#[derive(Debug)]
 pub struct XhatSubscriber(SliceReader<XhatHeader>);
 
 impl XhatSubscriber {
@@ -954,6 +1001,7 @@ impl XhatSubscriber {
 }
 
 /// Agent i's side of `agent/<i>/telemetry`.
+#[derive(Debug)]
 pub struct TelemetryPublisher(SliceWriter<TelemetryHeader>);
 
 impl TelemetryPublisher {
@@ -992,6 +1040,7 @@ impl TelemetryPublisher {
 }
 
 /// The coordinator's reader of `agent/<i>/telemetry`.
+#[derive(Debug)]
 pub struct TelemetrySubscriber(SliceReader<TelemetryHeader>);
 
 impl TelemetrySubscriber {

@@ -96,6 +96,7 @@ fn open_event(
 }
 
 /// The listener a process sleeps on.
+#[derive(Debug)]
 pub struct WakeListener {
     service: String,
     port: Listener<ipc::Service>,
@@ -190,6 +191,7 @@ impl WakeListener {
 }
 
 /// A notifier pointing at one peer's wake service.
+#[derive(Debug)]
 pub struct Waker {
     service: String,
     port: Notifier<ipc::Service>,
