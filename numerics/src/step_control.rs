@@ -238,16 +238,9 @@ fn after(
     if now.estimate <= tolerance {
         return Err(None);
     }
-    if let Some(b) = before {
-        let predicted = (b.scale / now.scale).powi(order as i32);
-        let fell = b.estimate / now.estimate;
-        if fell < predicted.powf(ASYMPTOTIC_POWER) {
-            return Err(Some(StepStop::NotAsymptotic {
-                shrink: b.scale / now.scale,
-                fell,
-                predicted,
-            }));
-        }
+    let fell = |b: Try| fell_too_little(b.scale / now.scale, b.estimate, now.estimate, order);
+    if let Some(stop) = before.and_then(fell) {
+        return Err(Some(stop));
     }
     if tries >= MAX_TRIES {
         return Err(Some(StepStop::Tries));
@@ -282,7 +275,7 @@ impl Search {
     }
 
     /// The segment's next scale after a try that estimated `estimate` for it, or `None` when
-    /// its search has ended (now or before).
+    /// its search has ended (now or before): the search of a run with one scale.
     fn next(&mut self, estimate: Option<f64>, rule: (f64, u32)) -> Option<f64> {
         if self.ended.is_some() {
             return None;
