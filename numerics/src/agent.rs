@@ -17,7 +17,10 @@ use crate::expr::{Dynamics, ExprError};
 use crate::links::{DirectedLink, HeldCounts, HeldLinks, LinkError, LinkTiming};
 use crate::scenario::{AgentSetup, Scenario, Scheme};
 use serde::{Deserialize, Serialize};
+use small::{CAP, SmallModel, SmallVectors, StageInputs};
 use thiserror::Error;
+
+mod small;
 
 /// A neighbour as agent i sees it: index, a_ij and s_ij.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -288,13 +291,19 @@ pub struct AgentStepper {
     active: bool,
     /// [x, x̂, d, d̂] at the current grid point.
     z: Vec<f64>,
-    /// The state the current stage is evaluated at.
+    /// The state the current stage is evaluated at, followed by CAP zeros (the small
+    /// derivative reads CAP values from each vector's start).
     stage_state: Vec<f64>,
-    /// Stage derivatives k0..k3, each the length of z.
+    /// Stage derivatives k0..k3, each the length of z, followed by CAP values (the small
+    /// derivative writes CAP values from each vector's start, keeping those outside it).
     slopes: Vec<f64>,
+    /// The neighbours' x̂, n values each, followed by CAP zeros.
     neighbour_xhat: Vec<f64>,
     telemetry: Vec<f64>,
     scratch: Scratch,
+    /// The fixed-size derivative when n, m, l ≤ CAP (module `small`), with its vectors.
+    small: Option<SmallModel>,
+    small_vectors: SmallVectors,
 }
 
 /// The sampled and switching links of a receiver.
@@ -394,12 +403,14 @@ impl AgentStepper {
             d0: cfg.setup.d0.clone(),
             dhat0: cfg.setup.dhat0.clone(),
             active: false,
-            stage_state: z.clone(),
+            stage_state: z.iter().copied().chain([0.0; CAP]).collect(),
             z,
-            slopes: vec![0.0; 4 * len],
-            neighbour_xhat: vec![0.0; deg * n],
+            slopes: vec![0.0; 4 * len + CAP],
+            neighbour_xhat: vec![0.0; deg * n + CAP],
             telemetry: vec![0.0; TelemetryLayout { n, m }.len()],
             scratch,
+            small: SmallModel::new((&cfg.c, &cfg.k, &cfg.q), n, m, l),
+            small_vectors: SmallVectors::default(),
         })
     }
 
@@ -437,7 +448,7 @@ impl AgentStepper {
             self.z[2 * n..2 * n + l].copy_from_slice(&self.d0);
             self.z[2 * n + l..].copy_from_slice(&self.dhat0);
         }
-        self.stage_state.copy_from_slice(&self.z);
+        self.stage_state[..self.z.len()].copy_from_slice(&self.z);
     }
 
     /// The index of the sample this agent takes at grid time `t` (its x̂ there, `sample_value`),
@@ -536,7 +547,8 @@ impl AgentStepper {
 
     /// Neighbour k's stage estimate goes at [k·n, (k+1)·n), in the order of the configuration.
     pub fn neighbour_xhat_mut(&mut self) -> &mut [f64] {
-        &mut self.neighbour_xhat
+        let len = self.neighbour_xhat.len() - CAP;
+        &mut self.neighbour_xhat[..len]
     }
 
     /// The telemetry of the current grid point (valid after stage 0).
@@ -568,7 +580,7 @@ impl AgentStepper {
         };
         let (c, g) = (entry.c[gain_index], entry.g[gain_index]);
         let mut slope = std::mem::take(&mut self.slopes);
-        self.derivative(c, g, &mut slope[stage * len..(stage + 1) * len]);
+        self.derivative(c, g, &mut slope[stage * len..]);
         if stage == 0 {
             self.fill_telemetry();
             self.check_finite(entry, "telemetry")?;
@@ -605,12 +617,34 @@ impl AgentStepper {
         Ok(())
     }
 
-    /// dz/dt at `stage_state` with gains c, g, written to `out`.
+    /// dz/dt at `stage_state` with gains c, g, written to the first 2n + 2l values of `out`
+    /// (at least 2n + l + CAP long).
+    fn derivative(&mut self, c: f64, g: f64, out: &mut [f64]) {
+        if let Some(small) = &self.small {
+            let inputs = StageInputs {
+                state: &self.stage_state,
+                neighbours: &self.neighbour_xhat,
+                weights: &self.weights_now,
+                signs: &self.signs,
+                active: self.active,
+                alpha: self.alpha,
+                c,
+                g,
+            };
+            let f = (&self.f, &mut self.scratch.expr[..]);
+            small.derivative(f, &inputs, &mut self.small_vectors, out);
+        } else {
+            let len = self.z.len();
+            self.derivative_general(c, g, &mut out[..len]);
+        }
+    }
+
+    /// [`Self::derivative`] for any n, m, l, into `out` of 2n + 2l values.
     // Indexed loops keep the row-major matrix arithmetic readable and its order fixed.
     #[allow(clippy::needless_range_loop)]
-    fn derivative(&mut self, c: f64, g: f64, out: &mut [f64]) {
+    fn derivative_general(&mut self, c: f64, g: f64, out: &mut [f64]) {
         let (n, m, l) = (self.n, self.m, self.l);
-        let s = &self.stage_state;
+        let s = &self.stage_state[..self.z.len()];
         let (x, rest) = s.split_at(n);
         let (xhat, rest) = rest.split_at(n);
         let (d, dhat) = rest.split_at(l);
@@ -668,16 +702,27 @@ impl AgentStepper {
 
     fn fill_telemetry(&mut self) {
         let (n, m) = (self.n, self.m);
-        let sc = &self.scratch;
+        let (sc, sv) = (&self.scratch, &self.small_vectors);
+        let [y, yhat, u, w, what]: [&[f64]; 5] = if self.small.is_some() {
+            [
+                &sv.y[..m],
+                &sv.yhat[..m],
+                &sv.u[..n],
+                &sv.w[..n],
+                &sv.what[..n],
+            ]
+        } else {
+            [&sc.y, &sc.yhat, &sc.u, &sc.w, &sc.what]
+        };
         let t = &mut self.telemetry;
-        t[..m].copy_from_slice(&sc.y);
-        t[m..2 * m].copy_from_slice(&sc.yhat);
+        t[..m].copy_from_slice(y);
+        t[m..2 * m].copy_from_slice(yhat);
         let o = 2 * m;
         t[o..o + n].copy_from_slice(&self.stage_state[..n]);
         t[o + n..o + 2 * n].copy_from_slice(&self.stage_state[n..2 * n]);
-        t[o + 2 * n..o + 3 * n].copy_from_slice(&sc.u);
-        t[o + 3 * n..o + 4 * n].copy_from_slice(&sc.w);
-        t[o + 4 * n..o + 5 * n].copy_from_slice(&sc.what);
+        t[o + 2 * n..o + 3 * n].copy_from_slice(u);
+        t[o + 3 * n..o + 4 * n].copy_from_slice(w);
+        t[o + 4 * n..o + 5 * n].copy_from_slice(what);
     }
 
     fn check_finite(&self, entry: &ClockEntry, what: &'static str) -> Result<(), StepError> {
