@@ -160,6 +160,21 @@ impl TelemetryLayout {
         }
     }
 
+    /// The blocks of a record in order, with their lengths (the names of trajectory.csv's
+    /// columns and of non-finite values).
+    pub fn blocks(&self) -> [(&'static str, usize); 7] {
+        let (n, m) = (self.n, self.m);
+        [
+            ("y", m),
+            ("yhat", m),
+            ("x", n),
+            ("xhat", n),
+            ("u", n),
+            ("w", n),
+            ("what", n),
+        ]
+    }
+
     /// Values in one record.
     pub fn len(&self) -> usize {
         2 * self.m + 5 * self.n
@@ -294,8 +309,8 @@ pub struct AgentStepper {
     /// The state the current stage is evaluated at, followed by CAP zeros (the small
     /// derivative reads CAP values from each vector's start).
     stage_state: Vec<f64>,
-    /// Stage derivatives k0..k3, each the length of z, followed by CAP values (the small
-    /// derivative writes CAP values from each vector's start, keeping those outside it).
+    /// Stage derivatives k0..k3, each the length of z followed by CAP spare values (the small
+    /// derivative stores CAP values from each vector's start): k_s at s·(len + CAP).
     slopes: Vec<f64>,
     /// The neighbours' x̂, n values each, followed by CAP zeros.
     neighbour_xhat: Vec<f64>,
@@ -405,7 +420,7 @@ impl AgentStepper {
             active: false,
             stage_state: z.iter().copied().chain([0.0; CAP]).collect(),
             z,
-            slopes: vec![0.0; 4 * len + CAP],
+            slopes: vec![0.0; 4 * (len + CAP)],
             neighbour_xhat: vec![0.0; deg * n + CAP],
             telemetry: vec![0.0; TelemetryLayout { n, m }.len()],
             scratch,
@@ -580,7 +595,8 @@ impl AgentStepper {
         };
         let (c, g) = (entry.c[gain_index], entry.g[gain_index]);
         let mut slope = std::mem::take(&mut self.slopes);
-        self.derivative(c, g, &mut slope[stage * len..]);
+        let stride = len + CAP;
+        self.derivative(c, g, &mut slope[stage * stride..(stage + 1) * stride]);
         if stage == 0 {
             self.fill_telemetry();
             self.check_finite(entry, "telemetry")?;
@@ -595,18 +611,17 @@ impl AgentStepper {
             }
             (StepKind::Step, Scheme::Rk4, 0..=2) => {
                 let a = if stage == 2 { h } else { 0.5 * h };
-                let ks = &slope[stage * len..(stage + 1) * len];
+                let ks = &slope[stage * stride..stage * stride + len];
                 for ((s, z), k) in self.stage_state.iter_mut().zip(&self.z).zip(ks) {
                     *s = z + a * k;
                 }
             }
             (StepKind::Step, Scheme::Rk4, _) => {
-                let (k0, rest) = slope.split_at(len);
-                let (k1, rest) = rest.split_at(len);
-                let (k2, k3) = rest.split_at(len);
+                let k = |s: usize| &slope[s * stride..s * stride + len];
                 let sixth = h / 6.0;
-                for i in 0..len {
-                    self.z[i] += sixth * (k0[i] + 2.0 * k1[i] + 2.0 * k2[i] + k3[i]);
+                let ks = k(0).iter().zip(k(1)).zip(k(2)).zip(k(3));
+                for (z, (((k0, k1), k2), k3)) in self.z.iter_mut().zip(ks) {
+                    *z += sixth * (k0 + 2.0 * k1 + 2.0 * k2 + k3);
                 }
             }
         }
@@ -618,7 +633,7 @@ impl AgentStepper {
     }
 
     /// dz/dt at `stage_state` with gains c, g, written to the first 2n + 2l values of `out`
-    /// (at least 2n + l + CAP long).
+    /// (2n + 2l + CAP long; the small derivative overwrites the last CAP as well).
     fn derivative(&mut self, c: f64, g: f64, out: &mut [f64]) {
         if let Some(small) = &self.small {
             let inputs = StageInputs {
@@ -725,55 +740,47 @@ impl AgentStepper {
         t[o + 4 * n..o + 5 * n].copy_from_slice(what);
     }
 
+    /// Whether the state (`what` = "state") or the telemetry is finite; the error names the
+    /// first value that is not.
     fn check_finite(&self, entry: &ClockEntry, what: &'static str) -> Result<(), StepError> {
-        let (values, names): (&[f64], &[(&'static str, usize)]) = if what == "state" {
-            (
-                &self.z,
-                &[
-                    ("x", self.n),
-                    ("xhat", self.n),
-                    ("d", self.l),
-                    ("dhat", self.l),
-                ],
-            )
-        } else {
-            (
-                &self.telemetry,
-                &[
-                    ("y", self.m),
-                    ("yhat", self.m),
-                    ("x", self.n),
-                    ("xhat", self.n),
-                    ("u", self.n),
-                    ("w", self.n),
-                    ("what", self.n),
-                ],
-            )
-        };
-        // One pass that is cheap when everything is fine: the sum of finite values is finite
-        // unless it overflows, which is caught by the per-value scan it triggers.
-        let sum: f64 = values.iter().map(|v| v.abs()).sum();
-        if sum.is_finite() {
+        let state = what == "state";
+        let values: &[f64] = if state { &self.z } else { &self.telemetry };
+        // One pass without early exit, cheap when everything is fine (the values are few).
+        if values.iter().fold(true, |ok, v| ok & v.is_finite()) {
             return Ok(());
         }
-        let mut offset = 0;
-        for &(quantity, len) in names {
-            for component in 0..len {
-                let value = values[offset + component];
-                if !value.is_finite() {
-                    return Err(StepError::NonFinite {
-                        agent: self.id + 1,
-                        step: entry.index,
-                        t: entry.t,
-                        quantity,
-                        component: component + 1,
-                        value,
-                    });
-                }
+        self.non_finite(entry, state, values).map_or(Ok(()), Err)
+    }
+
+    /// The error naming the first non-finite value, if there is one.
+    #[cold]
+    fn non_finite(&self, entry: &ClockEntry, state: bool, values: &[f64]) -> Option<StepError> {
+        let (n, l) = (self.n, self.l);
+        let telemetry = self.layout().blocks();
+        let names: &[(&'static str, usize)] = if state {
+            &[("x", n), ("xhat", n), ("d", l), ("dhat", l)]
+        } else {
+            &telemetry
+        };
+        let offsets = names.iter().scan(0, |offset, &(quantity, len)| {
+            let start = *offset;
+            *offset += len;
+            Some((quantity, start, len))
+        });
+        for (quantity, start, len) in offsets {
+            let block = &values[start..start + len];
+            if let Some(component) = block.iter().position(|v| !v.is_finite()) {
+                return Some(StepError::NonFinite {
+                    agent: self.id + 1,
+                    step: entry.index,
+                    t: entry.t,
+                    quantity,
+                    component: component + 1,
+                    value: block[component],
+                });
             }
-            offset += len;
         }
-        Ok(())
+        None
     }
 }
 

@@ -742,13 +742,21 @@ impl Scalar for Interval {
 struct Program {
     code: Vec<Instr>,
     depth: usize,
+    /// The program is a chain: one value (a constant, x_i or f(x_i)) and then only operations
+    /// on the top of the stack (`0.5*sin(x2)`, `2*sin(2*x1)`), so it runs on one value without
+    /// the stack ([`Self::run_chain`]).
+    chain: bool,
 }
 
 impl Program {
     fn compile(a: &Ast) -> Self {
         let mut code = Vec::new();
         let depth = emit(a, &mut code);
-        Self { code, depth }
+        let chain = code.split_first().is_some_and(|(first, rest)| {
+            matches!(first, Instr::Const(_) | Instr::Var(_) | Instr::Call1Var(..))
+                && rest.iter().all(|ins| unary(*ins, 0.0).is_some())
+        });
+        Self { code, depth, chain }
     }
 
     fn constant(&self) -> Option<f64> {
@@ -761,10 +769,28 @@ impl Program {
     /// Evaluates at x with `stack.len() >= depth`.
     #[inline]
     fn eval(&self, x: &[f64], stack: &mut [f64]) -> f64 {
-        if let [Instr::Const(v)] = self.code.as_slice() {
-            return *v;
+        if self.chain {
+            return self.run_chain(x);
         }
         self.run(x, stack)
+    }
+
+    /// [`Self::run`] of a chain: the same instructions, applied to one value.
+    #[inline]
+    fn run_chain(&self, x: &[f64]) -> f64 {
+        let Some((first, rest)) = self.code.split_first() else {
+            return unreachable_binary();
+        };
+        let mut v = match *first {
+            Instr::Const(c) => c,
+            Instr::Var(i) => x[i as usize],
+            Instr::Call1Var(f, i) => f.apply(x[i as usize]),
+            _ => unreachable_binary(),
+        };
+        for ins in rest {
+            v = unary(*ins, v).unwrap_or_else(unreachable_binary);
+        }
+        v
     }
 
     /// Encloses the expression's values over the box `x` ([`Interval`] arithmetic, rounded
@@ -788,20 +814,23 @@ impl Program {
                     stack[sp] = x[i as usize];
                     sp += 1;
                 }
-                Instr::Neg => stack[sp - 1] = -stack[sp - 1],
-                Instr::Square => stack[sp - 1] = stack[sp - 1].square(),
-                Instr::Powi(k) => stack[sp - 1] = stack[sp - 1].powi(k),
-                Instr::Call1(f) => stack[sp - 1] = V::call1(f, stack[sp - 1]),
+                Instr::Neg
+                | Instr::Square
+                | Instr::Powi(_)
+                | Instr::Call1(_)
+                | Instr::AddConst(_)
+                | Instr::MulConst(_)
+                | Instr::SubConst(_)
+                | Instr::ConstSub(_)
+                | Instr::DivConst(_)
+                | Instr::ConstDiv(_) => {
+                    stack[sp - 1] = unary(*ins, stack[sp - 1])
+                        .unwrap_or_else(|| V::konst(unreachable_binary()));
+                }
                 Instr::Call1Var(f, i) => {
                     stack[sp] = V::call1(f, x[i as usize]);
                     sp += 1;
                 }
-                Instr::AddConst(c) => stack[sp - 1] = stack[sp - 1] + V::konst(c),
-                Instr::MulConst(c) => stack[sp - 1] = stack[sp - 1] * V::konst(c),
-                Instr::SubConst(c) => stack[sp - 1] = stack[sp - 1] - V::konst(c),
-                Instr::ConstSub(c) => stack[sp - 1] = V::konst(c) - stack[sp - 1],
-                Instr::DivConst(c) => stack[sp - 1] = stack[sp - 1] / V::konst(c),
-                Instr::ConstDiv(c) => stack[sp - 1] = V::konst(c) / stack[sp - 1],
                 Instr::Add
                 | Instr::Sub
                 | Instr::Mul
@@ -837,6 +866,34 @@ impl Program {
 #[cold]
 fn unreachable_binary() -> f64 {
     f64::NAN
+}
+
+/// The result of instruction `ins` on the top of the stack `v`, for the instructions that read
+/// and replace only the top (`None` for the others): one definition for the stack machine and
+/// the chains.
+#[inline(always)]
+fn unary<V: Scalar>(ins: Instr, v: V) -> Option<V> {
+    Some(match ins {
+        Instr::Neg => -v,
+        Instr::Square => v.square(),
+        Instr::Powi(k) => v.powi(k),
+        Instr::Call1(f) => V::call1(f, v),
+        Instr::AddConst(c) => v + V::konst(c),
+        Instr::MulConst(c) => v * V::konst(c),
+        Instr::SubConst(c) => v - V::konst(c),
+        Instr::ConstSub(c) => V::konst(c) - v,
+        Instr::DivConst(c) => v / V::konst(c),
+        Instr::ConstDiv(c) => V::konst(c) / v,
+        Instr::Const(_)
+        | Instr::Var(_)
+        | Instr::Call1Var(..)
+        | Instr::Add
+        | Instr::Sub
+        | Instr::Mul
+        | Instr::Div
+        | Instr::Powf
+        | Instr::Call2(_) => return None,
+    })
 }
 
 /// Appends the postfix code of `a`; returns the stack depth it needs.
@@ -1257,5 +1314,45 @@ mod tests {
             2,
             "0.5*sin(x1) is f(x1) and a multiply"
         );
+    }
+
+    /// A chain (one value, then operations on the top only) runs without the stack and gives
+    /// the stack machine's result bit for bit; other programs are no chains.
+    #[test]
+    fn chains_equal_the_stack_machine() {
+        let chains = [
+            "0.5*sin(x1)",
+            "2*sin(2*x1)",
+            "0.2*cos(x1)",
+            "-x1^2",
+            "3 - 2/x1",
+            "sqrt(abs(x1 + 1))^3 * 0.5 - 1",
+            "exp(-x1) / 4",
+            "sign(x1)",
+            "1.5",
+        ];
+        let f = dynamics(&chains).unwrap();
+        assert!(f.programs.iter().all(|p| p.chain), "{chains:?} are chains");
+        let g = dynamics(&["x1 * x1", "sin(x1) + cos(x1)", "atan2(x1, 2)"]).unwrap();
+        assert!(
+            g.programs.iter().all(|p| !p.chain),
+            "binary operations are no chains"
+        );
+        let mut rng = crate::rng::SplitMix64::new(3);
+        let mut stack = vec![0.0; f.scratch_len()];
+        for k in 0..10_000 {
+            let x = match k % 5 {
+                0 => rng.uniform(-1e-3, 1e-3),
+                1 => rng.uniform(-1e6, 1e6),
+                _ => rng.uniform(-20.0, 20.0),
+            };
+            for (p, text) in f.programs.iter().zip(chains) {
+                let (chain, machine) = (p.run_chain(&[x]), p.run(&[x], &mut stack));
+                assert!(
+                    chain.to_bits() == machine.to_bits() || (chain.is_nan() && machine.is_nan()),
+                    "{text} at {x}: {chain} vs {machine}"
+                );
+            }
+        }
     }
 }

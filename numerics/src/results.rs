@@ -963,15 +963,8 @@ impl Drop for ResultWriter {
 /// The header line of trajectory.csv for state dimension n and output dimension m.
 pub fn trajectory_header(n: usize, m: usize) -> String {
     let mut h = String::from("t,agent,group");
-    for (name, len) in [
-        ("y", m),
-        ("yhat", m),
-        ("x", n),
-        ("xhat", n),
-        ("u", n),
-        ("w", n),
-        ("what", n),
-    ] {
+    let layout = TelemetryLayout { n, m };
+    for (name, len) in layout.blocks() {
         for k in 1..=len {
             h.push_str(&format!(",{name}_{k}"));
         }

@@ -9,8 +9,9 @@
 //!   that starts at +0 (in round-to-nearest such a sum is never −0, and x + 0 = x otherwise,
 //!   NaN and ∞ included). So every real component is the row-by-row sum.
 //! - The padding lanes of a vector are zero where the vector is a factor of a product (loads
-//!   and differences are masked to the vector's length); elsewhere they hold values that are
-//!   never stored (stores are masked too).
+//!   and differences are masked to the vector's length); elsewhere they hold values that the
+//!   next store overwrites (dz/dt is stored vector by vector, in order, with CAP spare values
+//!   after it).
 //! - Sums of several terms keep the general code's order; the test in `agent` compares the two
 //!   derivatives bit for bit on random models, states and neighbours.
 
@@ -67,12 +68,11 @@ fn load(values: &[f64], mask: &Mask) -> Lanes {
     std::array::from_fn(|i| f64::from_bits(v[i].to_bits() & mask[i]))
 }
 
-/// Writes the lanes of `v` inside `mask` to `out[0..]`, leaving the others as they are.
+/// Writes all CAP lanes of `v` to `out[0..]`: the padding lanes land where the next vector or
+/// the spare values after dz/dt go, so vectors are stored in order.
 #[inline(always)]
-fn store(out: &mut [f64], v: &Lanes, mask: &Mask) {
-    for ((o, x), m) in out[..CAP].iter_mut().zip(v).zip(mask) {
-        *o = f64::from_bits((x.to_bits() & m) | (o.to_bits() & !m));
-    }
+fn store(out: &mut [f64], v: &Lanes) {
+    out[..CAP].copy_from_slice(v);
 }
 
 #[inline(always)]
@@ -152,8 +152,8 @@ impl SmallModel {
         })
     }
 
-    /// dz/dt into `out` (at least 2n + l + CAP values; only the first 2n + 2l are written),
-    /// with f evaluated using `expr` as its stack.
+    /// dz/dt into the first 2n + 2l values of `out` (at least 2n + 2l + CAP: the CAP after
+    /// them are overwritten), with f evaluated using `expr` as its stack.
     pub(super) fn derivative(
         &self,
         (f, expr): (&Dynamics, &mut [f64]),
@@ -191,8 +191,8 @@ impl SmallModel {
         let injection = mul(&self.c_t, &dy);
         let dx = lanes(|p| v.fx[p] + v.u[p] + v.w[p]);
         let dxhat = lanes(|p| v.u[p] + v.fxhat[p] + v.what[p] + inp.c * injection[p]);
-        store(out, &dx, &self.n_mask);
-        store(&mut out[n..], &dxhat, &self.n_mask);
+        store(out, &dx);
+        store(&mut out[n..], &dxhat);
         let (dd, ddhat) = if inp.active {
             let dw = lanes(|p| f64::from_bits((v.w[p] - v.what[p]).to_bits() & self.n_mask[p]));
             let qdhat = mul(&self.q, &dhat);
@@ -204,8 +204,8 @@ impl SmallModel {
         } else {
             ([0.0; CAP], [0.0; CAP])
         };
-        store(&mut out[2 * n..], &dd, &self.l_mask);
-        store(&mut out[2 * n + l..], &ddhat, &self.l_mask);
+        store(&mut out[2 * n..], &dd);
+        store(&mut out[2 * n + l..], &ddhat);
     }
 }
 
@@ -220,7 +220,11 @@ mod tests {
     /// `special`, ∞ and NaN: where a changed order, a skipped term or a padding lane would show.
     fn value(rng: &mut SplitMix64, special: bool) -> f64 {
         let mag = rng.uniform(0.0, 1.0);
-        let sign = if rng.next_u64().is_multiple_of(2) { 1.0 } else { -1.0 };
+        let sign = if rng.next_u64().is_multiple_of(2) {
+            1.0
+        } else {
+            -1.0
+        };
         match rng.next_u64() % 20 {
             0..=2 => 0.0,
             3 => -0.0,
@@ -271,7 +275,11 @@ mod tests {
                 .map(|j| NeighbourLink {
                     agent: j + 1,
                     weight: rng.uniform(0.0, 2.0),
-                    sign: if rng.next_u64().is_multiple_of(2) { 1.0 } else { -1.0 },
+                    sign: if rng.next_u64().is_multiple_of(2) {
+                        1.0
+                    } else {
+                        -1.0
+                    },
                 })
                 .collect(),
             scheme: Scheme::Rk4,
@@ -303,7 +311,7 @@ mod tests {
 
     /// The small derivative equals the general one bit for bit (NaN as NaN) over 50 000 random
     /// agents, states, neighbour estimates, gains and disturbance switches, one in four with
-    /// ∞ or NaN in its state, and writes nothing beyond dz/dt; so does the stage's telemetry.
+    /// ∞ or NaN in its state; so does the stage's telemetry.
     #[test]
     fn small_derivative_equals_the_general_one_bit_for_bit() {
         let mut rng = SplitMix64::new(16);
@@ -336,13 +344,8 @@ mod tests {
                 a.fill_telemetry();
                 outs.push(out);
             }
-            assert!(
-                same(&outs[0], &outs[1]),
-                "case {case}: {:?} vs {:?}",
-                outs[0],
-                outs[1]
-            );
-            assert!(outs[0][len..].iter().all(|&v| v == -7.0), "case {case}");
+            let (a, b) = (&outs[0][..len], &outs[1][..len]);
+            assert!(same(a, b), "case {case}: {a:?} vs {b:?}");
             assert!(same(small.telemetry(), general.telemetry()), "case {case}");
             compared += 1;
         }
