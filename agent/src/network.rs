@@ -271,13 +271,13 @@ impl<'n> Network<'n> {
     }
 
     /// Reads the estimate of (step, stage) of every neighbour `wanted(slot)` names into `buf`
-    /// (neighbour order, n values each); false on abort.
+    /// (neighbour order, n values at each multiple of `stride`); false on abort.
     pub fn gather(
         &mut self,
         waiting: &mut Waiting,
         step: u64,
         stage: u32,
-        buf: &mut [f64],
+        (buf, stride): (&mut [f64], usize),
         wanted: impl Fn(usize) -> bool,
     ) -> Result<bool, AgentError> {
         let n = self.n;
@@ -294,7 +294,7 @@ impl<'n> Network<'n> {
                     continue;
                 }
                 if let Some(h) = sub
-                    .try_next_into(&mut buf[slot * n..(slot + 1) * n])
+                    .try_next_into(&mut buf[slot * stride..slot * stride + n])
                     .context("reading a neighbour's estimate")?
                 {
                     if h.step != step || h.stage != stage {

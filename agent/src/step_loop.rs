@@ -140,12 +140,12 @@ impl<'n> StepLoop<'n> {
                         self.stepper.stage_xhat(),
                     )?;
                 }
-                let buf = self.stepper.neighbour_xhat_mut();
+                let slots = self.stepper.neighbour_xhat_mut();
                 if !self.network.gather(
                     &mut self.waiting,
                     entry.index,
                     stage as u32,
-                    buf,
+                    slots,
                     |slot| exchanges[slot],
                 )? {
                     return Ok(Outcome::Aborted);

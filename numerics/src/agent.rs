@@ -9,7 +9,8 @@
 //! `apply_links(entry)`, which fixes the held values and the activity for the whole step. Then,
 //! for each stage s of the step: publish `stage_xhat()` (continuous senders only), receive the
 //! continuous neighbours' stage-s estimates into `neighbour_xhat_mut()` (slots with
-//! `exchanges_stages(slot)`), call `evaluate(entry, s)`. Stage 0 is evaluated at the grid point
+//! `exchanges_stages(slot)`; the in-process network uses `receive_stage_xhat`), call
+//! `evaluate(entry, s)`. Stage 0 is evaluated at the grid point
 //! itself and fills the telemetry for that point.
 
 use crate::clock::{ClockEntry, StepKind};
@@ -312,8 +313,12 @@ pub struct AgentStepper {
     /// Stage derivatives k0..k3, each the length of z followed by CAP spare values (the small
     /// derivative stores CAP values from each vector's start): k_s at s·(len + CAP).
     slopes: Vec<f64>,
-    /// The neighbours' x̂, n values each, followed by CAP zeros.
+    /// The neighbours' x̂, n values at each multiple of `neighbour_stride`, followed by CAP
+    /// zeros.
     neighbour_xhat: Vec<f64>,
+    /// CAP for the small derivative (a slot is copied with one fixed-size copy, its padding
+    /// lanes masked when read), n otherwise.
+    neighbour_stride: usize,
     telemetry: Vec<f64>,
     scratch: Scratch,
     /// The fixed-size derivative when n, m, l ≤ CAP (module `small`), with its vectors.
@@ -389,6 +394,8 @@ impl AgentStepper {
         z[..n].copy_from_slice(&cfg.setup.x0);
         z[n..2 * n].copy_from_slice(&cfg.setup.xhat0);
         let deg = cfg.neighbours.len();
+        let small = SmallModel::new((&cfg.c, &cfg.k, &cfg.q), n, m, l);
+        let neighbour_stride = if small.is_some() { CAP } else { n };
         let scratch = Scratch {
             fx: vec![0.0; n],
             fxhat: vec![0.0; n],
@@ -421,10 +428,11 @@ impl AgentStepper {
             stage_state: z.iter().copied().chain([0.0; CAP]).collect(),
             z,
             slopes: vec![0.0; 4 * (len + CAP)],
-            neighbour_xhat: vec![0.0; deg * n + CAP],
+            neighbour_xhat: vec![0.0; deg * neighbour_stride + CAP],
+            neighbour_stride,
             telemetry: vec![0.0; TelemetryLayout { n, m }.len()],
             scratch,
-            small: SmallModel::new((&cfg.c, &cfg.k, &cfg.q), n, m, l),
+            small,
             small_vectors: SmallVectors::default(),
         })
     }
@@ -542,7 +550,8 @@ impl AgentStepper {
                 0.0
             };
             if let Some(held) = l.held.held(slot) {
-                self.neighbour_xhat[slot * n..(slot + 1) * n].copy_from_slice(held);
+                let o = slot * self.neighbour_stride;
+                self.neighbour_xhat[o..o + n].copy_from_slice(held);
             }
         }
         Ok(())
@@ -560,10 +569,24 @@ impl AgentStepper {
         &self.stage_state[self.n..2 * self.n]
     }
 
-    /// Neighbour k's stage estimate goes at [k·n, (k+1)·n), in the order of the configuration.
-    pub fn neighbour_xhat_mut(&mut self) -> &mut [f64] {
+    /// Neighbour k's stage estimate goes at [k·stride, k·stride + n), in the order of the
+    /// configuration: the buffer and the stride.
+    pub fn neighbour_xhat_mut(&mut self) -> (&mut [f64], usize) {
         let len = self.neighbour_xhat.len() - CAP;
-        &mut self.neighbour_xhat[..len]
+        (&mut self.neighbour_xhat[..len], self.neighbour_stride)
+    }
+
+    /// Neighbour `slot`'s stage estimate is `from`'s current one (in-process).
+    #[inline]
+    pub fn receive_stage_xhat(&mut self, slot: usize, from: &AgentStepper) {
+        let (n, o) = (self.n, slot * self.neighbour_stride);
+        if self.neighbour_stride == CAP && from.n == n {
+            // One fixed-size copy: the lanes after x̂ (the sender's d) fall into the slot's
+            // padding, which the small derivative masks.
+            self.neighbour_xhat[o..o + CAP].copy_from_slice(&from.stage_state[n..n + CAP]);
+        } else {
+            self.neighbour_xhat[o..o + n].copy_from_slice(from.stage_xhat());
+        }
     }
 
     /// The telemetry of the current grid point (valid after stage 0).
@@ -638,7 +661,7 @@ impl AgentStepper {
         if let Some(small) = &self.small {
             let inputs = StageInputs {
                 state: &self.stage_state,
-                neighbours: &self.neighbour_xhat,
+                neighbours: (&self.neighbour_xhat, self.neighbour_stride),
                 weights: &self.weights_now,
                 signs: &self.signs,
                 active: self.active,
@@ -678,7 +701,7 @@ impl AgentStepper {
         for p in 0..n {
             let mut consensus = 0.0;
             for (j, (w, s)) in self.weights_now.iter().zip(&self.signs).enumerate() {
-                consensus += w * (xhat[p] - s * self.neighbour_xhat[j * n + p]);
+                consensus += w * (xhat[p] - s * self.neighbour_xhat[j * self.neighbour_stride + p]);
             }
             sc.u[p] = -self.alpha * c * consensus - sc.what[p];
         }

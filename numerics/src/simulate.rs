@@ -55,7 +55,6 @@ pub struct Network {
     /// For sender j, its (receiver, slot at the receiver) pairs.
     readers: Vec<Vec<(usize, usize)>>,
     telemetry: Vec<f64>,
-    n: usize,
 }
 
 impl Network {
@@ -80,7 +79,6 @@ impl Network {
             agents,
             neighbour_ids,
             readers,
-            n: scenario.n(),
         })
     }
 
@@ -92,7 +90,6 @@ impl Network {
     /// Advances every agent through grid point `entry`; afterwards `telemetry()` holds the
     /// point's records.
     pub fn advance(&mut self, entry: &ClockEntry) -> Result<(), StepError> {
-        let n = self.n;
         for a in &mut self.agents {
             a.begin(entry);
         }
@@ -112,8 +109,7 @@ impl Network {
                         let (lo, hi) = self.agents.split_at_mut(j);
                         (&hi[0], &mut lo[i])
                     };
-                    dst.neighbour_xhat_mut()[slot * n..(slot + 1) * n]
-                        .copy_from_slice(src.stage_xhat());
+                    dst.receive_stage_xhat(slot, src);
                 }
             }
             for a in &mut self.agents {

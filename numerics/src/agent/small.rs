@@ -114,8 +114,9 @@ pub(super) struct SmallVectors {
 pub(super) struct StageInputs<'a> {
     /// [x, x̂, d, d̂], followed by at least CAP more values.
     pub(super) state: &'a [f64],
-    /// The neighbours' x̂, n each, followed by at least CAP more values.
-    pub(super) neighbours: &'a [f64],
+    /// The neighbours' x̂, n values at each multiple of the stride (the second), followed by
+    /// at least CAP more values.
+    pub(super) neighbours: (&'a [f64], usize),
     /// a_ij(t) and s_ij per neighbour.
     pub(super) weights: &'a [f64],
     pub(super) signs: &'a [f64],
@@ -180,7 +181,7 @@ impl SmallModel {
         v.yhat = mul(&self.c, &xhat);
         let mut consensus = [0.0; CAP];
         for (j, (&w, &sign)) in inp.weights.iter().zip(inp.signs).enumerate() {
-            let nb = load(&inp.neighbours[j * n..], &self.n_mask);
+            let nb = load(&inp.neighbours.0[j * inp.neighbours.1..], &self.n_mask);
             for p in 0..CAP {
                 consensus[p] += w * (xhat[p] - sign * nb[p]);
             }
@@ -319,7 +320,7 @@ mod tests {
         for case in 0..50_000u32 {
             let (mut small, mut general) = agents(&mut rng);
             let special = case.is_multiple_of(4);
-            let len = small.z.len();
+            let (len, n) = (small.z.len(), small.n);
             let state = values(&mut rng, len, special);
             let neighbours = values(&mut rng, small.signs.len() * small.n, special);
             let weights: Vec<f64> = (0..small.signs.len())
@@ -336,7 +337,11 @@ mod tests {
             let mut outs = Vec::new();
             for a in [&mut small, &mut general] {
                 a.stage_state[..len].copy_from_slice(&state);
-                a.neighbour_xhat_mut().copy_from_slice(&neighbours);
+                let (buf, stride) = a.neighbour_xhat_mut();
+                buf.fill(f64::NAN);
+                for (slot, v) in neighbours.chunks(n).enumerate() {
+                    buf[slot * stride..slot * stride + n].copy_from_slice(v);
+                }
                 a.weights_now.copy_from_slice(&weights);
                 a.active = active;
                 let mut out = vec![-7.0; len + CAP];
