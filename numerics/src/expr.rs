@@ -775,9 +775,20 @@ impl Program {
         self.run(x, stack)
     }
 
-    /// [`Self::run`] of a chain: the same instructions, applied to one value.
+    /// [`Self::run`] of a chain: the same instructions, applied to one value; c·f(x_i) and
+    /// c·f(k·x_i), the paper's shapes, written out.
     #[inline]
     fn run_chain(&self, x: &[f64]) -> f64 {
+        match *self.code.as_slice() {
+            [Instr::Call1Var(f, i), Instr::MulConst(c)] => return f.apply(x[i as usize]) * c,
+            [
+                Instr::Var(i),
+                Instr::MulConst(k),
+                Instr::Call1(f),
+                Instr::MulConst(c),
+            ] => return f.apply(x[i as usize] * k) * c,
+            _ => {}
+        }
         let Some((first, rest)) = self.code.split_first() else {
             return unreachable_binary();
         };
