@@ -9,7 +9,8 @@
 //! `apply_links(entry)`, which fixes the held values and the activity for the whole step. Then,
 //! for each stage s of the step: publish `stage_xhat()` (continuous senders only), receive the
 //! continuous neighbours' stage-s estimates into `neighbour_xhat_mut()` (slots with
-//! `exchanges_stages(slot)`), call `evaluate(entry, s)`. Stage 0 is evaluated at the grid point
+//! `exchanges_stages(slot)`; the in-process network uses `receive_stage_xhat`), call
+//! `evaluate(entry, s)`. Stage 0 is evaluated at the grid point
 //! itself and fills the telemetry for that point.
 
 use crate::clock::{ClockEntry, StepKind};
@@ -17,7 +18,10 @@ use crate::expr::{Dynamics, ExprError};
 use crate::links::{DirectedLink, HeldCounts, HeldLinks, LinkError, LinkTiming};
 use crate::scenario::{AgentSetup, Scenario, Scheme};
 use serde::{Deserialize, Serialize};
+use small::{CAP, SmallModel, SmallVectors, StageInputs};
 use thiserror::Error;
+
+mod small;
 
 /// A neighbour as agent i sees it: index, a_ij and s_ij.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -157,6 +161,21 @@ impl TelemetryLayout {
         }
     }
 
+    /// The blocks of a record in order, with their lengths (the names of trajectory.csv's
+    /// columns and of non-finite values).
+    pub fn blocks(&self) -> [(&'static str, usize); 7] {
+        let (n, m) = (self.n, self.m);
+        [
+            ("y", m),
+            ("yhat", m),
+            ("x", n),
+            ("xhat", n),
+            ("u", n),
+            ("w", n),
+            ("what", n),
+        ]
+    }
+
     /// Values in one record.
     pub fn len(&self) -> usize {
         2 * self.m + 5 * self.n
@@ -288,13 +307,23 @@ pub struct AgentStepper {
     active: bool,
     /// [x, x̂, d, d̂] at the current grid point.
     z: Vec<f64>,
-    /// The state the current stage is evaluated at.
+    /// The state the current stage is evaluated at, followed by CAP zeros (the small
+    /// derivative reads CAP values from each vector's start).
     stage_state: Vec<f64>,
-    /// Stage derivatives k0..k3, each the length of z.
+    /// Stage derivatives k0..k3, each the length of z followed by CAP spare values (the small
+    /// derivative stores CAP values from each vector's start): k_s at s·(len + CAP).
     slopes: Vec<f64>,
+    /// The neighbours' x̂, n values at each multiple of `neighbour_stride`, followed by CAP
+    /// zeros.
     neighbour_xhat: Vec<f64>,
+    /// CAP for the small derivative (a slot is copied with one fixed-size copy, its padding
+    /// lanes masked when read), n otherwise.
+    neighbour_stride: usize,
     telemetry: Vec<f64>,
     scratch: Scratch,
+    /// The fixed-size derivative when n, m, l ≤ CAP (module `small`), with its vectors.
+    small: Option<SmallModel>,
+    small_vectors: SmallVectors,
 }
 
 /// The sampled and switching links of a receiver.
@@ -365,6 +394,8 @@ impl AgentStepper {
         z[..n].copy_from_slice(&cfg.setup.x0);
         z[n..2 * n].copy_from_slice(&cfg.setup.xhat0);
         let deg = cfg.neighbours.len();
+        let small = SmallModel::new((&cfg.c, &cfg.k, &cfg.q), n, m, l);
+        let neighbour_stride = if small.is_some() { CAP } else { n };
         let scratch = Scratch {
             fx: vec![0.0; n],
             fxhat: vec![0.0; n],
@@ -394,12 +425,15 @@ impl AgentStepper {
             d0: cfg.setup.d0.clone(),
             dhat0: cfg.setup.dhat0.clone(),
             active: false,
-            stage_state: z.clone(),
+            stage_state: z.iter().copied().chain([0.0; CAP]).collect(),
             z,
-            slopes: vec![0.0; 4 * len],
-            neighbour_xhat: vec![0.0; deg * n],
+            slopes: vec![0.0; 4 * (len + CAP)],
+            neighbour_xhat: vec![0.0; deg * neighbour_stride + CAP],
+            neighbour_stride,
             telemetry: vec![0.0; TelemetryLayout { n, m }.len()],
             scratch,
+            small,
+            small_vectors: SmallVectors::default(),
         })
     }
 
@@ -437,7 +471,7 @@ impl AgentStepper {
             self.z[2 * n..2 * n + l].copy_from_slice(&self.d0);
             self.z[2 * n + l..].copy_from_slice(&self.dhat0);
         }
-        self.stage_state.copy_from_slice(&self.z);
+        self.stage_state[..self.z.len()].copy_from_slice(&self.z);
     }
 
     /// The index of the sample this agent takes at grid time `t` (its x̂ there, `sample_value`),
@@ -516,7 +550,8 @@ impl AgentStepper {
                 0.0
             };
             if let Some(held) = l.held.held(slot) {
-                self.neighbour_xhat[slot * n..(slot + 1) * n].copy_from_slice(held);
+                let o = slot * self.neighbour_stride;
+                self.neighbour_xhat[o..o + n].copy_from_slice(held);
             }
         }
         Ok(())
@@ -534,9 +569,24 @@ impl AgentStepper {
         &self.stage_state[self.n..2 * self.n]
     }
 
-    /// Neighbour k's stage estimate goes at [k·n, (k+1)·n), in the order of the configuration.
-    pub fn neighbour_xhat_mut(&mut self) -> &mut [f64] {
-        &mut self.neighbour_xhat
+    /// Neighbour k's stage estimate goes at [k·stride, k·stride + n), in the order of the
+    /// configuration: the buffer and the stride.
+    pub fn neighbour_xhat_mut(&mut self) -> (&mut [f64], usize) {
+        let len = self.neighbour_xhat.len() - CAP;
+        (&mut self.neighbour_xhat[..len], self.neighbour_stride)
+    }
+
+    /// Neighbour `slot`'s stage estimate is `from`'s current one (in-process).
+    #[inline]
+    pub fn receive_stage_xhat(&mut self, slot: usize, from: &AgentStepper) {
+        let (n, o) = (self.n, slot * self.neighbour_stride);
+        if self.neighbour_stride == CAP && from.n == n {
+            // One fixed-size copy: the lanes after x̂ (the sender's d) fall into the slot's
+            // padding, which the small derivative masks.
+            self.neighbour_xhat[o..o + CAP].copy_from_slice(&from.stage_state[n..n + CAP]);
+        } else {
+            self.neighbour_xhat[o..o + n].copy_from_slice(from.stage_xhat());
+        }
     }
 
     /// The telemetry of the current grid point (valid after stage 0).
@@ -568,7 +618,8 @@ impl AgentStepper {
         };
         let (c, g) = (entry.c[gain_index], entry.g[gain_index]);
         let mut slope = std::mem::take(&mut self.slopes);
-        self.derivative(c, g, &mut slope[stage * len..(stage + 1) * len]);
+        let stride = len + CAP;
+        self.derivative(c, g, &mut slope[stage * stride..(stage + 1) * stride]);
         if stage == 0 {
             self.fill_telemetry();
             self.check_finite(entry, "telemetry")?;
@@ -583,18 +634,17 @@ impl AgentStepper {
             }
             (StepKind::Step, Scheme::Rk4, 0..=2) => {
                 let a = if stage == 2 { h } else { 0.5 * h };
-                let ks = &slope[stage * len..(stage + 1) * len];
+                let ks = &slope[stage * stride..stage * stride + len];
                 for ((s, z), k) in self.stage_state.iter_mut().zip(&self.z).zip(ks) {
                     *s = z + a * k;
                 }
             }
             (StepKind::Step, Scheme::Rk4, _) => {
-                let (k0, rest) = slope.split_at(len);
-                let (k1, rest) = rest.split_at(len);
-                let (k2, k3) = rest.split_at(len);
+                let k = |s: usize| &slope[s * stride..s * stride + len];
                 let sixth = h / 6.0;
-                for i in 0..len {
-                    self.z[i] += sixth * (k0[i] + 2.0 * k1[i] + 2.0 * k2[i] + k3[i]);
+                let ks = k(0).iter().zip(k(1)).zip(k(2)).zip(k(3));
+                for (z, (((k0, k1), k2), k3)) in self.z.iter_mut().zip(ks) {
+                    *z += sixth * (k0 + 2.0 * k1 + 2.0 * k2 + k3);
                 }
             }
         }
@@ -605,12 +655,34 @@ impl AgentStepper {
         Ok(())
     }
 
-    /// dz/dt at `stage_state` with gains c, g, written to `out`.
+    /// dz/dt at `stage_state` with gains c, g, written to the first 2n + 2l values of `out`
+    /// (2n + 2l + CAP long; the small derivative overwrites the last CAP as well).
+    fn derivative(&mut self, c: f64, g: f64, out: &mut [f64]) {
+        if let Some(small) = &self.small {
+            let inputs = StageInputs {
+                state: &self.stage_state,
+                neighbours: (&self.neighbour_xhat, self.neighbour_stride),
+                weights: &self.weights_now,
+                signs: &self.signs,
+                active: self.active,
+                alpha: self.alpha,
+                c,
+                g,
+            };
+            let f = (&self.f, &mut self.scratch.expr[..]);
+            small.derivative(f, &inputs, &mut self.small_vectors, out);
+        } else {
+            let len = self.z.len();
+            self.derivative_general(c, g, &mut out[..len]);
+        }
+    }
+
+    /// [`Self::derivative`] for any n, m, l, into `out` of 2n + 2l values.
     // Indexed loops keep the row-major matrix arithmetic readable and its order fixed.
     #[allow(clippy::needless_range_loop)]
-    fn derivative(&mut self, c: f64, g: f64, out: &mut [f64]) {
+    fn derivative_general(&mut self, c: f64, g: f64, out: &mut [f64]) {
         let (n, m, l) = (self.n, self.m, self.l);
-        let s = &self.stage_state;
+        let s = &self.stage_state[..self.z.len()];
         let (x, rest) = s.split_at(n);
         let (xhat, rest) = rest.split_at(n);
         let (d, dhat) = rest.split_at(l);
@@ -629,7 +701,7 @@ impl AgentStepper {
         for p in 0..n {
             let mut consensus = 0.0;
             for (j, (w, s)) in self.weights_now.iter().zip(&self.signs).enumerate() {
-                consensus += w * (xhat[p] - s * self.neighbour_xhat[j * n + p]);
+                consensus += w * (xhat[p] - s * self.neighbour_xhat[j * self.neighbour_stride + p]);
             }
             sc.u[p] = -self.alpha * c * consensus - sc.what[p];
         }
@@ -668,67 +740,70 @@ impl AgentStepper {
 
     fn fill_telemetry(&mut self) {
         let (n, m) = (self.n, self.m);
-        let sc = &self.scratch;
+        let (sc, sv) = (&self.scratch, &self.small_vectors);
+        let [y, yhat, u, w, what]: [&[f64]; 5] = if self.small.is_some() {
+            [
+                &sv.y[..m],
+                &sv.yhat[..m],
+                &sv.u[..n],
+                &sv.w[..n],
+                &sv.what[..n],
+            ]
+        } else {
+            [&sc.y, &sc.yhat, &sc.u, &sc.w, &sc.what]
+        };
         let t = &mut self.telemetry;
-        t[..m].copy_from_slice(&sc.y);
-        t[m..2 * m].copy_from_slice(&sc.yhat);
+        t[..m].copy_from_slice(y);
+        t[m..2 * m].copy_from_slice(yhat);
         let o = 2 * m;
         t[o..o + n].copy_from_slice(&self.stage_state[..n]);
         t[o + n..o + 2 * n].copy_from_slice(&self.stage_state[n..2 * n]);
-        t[o + 2 * n..o + 3 * n].copy_from_slice(&sc.u);
-        t[o + 3 * n..o + 4 * n].copy_from_slice(&sc.w);
-        t[o + 4 * n..o + 5 * n].copy_from_slice(&sc.what);
+        t[o + 2 * n..o + 3 * n].copy_from_slice(u);
+        t[o + 3 * n..o + 4 * n].copy_from_slice(w);
+        t[o + 4 * n..o + 5 * n].copy_from_slice(what);
     }
 
+    /// Whether the state (`what` = "state") or the telemetry is finite; the error names the
+    /// first value that is not.
     fn check_finite(&self, entry: &ClockEntry, what: &'static str) -> Result<(), StepError> {
-        let (values, names): (&[f64], &[(&'static str, usize)]) = if what == "state" {
-            (
-                &self.z,
-                &[
-                    ("x", self.n),
-                    ("xhat", self.n),
-                    ("d", self.l),
-                    ("dhat", self.l),
-                ],
-            )
-        } else {
-            (
-                &self.telemetry,
-                &[
-                    ("y", self.m),
-                    ("yhat", self.m),
-                    ("x", self.n),
-                    ("xhat", self.n),
-                    ("u", self.n),
-                    ("w", self.n),
-                    ("what", self.n),
-                ],
-            )
-        };
-        // One pass that is cheap when everything is fine: the sum of finite values is finite
-        // unless it overflows, which is caught by the per-value scan it triggers.
-        let sum: f64 = values.iter().map(|v| v.abs()).sum();
-        if sum.is_finite() {
+        let state = what == "state";
+        let values: &[f64] = if state { &self.z } else { &self.telemetry };
+        // One pass without early exit, cheap when everything is fine (the values are few).
+        if values.iter().fold(true, |ok, v| ok & v.is_finite()) {
             return Ok(());
         }
-        let mut offset = 0;
-        for &(quantity, len) in names {
-            for component in 0..len {
-                let value = values[offset + component];
-                if !value.is_finite() {
-                    return Err(StepError::NonFinite {
-                        agent: self.id + 1,
-                        step: entry.index,
-                        t: entry.t,
-                        quantity,
-                        component: component + 1,
-                        value,
-                    });
-                }
+        self.non_finite(entry, state, values).map_or(Ok(()), Err)
+    }
+
+    /// The error naming the first non-finite value, if there is one.
+    #[cold]
+    fn non_finite(&self, entry: &ClockEntry, state: bool, values: &[f64]) -> Option<StepError> {
+        let (n, l) = (self.n, self.l);
+        let telemetry = self.layout().blocks();
+        let names: &[(&'static str, usize)] = if state {
+            &[("x", n), ("xhat", n), ("d", l), ("dhat", l)]
+        } else {
+            &telemetry
+        };
+        let offsets = names.iter().scan(0, |offset, &(quantity, len)| {
+            let start = *offset;
+            *offset += len;
+            Some((quantity, start, len))
+        });
+        for (quantity, start, len) in offsets {
+            let block = &values[start..start + len];
+            if let Some(component) = block.iter().position(|v| !v.is_finite()) {
+                return Some(StepError::NonFinite {
+                    agent: self.id + 1,
+                    step: entry.index,
+                    t: entry.t,
+                    quantity,
+                    component: component + 1,
+                    value: block[component],
+                });
             }
-            offset += len;
         }
-        Ok(())
+        None
     }
 }
 
