@@ -12,7 +12,7 @@
 //! the search takes an estimate after T above the tolerance as carried first (the scale before
 //! T shrinks, the one after T is kept), and from two tries on which the scales changed
 //! differently it tells the parts apart and takes the cheapest pair of scales predicted to meet
-//! the tolerance (`split_next`). Every other run (the asymptotic protocol, repeated windows, a
+//! the tolerance (`split_next`); where that prediction fails badly, both scales shrink alike. Every other run (the asymptotic protocol, repeated windows, a
 //! run ending at T, checkpoints on one side of T only) has one scale, judged by
 //! `overall_relative`.
 //!
@@ -638,6 +638,11 @@ fn cheapest(
 struct SplitState {
     last: Option<SplitTry>,
     predicted: Option<f64>,
+    /// The parts' prediction failed (the estimate after T fell far less than they said: it is
+    /// a largest value over points, and the largest one can move): from then on both scales
+    /// shrink alike by the rule, which lowers the estimate whatever its parts are. Why it
+    /// failed, the stop to report when no such shrink can be made.
+    distrust: Option<StepStop>,
 }
 
 /// The next scales before and after T (`None`: unchanged) after a try that estimated `[e, f]`
@@ -673,10 +678,13 @@ fn split_next(
         return Err(None);
     }
     if let Some(last) = last {
-        judge_falls((pre, post), last, now, predicted, rule);
+        let model = (predicted, &mut state.distrust);
+        judge_falls((pre, post), (last, now), model, rule);
     }
-    let parts = last.and_then(|l| Parts::of(l, now, rule.1));
-    let (x, y) = shrinks((pre, post), parts, now, rule);
+    let parts = last
+        .and_then(|l| Parts::of(l, now, rule.1))
+        .filter(|_| state.distrust.is_none());
+    let (x, y) = shrinks((pre, post), parts, now, (state.distrust.is_some(), rule));
     if parts.is_some() && f > tolerance && post.ended.is_none() {
         state.predicted = parts.map(|p| p.at(x, y, rule.1));
     }
@@ -692,23 +700,26 @@ fn split_next(
     if next.iter().any(Option::is_some) {
         return Ok(next);
     }
-    // The stop of the segment that misses the tolerance first.
+    // The stop of the segment that misses the tolerance first (after T: why its parts were
+    // not trusted, when that is why no shrink was left to make).
+    let post_stop = state.distrust.or(post.stop());
     Err(if e > tolerance {
-        pre.stop().or(post.stop())
+        pre.stop().or(post_stop)
     } else {
-        post.stop().or(pre.stop())
+        post_stop.or(pre.stop())
     })
 }
 
 /// The guards of a run with a scale per segment, from the fall of the estimates since the
 /// `last` try: before T, a shrink that lowered the estimate there by less than the square root
 /// of the order's prediction stops that segment; after T, an estimate that fell by less than
-/// the square root of what its parts `predicted` (when they were known) stops that one.
+/// the square root of what its parts `predicted` (when they were known) is no longer trusted
+/// to them (`distrust`), and once it is not, one that fell by less than the square root of
+/// what the smaller of the two alike shrinks predicts stops that segment.
 fn judge_falls(
     (pre, post): (&mut Search, &mut Search),
-    last: SplitTry,
-    now: SplitTry,
-    predicted: Option<f64>,
+    (last, now): (SplitTry, SplitTry),
+    (predicted, distrust): (Option<f64>, &mut Option<StepStop>),
     (tolerance, order): (f64, u32),
 ) {
     let shrink = last.pre.scale / now.pre.scale;
@@ -716,15 +727,22 @@ fn judge_falls(
     if e > tolerance && pre.ended.is_none() {
         pre.ended = fell_too_little(shrink, last.pre.estimate, e, order).map(Some);
     }
-    if let (true, None, Some(predicted)) = (f > tolerance, post.ended, predicted) {
+    if f <= tolerance || post.ended.is_some() {
+        return;
+    }
+    if distrust.is_some() {
+        // Both shrank alike: the rule's own check, on the smaller of the two shrinks.
+        let least = shrink.min(last.post.scale / now.post.scale);
+        post.ended = fell_too_little(least, last.post.estimate, f, order).map(Some);
+    } else if let Some(predicted) = predicted {
         let fell = last.post.estimate / f;
         let predicted = last.post.estimate / predicted;
         if fell < predicted.powf(ASYMPTOTIC_POWER) {
-            post.ended = Some(Some(StepStop::NotAsymptotic {
+            *distrust = Some(StepStop::NotAsymptotic {
                 shrink: shrink.max(last.post.scale / now.post.scale),
                 fell,
                 predicted,
-            }));
+            });
         }
     }
 }
@@ -733,12 +751,13 @@ fn judge_falls(
 /// with the parts of the error after T known (and it above the tolerance), the cheapest pair
 /// predicted to meet the tolerance; else that error taken as carried: the scale before T by
 /// the larger of the rule's shrinks for both estimates (the one after T, if the one before T
-/// may not shrink).
+/// may not shrink); `alike` (the parts were not trusted): the one after T too, by the rule on
+/// its estimate.
 fn shrinks(
     (pre, post): (&Search, &Search),
     parts: Option<Parts>,
     now: SplitTry,
-    rule: (f64, u32),
+    (alike, rule): (bool, (f64, u32)),
 ) -> (f64, f64) {
     let tolerance = rule.0;
     let (e, f) = (now.pre.estimate, now.post.estimate);
@@ -752,10 +771,10 @@ fn shrinks(
             let by_rule = |e: f64| (e > tolerance).then(|| factor(e, rule));
             let after_t = by_rule(f).filter(|_| post.ended.is_none());
             let x = [by_rule(e), after_t].into_iter().flatten().reduce(f64::min);
-            if frees[0] {
-                (x.unwrap_or(1.0), 1.0)
-            } else {
-                (1.0, after_t.unwrap_or(1.0))
+            match (frees[0], alike) {
+                (true, false) => (x.unwrap_or(1.0), 1.0),
+                (true, true) => (x.unwrap_or(1.0), after_t.unwrap_or(1.0)),
+                (false, _) => (1.0, after_t.unwrap_or(1.0)),
             }
         }
     }
@@ -1107,5 +1126,24 @@ mod tests {
             y, 0.1,
             "the carried part alone is above the aim: the largest shrink"
         );
+    }
+
+    /// An error after T that is not the model's sum of a carried and an own part to the order
+    /// (here a carried part that falls only as the square of the scale before T; a largest
+    /// value over points, whose point can move, does not follow the model either): where a try
+    /// falls far short of what the parts predicted, they are no longer trusted and both scales
+    /// shrink alike by the rule, which meets the tolerance.
+    #[test]
+    fn an_error_after_t_outside_the_model_shrinks_both_scales_alike() {
+        let f = |[a, b]: [f64; 2]| 3e-8 * a.powi(2) + 1e-8 * b.powi(4);
+        let (tried, chosen) = search_on(&split(), |s| [1e-9 * s[0].powi(4), f(s)]);
+        assert_eq!(tried.len(), 4, "{tried:?}");
+        assert_eq!(chosen.scenario.solver.step_stop, None, "{tried:?}");
+        let last = *tried.last().unwrap();
+        assert!(f(last) <= 1e-8, "{tried:?}");
+        // The last shrink was alike in both scales.
+        let [before, now] = [tried[tried.len() - 2], last];
+        let (u, v) = (before[0] / now[0], before[1] / now[1]);
+        assert!((u - v).abs() < 1e-12 && u > 1.0, "{tried:?}");
     }
 }
