@@ -851,8 +851,12 @@ impl ResultWriter {
         };
         let mut summary = summary_of(acc, scenario, clock, end);
         if let Some(pass) = self.coarse.take() {
-            match pass.join(summary.status == Status::Completed) {
-                Ok(coarse) if summary.status == Status::Completed => {
+            let complete = summary.status == Status::Completed;
+            // A run that did not complete says so whatever the coarse pass found: the pass is
+            // stopped when the run ends, so its own outcome is a race (interrupted, or where
+            // it failed first) and would make the note differ between runs of one scenario.
+            match pass.join(complete).map_err(|why| (complete, why)) {
+                Ok(coarse) if complete => {
                     let order = scenario.solver.scheme.order();
                     let estimate = self.fine.estimate(&coarse, order);
                     if let Some(c) = &mut summary.step_control {
@@ -865,10 +869,10 @@ impl ResultWriter {
                     }
                     summary.error_estimate = Some(estimate);
                 }
-                Ok(_) => summary
+                Ok(_) | Err((false, _)) => summary
                     .notes
                     .push("no error estimate: the run did not complete".into()),
-                Err(why) => summary.notes.push(format!("no error estimate: {why}")),
+                Err((true, why)) => summary.notes.push(format!("no error estimate: {why}")),
             }
         }
         if let Some(report) = &summary.links {

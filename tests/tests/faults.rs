@@ -468,6 +468,14 @@ fn non_finite_value_stops_run_and_simulate_naming_agent_step_t_and_quantity() {
         );
         assert!(err.contains(want), "simulate stderr lacks {want:?}: {err}");
     }
+    // The same note every time: the coarse pass, stopped when the run fails, is not asked
+    // where it got to (it raced: "interrupted" or its own blow-up, whichever came first).
+    let notes = sim_summary["notes"].to_string();
+    assert!(
+        notes.contains("no error estimate: the run did not complete"),
+        "{notes}"
+    );
+    assert!(!notes.contains("coarse pass"), "{notes}");
     let sim_rows = metrics(&sim);
     assert!(sim_rows.len() > 10, "rows before the blow-up must be kept");
     assert_eq!(
