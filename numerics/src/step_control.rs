@@ -990,12 +990,19 @@ mod tests {
             [3e-9 * pre.powi(4), 1e-7 * post.powi(4) + 1e-9 * pre.powi(4)]
         });
         let x = next_scale(1.0, 1.01e-7, 1e-8, 4);
-        assert_eq!(tried[..2], [[1.0, 1.0], [x, 1.0]], "{tried:?}");
-        assert_eq!(tried.len(), 3, "{tried:?}");
-        assert_eq!(tried[2][0], x, "{tried:?}");
-        let y = own_shrink(1e-9 * x.powi(4), 1e-7);
-        assert!((tried[2][1] - y).abs() < 1e-9, "{tried:?}, want {y}");
+        assert_parts_told_apart(&tried, x, (1e-9 * x.powi(4), 1e-7));
         assert_eq!(chosen.scenario.solver.step_stop, None);
+    }
+
+    /// `tried` took the error after T as carried first (the scale before T shrank to `x`, the
+    /// one after T kept), then shrank the scale after T alone, aiming the own part `own` at what
+    /// the carried part `carried` leaves of the aim: three tries.
+    fn assert_parts_told_apart(tried: &[[f64; 2]], x: f64, (carried, own): (f64, f64)) {
+        assert_eq!(tried.len(), 3, "{tried:?}");
+        assert_eq!(tried[..2], [[1.0, 1.0], [x, 1.0]], "{tried:?}");
+        assert_eq!(tried[2][0], x, "{tried:?}");
+        let y = own_shrink(carried, own);
+        assert!((tried[2][1] - y).abs() < 1e-9, "{tried:?}, want {y}");
     }
 
     /// Both estimates above the tolerance, the one after T (carried over from before T) the
@@ -1015,11 +1022,7 @@ mod tests {
             [2e-7 * pre.powi(4), 5e-8 * post.powi(4) + 5e-9 * pre.powi(4)]
         });
         let x = next_scale(1.0, 2e-7, 1e-8, 4);
-        assert_eq!(tried.len(), 3, "{tried:?}");
-        assert_eq!(tried[1], [x, 1.0], "{tried:?}");
-        assert_eq!(tried[2][0], x, "{tried:?}");
-        let y = own_shrink(5e-9 * x.powi(4), 5e-8);
-        assert!((tried[2][1] - y).abs() < 1e-9, "{tried:?}, want {y}");
+        assert_parts_told_apart(&tried, x, (5e-9 * x.powi(4), 5e-8));
         assert_eq!(chosen.scenario.solver.step_stop, None);
     }
 

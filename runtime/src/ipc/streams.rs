@@ -779,12 +779,22 @@ struct SliceWriter<H: AgentStamped> {
     doorbell: Option<Doorbell>,
 }
 
+/// What a slice stream's end prints of itself (its iceoryx2 port prints nothing useful).
+fn slice_end<'a, 'b>(
+    f: &'a mut std::fmt::Formatter<'b>,
+    name: &str,
+    (service, agent, len): (&str, u32, usize),
+) -> std::fmt::DebugStruct<'a, 'b> {
+    let mut d = f.debug_struct(name);
+    d.field("service", &service)
+        .field("agent", &agent)
+        .field("len", &len);
+    d
+}
+
 impl<H: AgentStamped> Debug for SliceWriter<H> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SliceWriter")
-            .field("service", &self.service)
-            .field("agent", &self.agent)
-            .field("len", &self.len)
+        slice_end(f, "SliceWriter", (&self.service, self.agent, self.len))
             .field("seq", &self.seq)
             .finish_non_exhaustive()
     }
@@ -917,11 +927,7 @@ struct SliceReader<H: AgentStamped> {
 
 impl<H: AgentStamped> Debug for SliceReader<H> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SliceReader")
-            .field("service", &self.service)
-            .field("agent", &self.agent)
-            .field("len", &self.len)
-            .finish_non_exhaustive()
+        slice_end(f, "SliceReader", (&self.service, self.agent, self.len)).finish_non_exhaustive()
     }
 }
 
